@@ -1,0 +1,253 @@
+"""PathLinear, an nn.Linear over a path-generated edge set, and PathMLP that stacks them.
+
+PathLinear computes y = x W^T + b with W (out_features, in_features) nonzero only on
+its edge set: the parameters (and so the optimizer state) hold nnz weights, never a
+dense matrix. Two kernels compute it, chosen by measured speed
+(``mcnn bench kernels``, benchmarks/kernels.json):
+
+* ``csr``: W as a CSR matrix (MKL sparse x dense); backward dx = dy W by the CSR of
+  W^T, and the weight gradient dW_e = sum_b dy[b, row_e] x[b, col_e] as a sampled
+  dense-dense product on the pattern (``torch.sparse.sampled_addmm``). Time and
+  memory ~ batch * nnz.
+* ``dense``: W scattered into a transient dense matrix, then ``F.linear``. Time
+  ~ batch * in * out, faster when the pattern is dense enough that sparse indexing
+  costs more than it saves.
+
+``kernel="auto"`` takes ``csr`` below ``CSR_DENSITY_CROSSOVER`` and ``dense`` above.
+"""
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .paths import generate_paths
+from .topology import EdgeSet, edges_from_paths
+
+# Measured by `mcnn bench kernels` (training step, batch 128, 2 cores): CSR beats the
+# dense-masked kernel below ~20-30 % density at 4096x4096 and ~25 % at 784x300.
+CSR_DENSITY_CROSSOVER = 0.2
+KERNELS = ("auto", "csr", "dense")
+INITS = ("uniform", "constant")
+
+
+class _CSRLinearFunction(torch.autograd.Function):
+    """y = x W^T with W sparse CSR on a fixed pattern; gradients for x and the nnz values."""
+
+    @staticmethod
+    def forward(ctx, x, values, crow, col, crow_t, col_t, perm_t, out_features, in_features):
+        W = torch.sparse_csr_tensor(crow, col, values, (out_features, in_features))
+        ctx.save_for_backward(x, values, crow, col, crow_t, col_t, perm_t)
+        ctx.shape = (out_features, in_features)
+        return torch.sparse.mm(W, x.t()).t()  # (B, out)
+
+    @staticmethod
+    def backward(ctx, grad_y):
+        x, values, crow, col, crow_t, col_t, perm_t = ctx.saved_tensors
+        out_features, in_features = ctx.shape
+        grad_x = grad_values = None
+        grad_y = grad_y.contiguous()
+        if ctx.needs_input_grad[0]:
+            Wt = torch.sparse_csr_tensor(crow_t, col_t, values[perm_t], (in_features, out_features))
+            grad_x = torch.sparse.mm(Wt, grad_y.t()).t()  # (B, in)
+        if ctx.needs_input_grad[1]:
+            pattern = torch.sparse_csr_tensor(crow, col, torch.zeros_like(values),
+                                              (out_features, in_features))
+            grad_values = torch.sparse.sampled_addmm(
+                pattern, grad_y.t().contiguous(), x.contiguous(), beta=0.0
+            ).values()
+        return grad_x, grad_values, None, None, None, None, None, None, None
+
+
+def _crow(rows: torch.Tensor, num_rows: int) -> torch.Tensor:
+    """CSR row pointer of sorted row ids."""
+    counts = torch.bincount(rows, minlength=num_rows)
+    return torch.cat([torch.zeros(1, dtype=torch.int64), torch.cumsum(counts, 0)])
+
+
+class PathLinear(nn.Module):
+    """A drop-in for nn.Linear whose weight exists only on an edge set.
+
+    Args:
+        in_features, out_features: as nn.Linear.
+        edges: the EdgeSet (pattern) of W; ``None`` means fully connected.
+        bias: learn an additive bias, as nn.Linear.
+        kernel: ``"auto"``, ``"csr"`` or ``"dense"`` (see the module docstring).
+        init: ``"uniform"``: w ~ U(-1/sqrt(f_j), 1/sqrt(f_j)) with f_j the actual
+            fan-in of output neuron j (nn.Linear's rule, per neuron); ``"constant"``:
+            the deterministic |w| = 1/sqrt(f_j) of Keller & Van keirsbilck (MCQMC 2020)
+            with signs alternating over a neuron's edges.
+        generator: torch.Generator for the initialisation (determinism per seed).
+    """
+
+    def __init__(self, in_features: int, out_features: int, edges: EdgeSet | None = None,
+                 bias: bool = True, kernel: str = "auto", init: str = "uniform",
+                 generator: torch.Generator | None = None, dtype=None):
+        super().__init__()
+        if edges is None:
+            edges = EdgeSet.dense(in_features, out_features)
+        if (edges.in_features, edges.out_features) != (in_features, out_features):
+            raise ValueError(
+                f"edge set is for a ({edges.out_features}, {edges.in_features}) weight, "
+                f"but PathLinear({in_features}, {out_features}) needs ({out_features}, {in_features})"
+            )
+        if kernel not in KERNELS:
+            raise ValueError(f"kernel={kernel!r}: expected one of {', '.join(KERNELS)}")
+        if init not in INITS:
+            raise ValueError(f"init={init!r}: expected one of {', '.join(INITS)}")
+        self.in_features, self.out_features = in_features, out_features
+        self.kernel = kernel if kernel != "auto" else (
+            "csr" if edges.density < CSR_DENSITY_CROSSOVER else "dense")
+        self.init = init
+        dtype = dtype or torch.get_default_dtype()
+        self.register_buffer("rows", edges.rows.clone())
+        self.register_buffer("cols", edges.cols.clone())
+        self.register_buffer("multiplicity", edges.multiplicity.clone())
+        self.register_buffer("crow", _crow(edges.rows, out_features))
+        perm_t = torch.argsort(edges.cols * out_features + edges.rows)
+        self.register_buffer("perm_t", perm_t)
+        self.register_buffer("crow_t", _crow(edges.cols[perm_t], in_features))
+        self.register_buffer("col_t", edges.rows[perm_t].clone())
+        self.weight = nn.Parameter(torch.empty(edges.nnz, dtype=dtype))  # (nnz,)
+        self.bias = nn.Parameter(torch.empty(out_features, dtype=dtype)) if bias else None
+        self.reset_parameters(generator)
+
+    @property
+    def nnz(self) -> int:
+        return int(self.weight.numel())
+
+    @property
+    def density(self) -> float:
+        return self.nnz / (self.in_features * self.out_features)
+
+    def edge_set(self) -> EdgeSet:
+        return EdgeSet(self.in_features, self.out_features, self.rows, self.cols, self.multiplicity)
+
+    def fan_in(self) -> torch.Tensor:
+        return torch.bincount(self.rows, minlength=self.out_features)
+
+    @torch.no_grad()
+    def reset_parameters(self, generator: torch.Generator | None = None) -> None:
+        fan_in = self.fan_in().clamp(min=1).to(self.weight.dtype)
+        bound = 1.0 / fan_in.sqrt()  # (out,)
+        if self.init == "uniform":
+            u = torch.rand(self.nnz, generator=generator, dtype=self.weight.dtype)
+            self.weight.copy_((2 * u - 1) * bound[self.rows])
+        else:
+            position = torch.arange(self.nnz) - self.crow[self.rows]  # edge index within its row
+            sign = 1.0 - 2.0 * (position % 2).to(self.weight.dtype)
+            self.weight.copy_(sign * bound[self.rows])
+        if self.bias is not None:
+            u = torch.rand(self.out_features, generator=generator, dtype=self.weight.dtype)
+            self.bias.copy_((2 * u - 1) * bound)
+
+    def dense_weight(self) -> torch.Tensor:
+        """(out, in) dense W, differentiable in the edge weights."""
+        W = self.weight.new_zeros(self.out_features, self.in_features)
+        return W.index_put((self.rows, self.cols), self.weight)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.shape[-1] != self.in_features:
+            raise ValueError(
+                f"input has {x.shape[-1]} features in its last dimension (shape {tuple(x.shape)}), "
+                f"PathLinear expects {self.in_features}"
+            )
+        lead = x.shape[:-1]
+        x2 = x.reshape(-1, self.in_features)  # (B, in)
+        if self.kernel == "dense" or x2.shape[0] == 0:
+            y = F.linear(x2, self.dense_weight(), self.bias)
+        else:
+            y = _CSRLinearFunction.apply(x2, self.weight, self.crow, self.cols, self.crow_t,
+                                         self.col_t, self.perm_t, self.out_features,
+                                         self.in_features)
+            if self.bias is not None:
+                y = y + self.bias
+        return y.reshape(*lead, self.out_features)
+
+    def extra_repr(self) -> str:
+        return (f"in_features={self.in_features}, out_features={self.out_features}, "
+                f"nnz={self.nnz}, density={self.density:.4f}, kernel={self.kernel}, "
+                f"bias={self.bias is not None}")
+
+
+class Normalize(nn.Module):
+    """(x - mean) / std with constants kept in the graph, so models take raw [0, 1] pixels."""
+
+    def __init__(self, mean: float = 0.0, std: float = 1.0):
+        super().__init__()
+        if not (math.isfinite(std) and std > 0 and math.isfinite(mean)):
+            raise ValueError(f"Normalize(mean={mean}, std={std}): need finite mean and std > 0")
+        self.register_buffer("mean", torch.tensor(float(mean)))
+        self.register_buffer("std", torch.tensor(float(std)))
+
+    def forward(self, x):
+        return (x - self.mean) / self.std
+
+
+class PathMLP(nn.Module):
+    """An MLP whose layers are PathLinear over paths drawn through ``sizes``.
+
+    ``walk="dense"`` gives the fully connected baseline (nn.Linear layers) in the same
+    class, so training and evaluation code treat both alike. ReLU between layers,
+    logits out; ``input_mean``/``input_std`` normalise inside the model.
+    """
+
+    def __init__(self, sizes: Sequence[int], walk: str = "sobol",
+                 paths_per_input: float | None = None, num_paths: int | None = None,
+                 seed: int = 0, kernel: str = "auto", init: str = "uniform",
+                 input_mean: float = 0.0, input_std: float = 1.0):
+        super().__init__()
+        self.sizes = tuple(int(s) for s in sizes)
+        self.walk = walk
+        generator = torch.Generator().manual_seed(seed)
+        if walk == "dense":
+            self.paths = None
+            edge_sets = [EdgeSet.dense(a, b) for a, b in zip(self.sizes[:-1], self.sizes[1:])]
+        else:
+            self.paths = generate_paths(self.sizes, num_paths, paths_per_input=paths_per_input,
+                                        walk=walk, seed=seed)
+            edge_sets = edges_from_paths(self.paths)
+        self.normalize = Normalize(input_mean, input_std)
+        self.layers = nn.ModuleList()
+        for edges in edge_sets:
+            if walk == "dense":
+                layer = nn.Linear(edges.in_features, edges.out_features)
+                _init_linear(layer, generator)
+            else:
+                layer = PathLinear(edges.in_features, edges.out_features, edges,
+                                   kernel=kernel, init=init, generator=generator)
+            self.layers.append(layer)
+
+    @property
+    def nnz(self) -> int:
+        return sum(layer_nnz(l) for l in self.layers)
+
+    @property
+    def dense_nnz(self) -> int:
+        return sum(a * b for a, b in zip(self.sizes[:-1], self.sizes[1:]))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = self.normalize(x)
+        for i, layer in enumerate(self.layers):
+            h = layer(h)
+            if i < len(self.layers) - 1:
+                h = torch.relu(h)
+        return h
+
+
+def layer_nnz(layer: nn.Module) -> int:
+    """Number of stored weights of a linear layer (bias not counted)."""
+    if isinstance(layer, PathLinear):
+        return layer.nnz
+    return int(layer.weight.numel())
+
+
+@torch.no_grad()
+def _init_linear(layer: nn.Linear, generator: torch.Generator) -> None:
+    """nn.Linear's default U(-1/sqrt(fan_in), 1/sqrt(fan_in)), drawn from ``generator``."""
+    bound = 1.0 / math.sqrt(layer.in_features)
+    layer.weight.copy_((2 * torch.rand(layer.weight.shape, generator=generator) - 1) * bound)
+    layer.bias.copy_((2 * torch.rand(layer.bias.shape, generator=generator) - 1) * bound)

@@ -1,0 +1,243 @@
+"""Training loop: Adam or SGD, evaluation, atomic per-epoch checkpoints, exact resume.
+
+Determinism: the model is built from its seed (paths and initial weights), and
+epoch e shuffles with a generator seeded by (config.seed, e), so a run resumed from
+the checkpoint of epoch k reaches the same final weights as an uninterrupted run.
+A non-finite loss stops training with NonFiniteLossError; the checkpoint of the
+last completed epoch stays untouched (checkpoints are written to a temp file in the
+same directory, then renamed over the old one).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+from tqdm.auto import tqdm
+
+from .data import ArrayDataset
+from .layers import PathMLP, PathLinear
+from .topology import fan_statistics
+
+CHECKPOINT_FORMAT = "mcnn-checkpoint-v1"
+
+
+class NonFiniteLossError(RuntimeError):
+    """The training loss became NaN or Inf."""
+
+
+@dataclass
+class TrainConfig:
+    epochs: int = 10  # passes over the training set
+    batch_size: int = 128  # examples per optimizer step
+    lr: float = 1e-3  # Adam step size (SGD: learning rate)
+    optimizer: str = "adam"  # "adam" or "sgd" (momentum 0.9)
+    weight_decay: float = 0.0  # L2 penalty passed to the optimizer
+    seed: int = 0  # shuffling order; the model's own seed is in its config
+    eval_batch_size: int = 1000  # examples per evaluation forward pass
+    progress: bool = False  # tqdm bars over batches
+
+    def __post_init__(self):
+        if self.epochs < 0 or self.batch_size < 1 or self.eval_batch_size < 1:
+            raise ValueError(f"{self}: need epochs >= 0, batch_size >= 1, eval_batch_size >= 1")
+        if not self.lr > 0:
+            raise ValueError(f"lr={self.lr}: the learning rate must be > 0")
+        if self.optimizer not in ("adam", "sgd"):
+            raise ValueError(f"optimizer={self.optimizer!r}: expected 'adam' or 'sgd'")
+
+
+def build_model(model_config: dict) -> PathMLP:
+    """A PathMLP from the dict stored in checkpoints (keys are PathMLP's arguments)."""
+    return PathMLP(**model_config)
+
+
+def make_optimizer(model: nn.Module, config: TrainConfig) -> torch.optim.Optimizer:
+    if config.optimizer == "adam":
+        return torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    return torch.optim.SGD(model.parameters(), lr=config.lr, momentum=0.9,
+                           weight_decay=config.weight_decay)
+
+
+def atomic_save(obj, path: Path) -> None:
+    """torch.save to a temp file beside ``path``, fsync, then rename over it."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def atomic_write_json(obj, path: Path) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(obj, f, indent=2, sort_keys=True)
+            f.write("\n")
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def load_checkpoint(path) -> tuple[PathMLP, dict]:
+    """Rebuild the model of a checkpoint and load its weights."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as err:  # torch raises several types for a damaged file
+        raise ValueError(f"{path}: not a readable checkpoint ({err})") from err
+    if not isinstance(checkpoint, dict) or checkpoint.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path}: not an mcnn checkpoint (expected format {CHECKPOINT_FORMAT})")
+    model = build_model(checkpoint["model_config"])
+    model.load_state_dict(checkpoint["model_state"])
+    return model, checkpoint
+
+
+def check_finite(dataset: ArrayDataset, what: str) -> None:
+    bad = ~torch.isfinite(dataset.images).all(dim=1)
+    if bad.any():
+        idx = torch.nonzero(bad).flatten()
+        raise ValueError(
+            f"{what} set has {idx.numel()} example(s) with NaN/Inf values (first at index "
+            f"{int(idx[0])}); clean or drop them before training"
+        )
+
+
+@torch.no_grad()
+def evaluate(model: nn.Module, dataset: ArrayDataset, batch_size: int = 1000) -> dict:
+    """Mean cross-entropy and accuracy of ``model`` on ``dataset``."""
+    model.eval()
+    loss, correct = 0.0, 0
+    for start in range(0, len(dataset), batch_size):
+        x = dataset.images[start:start + batch_size]
+        y = dataset.labels[start:start + batch_size]
+        logits = model(x)
+        loss += float(F.cross_entropy(logits, y, reduction="sum"))
+        correct += int((logits.argmax(dim=1) == y).sum())
+    n = max(len(dataset), 1)
+    return {"loss": loss / n, "accuracy": correct / n}
+
+
+def model_summary(model: nn.Module) -> dict:
+    """nnz, density and per-layer fan statistics of a PathMLP."""
+    layers = []
+    for layer in model.layers:
+        if isinstance(layer, PathLinear):
+            stats = fan_statistics(layer.edge_set())
+            stats["kernel"] = layer.kernel
+        else:
+            stats = {"in_features": layer.in_features, "out_features": layer.out_features,
+                     "nnz": layer.weight.numel(), "density": 1.0, "kernel": "dense"}
+        layers.append(stats)
+    return {"nnz": model.nnz, "dense_nnz": model.dense_nnz,
+            "density": model.nnz / model.dense_nnz, "layers": layers}
+
+
+def _train_epoch(model, optimizer, dataset, config, epoch, progress):
+    model.train()
+    order = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(
+        config.seed * 1_000_003 + epoch))
+    batches = range(0, len(dataset), config.batch_size)
+    total, seen = 0.0, 0
+    for b, start in enumerate(tqdm(batches, desc=f"epoch {epoch + 1}", leave=False,
+                                   disable=not progress)):
+        idx = order[start:start + config.batch_size]
+        loss = F.cross_entropy(model(dataset.images[idx]), dataset.labels[idx])
+        if not torch.isfinite(loss):
+            raise NonFiniteLossError(
+                f"loss became {float(loss)} at epoch {epoch + 1}, batch {b}; "
+                "lower the learning rate (--lr) or check the inputs"
+            )
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        total += float(loss) * idx.numel()
+        seen += idx.numel()
+    return total / max(seen, 1)
+
+
+def train(model: PathMLP, train_set: ArrayDataset, test_set: ArrayDataset,
+          config: TrainConfig, out_dir=None, resume: bool = False,
+          model_config: dict | None = None, dataset: str | None = None) -> dict:
+    """Train ``model``; with ``out_dir`` write checkpoint.pt and metrics.json after every epoch.
+
+    ``resume=True`` continues from ``out_dir/checkpoint.pt`` (which must belong to the
+    same model config). Returns the metrics dict (also written as metrics.json).
+    """
+    check_finite(train_set, "training")
+    check_finite(test_set, "test")
+    optimizer = make_optimizer(model, config)
+    out_dir = Path(out_dir) if out_dir is not None else None
+    ckpt_path = out_dir / "checkpoint.pt" if out_dir else None
+    history, start_epoch = [], 0
+    if resume:
+        if ckpt_path is None or not ckpt_path.is_file():
+            raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}; train without --resume first")
+        _, checkpoint = load_checkpoint(ckpt_path)
+        if model_config is not None and checkpoint["model_config"] != model_config:
+            raise ValueError(
+                f"{ckpt_path} was trained with model config {checkpoint['model_config']}, "
+                f"not {model_config}; resume with the same options or use a new --out"
+            )
+        model.load_state_dict(checkpoint["model_state"])
+        optimizer.load_state_dict(checkpoint["optimizer_state"])
+        history, start_epoch = checkpoint["history"], checkpoint["epoch"]
+    summary = model_summary(model)
+    metrics = {}
+    for epoch in range(start_epoch, config.epochs):
+        t0 = time.perf_counter()
+        train_loss = _train_epoch(model, optimizer, train_set, config, epoch, config.progress)
+        seconds = time.perf_counter() - t0
+        result = evaluate(model, test_set, config.eval_batch_size)
+        history.append({"epoch": epoch + 1, "train_loss": train_loss, "test_loss": result["loss"],
+                        "test_accuracy": result["accuracy"], "seconds": seconds})
+        metrics = _metrics(history, summary, config, model_config, dataset)
+        if out_dir is not None:
+            atomic_save({"format": CHECKPOINT_FORMAT, "model_config": model_config,
+                         "model_state": model.state_dict(),
+                         "optimizer_state": optimizer.state_dict(), "epoch": epoch + 1,
+                         "history": history, "train_config": dataclasses.asdict(config),
+                         "dataset": dataset}, ckpt_path)
+            atomic_write_json(metrics, out_dir / "metrics.json")
+    if not metrics:
+        result = evaluate(model, test_set, config.eval_batch_size)
+        metrics = _metrics(history, summary, config, model_config, dataset, result)
+    return metrics
+
+
+def _metrics(history, summary, config, model_config, dataset, final=None) -> dict:
+    model_config = model_config or {}
+    last = history[-1] if history else {}
+    return {
+        "test_accuracy": final["accuracy"] if final else last.get("test_accuracy"),
+        "test_loss": final["loss"] if final else last.get("test_loss"),
+        "nnz": summary["nnz"], "dense_nnz": summary["dense_nnz"], "density": summary["density"],
+        "train_seconds": sum(h["seconds"] for h in history),
+        "epochs": len(history),
+        "walk": model_config.get("walk"),
+        "paths_per_input": model_config.get("paths_per_input"),
+        "seed": model_config.get("seed"),
+        "sizes": list(model_config.get("sizes", [])),
+        "dataset": dataset,
+        "train_config": dataclasses.asdict(config),
+        "layers": summary["layers"],
+        "history": history,
+    }
