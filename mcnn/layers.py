@@ -13,7 +13,8 @@ dense matrix. Two kernels compute it, chosen by measured speed
   ~ batch * in * out, faster when the pattern is dense enough that sparse indexing
   costs more than it saves.
 
-``kernel="auto"`` takes ``csr`` below ``CSR_DENSITY_CROSSOVER`` and ``dense`` above.
+``kernel="auto"`` takes ``csr`` below the measured crossover density of the layer's
+size (``auto_kernel``) and ``dense`` above.
 """
 from __future__ import annotations
 
@@ -27,9 +28,12 @@ from torch import nn
 from .paths import generate_paths
 from .topology import EdgeSet, edges_from_paths
 
-# Measured by `mcnn bench kernels` (training step, batch 128, 2 cores): CSR beats the
-# dense-masked kernel below ~20-30 % density at 4096x4096 and ~25 % at 784x300.
-CSR_DENSITY_CROSSOVER = 0.2
+# Crossover densities measured by `mcnn bench kernels` (one training step, batch 128,
+# 2 cores): CSR beats the dense-masked kernel below ~10 % density at 784x300 (fixed
+# per-call costs dominate small layers) and below ~30 % at 4096x4096.
+SMALL_LAYER_CROSSOVER = 0.1
+LARGE_LAYER_CROSSOVER = 0.25
+LARGE_LAYER_WEIGHTS = 1 << 20  # in * out from which a layer counts as large
 KERNELS = ("auto", "csr", "dense")
 INITS = ("uniform", "constant")
 
@@ -60,6 +64,13 @@ class _CSRLinearFunction(torch.autograd.Function):
                 pattern, grad_y.t().contiguous(), x.contiguous(), beta=0.0
             ).values()
         return grad_x, grad_values, None, None, None, None, None, None, None
+
+
+def auto_kernel(edges: EdgeSet) -> str:
+    """The faster kernel for this pattern, by the measured crossover densities."""
+    large = edges.in_features * edges.out_features >= LARGE_LAYER_WEIGHTS
+    crossover = LARGE_LAYER_CROSSOVER if large else SMALL_LAYER_CROSSOVER
+    return "csr" if edges.density < crossover else "dense"
 
 
 def _crow(rows: torch.Tensor, num_rows: int) -> torch.Tensor:
@@ -99,8 +110,7 @@ class PathLinear(nn.Module):
         if init not in INITS:
             raise ValueError(f"init={init!r}: expected one of {', '.join(INITS)}")
         self.in_features, self.out_features = in_features, out_features
-        self.kernel = kernel if kernel != "auto" else (
-            "csr" if edges.density < CSR_DENSITY_CROSSOVER else "dense")
+        self.kernel = kernel if kernel != "auto" else auto_kernel(edges)
         self.init = init
         dtype = dtype or torch.get_default_dtype()
         self.register_buffer("rows", edges.rows.clone())

@@ -163,13 +163,13 @@ def _train_epoch(model, optimizer, dataset, config, epoch, progress):
         loss = F.cross_entropy(model(dataset.images[idx]), dataset.labels[idx])
         if not torch.isfinite(loss):
             raise NonFiniteLossError(
-                f"loss became {float(loss)} at epoch {epoch + 1}, batch {b}; "
+                f"loss became {float(loss.detach())} at epoch {epoch + 1}, batch {b}; "
                 "lower the learning rate (--lr) or check the inputs"
             )
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
-        total += float(loss) * idx.numel()
+        total += float(loss.detach()) * idx.numel()
         seen += idx.numel()
     return total / max(seen, 1)
 

@@ -1,0 +1,175 @@
+"""The ``mcnn`` console script; argv is parsed here and nowhere else."""
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+import warnings
+
+from . import __version__
+
+DEFAULT_SIZES = "784,300,300,10"
+
+
+def _int_list(text: str) -> list[int]:
+    try:
+        values = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected comma-separated integers, e.g. 784,300,10")
+    if not values:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected at least one integer")
+    return values
+
+
+def _float_list(text: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected comma-separated numbers, e.g. 10,20,50")
+    return [int(v) if v.is_integer() else v for v in values]
+
+
+def _str_list(text: str) -> list[str]:
+    return [v.strip() for v in text.split(",") if v.strip()]
+
+
+def _add_data_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--dataset", default="fashion-mnist", help="fashion-mnist, mnist or digits")
+    p.add_argument("--data-dir", default=None, help="directory searched first for the dataset files")
+    p.add_argument("--no-download", action="store_true", help="fail instead of downloading missing files")
+
+
+def _add_train_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--epochs", type=int, default=10)
+    p.add_argument("--batch-size", type=int, default=128)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--optimizer", choices=("adam", "sgd"), default="adam")
+    p.add_argument("--no-progress", action="store_true", help="hide the tqdm progress bars")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="mcnn", description="Sparse Monte Carlo neural networks")
+    parser.add_argument("--version", action="version", version=f"mcnn {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    t = sub.add_parser("train", help="train a path network (or the dense baseline)")
+    _add_data_args(t)
+    _add_train_args(t)
+    t.add_argument("--sizes", type=_int_list, default=_int_list(DEFAULT_SIZES),
+                   help=f"layer widths, default {DEFAULT_SIZES}")
+    t.add_argument("--walk", default="sobol", choices=("sobol", "uniform", "bidirectional", "dense"))
+    t.add_argument("--paths-per-input", type=float, default=None,
+                   help="paths per input neuron k (P = k * sizes[0]); default 20")
+    t.add_argument("--num-paths", type=int, default=None, help="total paths P instead of --paths-per-input")
+    t.add_argument("--kernel", default="auto", choices=("auto", "csr", "dense"))
+    t.add_argument("--init", default="uniform", choices=("uniform", "constant"))
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--out", required=True, help="directory for checkpoint.pt and metrics.json")
+    t.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+
+    bench = sub.add_parser("bench", help="run a benchmark").add_subparsers(dest="bench", required=True)
+    b = bench.add_parser("paths", help="accuracy against paths per input")
+    _add_data_args(b)
+    _add_train_args(b)
+    b.add_argument("--sizes", type=_int_list, default=_int_list(DEFAULT_SIZES))
+    b.add_argument("--paths-per-input", type=_float_list, default=[10, 20, 50, 100, 200, 300])
+    b.add_argument("--walk", type=_str_list, default=["sobol", "uniform", "dense"])
+    b.add_argument("--seeds", type=int, default=3)
+    b.add_argument("--out", default="benchmarks", help="directory for the JSON, CSV and PNG")
+
+    k = bench.add_parser("kernels", help="PathLinear CSR vs dense-masked kernel crossover")
+    k.add_argument("--densities", type=_float_list, default=[0.01, 0.03, 0.1, 0.2, 0.3, 0.5])
+    k.add_argument("--batch", type=int, default=128)
+    k.add_argument("--out", default="benchmarks")
+    k.add_argument("--no-progress", action="store_true")
+    return parser
+
+
+def _load(args):
+    from .data import load_dataset
+
+    return load_dataset(args.dataset, args.data_dir, download_missing=not args.no_download)
+
+
+def _train_config(args, seed: int):
+    from .train import TrainConfig
+
+    return TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
+                       optimizer=args.optimizer, seed=seed, progress=not args.no_progress)
+
+
+def cmd_train(args) -> int:
+    from .train import build_model, train
+
+    if args.walk == "dense":
+        paths_per_input, num_paths = None, None
+    elif args.num_paths is None and args.paths_per_input is None:
+        paths_per_input, num_paths = 20, None
+    else:
+        paths_per_input, num_paths = args.paths_per_input, args.num_paths
+    if isinstance(paths_per_input, float) and paths_per_input.is_integer():
+        paths_per_input = int(paths_per_input)
+    train_set, test_set = _load(args)
+    if train_set.images.shape[1] != args.sizes[0]:
+        raise ValueError(f"--sizes starts with {args.sizes[0]} inputs but {args.dataset} images "
+                         f"have {train_set.images.shape[1]} pixels; use --sizes "
+                         f"{train_set.images.shape[1]},...,{train_set.num_classes}")
+    model_config = {"sizes": args.sizes, "walk": args.walk, "paths_per_input": paths_per_input,
+                    "num_paths": num_paths, "seed": args.seed, "kernel": args.kernel,
+                    "init": args.init, "input_mean": float(train_set.images.mean()),
+                    "input_std": float(train_set.images.std())}
+    model = build_model(model_config)
+    metrics = train(model, train_set, test_set, _train_config(args, args.seed), out_dir=args.out,
+                    resume=args.resume, model_config=model_config, dataset=args.dataset)
+    print(f"{args.walk} {args.sizes}: test accuracy {100 * metrics['test_accuracy']:.2f} %, "
+          f"nnz {metrics['nnz']} ({100 * metrics['density']:.1f} % of dense), "
+          f"{metrics['train_seconds']:.1f} s -> {args.out}/metrics.json")
+    return 0
+
+
+def cmd_bench_paths(args) -> int:
+    from .bench import accuracy_vs_paths
+
+    train_set, test_set = _load(args)
+    result = accuracy_vs_paths(
+        train_set, test_set, dataset=args.dataset, sizes=args.sizes,
+        paths_per_input=args.paths_per_input, walks=args.walk, seeds=args.seeds,
+        config=_train_config(args, 0), out_dir=args.out, progress=not args.no_progress,
+        command="mcnn " + " ".join(shlex.quote(a) for a in sys.argv[1:]))
+    for row in result["summary"]:
+        k = row["paths_per_input"]
+        print(f"{row['walk']:>13} k={'-' if k is None else k:>5}: "
+              f"{100 * row['accuracy_mean']:.2f} +- {100 * row['accuracy_std']:.2f} %, "
+              f"density {100 * row['density']:.1f} %, {row['seconds_per_epoch']:.2f} s/epoch")
+    print(f"wrote {args.out}/accuracy_vs_paths.{{json,csv,png}}")
+    return 0
+
+
+def cmd_bench_kernels(args) -> int:
+    from .bench import kernel_crossover
+
+    result = kernel_crossover(densities=args.densities, batch=args.batch, out_dir=args.out,
+                              progress=not args.no_progress,
+                              command="mcnn " + " ".join(shlex.quote(a) for a in sys.argv[1:]))
+    print(json.dumps(result["crossover_density"]))
+    print(f"wrote {args.out}/kernels.{{json,csv,png}}")
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta state")
+    handlers = {"train": cmd_train, ("bench", "paths"): cmd_bench_paths,
+                ("bench", "kernels"): cmd_bench_kernels}
+    handler = handlers[args.command] if args.command != "bench" else handlers[("bench", args.bench)]
+    try:
+        return handler(args)
+    except (ValueError, FileNotFoundError, RuntimeError) as err:
+        print(f"mcnn {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,128 @@
+import pytest
+import torch
+from torch import nn
+
+from mcnn.layers import PathLinear, PathMLP, auto_kernel
+from mcnn.paths import generate_paths
+from mcnn.topology import EdgeSet, edges_from_paths
+
+
+def random_edges(n_in, n_out, nnz, seed=0, repeats=True):
+    g = torch.Generator().manual_seed(seed)
+    return EdgeSet.from_pairs(torch.randint(0, n_out, (nnz,), generator=g),
+                              torch.randint(0, n_in, (nnz,), generator=g), n_in, n_out)
+
+
+def dense_reference(layer: PathLinear) -> nn.Linear:
+    ref = nn.Linear(layer.in_features, layer.out_features, dtype=layer.weight.dtype)
+    with torch.no_grad():
+        ref.weight.copy_(layer.dense_weight())
+        ref.bias.copy_(layer.bias)
+    return ref
+
+
+@pytest.mark.parametrize("kernel", ["csr", "dense"])
+def test_matches_dense_linear_values_and_gradients(kernel):
+    layer = PathLinear(13, 9, random_edges(13, 9, 40), kernel=kernel, dtype=torch.float64)
+    ref = dense_reference(layer)
+    x = torch.randn(6, 13, dtype=torch.float64, requires_grad=True)
+    x_ref = x.detach().clone().requires_grad_()
+    y, y_ref = layer(x), ref(x_ref)
+    torch.testing.assert_close(y, y_ref)
+    g = torch.randn_like(y)
+    y.backward(g)
+    y_ref.backward(g)
+    torch.testing.assert_close(x.grad, x_ref.grad)
+    torch.testing.assert_close(layer.bias.grad, ref.bias.grad)
+    torch.testing.assert_close(layer.weight.grad, ref.weight.grad[layer.rows, layer.cols])
+
+
+@pytest.mark.parametrize("kernel", ["csr", "dense"])
+def test_gradcheck(kernel):
+    layer = PathLinear(5, 7, random_edges(5, 7, 20, seed=2), kernel=kernel, dtype=torch.float64)
+    x = torch.randn(3, 5, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda x, w, b: layer(x), (x, layer.weight, layer.bias))
+
+
+def test_batch_dimensions_and_empty_batch():
+    layer = PathLinear(8, 4, random_edges(8, 4, 12), kernel="csr")
+    assert layer(torch.randn(2, 3, 8)).shape == (2, 3, 4)
+    assert layer(torch.randn(0, 8)).shape == (0, 4)
+    with pytest.raises(ValueError, match="7 features"):
+        layer(torch.randn(2, 7))
+
+
+def test_repeated_edges_merge_into_one_weight():
+    e = EdgeSet.from_pairs([0, 0, 0, 1], [2, 2, 1, 0], 3, 2)
+    assert e.nnz == 3 and e.multiplicity.tolist() == [1, 2, 1]
+    assert PathLinear(3, 2, e).weight.numel() == 3
+
+
+def test_memory_is_nnz():
+    """Parameters plus Adam state grow with nnz, not with in * out."""
+    layer = PathLinear(2000, 1500, random_edges(2000, 1500, 5000))
+    opt = torch.optim.Adam(layer.parameters())
+    layer(torch.randn(4, 2000)).sum().backward()
+    opt.step()
+    params = sum(p.numel() for p in layer.parameters())
+    state = sum(t.numel() for s in opt.state.values() for t in s.values() if t.dim() > 0)
+    assert params == layer.nnz + 1500
+    assert state == 2 * params  # exp_avg and exp_avg_sq
+    assert params + state < 0.02 * 2000 * 1500
+
+
+def test_fan_in_scaled_init_and_constant_init():
+    e = random_edges(100, 50, 600, seed=5)
+    layer = PathLinear(100, 50, e, generator=torch.Generator().manual_seed(0))
+    bound = 1 / layer.fan_in().clamp(min=1).double().sqrt()
+    assert (layer.weight.abs().double() <= bound[layer.rows] + 1e-7).all()
+    const = PathLinear(100, 50, e, init="constant")
+    torch.testing.assert_close(const.weight.abs().double(), bound[const.rows], rtol=1e-6, atol=0)
+    again = PathLinear(100, 50, e, init="constant")
+    assert torch.equal(const.weight, again.weight)
+
+
+def test_nan_in_one_sample_does_not_leak():
+    layer = PathLinear(10, 6, random_edges(10, 6, 30), kernel="csr")
+    x = torch.randn(3, 10)
+    x[1, 4] = float("nan")
+    x[2, 0] = float("inf")
+    y = layer(x)
+    assert torch.isfinite(y[0]).all()
+    torch.testing.assert_close(y[0], dense_reference(layer)(x[:1])[0])
+
+
+def test_auto_kernel_follows_measured_crossover():
+    assert auto_kernel(random_edges(784, 300, 10000)) == "csr"
+    assert auto_kernel(EdgeSet.dense(300, 10)) == "dense"
+
+
+def test_mismatched_edges_and_bad_options():
+    e = random_edges(5, 4, 6)
+    with pytest.raises(ValueError, match=r"\(4, 5\) weight"):
+        PathLinear(4, 5, e)
+    with pytest.raises(ValueError, match="kernel='fast'"):
+        PathLinear(5, 4, e, kernel="fast")
+    with pytest.raises(ValueError, match="outside"):
+        EdgeSet(5, 4, torch.tensor([4]), torch.tensor([0]), torch.tensor([1]))
+
+
+def test_pathmlp_sparse_and_dense():
+    m = PathMLP((64, 32, 10), walk="sobol", paths_per_input=2, seed=0)
+    assert m(torch.rand(5, 64)).shape == (5, 10)
+    assert m.nnz < m.dense_nnz
+    d = PathMLP((64, 32, 10), walk="dense")
+    assert d.nnz == d.dense_nnz == 64 * 32 + 32 * 10
+    again = PathMLP((64, 32, 10), walk="sobol", paths_per_input=2, seed=0)
+    for a, b in zip(m.state_dict().values(), again.state_dict().values()):
+        assert torch.equal(a, b)
+
+
+def test_pathmlp_equals_stack_of_dense_layers():
+    m = PathMLP((20, 16, 5), walk="uniform", num_paths=40, seed=1, input_mean=0.5, input_std=0.25)
+    x = torch.rand(4, 20)
+    h = (x - 0.5) / 0.25
+    for i, layer in enumerate(m.layers):
+        h = h @ layer.dense_weight().T + layer.bias
+        h = torch.relu(h) if i == 0 else h
+    torch.testing.assert_close(m(x), h)
