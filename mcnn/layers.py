@@ -43,7 +43,8 @@ class _CSRLinearFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x, values, crow, col, crow_t, col_t, perm_t, out_features, in_features):
-        W = torch.sparse_csr_tensor(crow, col, values, (out_features, in_features))
+        W = torch.sparse_csr_tensor(crow, col, values, (out_features, in_features),
+                                    check_invariants=False)
         ctx.save_for_backward(x, values, crow, col, crow_t, col_t, perm_t)
         ctx.shape = (out_features, in_features)
         return torch.sparse.mm(W, x.t()).t()  # (B, out)
@@ -55,11 +56,12 @@ class _CSRLinearFunction(torch.autograd.Function):
         grad_x = grad_values = None
         grad_y = grad_y.contiguous()
         if ctx.needs_input_grad[0]:
-            Wt = torch.sparse_csr_tensor(crow_t, col_t, values[perm_t], (in_features, out_features))
+            Wt = torch.sparse_csr_tensor(crow_t, col_t, values[perm_t], (in_features, out_features),
+                                         check_invariants=False)
             grad_x = torch.sparse.mm(Wt, grad_y.t()).t()  # (B, in)
         if ctx.needs_input_grad[1]:
             pattern = torch.sparse_csr_tensor(crow, col, torch.zeros_like(values),
-                                              (out_features, in_features))
+                                              (out_features, in_features), check_invariants=False)
             grad_values = torch.sparse.sampled_addmm(
                 pattern, grad_y.t().contiguous(), x.contiguous(), beta=0.0
             ).values()
@@ -79,7 +81,87 @@ def _crow(rows: torch.Tensor, num_rows: int) -> torch.Tensor:
     return torch.cat([torch.zeros(1, dtype=torch.int64), torch.cumsum(counts, 0)])
 
 
-class PathLinear(nn.Module):
+class EdgeLinear(nn.Module):
+    """y = x W^T + b for W (out, in) nonzero only on a fixed edge set.
+
+    Holds the pattern (rows, cols, CSR row pointers, the permutation to W^T's CSR)
+    and the kernel; subclasses say how the nnz edge values are stored by
+    implementing ``edge_values()`` (one value per edge, in edge order).
+    """
+
+    def __init__(self, in_features: int, out_features: int, edges: EdgeSet | None,
+                 kernel: str = "auto"):
+        super().__init__()
+        if edges is None:
+            edges = EdgeSet.dense(in_features, out_features)
+        if (edges.in_features, edges.out_features) != (in_features, out_features):
+            raise ValueError(
+                f"edge set is for a ({edges.out_features}, {edges.in_features}) weight, "
+                f"but a ({in_features} -> {out_features}) layer needs ({out_features}, {in_features})"
+            )
+        if kernel not in KERNELS:
+            raise ValueError(f"kernel={kernel!r}: expected one of {', '.join(KERNELS)}")
+        self.in_features, self.out_features = in_features, out_features
+        self.kernel = kernel if kernel != "auto" else auto_kernel(edges)
+        self.register_buffer("rows", edges.rows.clone())
+        self.register_buffer("cols", edges.cols.clone())
+        self.register_buffer("multiplicity", edges.multiplicity.clone())
+        self.register_buffer("crow", _crow(edges.rows, out_features))
+        perm_t = torch.argsort(edges.cols * out_features + edges.rows)
+        self.register_buffer("perm_t", perm_t)
+        self.register_buffer("crow_t", _crow(edges.cols[perm_t], in_features))
+        self.register_buffer("col_t", edges.rows[perm_t].clone())
+        self.bias = None
+
+    def edge_values(self) -> torch.Tensor:
+        """(nnz,) the weights W[rows[e], cols[e]]."""
+        raise NotImplementedError
+
+    @property
+    def nnz(self) -> int:
+        return int(self.rows.numel())
+
+    @property
+    def density(self) -> float:
+        return self.nnz / (self.in_features * self.out_features)
+
+    def edge_set(self) -> EdgeSet:
+        return EdgeSet(self.in_features, self.out_features, self.rows, self.cols, self.multiplicity)
+
+    def fan_in(self) -> torch.Tensor:
+        return torch.bincount(self.rows, minlength=self.out_features)
+
+    def dense_weight(self) -> torch.Tensor:
+        """(out, in) dense W, differentiable in the edge values."""
+        values = self.edge_values()
+        W = values.new_zeros(self.out_features, self.in_features)
+        return W.index_put((self.rows, self.cols), values)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.shape[-1] != self.in_features:
+            raise ValueError(
+                f"input has {x.shape[-1]} features in its last dimension (shape {tuple(x.shape)}), "
+                f"{type(self).__name__} expects {self.in_features}"
+            )
+        lead = x.shape[:-1]
+        x2 = x.reshape(-1, self.in_features)  # (B, in)
+        if self.kernel == "dense" or x2.shape[0] == 0:
+            y = F.linear(x2, self.dense_weight(), self.bias)
+        else:
+            y = _CSRLinearFunction.apply(x2, self.edge_values(), self.crow, self.cols, self.crow_t,
+                                         self.col_t, self.perm_t, self.out_features,
+                                         self.in_features)
+            if self.bias is not None:
+                y = y + self.bias
+        return y.reshape(*lead, self.out_features)
+
+    def extra_repr(self) -> str:
+        return (f"in_features={self.in_features}, out_features={self.out_features}, "
+                f"nnz={self.nnz}, density={self.density:.4f}, kernel={self.kernel}, "
+                f"bias={self.bias is not None}")
+
+
+class PathLinear(EdgeLinear):
     """A drop-in for nn.Linear whose weight exists only on an edge set.
 
     Args:
@@ -97,47 +179,17 @@ class PathLinear(nn.Module):
     def __init__(self, in_features: int, out_features: int, edges: EdgeSet | None = None,
                  bias: bool = True, kernel: str = "auto", init: str = "uniform",
                  generator: torch.Generator | None = None, dtype=None):
-        super().__init__()
-        if edges is None:
-            edges = EdgeSet.dense(in_features, out_features)
-        if (edges.in_features, edges.out_features) != (in_features, out_features):
-            raise ValueError(
-                f"edge set is for a ({edges.out_features}, {edges.in_features}) weight, "
-                f"but PathLinear({in_features}, {out_features}) needs ({out_features}, {in_features})"
-            )
-        if kernel not in KERNELS:
-            raise ValueError(f"kernel={kernel!r}: expected one of {', '.join(KERNELS)}")
+        super().__init__(in_features, out_features, edges, kernel)
         if init not in INITS:
             raise ValueError(f"init={init!r}: expected one of {', '.join(INITS)}")
-        self.in_features, self.out_features = in_features, out_features
-        self.kernel = kernel if kernel != "auto" else auto_kernel(edges)
         self.init = init
         dtype = dtype or torch.get_default_dtype()
-        self.register_buffer("rows", edges.rows.clone())
-        self.register_buffer("cols", edges.cols.clone())
-        self.register_buffer("multiplicity", edges.multiplicity.clone())
-        self.register_buffer("crow", _crow(edges.rows, out_features))
-        perm_t = torch.argsort(edges.cols * out_features + edges.rows)
-        self.register_buffer("perm_t", perm_t)
-        self.register_buffer("crow_t", _crow(edges.cols[perm_t], in_features))
-        self.register_buffer("col_t", edges.rows[perm_t].clone())
-        self.weight = nn.Parameter(torch.empty(edges.nnz, dtype=dtype))  # (nnz,)
+        self.weight = nn.Parameter(torch.empty(self.nnz, dtype=dtype))  # (nnz,)
         self.bias = nn.Parameter(torch.empty(out_features, dtype=dtype)) if bias else None
         self.reset_parameters(generator)
 
-    @property
-    def nnz(self) -> int:
-        return int(self.weight.numel())
-
-    @property
-    def density(self) -> float:
-        return self.nnz / (self.in_features * self.out_features)
-
-    def edge_set(self) -> EdgeSet:
-        return EdgeSet(self.in_features, self.out_features, self.rows, self.cols, self.multiplicity)
-
-    def fan_in(self) -> torch.Tensor:
-        return torch.bincount(self.rows, minlength=self.out_features)
+    def edge_values(self) -> torch.Tensor:
+        return self.weight
 
     @torch.no_grad()
     def reset_parameters(self, generator: torch.Generator | None = None) -> None:
@@ -154,34 +206,6 @@ class PathLinear(nn.Module):
             u = torch.rand(self.out_features, generator=generator, dtype=self.weight.dtype)
             self.bias.copy_((2 * u - 1) * bound)
 
-    def dense_weight(self) -> torch.Tensor:
-        """(out, in) dense W, differentiable in the edge weights."""
-        W = self.weight.new_zeros(self.out_features, self.in_features)
-        return W.index_put((self.rows, self.cols), self.weight)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if x.shape[-1] != self.in_features:
-            raise ValueError(
-                f"input has {x.shape[-1]} features in its last dimension (shape {tuple(x.shape)}), "
-                f"PathLinear expects {self.in_features}"
-            )
-        lead = x.shape[:-1]
-        x2 = x.reshape(-1, self.in_features)  # (B, in)
-        if self.kernel == "dense" or x2.shape[0] == 0:
-            y = F.linear(x2, self.dense_weight(), self.bias)
-        else:
-            y = _CSRLinearFunction.apply(x2, self.weight, self.crow, self.cols, self.crow_t,
-                                         self.col_t, self.perm_t, self.out_features,
-                                         self.in_features)
-            if self.bias is not None:
-                y = y + self.bias
-        return y.reshape(*lead, self.out_features)
-
-    def extra_repr(self) -> str:
-        return (f"in_features={self.in_features}, out_features={self.out_features}, "
-                f"nnz={self.nnz}, density={self.density:.4f}, kernel={self.kernel}, "
-                f"bias={self.bias is not None}")
-
 
 class Normalize(nn.Module):
     """(x - mean) / std with constants kept in the graph, so models take raw [0, 1] pixels."""
@@ -197,39 +221,19 @@ class Normalize(nn.Module):
         return (x - self.mean) / self.std
 
 
-class PathMLP(nn.Module):
-    """An MLP whose layers are PathLinear over paths drawn through ``sizes``.
+class MLP(nn.Module):
+    """Normalize, then linear layers with ReLU between them; logits out.
 
-    ``walk="dense"`` gives the fully connected baseline (nn.Linear layers) in the same
-    class, so training and evaluation code treat both alike. ReLU between layers,
-    logits out; ``input_mean``/``input_std`` normalise inside the model.
+    The container shared by path networks, dense baselines and sampled
+    (quantized) networks, so training, evaluation and export treat them alike.
     """
 
-    def __init__(self, sizes: Sequence[int], walk: str = "sobol",
-                 paths_per_input: float | None = None, num_paths: int | None = None,
-                 seed: int = 0, kernel: str = "auto", init: str = "uniform",
+    def __init__(self, sizes: Sequence[int], layers: Sequence[nn.Module],
                  input_mean: float = 0.0, input_std: float = 1.0):
         super().__init__()
         self.sizes = tuple(int(s) for s in sizes)
-        self.walk = walk
-        generator = torch.Generator().manual_seed(seed)
-        if walk == "dense":
-            self.paths = None
-            edge_sets = [EdgeSet.dense(a, b) for a, b in zip(self.sizes[:-1], self.sizes[1:])]
-        else:
-            self.paths = generate_paths(self.sizes, num_paths, paths_per_input=paths_per_input,
-                                        walk=walk, seed=seed)
-            edge_sets = edges_from_paths(self.paths)
         self.normalize = Normalize(input_mean, input_std)
-        self.layers = nn.ModuleList()
-        for edges in edge_sets:
-            if walk == "dense":
-                layer = nn.Linear(edges.in_features, edges.out_features)
-                _init_linear(layer, generator)
-            else:
-                layer = PathLinear(edges.in_features, edges.out_features, edges,
-                                   kernel=kernel, init=init, generator=generator)
-            self.layers.append(layer)
+        self.layers = nn.ModuleList(layers)
 
     @property
     def nnz(self) -> int:
@@ -248,9 +252,37 @@ class PathMLP(nn.Module):
         return h
 
 
+class PathMLP(MLP):
+    """An MLP whose layers are PathLinear over paths drawn through ``sizes``.
+
+    ``walk="dense"`` gives the fully connected baseline (nn.Linear layers) in the same
+    class. ``input_mean``/``input_std`` normalise inside the model.
+    """
+
+    def __init__(self, sizes: Sequence[int], walk: str = "sobol",
+                 paths_per_input: float | None = None, num_paths: int | None = None,
+                 seed: int = 0, kernel: str = "auto", init: str = "uniform",
+                 input_mean: float = 0.0, input_std: float = 1.0):
+        sizes = tuple(int(s) for s in sizes)
+        generator = torch.Generator().manual_seed(seed)
+        if walk == "dense":
+            paths = None
+            layers = [nn.Linear(a, b) for a, b in zip(sizes[:-1], sizes[1:])]
+            for layer in layers:
+                _init_linear(layer, generator)
+        else:
+            paths = generate_paths(sizes, num_paths, paths_per_input=paths_per_input,
+                                   walk=walk, seed=seed)
+            layers = [PathLinear(e.in_features, e.out_features, e, kernel=kernel, init=init,
+                                 generator=generator) for e in edges_from_paths(paths)]
+        super().__init__(sizes, layers, input_mean, input_std)
+        self.walk = walk
+        self.paths = paths
+
+
 def layer_nnz(layer: nn.Module) -> int:
     """Number of stored weights of a linear layer (bias not counted)."""
-    if isinstance(layer, PathLinear):
+    if isinstance(layer, EdgeLinear):
         return layer.nnz
     return int(layer.weight.numel())
 

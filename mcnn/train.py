@@ -23,7 +23,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from .data import ArrayDataset
-from .layers import PathMLP, PathLinear
+from .layers import EdgeLinear, PathMLP
 from .topology import fan_statistics
 
 CHECKPOINT_FORMAT = "mcnn-checkpoint-v1"
@@ -140,7 +140,7 @@ def model_summary(model: nn.Module) -> dict:
     """nnz, density and per-layer fan statistics of a PathMLP."""
     layers = []
     for layer in model.layers:
-        if isinstance(layer, PathLinear):
+        if isinstance(layer, EdgeLinear):
             stats = fan_statistics(layer.edge_set())
             stats["kernel"] = layer.kernel
         else:

@@ -159,3 +159,15 @@ def test_digits():
     train, test = load_dataset("digits")
     assert train.images.shape[1] == 64 and len(train) + len(test) == 1797
     assert float(train.images.max()) <= 1.0
+
+
+def test_real_fashion_mnist_if_installed():
+    """The Debian package's files (or a user's copy) load with the published shapes."""
+    import pytest
+
+    if data.locate(data.REGISTRY["fashion-mnist"]) is None:
+        pytest.skip("Fashion-MNIST not installed (apt-get install dataset-fashion-mnist)")
+    train, test = load_dataset("fashion-mnist", download_missing=False)
+    assert train.images.shape == (60000, 784) and test.images.shape == (10000, 784)
+    assert train.labels.bincount().tolist() == [6000] * 10
+    assert abs(float(train.images.mean()) - 0.2860) < 1e-3
