@@ -22,7 +22,8 @@ from tqdm.auto import tqdm
 
 from .layers import PathLinear
 from .topology import EdgeSet
-from .train import TrainConfig, atomic_write_json, build_model, train
+from .models import build_model
+from .train import TrainConfig, atomic_write_json, train
 
 
 def machine_info() -> dict:

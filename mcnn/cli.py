@@ -43,8 +43,10 @@ def _add_data_args(p: argparse.ArgumentParser) -> None:
 def _add_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--epochs", type=int, default=10)
     p.add_argument("--batch-size", type=int, default=128)
-    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--lr", type=float, default=3e-3, help="peak learning rate (default 3e-3)")
     p.add_argument("--optimizer", choices=("adam", "sgd"), default="adam")
+    p.add_argument("--schedule", choices=("cosine", "constant"), default="cosine",
+                   help="learning-rate schedule over all steps (default cosine decay to 0)")
     p.add_argument("--no-progress", action="store_true", help="hide the tqdm progress bars")
 
 
@@ -96,11 +98,13 @@ def _train_config(args, seed: int):
     from .train import TrainConfig
 
     return TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
-                       optimizer=args.optimizer, seed=seed, progress=not args.no_progress)
+                       optimizer=args.optimizer, schedule=args.schedule, seed=seed,
+                       progress=not args.no_progress)
 
 
 def cmd_train(args) -> int:
-    from .train import build_model, train
+    from .models import build_model
+    from .train import train
 
     if args.walk == "dense":
         paths_per_input, num_paths = None, None

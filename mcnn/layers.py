@@ -191,6 +191,19 @@ class PathLinear(EdgeLinear):
     def edge_values(self) -> torch.Tensor:
         return self.weight
 
+    @classmethod
+    def from_dense(cls, weight: torch.Tensor, bias: torch.Tensor | None = None,
+                   kernel: str = "auto") -> "PathLinear":
+        """A PathLinear over the nonzeros of a dense (out, in) weight, values copied."""
+        rows, cols = torch.nonzero(weight, as_tuple=True)
+        edges = EdgeSet(weight.shape[1], weight.shape[0], rows, cols, torch.ones_like(rows))
+        layer = cls(weight.shape[1], weight.shape[0], edges, bias=bias is not None, kernel=kernel)
+        with torch.no_grad():
+            layer.weight.copy_(weight[rows, cols])
+            if bias is not None:
+                layer.bias.copy_(bias)
+        return layer
+
     @torch.no_grad()
     def reset_parameters(self, generator: torch.Generator | None = None) -> None:
         fan_in = self.fan_in().clamp(min=1).to(self.weight.dtype)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import tempfile
 import time
@@ -23,7 +24,8 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from .data import ArrayDataset
-from .layers import EdgeLinear, PathMLP
+from .layers import EdgeLinear
+from .models import build_model
 from .topology import fan_statistics
 
 CHECKPOINT_FORMAT = "mcnn-checkpoint-v1"
@@ -37,8 +39,9 @@ class NonFiniteLossError(RuntimeError):
 class TrainConfig:
     epochs: int = 10  # passes over the training set
     batch_size: int = 128  # examples per optimizer step
-    lr: float = 1e-3  # Adam step size (SGD: learning rate)
+    lr: float = 3e-3  # Adam step size (SGD: learning rate); peak of the schedule
     optimizer: str = "adam"  # "adam" or "sgd" (momentum 0.9)
+    schedule: str = "cosine"  # "cosine": lr decays to 0 over all steps; "constant"
     weight_decay: float = 0.0  # L2 penalty passed to the optimizer
     seed: int = 0  # shuffling order; the model's own seed is in its config
     eval_batch_size: int = 1000  # examples per evaluation forward pass
@@ -51,18 +54,25 @@ class TrainConfig:
             raise ValueError(f"lr={self.lr}: the learning rate must be > 0")
         if self.optimizer not in ("adam", "sgd"):
             raise ValueError(f"optimizer={self.optimizer!r}: expected 'adam' or 'sgd'")
-
-
-def build_model(model_config: dict) -> PathMLP:
-    """A PathMLP from the dict stored in checkpoints (keys are PathMLP's arguments)."""
-    return PathMLP(**model_config)
+        if self.schedule not in ("cosine", "constant"):
+            raise ValueError(f"schedule={self.schedule!r}: expected 'cosine' or 'constant'")
 
 
 def make_optimizer(model: nn.Module, config: TrainConfig) -> torch.optim.Optimizer:
+    """Adam or SGD over the parameters that require gradients (frozen ones are left out)."""
+    params = [p for p in model.parameters() if p.requires_grad]
     if config.optimizer == "adam":
-        return torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    return torch.optim.SGD(model.parameters(), lr=config.lr, momentum=0.9,
-                           weight_decay=config.weight_decay)
+        return torch.optim.Adam(params, lr=config.lr, weight_decay=config.weight_decay)
+    return torch.optim.SGD(params, lr=config.lr, momentum=0.9, weight_decay=config.weight_decay)
+
+
+def make_scheduler(optimizer, config: TrainConfig, steps_per_epoch: int):
+    """Per-step lr factor: 0.5 (1 + cos(pi t / T)) over T = epochs * steps, or constant."""
+    total = max(config.epochs * steps_per_epoch, 1)
+    if config.schedule == "constant":
+        return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: 1.0)
+    return torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda step: 0.5 * (1.0 + math.cos(math.pi * min(step, total) / total)))
 
 
 def atomic_save(obj, path: Path) -> None:
@@ -95,7 +105,7 @@ def atomic_write_json(obj, path: Path) -> None:
             os.unlink(tmp)
 
 
-def load_checkpoint(path) -> tuple[PathMLP, dict]:
+def load_checkpoint(path) -> tuple[nn.Module, dict]:
     """Rebuild the model of a checkpoint and load its weights."""
     path = Path(path)
     if not path.is_file():
@@ -137,7 +147,7 @@ def evaluate(model: nn.Module, dataset: ArrayDataset, batch_size: int = 1000) ->
 
 
 def model_summary(model: nn.Module) -> dict:
-    """nnz, density and per-layer fan statistics of a PathMLP."""
+    """nnz, density and per-layer fan statistics of the fully connected layers."""
     layers = []
     for layer in model.layers:
         if isinstance(layer, EdgeLinear):
@@ -151,7 +161,7 @@ def model_summary(model: nn.Module) -> dict:
             "density": model.nnz / model.dense_nnz, "layers": layers}
 
 
-def _train_epoch(model, optimizer, dataset, config, epoch, progress):
+def _train_epoch(model, optimizer, scheduler, dataset, config, epoch, progress):
     model.train()
     order = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(
         config.seed * 1_000_003 + epoch))
@@ -169,12 +179,13 @@ def _train_epoch(model, optimizer, dataset, config, epoch, progress):
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
+        scheduler.step()
         total += float(loss.detach()) * idx.numel()
         seen += idx.numel()
     return total / max(seen, 1)
 
 
-def train(model: PathMLP, train_set: ArrayDataset, test_set: ArrayDataset,
+def train(model: nn.Module, train_set: ArrayDataset, test_set: ArrayDataset,
           config: TrainConfig, out_dir=None, resume: bool = False,
           model_config: dict | None = None, dataset: str | None = None) -> dict:
     """Train ``model``; with ``out_dir`` write checkpoint.pt and metrics.json after every epoch.
@@ -185,6 +196,7 @@ def train(model: PathMLP, train_set: ArrayDataset, test_set: ArrayDataset,
     check_finite(train_set, "training")
     check_finite(test_set, "test")
     optimizer = make_optimizer(model, config)
+    scheduler = make_scheduler(optimizer, config, math.ceil(len(train_set) / config.batch_size))
     out_dir = Path(out_dir) if out_dir is not None else None
     ckpt_path = out_dir / "checkpoint.pt" if out_dir else None
     history, start_epoch = [], 0
@@ -199,12 +211,13 @@ def train(model: PathMLP, train_set: ArrayDataset, test_set: ArrayDataset,
             )
         model.load_state_dict(checkpoint["model_state"])
         optimizer.load_state_dict(checkpoint["optimizer_state"])
+        scheduler.load_state_dict(checkpoint["scheduler_state"])
         history, start_epoch = checkpoint["history"], checkpoint["epoch"]
     summary = model_summary(model)
     metrics = {}
     for epoch in range(start_epoch, config.epochs):
         t0 = time.perf_counter()
-        train_loss = _train_epoch(model, optimizer, train_set, config, epoch, config.progress)
+        train_loss = _train_epoch(model, optimizer, scheduler, train_set, config, epoch, config.progress)
         seconds = time.perf_counter() - t0
         result = evaluate(model, test_set, config.eval_batch_size)
         history.append({"epoch": epoch + 1, "train_loss": train_loss, "test_loss": result["loss"],
@@ -213,7 +226,8 @@ def train(model: PathMLP, train_set: ArrayDataset, test_set: ArrayDataset,
         if out_dir is not None:
             atomic_save({"format": CHECKPOINT_FORMAT, "model_config": model_config,
                          "model_state": model.state_dict(),
-                         "optimizer_state": optimizer.state_dict(), "epoch": epoch + 1,
+                         "optimizer_state": optimizer.state_dict(),
+                         "scheduler_state": scheduler.state_dict(), "epoch": epoch + 1,
                          "history": history, "train_config": dataclasses.asdict(config),
                          "dataset": dataset}, ckpt_path)
             atomic_write_json(metrics, out_dir / "metrics.json")
