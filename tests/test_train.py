@@ -20,7 +20,7 @@ def config_for(walk="sobol"):
 def test_training_learns_and_writes_outputs(digits, tmp_path):
     train_set, test_set = digits
     cfg = config_for()
-    metrics = train(build_model(cfg), train_set, test_set, TrainConfig(epochs=5, lr=1e-2, batch_size=64),
+    metrics = train(build_model(cfg), train_set, test_set, TrainConfig(epochs=5, lr=3e-2, batch_size=64),
                     out_dir=tmp_path, model_config=cfg, dataset="digits")
     assert metrics["test_accuracy"] > 0.88
     written = json.loads((tmp_path / "metrics.json").read_text())
