@@ -39,7 +39,18 @@ def test_resume_reaches_the_same_weights(digits, tmp_path):
     straight = build_model(cfg)
     train(straight, train_set, test_set, TrainConfig(epochs=3), model_config=cfg)
     interrupted = build_model(cfg)
-    train(interrupted, train_set, test_set, TrainConfig(epochs=1), out_dir=tmp_path, model_config=cfg)
+    steps_per_epoch = -(-len(train_set) // TrainConfig().batch_size)
+    calls = {"n": 0}
+
+    def interrupt(module, inputs, output):  # Ctrl-C in the middle of epoch 2
+        calls["n"] += 1
+        if calls["n"] > steps_per_epoch + 5:
+            raise KeyboardInterrupt
+    interrupted.register_forward_hook(interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        train(interrupted, train_set, test_set, TrainConfig(epochs=3), out_dir=tmp_path,
+              model_config=cfg)
+    assert load_checkpoint(tmp_path / "checkpoint.pt")[1]["epoch"] == 1
     resumed = build_model(cfg)
     metrics = train(resumed, train_set, test_set, TrainConfig(epochs=3), out_dir=tmp_path,
                     resume=True, model_config=cfg)
