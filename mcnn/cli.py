@@ -70,6 +70,23 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--out", required=True, help="directory for checkpoint.pt and metrics.json")
     t.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
 
+    sp = sub.add_parser("sample", help="compress a trained model by weight-proportional path sampling")
+    sp.add_argument("--checkpoint", required=True, help="checkpoint.pt of a trained model")
+    sp.add_argument("--paths", type=int, default=None, help="number of backward paths P")
+    sp.add_argument("--fraction", type=float, default=None,
+                    help="instead of --paths: the share of FC weights to keep (0, 1]")
+    sp.add_argument("--sampler", default="stratified", choices=("sobol", "stratified", "uniform"))
+    sp.add_argument("--method", default="walk", choices=("walk", "per-neuron"),
+                    help="backward walks from the outputs, or N samples at every neuron")
+    sp.add_argument("--seed", type=int, default=0)
+    sp.add_argument("--finetune-epochs", type=int, default=0,
+                    help="scale-only fine-tune epochs after sampling (default 0: none)")
+    sp.add_argument("--finetune-lr", type=float, default=3e-3)
+    sp.add_argument("--data-dir", default=None)
+    sp.add_argument("--no-download", action="store_true")
+    sp.add_argument("--no-progress", action="store_true")
+    sp.add_argument("--out", required=True, help="directory for checkpoint.pt and metrics.json")
+
     bench = sub.add_parser("bench", help="run a benchmark").add_subparsers(dest="bench", required=True)
     b = bench.add_parser("paths", help="accuracy against paths per input")
     _add_data_args(b)
@@ -79,6 +96,19 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--walk", type=_str_list, default=["sobol", "uniform", "dense"])
     b.add_argument("--seeds", type=int, default=3)
     b.add_argument("--out", default="benchmarks", help="directory for the JSON, CSV and PNG")
+
+    s = bench.add_parser("sampling", help="sampled networks vs pruning and TWN at equal nnz")
+    _add_data_args(s)
+    s.add_argument("--fractions", type=_float_list, default=[0.05, 0.1, 0.2, 0.3, 0.5])
+    s.add_argument("--samplers", type=_str_list, default=["sobol", "stratified", "uniform"])
+    s.add_argument("--architectures", type=_str_list,
+                   default=["mlp-784-300-300-10", "lenet-300-100", "lenet5"])
+    s.add_argument("--method", default="walk", choices=("walk", "per-neuron"))
+    s.add_argument("--epochs", type=int, default=10, help="dense training epochs per architecture")
+    s.add_argument("--finetune-epochs", type=int, default=1)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--out", default="benchmarks")
+    s.add_argument("--no-progress", action="store_true")
 
     k = bench.add_parser("kernels", help="PathLinear CSR vs dense-masked kernel crossover")
     k.add_argument("--densities", type=_float_list, default=[0.01, 0.03, 0.1, 0.2, 0.3, 0.5])
@@ -133,7 +163,7 @@ def cmd_train(args) -> int:
 
 
 def cmd_bench_paths(args) -> int:
-    from .bench import accuracy_vs_paths
+    from .bench.paths import accuracy_vs_paths
 
     train_set, test_set = _load(args)
     result = accuracy_vs_paths(
@@ -150,8 +180,73 @@ def cmd_bench_paths(args) -> int:
     return 0
 
 
+def cmd_sample(args) -> int:
+    import os
+    import time
+
+    from .data import load_dataset
+    from .quantize import (fc_density, freeze_all_but_scales, model_config_of, paths_for_fraction,
+                           quantization_stats, sample_model)
+    from .train import (CHECKPOINT_FORMAT, TrainConfig, atomic_save, atomic_write_json, evaluate,
+                        load_checkpoint, train)
+
+    if (args.paths is None) == (args.fraction is None):
+        raise ValueError("give exactly one of --paths N and --fraction F")
+    model, source = load_checkpoint(args.checkpoint)
+    dataset = source.get("dataset") or "fashion-mnist"
+    train_set, test_set = load_dataset(dataset, args.data_dir, download_missing=not args.no_download)
+    t0 = time.perf_counter()
+    paths = args.paths if args.paths is not None else paths_for_fraction(
+        model, args.fraction, args.method, args.sampler, args.seed)
+    sampled = sample_model(model, paths, args.method, args.sampler, args.seed)
+    sample_seconds = time.perf_counter() - t0
+    source_accuracy = evaluate(model, test_set)["accuracy"]
+    accuracy = evaluate(sampled, test_set)["accuracy"]
+    metrics = {"test_accuracy": accuracy, "test_accuracy_before_finetune": accuracy,
+               "source_test_accuracy": source_accuracy, "source_checkpoint": str(args.checkpoint),
+               "nnz": sampled.nnz, "dense_nnz": sampled.dense_nnz, "density": fc_density(sampled),
+               "paths": paths, "sampler": args.sampler, "method": args.method, "seed": args.seed,
+               "fraction": args.fraction, "sample_seconds": sample_seconds, "dataset": dataset,
+               "finetune_epochs": args.finetune_epochs, **quantization_stats(sampled)}
+    if args.finetune_epochs > 0:
+        freeze_all_but_scales(sampled)
+        tuned = train(sampled, train_set, test_set,
+                      TrainConfig(epochs=args.finetune_epochs, lr=args.finetune_lr,
+                                  progress=not args.no_progress))
+        metrics.update(test_accuracy=tuned["test_accuracy"], finetune_seconds=tuned["train_seconds"])
+        for p in sampled.parameters():
+            p.requires_grad_(True)
+    ckpt = os.path.join(args.out, "checkpoint.pt")
+    atomic_save({"format": CHECKPOINT_FORMAT,
+                 "model_config": model_config_of(sampled, source["model_config"]),
+                 "model_state": sampled.state_dict(), "epoch": 0, "history": [],
+                 "dataset": dataset, "sampling": {k: metrics[k] for k in ("paths", "sampler", "method", "seed")}},
+                ckpt)
+    metrics["size_bytes"] = os.path.getsize(ckpt)
+    atomic_write_json(metrics, os.path.join(args.out, "metrics.json"))
+    print(f"{args.sampler} {args.method}, {paths} paths: test accuracy {100 * metrics['test_accuracy']:.2f} % "
+          f"(dense {100 * source_accuracy:.2f} %), {100 * metrics['density']:.1f} % of weights, "
+          f"ternary neurons {100 * metrics['ternary_fraction']:.0f} %, "
+          f"{metrics['bits_per_weight']:.2f} bits/weight -> {args.out}/metrics.json")
+    return 0
+
+
+def cmd_bench_sampling(args) -> int:
+    from .bench.sampling import sampling_benchmark
+
+    train_set, test_set = _load(args)
+    result = sampling_benchmark(
+        train_set, test_set, dataset=args.dataset, architectures=args.architectures,
+        fractions=args.fractions, samplers=args.samplers, method=args.method, epochs=args.epochs,
+        finetune_epochs=args.finetune_epochs, seed=args.seed, out_dir=args.out,
+        progress=not args.no_progress, command="mcnn " + " ".join(shlex.quote(a) for a in sys.argv[1:]))
+    print(json.dumps(result["summary"], indent=1))
+    print(f"wrote {args.out}/sampling.{{json,csv,png}}")
+    return 0
+
+
 def cmd_bench_kernels(args) -> int:
-    from .bench import kernel_crossover
+    from .bench.kernels import kernel_crossover
 
     result = kernel_crossover(densities=args.densities, batch=args.batch, out_dir=args.out,
                               progress=not args.no_progress,
@@ -165,12 +260,12 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta state")
-    handlers = {"train": cmd_train, ("bench", "paths"): cmd_bench_paths,
-                ("bench", "kernels"): cmd_bench_kernels}
+    handlers = {"train": cmd_train, "sample": cmd_sample, ("bench", "paths"): cmd_bench_paths,
+                ("bench", "sampling"): cmd_bench_sampling, ("bench", "kernels"): cmd_bench_kernels}
     handler = handlers[args.command] if args.command != "bench" else handlers[("bench", args.bench)]
     try:
         return handler(args)
-    except (ValueError, FileNotFoundError, RuntimeError) as err:
+    except (ValueError, FileNotFoundError, RuntimeError, TypeError) as err:
         print(f"mcnn {args.command}: error: {err}", file=sys.stderr)
         return 2
 

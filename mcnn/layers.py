@@ -101,17 +101,28 @@ class EdgeLinear(nn.Module):
             )
         if kernel not in KERNELS:
             raise ValueError(f"kernel={kernel!r}: expected one of {', '.join(KERNELS)}")
+        if edges.nnz >= 2**31:
+            raise ValueError(f"{edges.nnz} edges: a layer holds at most 2^31 - 1 (int32 indices)")
         self.in_features, self.out_features = in_features, out_features
         self.kernel = kernel if kernel != "auto" else auto_kernel(edges)
-        self.register_buffer("rows", edges.rows.clone())
-        self.register_buffer("cols", edges.cols.clone())
-        self.register_buffer("multiplicity", edges.multiplicity.clone())
-        self.register_buffer("crow", _crow(edges.rows, out_features))
-        perm_t = torch.argsort(edges.cols * out_features + edges.rows)
-        self.register_buffer("perm_t", perm_t)
-        self.register_buffer("crow_t", _crow(edges.cols[perm_t], in_features))
-        self.register_buffer("col_t", edges.rows[perm_t].clone())
+        # Saved state: the CSR pattern of W in int32 (8 bytes per edge with its value
+        # excluded); the rest is derived and rebuilt after load_state_dict.
+        self.register_buffer("crow", _crow(edges.rows, out_features).int())
+        self.register_buffer("cols", edges.cols.int())
+        self._rebuild_pattern()
+        self.register_load_state_dict_post_hook(lambda module, _: module._rebuild_pattern())
         self.bias = None
+
+    def _rebuild_pattern(self) -> None:
+        """Row ids and the CSR of W^T (as a permutation of the edges) from crow/cols."""
+        counts = self.crow[1:].long() - self.crow[:-1].long()
+        rows = torch.repeat_interleave(torch.arange(self.out_features), counts)
+        perm_t = torch.argsort(self.cols.long() * self.out_features + rows)
+        self.register_buffer("rows", rows, persistent=False)  # (nnz,) int64
+        self.register_buffer("perm_t", perm_t, persistent=False)
+        self.register_buffer("crow_t", _crow(self.cols.long()[perm_t], self.in_features).int(),
+                             persistent=False)
+        self.register_buffer("col_t", rows[perm_t].int(), persistent=False)
 
     def edge_values(self) -> torch.Tensor:
         """(nnz,) the weights W[rows[e], cols[e]]."""
@@ -125,8 +136,13 @@ class EdgeLinear(nn.Module):
     def density(self) -> float:
         return self.nnz / (self.in_features * self.out_features)
 
+    def edge_multiplicity(self) -> torch.Tensor:
+        """(nnz,) paths through each edge (ones where the layer has no path counts)."""
+        return torch.ones(self.nnz, dtype=torch.int64)
+
     def edge_set(self) -> EdgeSet:
-        return EdgeSet(self.in_features, self.out_features, self.rows, self.cols, self.multiplicity)
+        return EdgeSet(self.in_features, self.out_features, self.rows, self.cols.long(),
+                       self.edge_multiplicity())
 
     def fan_in(self) -> torch.Tensor:
         return torch.bincount(self.rows, minlength=self.out_features)
@@ -183,6 +199,7 @@ class PathLinear(EdgeLinear):
         if init not in INITS:
             raise ValueError(f"init={init!r}: expected one of {', '.join(INITS)}")
         self.init = init
+        self.register_buffer("multiplicity", edges.multiplicity.int())
         dtype = dtype or torch.get_default_dtype()
         self.weight = nn.Parameter(torch.empty(self.nnz, dtype=dtype))  # (nnz,)
         self.bias = nn.Parameter(torch.empty(out_features, dtype=dtype)) if bias else None
@@ -190,6 +207,9 @@ class PathLinear(EdgeLinear):
 
     def edge_values(self) -> torch.Tensor:
         return self.weight
+
+    def edge_multiplicity(self) -> torch.Tensor:
+        return self.multiplicity.long()
 
     @classmethod
     def from_dense(cls, weight: torch.Tensor, bias: torch.Tensor | None = None,
@@ -212,7 +232,7 @@ class PathLinear(EdgeLinear):
             u = torch.rand(self.nnz, generator=generator, dtype=self.weight.dtype)
             self.weight.copy_((2 * u - 1) * bound[self.rows])
         else:
-            position = torch.arange(self.nnz) - self.crow[self.rows]  # edge index within its row
+            position = torch.arange(self.nnz) - self.crow.long()[self.rows]  # index within its row
             sign = 1.0 - 2.0 * (position % 2).to(self.weight.dtype)
             self.weight.copy_(sign * bound[self.rows])
         if self.bias is not None:

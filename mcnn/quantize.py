@@ -54,6 +54,9 @@ class QuantizedLinear(EdgeLinear):
     def edge_values(self) -> torch.Tensor:
         return self.levels.to(self.scale.dtype) * self.scale[self.rows]
 
+    def edge_multiplicity(self) -> torch.Tensor:
+        return self.levels.long().abs()
+
     @classmethod
     def from_sampled(cls, sampled: SampledLayer, bias: torch.Tensor | None, kernel: str = "auto"):
         levels = sampled.levels  # (out, in) signed counts

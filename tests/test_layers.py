@@ -3,8 +3,7 @@ import torch
 from torch import nn
 
 from mcnn.layers import PathLinear, PathMLP, auto_kernel
-from mcnn.paths import generate_paths
-from mcnn.topology import EdgeSet, edges_from_paths
+from mcnn.topology import EdgeSet
 
 
 def random_edges(n_in, n_out, nnz, seed=0, repeats=True):

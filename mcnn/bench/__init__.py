@@ -1,0 +1,7 @@
+"""Benchmarks that write JSON/CSV plus a PNG plot under ``benchmarks/``.
+
+* ``paths.accuracy_vs_paths``: accuracy of path networks against paths per input;
+* ``kernels.kernel_crossover``: PathLinear CSR vs dense-masked kernel;
+* ``sampling.sampling_benchmark``: accuracy of sampled integer/ternary networks
+  against the share of weights kept, with magnitude pruning and TWN baselines.
+"""

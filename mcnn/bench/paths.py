@@ -1,0 +1,107 @@
+"""Accuracy of path networks against paths per input, next to the dense baseline.
+
+Test accuracy (mean and std over seeds) against paths per input, with nnz, training
+seconds per epoch and inference latency (batch 1 and 256), after Keller (SIGGRAPH
+2018) and Keller & Van keirsbilck (MCQMC 2020).
+"""
+from __future__ import annotations
+
+import statistics
+from pathlib import Path
+
+from tqdm.auto import tqdm
+
+from ..models import build_model
+from ..train import TrainConfig, atomic_write_json, train
+from .common import inference_latency, machine_info, pyplot, save_figure, write_csv
+
+
+def accuracy_vs_paths(train_set, test_set, *, dataset: str, sizes=(784, 300, 300, 10),
+                      paths_per_input=(10, 20, 50, 100, 200, 300),
+                      walks=("sobol", "uniform", "dense"), seeds: int = 3,
+                      config: TrainConfig | None = None, out_dir="benchmarks",
+                      progress: bool = True, command: str = "") -> dict:
+    """Train every (walk, paths per input, seed) and write accuracy_vs_paths.{json,csv,png}."""
+    config = config or TrainConfig()
+    mean, std = float(train_set.images.mean()), float(train_set.images.std())
+    jobs = [(walk, None if walk == "dense" else k, seed)
+            for seed in range(seeds) for walk in walks
+            for k in ([None] if walk == "dense" else paths_per_input)]
+    runs = []
+    for walk, k, seed in tqdm(jobs, desc="bench paths", disable=not progress):
+        model_config = {"sizes": list(sizes), "walk": walk, "paths_per_input": k, "seed": seed,
+                        "input_mean": mean, "input_std": std}
+        model = build_model(model_config)
+        cfg = TrainConfig(**{**config.__dict__, "seed": seed, "progress": False})
+        metrics = train(model, train_set, test_set, cfg, model_config=model_config, dataset=dataset)
+        runs.append({
+            "walk": walk, "paths_per_input": k, "seed": seed,
+            "num_paths": model.paths.num_paths if model.paths is not None else None,
+            "test_accuracy": metrics["test_accuracy"], "nnz": metrics["nnz"],
+            "density": metrics["density"],
+            "seconds_per_epoch": metrics["train_seconds"] / max(metrics["epochs"], 1),
+            "latency_ms_batch1": inference_latency(model, sizes[0], 1, 300),
+            "latency_ms_batch256": inference_latency(model, sizes[0], 256, 50),
+            "kernels": [layer["kernel"] for layer in metrics["layers"]],
+        })
+    summary = _summarise(runs)
+    result = {"benchmark": "accuracy_vs_paths", "command": command, "dataset": dataset,
+              "sizes": list(sizes), "seeds": seeds, "train_config": config.__dict__,
+              "machine": machine_info(), "summary": summary, "runs": runs}
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(result, out_dir / "accuracy_vs_paths.json")
+    write_csv(summary, out_dir / "accuracy_vs_paths.csv")
+    _plot_accuracy_vs_paths(summary, dataset, sizes, out_dir / "accuracy_vs_paths.png")
+    return result
+
+
+def _summarise(runs: list[dict]) -> list[dict]:
+    groups: dict = {}
+    for run in runs:
+        groups.setdefault((run["walk"], run["paths_per_input"]), []).append(run)
+    rows = []
+    for (walk, k), group in groups.items():
+        acc = [r["test_accuracy"] for r in group]
+        rows.append({
+            "walk": walk, "paths_per_input": k, "seeds": len(group),
+            "accuracy_mean": statistics.fmean(acc),
+            "accuracy_std": statistics.stdev(acc) if len(acc) > 1 else 0.0,
+            "nnz": round(statistics.fmean(r["nnz"] for r in group)),
+            "density": statistics.fmean(r["density"] for r in group),
+            "seconds_per_epoch": statistics.median(r["seconds_per_epoch"] for r in group),
+            "latency_ms_batch1": statistics.median(r["latency_ms_batch1"] for r in group),
+            "latency_ms_batch256": statistics.median(r["latency_ms_batch256"] for r in group),
+        })
+    return rows
+
+
+def _plot_accuracy_vs_paths(summary, dataset, sizes, path: Path) -> None:
+    plt = pyplot()
+    fig, (ax_paths, ax_time) = plt.subplots(1, 2, figsize=(11, 4.2))
+    for walk in dict.fromkeys(r["walk"] for r in summary):
+        rows = sorted((r for r in summary if r["walk"] == walk),
+                      key=lambda r: r["paths_per_input"] or 0)
+        acc = [100 * r["accuracy_mean"] for r in rows]
+        err = [100 * r["accuracy_std"] for r in rows]
+        secs = [r["seconds_per_epoch"] for r in rows]
+        if walk == "dense":
+            ax_paths.axhline(acc[0], color="k", ls="--", label=f"dense ({acc[0]:.2f} %)")
+            ax_paths.axhspan(acc[0] - err[0], acc[0] + err[0], color="k", alpha=0.1)
+            ax_time.errorbar(secs, acc, yerr=err, fmt="ks", label="dense")
+            continue
+        ks = [r["paths_per_input"] for r in rows]
+        ax_paths.errorbar(ks, acc, yerr=err, marker="o", capsize=3, label=walk)
+        ax_time.errorbar(secs, acc, yerr=err, marker="o", capsize=3, label=walk)
+        for k, s, a in zip(ks, secs, acc):
+            ax_time.annotate(str(k), (s, a), textcoords="offset points", xytext=(3, -10), fontsize=7)
+    ax_paths.set_xscale("log")
+    ax_paths.set_xlabel("paths per input")
+    ax_time.set_xlabel("training seconds per epoch (median)")
+    for ax in (ax_paths, ax_time):
+        ax.set_ylabel("test accuracy (%)")
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.suptitle(f"{dataset}, {'/'.join(map(str, sizes))}: accuracy against paths and time")
+    save_figure(fig, path)
+    plt.close(fig)
