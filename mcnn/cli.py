@@ -87,6 +87,13 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--no-progress", action="store_true")
     sp.add_argument("--out", required=True, help="directory for checkpoint.pt and metrics.json")
 
+    ex = sub.add_parser("export", help="export a checkpoint to ONNX")
+    ex.add_argument("--checkpoint", required=True)
+    ex.add_argument("--format", default="fp32", choices=("fp32", "int8", "sparse", "auto"))
+    ex.add_argument("--sparse-compute", default="densify", choices=("densify", "gather"),
+                    help="how ORT computes the sparse format (default densify)")
+    ex.add_argument("--out", required=True, help="the .onnx file to write")
+
     bench = sub.add_parser("bench", help="run a benchmark").add_subparsers(dest="bench", required=True)
     b = bench.add_parser("paths", help="accuracy against paths per input")
     _add_data_args(b)
@@ -109,6 +116,24 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--out", default="benchmarks")
     s.add_argument("--no-progress", action="store_true")
+
+    i = bench.add_parser("inference", help="torch vs ONNX Runtime latency and accuracy")
+    _add_data_args(i)
+    i.add_argument("--epochs", type=int, default=10)
+    i.add_argument("--batches", type=_int_list, default=[1, 64, 256])
+    i.add_argument("--seed", type=int, default=0)
+    i.add_argument("--out", default="benchmarks")
+    i.add_argument("--no-progress", action="store_true")
+
+    sc = bench.add_parser("scaling", help="dense vs path nets over hidden widths")
+    _add_data_args(sc)
+    sc.add_argument("--widths", type=_int_list, default=[256, 512, 1024, 2048, 4096, 8192])
+    sc.add_argument("--paths-per-neuron", type=int, default=32)
+    sc.add_argument("--accuracy-epochs", type=int, default=1)
+    sc.add_argument("--accuracy-max-width", type=int, default=4096,
+                    help="train for accuracy only up to this width (0: skip accuracy)")
+    sc.add_argument("--out", default="benchmarks")
+    sc.add_argument("--no-progress", action="store_true")
 
     k = bench.add_parser("kernels", help="PathLinear CSR vs dense-masked kernel crossover")
     k.add_argument("--densities", type=_float_list, default=[0.01, 0.03, 0.1, 0.2, 0.3, 0.5])
@@ -170,7 +195,7 @@ def cmd_bench_paths(args) -> int:
         train_set, test_set, dataset=args.dataset, sizes=args.sizes,
         paths_per_input=args.paths_per_input, walks=args.walk, seeds=args.seeds,
         config=_train_config(args, 0), out_dir=args.out, progress=not args.no_progress,
-        command="mcnn " + " ".join(shlex.quote(a) for a in sys.argv[1:]))
+        command=_command())
     for row in result["summary"]:
         k = row["paths_per_input"]
         print(f"{row['walk']:>13} k={'-' if k is None else k:>5}: "
@@ -239,10 +264,61 @@ def cmd_bench_sampling(args) -> int:
         train_set, test_set, dataset=args.dataset, architectures=args.architectures,
         fractions=args.fractions, samplers=args.samplers, method=args.method, epochs=args.epochs,
         finetune_epochs=args.finetune_epochs, seed=args.seed, out_dir=args.out,
-        progress=not args.no_progress, command="mcnn " + " ".join(shlex.quote(a) for a in sys.argv[1:]))
+        progress=not args.no_progress, command=_command())
     print(json.dumps(result["summary"], indent=1))
     print(f"wrote {args.out}/sampling.{{json,csv,png}}")
     return 0
+
+
+def cmd_export(args) -> int:
+    from .export import export_onnx, integer_kernels
+    from .train import load_checkpoint
+
+    model, checkpoint = load_checkpoint(args.checkpoint)
+    config = checkpoint.get("model_config") or {}
+    sampling = checkpoint.get("sampling") or {}
+    metadata = {k: v for k, v in {"walk": config.get("walk"), "paths_per_input": config.get("paths_per_input"),
+                                  "paths": sampling.get("paths"), "sampler": sampling.get("sampler"),
+                                  "seed": config.get("seed", sampling.get("seed")),
+                                  "dataset": checkpoint.get("dataset"),
+                                  "checkpoint": str(args.checkpoint)}.items() if v is not None}
+    path = export_onnx(model, args.out, args.format, args.sparse_compute, metadata)
+    line = f"wrote {path} ({path.stat().st_size} bytes, format {args.format})"
+    if args.format == "int8":
+        line += f"; ORT integer kernels: {', '.join(integer_kernels(path))}"
+    print(line)
+    return 0
+
+
+def cmd_bench_inference(args) -> int:
+    from .bench.inference import inference_benchmark
+
+    train_set, test_set = _load(args)
+    result = inference_benchmark(train_set, test_set, dataset=args.dataset, epochs=args.epochs,
+                                 batches=args.batches, seed=args.seed, out_dir=args.out,
+                                 progress=not args.no_progress, command=_command())
+    print(json.dumps(result["summary"], indent=1))
+    print(f"wrote {args.out}/inference.{{json,png}}")
+    return 0
+
+
+def cmd_bench_scaling(args) -> int:
+    from .bench.scaling import scaling_benchmark
+
+    train_set, test_set = _load(args) if args.accuracy_max_width > 0 else (None, None)
+    result = scaling_benchmark(train_set, test_set, widths=args.widths,
+                               paths_per_neuron=args.paths_per_neuron,
+                               accuracy_epochs=args.accuracy_epochs,
+                               accuracy_max_width=args.accuracy_max_width, out_dir=args.out,
+                               progress=not args.no_progress, command=_command())
+    print(json.dumps({k: result[k] for k in ("slopes_width_ge_1024", "dense_over_path",
+                                             "train_step_crossover_width")}, indent=1))
+    print(f"wrote {args.out}/scaling.{{json,png}}")
+    return 0
+
+
+def _command() -> str:
+    return "mcnn " + " ".join(shlex.quote(a) for a in sys.argv[1:])
 
 
 def cmd_bench_kernels(args) -> int:
@@ -250,7 +326,7 @@ def cmd_bench_kernels(args) -> int:
 
     result = kernel_crossover(densities=args.densities, batch=args.batch, out_dir=args.out,
                               progress=not args.no_progress,
-                              command="mcnn " + " ".join(shlex.quote(a) for a in sys.argv[1:]))
+                              command=_command())
     print(json.dumps(result["crossover_density"]))
     print(f"wrote {args.out}/kernels.{{json,csv,png}}")
     return 0
@@ -260,8 +336,10 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta state")
-    handlers = {"train": cmd_train, "sample": cmd_sample, ("bench", "paths"): cmd_bench_paths,
-                ("bench", "sampling"): cmd_bench_sampling, ("bench", "kernels"): cmd_bench_kernels}
+    handlers = {"train": cmd_train, "sample": cmd_sample, "export": cmd_export,
+                ("bench", "paths"): cmd_bench_paths, ("bench", "sampling"): cmd_bench_sampling,
+                ("bench", "inference"): cmd_bench_inference, ("bench", "scaling"): cmd_bench_scaling,
+                ("bench", "kernels"): cmd_bench_kernels}
     handler = handlers[args.command] if args.command != "bench" else handlers[("bench", args.bench)]
     try:
         return handler(args)

@@ -1,0 +1,127 @@
+"""Inference latency (median, p90) at batch 1, 64 and 256, torch against ONNX Runtime.
+
+Networks (784/300/300/10 on Fashion-MNIST): the dense MLP, a Sobol' path MLP with 20
+paths per input, and the dense MLP sampled to 30 % of its weights (integer/ternary
+levels). Engines: torch (the model itself: nn.Linear, PathLinear or QuantizedLinear),
+and ORT with the fp32, int8, sparse/densify and sparse/gather exports. Each row has
+its test accuracy and file size.
+"""
+from __future__ import annotations
+
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from ..export import OnnxClassifier, export_onnx, integer_kernels
+from ..layers import PathMLP
+from ..quantize import paths_for_fraction, quantization_stats, sample_model
+from ..train import TrainConfig, atomic_write_json, evaluate, train
+from .common import machine_info, pyplot, save_figure
+
+ENGINES = (("torch", None, None), ("ort-fp32", "fp32", "densify"), ("ort-int8", "int8", "densify"),
+           ("ort-sparse", "sparse", "densify"), ("ort-sparse-gather", "sparse", "gather"))
+
+
+def latency_ms(fn, repeats: int, warmup: int = 5) -> tuple[float, float]:
+    """(median, p90) wall time of ``fn()`` in milliseconds."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(1e3 * (time.perf_counter() - t0))
+    return statistics.median(times), float(np.percentile(times, 90))
+
+
+def _networks(train_set, test_set, epochs: int, seed: int, progress: bool) -> dict:
+    mean, std = float(train_set.images.mean()), float(train_set.images.std())
+    nets = {}
+    for name, walk, k in (("dense", "dense", None), ("sobol-20", "sobol", 20)):
+        model = PathMLP((784, 300, 300, 10), walk=walk, paths_per_input=k, seed=seed,
+                        input_mean=mean, input_std=std)
+        train(model, train_set, test_set, TrainConfig(epochs=epochs, seed=seed, progress=progress))
+        nets[name] = model
+    paths = paths_for_fraction(nets["dense"], 0.3, "walk", "stratified", seed)
+    nets["sampled-30pct"] = sample_model(nets["dense"], paths, "walk", "stratified", seed)
+    return nets
+
+
+def inference_benchmark(train_set, test_set, *, dataset: str, epochs: int = 10,
+                        batches=(1, 64, 256), seed: int = 0, out_dir="benchmarks",
+                        progress: bool = True, command: str = "") -> dict:
+    """Train/sample the three networks, time every engine, write inference.{json,png}."""
+    nets = _networks(train_set, test_set, epochs, seed, progress)
+    x_test = test_set.images.numpy()
+    labels = test_set.labels.numpy()
+    rng = np.random.default_rng(seed)
+    inputs = {b: x_test[rng.choice(len(x_test), b, replace=False)] for b in batches}
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        jobs = [(n, e) for n in nets for e in ENGINES]
+        for net_name, (engine, fmt, compute) in tqdm(jobs, desc="bench inference", disable=not progress):
+            model = nets[net_name].eval()
+            extra = {}
+            if fmt is None:
+                def run(x):
+                    with torch.no_grad():
+                        return model(torch.from_numpy(x)).numpy()
+                size = None
+            else:
+                path = export_onnx(model, Path(tmp) / f"{net_name}-{engine}.onnx", fmt, compute)
+                session = OnnxClassifier(path)
+                run, size = session, path.stat().st_size
+                if fmt == "int8":
+                    extra["integer_kernels"] = integer_kernels(path)
+            accuracy = float((np.concatenate([run(x_test[i:i + 1000]) for i in range(0, len(x_test), 1000)])
+                              .argmax(1) == labels).mean())
+            row = {"network": net_name, "engine": engine, "format": fmt, "sparse_compute": compute,
+                   "test_accuracy": accuracy, "file_bytes": size, "nnz": model.nnz, **extra}
+            for b in batches:
+                repeats = 300 if b == 1 else (100 if b <= 64 else 50)
+                row[f"median_ms_batch{b}"], row[f"p90_ms_batch{b}"] = latency_ms(lambda: run(inputs[b]), repeats)
+            rows.append(row)
+    torch_acc = {n: evaluate(m, test_set)["accuracy"] for n, m in nets.items()}
+    summary = {}
+    for n in nets:
+        mine = {r["engine"]: r for r in rows if r["network"] == n}
+        summary[n] = {
+            "int8_speedup_vs_fp32_batch64": mine["ort-fp32"]["median_ms_batch64"] / mine["ort-int8"]["median_ms_batch64"],
+            "int8_accuracy_delta_points": 100 * (mine["ort-int8"]["test_accuracy"] - mine["ort-fp32"]["test_accuracy"]),
+            "torch_accuracy": torch_acc[n],
+        }
+    summary["sampled-30pct"].update(quantization_stats(nets["sampled-30pct"]))
+    result = {"benchmark": "inference", "command": command, "dataset": dataset, "epochs": epochs,
+              "machine": machine_info(), "threads": {"torch": torch.get_num_threads(), "ort": "default"},
+              "summary": summary, "rows": rows}
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(result, out_dir / "inference.json")
+    _plot(rows, list(nets), batches, out_dir / "inference.png")
+    return result
+
+
+def _plot(rows, nets, batches, path: Path) -> None:
+    plt = pyplot()
+    fig, axes = plt.subplots(1, len(batches), figsize=(5 * len(batches), 4.2), squeeze=False)
+    engines = [e[0] for e in ENGINES]
+    width = 0.8 / len(engines)
+    for ax, b in zip(axes[0], batches):
+        for k, engine in enumerate(engines):
+            vals = [next(r[f"median_ms_batch{b}"] for r in rows if r["network"] == n and r["engine"] == engine)
+                    for n in nets]
+            ax.bar(np.arange(len(nets)) + (k - len(engines) / 2 + 0.5) * width, vals, width, label=engine)
+        ax.set_xticks(np.arange(len(nets)), nets)
+        ax.set_yscale("log")
+        ax.set_ylabel("latency (ms, median)")
+        ax.set_title(f"batch {b}")
+        ax.grid(alpha=0.3, axis="y", which="both")
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle("784/300/300/10 inference: torch vs ONNX Runtime formats")
+    save_figure(fig, path)
+    plt.close(fig)

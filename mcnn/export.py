@@ -1,0 +1,345 @@
+"""ONNX export of mcnn models and ONNX Runtime sessions that check their input.
+
+The graph is written with ``onnx.helper`` (opset ``OPSET``), one node group per
+layer, so each format says exactly which kernels ONNX Runtime runs:
+
+* ``fp32``: MatMul + Add with dense float weights, the baseline every ONNX user has.
+* ``int8``: each FC layer's input (raw [0, 1] pixels for the first layer, with the
+  normalisation folded into its weights and bias; ReLU outputs after that, all
+  non-negative) is quantized to uint8 with one scale per sample (max / 255), then
+  MatMulInteger (u8 x s8 -> s32) against int8 weights, Cast, and a Mul by the
+  sample's scale and the per-neuron weight scale. Sampled integer/ternary levels
+  are stored exactly when every |level| <= 127; float weights (and larger levels)
+  get a symmetric per-neuron int8 scale max|w_j| / 127. ``integer_kernels`` lists
+  the integer ops that ORT's optimised graph runs.
+* ``sparse``: the weights as nnz float values and int32 flat indices (8 bytes per
+  nonzero, so the file grows with nnz), computed either
+  - ``densify``: ScatterElements into a zero tensor; ORT constant-folds this at
+    session start, so it runs a dense MatMul (ORT also densifies sparse
+    initializers at load); or
+  - ``gather``: the layer as Gather + Mul + ReduceSum over a padded fixed fan-in,
+    time ~ batch * out * max fan-in, which wins only for very sparse, wide layers.
+
+The classifier takes what users have: ``images`` float32 (batch, in_features) in
+[0, 1]; the input normalisation is inside the graph; ``logits`` out.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import onnx
+import torch
+from onnx import TensorProto, helper, numpy_helper
+from torch import nn
+
+from . import __version__
+from .layers import MLP, EdgeLinear
+from .models import LeNet5
+from .quantize import QuantizedLinear
+
+OPSET = 17
+INPUT_NAME = "images"
+OUTPUT_NAME = "logits"
+FORMATS = ("fp32", "int8", "sparse", "auto")
+SPARSE_COMPUTE = ("densify", "gather")
+# file size of ``sparse`` (8 bytes per nonzero) beats ``fp32`` (4 bytes per weight)
+# below this density; both run the same dense MatMul once ORT has folded the scatter
+SPARSE_SIZE_CROSSOVER = 0.5
+
+
+class ExportError(ValueError):
+    """The model cannot be exported as asked."""
+
+
+class _Graph:
+    """Accumulates nodes and initializers with unique names."""
+
+    def __init__(self):
+        self.nodes, self.inits, self.count = [], [], 0
+
+    def name(self, hint: str) -> str:
+        self.count += 1
+        return f"{hint}_{self.count}"
+
+    def const(self, hint: str, array: np.ndarray) -> str:
+        name = self.name(hint)
+        self.inits.append(numpy_helper.from_array(np.ascontiguousarray(array), name))
+        return name
+
+    def op(self, op_type: str, inputs, hint: str | None = None, outputs: int = 1, **attrs):
+        names = [self.name(hint or op_type.lower()) for _ in range(outputs)]
+        self.nodes.append(helper.make_node(op_type, list(inputs), names, **attrs))
+        return names[0] if outputs == 1 else names
+
+
+def _fc_layers(model: nn.Module) -> list[nn.Module]:
+    stack = model.classifier if isinstance(model, LeNet5) else model
+    if not isinstance(stack, MLP):
+        raise ExportError(f"cannot export a {type(model).__name__}: expected an mcnn MLP "
+                          "(PathMLP, QuantizedMLP) or LeNet5")
+    for i, layer in enumerate(stack.layers):
+        if not isinstance(layer, (nn.Linear, EdgeLinear)):
+            raise ExportError(f"layer {i} is a {type(layer).__name__}, which the exporter does "
+                              "not know; supported: nn.Linear, PathLinear, QuantizedLinear")
+    return list(stack.layers)
+
+
+def _dense(layer: nn.Module) -> np.ndarray:
+    w = layer.dense_weight() if isinstance(layer, EdgeLinear) else layer.weight
+    return w.detach().float().numpy()  # (out, in)
+
+
+def _bias(layer: nn.Module, g: _Graph, h: str) -> str:
+    if layer.bias is None:
+        return h
+    return g.op("Add", [h, g.const("bias", layer.bias.detach().float().numpy())])
+
+
+def int8_weights(layer: nn.Module) -> tuple[np.ndarray, np.ndarray, bool]:
+    """(levels (out, in) int8, per-neuron scale (out,) float32, exact?) of a layer."""
+    if isinstance(layer, QuantizedLinear):
+        levels = torch.zeros(layer.out_features, layer.in_features, dtype=torch.int64)
+        levels[layer.rows, layer.cols.long()] = layer.levels.long()
+        if layer.nnz == 0 or int(layer.levels.abs().max()) <= 127:
+            return levels.to(torch.int8).numpy(), layer.scale.detach().float().numpy(), True
+    w = _dense(layer).astype(np.float64)
+    peak = np.abs(w).max(axis=1)
+    scale = np.where(peak > 0, peak / 127.0, 1.0)
+    q = np.clip(np.rint(w / scale[:, None]), -127, 127).astype(np.int8)
+    return q, scale.astype(np.float32), False
+
+
+def _linear(layer, g: _Graph, h: str, fmt: str, sparse_compute: str) -> str:
+    if fmt == "fp32":
+        return _bias(layer, g, g.op("MatMul", [h, g.const("weight", _dense(layer).T)]))
+    if fmt == "int8":
+        return _bias(layer, g, _matmul_int8(g, h, *int8_weights(layer)[:2]))
+    w = _dense(layer)  # (out, in)
+    rows, cols = np.nonzero(w)
+    if sparse_compute == "densify":
+        flat = (cols * w.shape[0] + rows).astype(np.int32)  # index into W^T (in, out), flattened
+        zeros = g.op("ConstantOfShape", [g.const("size", np.array([w.size], np.int64))],
+                     value=helper.make_tensor("zero", TensorProto.FLOAT, [1], [0.0]))
+        dense = g.op("ScatterElements", [zeros, g.const("index", flat),
+                                         g.const("value", w[rows, cols].astype(np.float32))])
+        wt = g.op("Reshape", [dense, g.const("shape", np.array([w.shape[1], w.shape[0]], np.int64))])
+        return _bias(layer, g, g.op("MatMul", [h, wt]))
+    # gather: pad each row to the max fan-in with (index 0, weight 0)
+    fan_in = np.bincount(rows, minlength=w.shape[0])
+    width = max(int(fan_in.max(initial=0)), 1)
+    idx = np.zeros((w.shape[0], width), np.int32)
+    val = np.zeros((w.shape[0], width), np.float32)
+    slot = np.arange(len(rows)) - np.concatenate([[0], np.cumsum(fan_in)[:-1]])[rows]
+    idx[rows, slot], val[rows, slot] = cols, w[rows, cols]
+    picked = g.op("Gather", [h, g.const("index", idx.reshape(-1))], axis=1)  # (B, out*width)
+    picked = g.op("Reshape", [picked, g.const("shape", np.array([0, w.shape[0], width], np.int64))])
+    y = g.op("ReduceSum", [g.op("Mul", [picked, g.const("value", val)]),
+                           g.const("axes", np.array([2], np.int64))], keepdims=0)
+    return _bias(layer, g, y)
+
+
+def _quantize_rows(g: _Graph, h: str) -> tuple[str, str]:
+    """Per-sample uint8 quantization of a non-negative (B, K) tensor.
+
+    s_b = max_k h_bk / 255 and q_bk = round(h_bk / s_b): every sample gets its own
+    scale, so a sample's result never depends on the rest of the batch.
+    """
+    peak = g.op("Max", [g.op("ReduceMax", [h], axes=[1], keepdims=1),
+                        g.const("tiny", np.array(1e-30, np.float32))])  # (B, 1)
+    inverse = g.op("Div", [g.const("levels", np.array(255.0, np.float32)), peak])
+    scale = g.op("Div", [peak, g.const("levels", np.array(255.0, np.float32))])
+    q = g.op("Cast", [g.op("Round", [g.op("Mul", [h, inverse])])], to=TensorProto.UINT8)
+    return q, scale
+
+
+def _matmul_int8(g: _Graph, h: str, q: np.ndarray, w_scale: np.ndarray) -> str:
+    """(B, K) non-negative floats times int8 levels q (out, K) with per-neuron scales."""
+    hq, hs = _quantize_rows(g, h)
+    acc = g.op("MatMulInteger", [hq, g.const("weight_q", np.ascontiguousarray(q.T)),
+                                 g.const("input_zp", np.array(0, np.uint8)),
+                                 g.const("weight_zp", np.zeros(q.shape[0], np.int8))])
+    # per-neuron weight scale first, the per-sample scale last: ORT 1.32 fuses
+    # Cast+Mul(a_scale * b_scale) into MatMulIntegerToFloat and then mishandles an a_scale
+    # of shape (B, 1) (measured: argmax agreement fell to 97 %), so keep that Mul apart
+    y = g.op("Mul", [g.op("Cast", [acc], to=TensorProto.FLOAT),
+                     g.const("weight_scale", w_scale.astype(np.float32))])
+    return g.op("Mul", [y, hs])  # (B, out)
+
+
+def _first_layer_int8(layer, g: _Graph, x: str, mean: float, std: float) -> str:
+    """The first FC layer on raw [0, 1] pixels with the normalisation folded in:
+
+    W ((x - mean) / std) + b = (W / std) x + (b - (mean / std) W 1),
+    so its uint8 input is exact for 8-bit images (x = k / 255).
+    """
+    q, w_scale, _ = int8_weights(layer)
+    y = _matmul_int8(g, x, q, w_scale / std)
+    bias = -(mean / std) * _dense(layer).astype(np.float64).sum(axis=1)
+    if layer.bias is not None:
+        bias = bias + layer.bias.detach().double().numpy()
+    return g.op("Add", [y, g.const("bias", bias.astype(np.float32))])
+
+
+def _features(model: LeNet5, g: _Graph, h: str) -> str:
+    h = g.op("Reshape", [h, g.const("shape", np.array([-1, 1, 28, 28], np.int64))])
+    for module in model.features:
+        if isinstance(module, nn.Conv2d):
+            h = g.op("Conv", [h, g.const("conv_w", module.weight.detach().numpy()),
+                              g.const("conv_b", module.bias.detach().numpy())],
+                     pads=[module.padding[0]] * 4, kernel_shape=list(module.kernel_size))
+        elif isinstance(module, nn.ReLU):
+            h = g.op("Relu", [h])
+        elif isinstance(module, nn.MaxPool2d):
+            k = module.kernel_size
+            h = g.op("MaxPool", [h], kernel_shape=[k, k], strides=[k, k])
+        elif isinstance(module, nn.Flatten):
+            h = g.op("Flatten", [h], axis=1)
+        else:
+            raise ExportError(f"LeNet5 feature module {type(module).__name__} is not exportable")
+    return h
+
+
+def resolve_format(model: nn.Module, fmt: str) -> str:
+    """``auto``: int8 for sampled integer models, sparse below the size crossover, else fp32."""
+    if fmt not in FORMATS:
+        raise ExportError(f"format={fmt!r}: expected one of {', '.join(FORMATS)}")
+    if fmt != "auto":
+        return fmt
+    layers = _fc_layers(model)
+    if all(isinstance(l, QuantizedLinear) for l in layers):
+        return "int8"
+    nnz = sum(int((_dense(l) != 0).sum()) for l in layers)
+    dense = sum(l.in_features * l.out_features for l in layers)
+    return "sparse" if nnz / dense < SPARSE_SIZE_CROSSOVER else "fp32"
+
+
+def build_onnx(model: nn.Module, fmt: str = "fp32", sparse_compute: str = "densify",
+               metadata: dict | None = None) -> onnx.ModelProto:
+    """The checked ONNX model of an mcnn classifier."""
+    fmt = resolve_format(model, fmt)
+    if sparse_compute not in SPARSE_COMPUTE:
+        raise ExportError(f"sparse_compute={sparse_compute!r}: expected one of {', '.join(SPARSE_COMPUTE)}")
+    layers = _fc_layers(model)
+    in_features = 784 if isinstance(model, LeNet5) else layers[0].in_features
+    g = _Graph()
+    mean, std = float(model.normalize.mean), float(model.normalize.std)
+    fold = fmt == "int8" and not isinstance(model, LeNet5)  # int8 MLPs take raw pixels
+    h = INPUT_NAME
+    if not fold:
+        h = g.op("Sub", [INPUT_NAME, g.const("mean", np.array(mean, np.float32))])
+        h = g.op("Div", [h, g.const("std", np.array(std, np.float32))])
+    if isinstance(model, LeNet5):
+        h = _features(model, g, h)
+    for i, layer in enumerate(layers):
+        if fold and i == 0:
+            h = _first_layer_int8(layer, g, h, mean, std)
+        else:
+            h = _linear(layer, g, h, fmt, sparse_compute)
+        if i < len(layers) - 1:
+            h = g.op("Relu", [h])
+    g.nodes.append(helper.make_node("Identity", [h], [OUTPUT_NAME]))
+    graph = helper.make_graph(
+        g.nodes, "mcnn_classifier",
+        [helper.make_tensor_value_info(INPUT_NAME, TensorProto.FLOAT, ["batch", in_features])],
+        [helper.make_tensor_value_info(OUTPUT_NAME, TensorProto.FLOAT, ["batch", layers[-1].out_features])],
+        g.inits)
+    proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)],
+                              producer_name="mcnn", producer_version=__version__)
+    meta = {"mcnn_version": __version__, "format": fmt, "opset": str(OPSET),
+            "input_name": INPUT_NAME, "input_shape": json.dumps(["batch", in_features]),
+            "input_range": "[0, 1] float32, normalisation inside the graph",
+            "output_name": OUTPUT_NAME,
+            "nnz": str(sum(int((_dense(l) != 0).sum()) for l in layers))}
+    if fmt == "sparse":
+        meta["sparse_compute"] = sparse_compute
+    if fmt == "int8":
+        meta["int8_exact"] = json.dumps([int8_weights(l)[2] for l in layers])
+    meta.update({k: str(v) for k, v in (metadata or {}).items()})
+    helper.set_model_props(proto, meta)
+    onnx.checker.check_model(proto, full_check=True)
+    return proto
+
+
+def export_onnx(model: nn.Module, path, fmt: str = "fp32", sparse_compute: str = "densify",
+                metadata: dict | None = None) -> Path:
+    """Write the model as ONNX to ``path`` atomically; returns the path."""
+    proto = build_onnx(model, fmt, sparse_compute, metadata)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(proto.SerializeToString())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+class OnnxClassifier:
+    """An ONNX Runtime session over an mcnn .onnx file that validates its input.
+
+    ``threads`` sets intra-op threads (default: ORT's choice); graph optimisations
+    are fully enabled (that is what folds ``sparse``/densify and fuses ``int8``).
+    """
+
+    def __init__(self, path, threads: int | None = None, optimized_model_path=None):
+        import onnxruntime as ort
+
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no such ONNX file")
+        try:
+            proto = onnx.load(str(path))
+            onnx.checker.check_model(proto)
+        except Exception as err:  # onnx raises DecodeError, ValidationError, ...
+            raise ValueError(f"{path}: not a valid ONNX model ({type(err).__name__}: {err}); "
+                             "export it again") from err
+        self.metadata = {p.key: p.value for p in proto.metadata_props}
+        options = ort.SessionOptions()
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        options.log_severity_level = 3  # errors only (not the optimized-model notice)
+        if threads:
+            options.intra_op_num_threads = threads
+        if optimized_model_path:
+            options.optimized_model_filepath = str(optimized_model_path)
+        self.session = ort.InferenceSession(proto.SerializeToString(), options,
+                                            providers=["CPUExecutionProvider"])
+        inp = self.session.get_inputs()[0]
+        self.input_name, self.in_features = inp.name, inp.shape[1]
+
+    def __call__(self, images) -> np.ndarray:
+        """(batch, in_features) float32 images in [0, 1] -> (batch, classes) logits."""
+        if isinstance(images, torch.Tensor):
+            images = images.detach().cpu().numpy()
+        if not isinstance(images, np.ndarray) or images.dtype != np.float32:
+            raise TypeError(f"{self.input_name}: expected a float32 array, got "
+                            f"{getattr(images, 'dtype', type(images).__name__)}; "
+                            "convert with images.astype(np.float32)")
+        if images.ndim != 2 or images.shape[1] != self.in_features:
+            raise ValueError(f"{self.input_name}: expected shape (batch, {self.in_features}), got "
+                             f"{images.shape}; flatten images to {self.in_features} values each")
+        return self.session.run(None, {self.input_name: np.ascontiguousarray(images)})[0]
+
+
+def integer_kernels(path) -> list[str]:
+    """Op types of ORT's optimised graph for ``path`` that compute in integers."""
+    with tempfile.TemporaryDirectory() as tmp:
+        optimized = Path(tmp) / "optimized.onnx"
+        OnnxClassifier(path, optimized_model_path=optimized)
+        ops = [n.op_type for n in onnx.load(str(optimized)).graph.node]
+    integer = {"MatMulInteger", "MatMulIntegerToFloat", "DynamicQuantizeMatMul", "QLinearMatMul"}
+    return [op for op in ops if op in integer]
+
+
+def optimized_ops(path) -> list[str]:
+    """All op types of ORT's optimised graph for ``path``, in order."""
+    with tempfile.TemporaryDirectory() as tmp:
+        optimized = Path(tmp) / "optimized.onnx"
+        OnnxClassifier(path, optimized_model_path=optimized)
+        return [n.op_type for n in onnx.load(str(optimized)).graph.node]

@@ -1,0 +1,171 @@
+import numpy as np
+import onnx
+import pytest
+import torch
+from torch import nn
+
+from mcnn.data import load_dataset
+from mcnn.export import (ExportError, OnnxClassifier, build_onnx, export_onnx, integer_kernels,
+                         optimized_ops, resolve_format)
+from mcnn.layers import MLP, PathMLP
+from mcnn.models import LeNet5
+from mcnn.quantize import sample_model
+from mcnn.train import TrainConfig, train
+
+
+@pytest.fixture(scope="module")
+def digits():
+    return load_dataset("digits")
+
+
+@pytest.fixture(scope="module")
+def models(digits):
+    """A trained dense MLP, a Sobol' path MLP, and a sampled integer MLP (digits, 64/48/10)."""
+    train_set, test_set = digits
+    out = {}
+    for walk in ("dense", "sobol"):
+        m = PathMLP((64, 48, 10), walk=walk, paths_per_input=None if walk == "dense" else 6,
+                    input_mean=0.3, input_std=0.4)
+        train(m, train_set, test_set, TrainConfig(epochs=5, lr=1e-2, batch_size=64))
+        out[walk] = m
+    out["sampled"] = sample_model(out["dense"], 4000, "walk", "stratified")
+    return out
+
+
+def torch_logits(model, x):
+    with torch.no_grad():
+        return model(torch.from_numpy(x)).numpy()
+
+
+@pytest.mark.parametrize("name", ["dense", "sobol", "sampled"])
+@pytest.mark.parametrize("fmt,compute", [("fp32", "densify"), ("sparse", "densify"), ("sparse", "gather")])
+def test_float_formats_match_torch(models, digits, tmp_path, name, fmt, compute):
+    x = digits[1].images.numpy()
+    path = export_onnx(models[name], tmp_path / "m.onnx", fmt, compute, metadata={"walk": name})
+    got = OnnxClassifier(path)(x)
+    want = torch_logits(models[name], x)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5 * np.abs(want).max())
+
+
+@pytest.mark.parametrize("name", ["dense", "sampled"])
+def test_int8_runs_integer_kernels_and_keeps_argmax(models, digits, tmp_path, name):
+    x = digits[1].images.numpy()
+    path = export_onnx(models[name], tmp_path / "m.onnx", "int8")
+    assert len(integer_kernels(path)) == len(models[name].layers)
+    ops = optimized_ops(path)
+    assert not {"MatMul", "Gemm", "FusedGemm", "FusedMatMul"} & set(ops)  # no float matmul left
+    got = OnnxClassifier(path)(x).argmax(1)
+    want = torch_logits(models[name], x).argmax(1)
+    assert (got == want).mean() >= 0.99
+    # batch independence: a sample's logits do not depend on the rest of the batch
+    sess = OnnxClassifier(path)
+    np.testing.assert_array_equal(sess(x[:7])[3], sess(x[3:4])[0])
+
+
+def test_sampled_levels_are_stored_exactly(models, tmp_path):
+    path = export_onnx(models["sampled"], tmp_path / "m.onnx", "int8")
+    meta = OnnxClassifier(path).metadata
+    assert meta["format"] == "int8" and meta["int8_exact"] == "[true, true]"
+
+
+def test_metadata_input_and_checker(models, tmp_path):
+    proto = build_onnx(models["sobol"], "fp32", metadata={"walk": "sobol", "paths": 384, "seed": 0})
+    onnx.checker.check_model(proto, full_check=True)
+    meta = {p.key: p.value for p in proto.metadata_props}
+    assert meta["walk"] == "sobol" and meta["paths"] == "384" and meta["input_name"] == "images"
+    assert meta["opset"] == "17" and "mcnn_version" in meta
+    assert proto.graph.input[0].name == "images"
+    assert proto.graph.input[0].type.tensor_type.shape.dim[1].dim_value == 64
+
+
+def test_sparse_file_grows_with_nnz(models, tmp_path):
+    dense = export_onnx(models["dense"], tmp_path / "d.onnx", "sparse").stat().st_size
+    sparse = export_onnx(models["sobol"], tmp_path / "s.onnx", "sparse").stat().st_size
+    nnz_ratio = models["sobol"].nnz / models["dense"].nnz
+    assert sparse < 1.2 * nnz_ratio * dense + 2000
+
+
+def test_auto_format(models):
+    assert resolve_format(models["sampled"], "auto") == "int8"
+    assert resolve_format(models["dense"], "auto") == "fp32"
+    assert resolve_format(models["sobol"], "auto") in ("sparse", "fp32")
+
+
+def test_lenet5_exports(tmp_path):
+    net = LeNet5(PathMLP((400, 120, 84, 10), walk="sobol", paths_per_input=2), input_mean=0.3, input_std=0.4)
+    x = np.random.default_rng(0).random((5, 784), dtype=np.float32)
+    for fmt in ("fp32", "int8"):
+        got = OnnxClassifier(export_onnx(net, tmp_path / f"{fmt}.onnx", fmt))(x)
+        want = torch_logits(net, x)
+        tol = 1e-5 if fmt == "fp32" else 0.05
+        np.testing.assert_allclose(got, want, rtol=tol, atol=tol * np.abs(want).max())
+
+
+def test_unknown_layer_is_named(tmp_path):
+    model = MLP((8, 4, 2), [nn.Linear(8, 4), nn.Conv1d(4, 2, 1)])
+    with pytest.raises(ExportError, match="layer 1 is a Conv1d"):
+        export_onnx(model, tmp_path / "x.onnx")
+    with pytest.raises(ExportError, match="format='int4'"):
+        export_onnx(PathMLP((8, 2), walk="dense"), tmp_path / "x.onnx", "int4")
+
+
+def test_session_validates_input(models, tmp_path):
+    sess = OnnxClassifier(export_onnx(models["dense"], tmp_path / "m.onnx"))
+    with pytest.raises(ValueError, match=r"expected shape \(batch, 64\), got \(3, 65\)"):
+        sess(np.zeros((3, 65), np.float32))
+    with pytest.raises(TypeError, match="expected a float32 array, got float64"):
+        sess(np.zeros((3, 64)))
+    assert sess(torch.zeros(2, 64)).shape == (2, 10)
+
+
+def test_truncated_or_corrupt_file(models, tmp_path):
+    path = export_onnx(models["dense"], tmp_path / "m.onnx")
+    raw = path.read_bytes()
+    (tmp_path / "cut.onnx").write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(ValueError, match="cut.onnx: not a valid ONNX model"):
+        OnnxClassifier(tmp_path / "cut.onnx")
+    (tmp_path / "junk.onnx").write_bytes(b"\x00garbage" * 10)
+    with pytest.raises(ValueError, match="not a valid ONNX model"):
+        OnnxClassifier(tmp_path / "junk.onnx")
+    with pytest.raises(FileNotFoundError):
+        OnnxClassifier(tmp_path / "missing.onnx")
+
+
+def test_all_zero_neuron_exports(models, digits, tmp_path):
+    dense = PathMLP((64, 48, 10), walk="dense", input_mean=0.3, input_std=0.4)
+    dense.load_state_dict(models["dense"].state_dict())
+    with torch.no_grad():
+        dense.layers[0].weight[7] = 0.0
+        dense.layers[1].weight[2] = 0.0
+    sampled = sample_model(dense, 3000)
+    x = digits[1].images.numpy()
+    for fmt in ("fp32", "int8", "sparse"):
+        out = OnnxClassifier(export_onnx(sampled, tmp_path / f"{fmt}.onnx", fmt))(x)
+        assert np.isfinite(out).all()
+        if fmt != "int8":
+            np.testing.assert_allclose(out, torch_logits(sampled, x), rtol=1e-5, atol=1e-5)
+
+
+def test_export_cli(digits, tmp_path, capsys):
+    from mcnn.cli import main
+
+    run = tmp_path / "run"
+    assert main(["train", "--dataset", "digits", "--sizes", "64,32,10", "--walk", "sobol",
+                 "--paths-per-input", "4", "--epochs", "1", "--out", str(run), "--no-progress"]) == 0
+    out = tmp_path / "model.onnx"
+    assert main(["export", "--checkpoint", str(run / "checkpoint.pt"), "--format", "int8",
+                 "--out", str(out)]) == 0
+    assert "MatMulInteger" in capsys.readouterr().out
+    sess = OnnxClassifier(out)
+    assert sess.metadata["walk"] == "sobol" and sess.metadata["paths_per_input"] == "4"
+    assert sess(digits[1].images.numpy()).shape == (len(digits[1]), 10)
+
+
+def test_scaling_benchmark_smoke(tmp_path):
+    from mcnn.bench.scaling import scaling_benchmark
+
+    result = scaling_benchmark(widths=(64, 128), repeats=2, out_dir=tmp_path, progress=False)
+    rows = {(r["width"], r["kind"]): r for r in result["rows"]}
+    assert rows[(128, "path")]["nnz"] < rows[(128, "dense")]["nnz"]
+    assert rows[(128, "path")]["total_bytes"] < rows[(128, "dense")]["total_bytes"]
+    assert (tmp_path / "scaling.png").exists() and (tmp_path / "scaling.json").exists()
