@@ -4,14 +4,21 @@ The graph is written with ``onnx.helper`` (opset ``OPSET``), one node group per
 layer, so each format says exactly which kernels ONNX Runtime runs:
 
 * ``fp32``: MatMul + Add with dense float weights, the baseline every ONNX user has.
-* ``int8``: each FC layer's input (raw [0, 1] pixels for the first layer, with the
-  normalisation folded into its weights and bias; ReLU outputs after that, all
-  non-negative) is quantized to uint8 with one scale per sample (max / 255), then
-  MatMulInteger (u8 x s8 -> s32) against int8 weights, Cast, and a Mul by the
-  sample's scale and the per-neuron weight scale. Sampled integer/ternary levels
-  are stored exactly when every |level| <= 127; float weights (and larger levels)
-  get a symmetric per-neuron int8 scale max|w_j| / 127. ``integer_kernels`` lists
-  the integer ops that ORT's optimised graph runs.
+* ``int8``: every FC layer but the last computes u8 x s8 -> s32 in ORT's integer
+  kernels against int8 weights with one float scale per neuron. Sampled
+  integer/ternary levels are stored exactly when every |level| <= 127; float
+  weights (and larger levels) get a symmetric per-neuron scale max|w_j| / 127.
+  Activations (all non-negative: raw [0, 1] pixels, with the normalisation folded
+  into the first layer's weights and bias, then ReLU outputs) are quantized to uint8:
+  - ``per-tensor``: DynamicQuantizeLinear (one scale per batch), a pattern ORT fuses
+    into one DynamicQuantizeMatMul kernel; exact for 8-bit pixels when the batch
+    holds a pixel at 1.0;
+  - ``per-sample``: one scale per sample (max / 255) by ReduceMax/Mul/Round/Cast,
+    then MatMulInteger; a sample's logits never depend on its batch;
+  - ``auto`` (default): per-tensor for the pixels, per-sample for hidden layers.
+  The logits layer (about 1 % of the weights) stays fp32: quantizing it flipped
+  0.1 % of the test set's argmaxes. ``integer_kernels`` lists the integer ops that
+  ORT's optimised graph runs.
 * ``sparse``: the weights as nnz float values and int32 flat indices (8 bytes per
   nonzero, so the file grows with nnz), computed either
   - ``densify``: ScatterElements into a zero tensor; ORT constant-folds this at
@@ -46,6 +53,7 @@ INPUT_NAME = "images"
 OUTPUT_NAME = "logits"
 FORMATS = ("fp32", "int8", "sparse", "auto")
 SPARSE_COMPUTE = ("densify", "gather")
+INT8_ACTIVATIONS = ("auto", "per-sample", "per-tensor")
 # file size of ``sparse`` (8 bytes per nonzero) beats ``fp32`` (4 bytes per weight)
 # below this density; both run the same dense MatMul once ORT has folded the scatter
 SPARSE_SIZE_CROSSOVER = 0.5
@@ -113,11 +121,12 @@ def int8_weights(layer: nn.Module) -> tuple[np.ndarray, np.ndarray, bool]:
     return q, scale.astype(np.float32), False
 
 
-def _linear(layer, g: _Graph, h: str, fmt: str, sparse_compute: str) -> str:
+def _linear(layer, g: _Graph, h: str, fmt: str, sparse_compute: str,
+            int8_activations: str = "per-sample") -> str:
     if fmt == "fp32":
         return _bias(layer, g, g.op("MatMul", [h, g.const("weight", _dense(layer).T)]))
     if fmt == "int8":
-        return _bias(layer, g, _matmul_int8(g, h, *int8_weights(layer)[:2]))
+        return _bias(layer, g, _matmul_int8(g, h, *int8_weights(layer)[:2], int8_activations))
     w = _dense(layer)  # (out, in)
     rows, cols = np.nonzero(w)
     if sparse_compute == "densify":
@@ -156,8 +165,17 @@ def _quantize_rows(g: _Graph, h: str) -> tuple[str, str]:
     return q, scale
 
 
-def _matmul_int8(g: _Graph, h: str, q: np.ndarray, w_scale: np.ndarray) -> str:
+def _matmul_int8(g: _Graph, h: str, q: np.ndarray, w_scale: np.ndarray,
+                 activations: str = "per-sample") -> str:
     """(B, K) non-negative floats times int8 levels q (out, K) with per-neuron scales."""
+    if activations == "per-tensor":
+        # DynamicQuantizeLinear -> MatMulInteger -> Cast -> Mul(a_scale * b_scale): the
+        # pattern ORT fuses into one DynamicQuantizeMatMul kernel
+        hq, hs, hzp = g.op("DynamicQuantizeLinear", [h], "quant", outputs=3)
+        acc = g.op("MatMulInteger", [hq, g.const("weight_q", np.ascontiguousarray(q.T)), hzp,
+                                     g.const("weight_zp", np.zeros(q.shape[0], np.int8))])
+        scale = g.op("Mul", [hs, g.const("weight_scale", w_scale.astype(np.float32))])
+        return g.op("Mul", [g.op("Cast", [acc], to=TensorProto.FLOAT), scale])
     hq, hs = _quantize_rows(g, h)
     acc = g.op("MatMulInteger", [hq, g.const("weight_q", np.ascontiguousarray(q.T)),
                                  g.const("input_zp", np.array(0, np.uint8)),
@@ -170,14 +188,15 @@ def _matmul_int8(g: _Graph, h: str, q: np.ndarray, w_scale: np.ndarray) -> str:
     return g.op("Mul", [y, hs])  # (B, out)
 
 
-def _first_layer_int8(layer, g: _Graph, x: str, mean: float, std: float) -> str:
+def _first_layer_int8(layer, g: _Graph, x: str, mean: float, std: float,
+                      int8_activations: str = "per-sample") -> str:
     """The first FC layer on raw [0, 1] pixels with the normalisation folded in:
 
     W ((x - mean) / std) + b = (W / std) x + (b - (mean / std) W 1),
     so its uint8 input is exact for 8-bit images (x = k / 255).
     """
     q, w_scale, _ = int8_weights(layer)
-    y = _matmul_int8(g, x, q, w_scale / std)
+    y = _matmul_int8(g, x, q, w_scale / std, int8_activations)
     bias = -(mean / std) * _dense(layer).astype(np.float64).sum(axis=1)
     if layer.bias is not None:
         bias = bias + layer.bias.detach().double().numpy()
@@ -218,9 +237,12 @@ def resolve_format(model: nn.Module, fmt: str) -> str:
 
 
 def build_onnx(model: nn.Module, fmt: str = "fp32", sparse_compute: str = "densify",
-               metadata: dict | None = None) -> onnx.ModelProto:
+               metadata: dict | None = None, int8_activations: str = "auto") -> onnx.ModelProto:
     """The checked ONNX model of an mcnn classifier."""
     fmt = resolve_format(model, fmt)
+    if int8_activations not in INT8_ACTIVATIONS:
+        raise ExportError(f"int8_activations={int8_activations!r}: expected one of "
+                          f"{', '.join(INT8_ACTIVATIONS)}")
     if sparse_compute not in SPARSE_COMPUTE:
         raise ExportError(f"sparse_compute={sparse_compute!r}: expected one of {', '.join(SPARSE_COMPUTE)}")
     layers = _fc_layers(model)
@@ -234,11 +256,15 @@ def build_onnx(model: nn.Module, fmt: str = "fp32", sparse_compute: str = "densi
         h = g.op("Div", [h, g.const("std", np.array(std, np.float32))])
     if isinstance(model, LeNet5):
         h = _features(model, g, h)
+    hidden_activations = "per-sample" if int8_activations == "auto" else int8_activations
     for i, layer in enumerate(layers):
-        if fold and i == 0:
-            h = _first_layer_int8(layer, g, h, mean, std)
+        if fold and i == 0:  # raw pixels: per-tensor is exact when the batch holds a 1.0
+            first = "per-tensor" if int8_activations == "auto" else int8_activations
+            h = _first_layer_int8(layer, g, h, mean, std, first)
+        elif fmt == "int8" and i == len(layers) - 1:
+            h = _linear(layer, g, h, "fp32", sparse_compute)  # the logits layer stays fp32
         else:
-            h = _linear(layer, g, h, fmt, sparse_compute)
+            h = _linear(layer, g, h, fmt, sparse_compute, hidden_activations)
         if i < len(layers) - 1:
             h = g.op("Relu", [h])
     g.nodes.append(helper.make_node("Identity", [h], [OUTPUT_NAME]))
@@ -257,6 +283,7 @@ def build_onnx(model: nn.Module, fmt: str = "fp32", sparse_compute: str = "densi
     if fmt == "sparse":
         meta["sparse_compute"] = sparse_compute
     if fmt == "int8":
+        meta["int8_activations"] = int8_activations
         meta["int8_exact"] = json.dumps([int8_weights(l)[2] for l in layers])
     meta.update({k: str(v) for k, v in (metadata or {}).items()})
     helper.set_model_props(proto, meta)
@@ -265,9 +292,9 @@ def build_onnx(model: nn.Module, fmt: str = "fp32", sparse_compute: str = "densi
 
 
 def export_onnx(model: nn.Module, path, fmt: str = "fp32", sparse_compute: str = "densify",
-                metadata: dict | None = None) -> Path:
+                metadata: dict | None = None, int8_activations: str = "auto") -> Path:
     """Write the model as ONNX to ``path`` atomically; returns the path."""
-    proto = build_onnx(model, fmt, sparse_compute, metadata)
+    proto = build_onnx(model, fmt, sparse_compute, metadata, int8_activations)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
@@ -284,7 +311,10 @@ def export_onnx(model: nn.Module, path, fmt: str = "fp32", sparse_compute: str =
 class OnnxClassifier:
     """An ONNX Runtime session over an mcnn .onnx file that validates its input.
 
-    ``threads`` sets intra-op threads (default: ORT's choice); graph optimisations
+    ``threads`` sets intra-op threads; by default int8 models get one thread (measured
+    on 2 cores at batch 64: 0.075 ms with one thread, 0.117 ms with two, where fp32
+    runs faster with ORT's default of one per core) and other formats ORT's default.
+    Graph optimisations
     are fully enabled (that is what folds ``sparse``/densify and fuses ``int8``).
     """
 
@@ -301,6 +331,8 @@ class OnnxClassifier:
             raise ValueError(f"{path}: not a valid ONNX model ({type(err).__name__}: {err}); "
                              "export it again") from err
         self.metadata = {p.key: p.value for p in proto.metadata_props}
+        if threads is None and self.metadata.get("format") == "int8":
+            threads = 1
         options = ort.SessionOptions()
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         options.log_severity_level = 3  # errors only (not the optimized-model notice)

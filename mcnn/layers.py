@@ -153,6 +153,15 @@ class EdgeLinear(nn.Module):
         W = values.new_zeros(self.out_features, self.in_features)
         return W.index_put((self.rows, self.cols), values)
 
+    def _inference_weight(self) -> torch.Tensor:
+        """dense_weight(), cached while no gradient is recorded and the parameters are unchanged."""
+        key = tuple((id(p), p._version) for p in self.parameters(recurse=False))
+        cached = getattr(self, "_dense_cache", None)
+        if cached is None or cached[0] != key:
+            with torch.no_grad():
+                self._dense_cache = cached = (key, self.dense_weight())
+        return cached[1]
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.shape[-1] != self.in_features:
             raise ValueError(
@@ -162,7 +171,9 @@ class EdgeLinear(nn.Module):
         lead = x.shape[:-1]
         x2 = x.reshape(-1, self.in_features)  # (B, in)
         if self.kernel == "dense" or x2.shape[0] == 0:
-            y = F.linear(x2, self.dense_weight(), self.bias)
+            training = torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters())
+            W = self.dense_weight() if training else self._inference_weight()
+            y = F.linear(x2, W, self.bias)
         else:
             y = _CSRLinearFunction.apply(x2, self.edge_values(), self.crow, self.cols, self.crow_t,
                                          self.col_t, self.perm_t, self.out_features,

@@ -51,21 +51,24 @@ def test_float_formats_match_torch(models, digits, tmp_path, name, fmt, compute)
 def test_int8_runs_integer_kernels_and_keeps_argmax(models, digits, tmp_path, name):
     x = digits[1].images.numpy()
     path = export_onnx(models[name], tmp_path / "m.onnx", "int8")
-    assert len(integer_kernels(path)) == len(models[name].layers)
+    assert len(integer_kernels(path)) == len(models[name].layers) - 1  # logits layer: fp32
     ops = optimized_ops(path)
-    assert not {"MatMul", "Gemm", "FusedGemm", "FusedMatMul"} & set(ops)  # no float matmul left
+    assert sum(op in {"MatMul", "Gemm", "FusedGemm", "FusedMatMul"} for op in ops) == 1  # logits only
     got = OnnxClassifier(path)(x).argmax(1)
     want = torch_logits(models[name], x).argmax(1)
     assert (got == want).mean() >= 0.99
-    # batch independence: a sample's logits do not depend on the rest of the batch
-    sess = OnnxClassifier(path)
+    # per-sample activations: a sample's logits do not depend on the rest of the batch
+    sess = OnnxClassifier(export_onnx(models[name], tmp_path / "ps.onnx", "int8",
+                                      int8_activations="per-sample"))
     np.testing.assert_array_equal(sess(x[:7])[3], sess(x[3:4])[0])
+    assert (sess(x).argmax(1) == want).mean() >= 0.99
 
 
 def test_sampled_levels_are_stored_exactly(models, tmp_path):
     path = export_onnx(models["sampled"], tmp_path / "m.onnx", "int8")
     meta = OnnxClassifier(path).metadata
     assert meta["format"] == "int8" and meta["int8_exact"] == "[true, true]"
+    assert meta["int8_activations"] == "auto"
 
 
 def test_metadata_input_and_checker(models, tmp_path):
@@ -155,7 +158,7 @@ def test_export_cli(digits, tmp_path, capsys):
     out = tmp_path / "model.onnx"
     assert main(["export", "--checkpoint", str(run / "checkpoint.pt"), "--format", "int8",
                  "--out", str(out)]) == 0
-    assert "MatMulInteger" in capsys.readouterr().out
+    assert "ORT integer kernels: DynamicQuantizeMatMul" in capsys.readouterr().out
     sess = OnnxClassifier(out)
     assert sess.metadata["walk"] == "sobol" and sess.metadata["paths_per_input"] == "4"
     assert sess(digits[1].images.numpy()).shape == (len(digits[1]), 10)

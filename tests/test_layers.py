@@ -125,3 +125,17 @@ def test_pathmlp_equals_stack_of_dense_layers():
         h = h @ layer.dense_weight().T + layer.bias
         h = torch.relu(h) if i == 0 else h
     torch.testing.assert_close(m(x), h)
+
+
+def test_inference_cache_follows_parameter_updates():
+    layer = PathLinear(6, 4, random_edges(6, 4, 20), kernel="dense")
+    x = torch.randn(3, 6)
+    with torch.no_grad():
+        a = layer(x)
+        layer.weight.mul_(2.0)  # an in-place update bumps the version: the cache is rebuilt
+        b = layer(x)
+    torch.testing.assert_close(b - layer.bias, 2 * (a - layer.bias))
+    layer.load_state_dict({k: v * 0 for k, v in layer.state_dict().items()
+                           if k in ("weight", "bias")}, strict=False)
+    with torch.no_grad():
+        assert layer(x).abs().max() == 0

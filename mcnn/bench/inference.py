@@ -23,8 +23,11 @@ from ..quantize import paths_for_fraction, quantization_stats, sample_model
 from ..train import TrainConfig, atomic_write_json, evaluate, train
 from .common import machine_info, pyplot, save_figure
 
-ENGINES = (("torch", None, None), ("ort-fp32", "fp32", "densify"), ("ort-int8", "int8", "densify"),
-           ("ort-sparse", "sparse", "densify"), ("ort-sparse-gather", "sparse", "gather"))
+# (engine, ONNX format, sparse compute, ORT intra-op threads; None: OnnxClassifier's default,
+# which is one thread for int8 and ORT's one per core otherwise)
+ENGINES = (("torch", None, None, None), ("ort-fp32", "fp32", "densify", None),
+           ("ort-fp32-1thread", "fp32", "densify", 1), ("ort-int8", "int8", "densify", None),
+           ("ort-sparse", "sparse", "densify", None), ("ort-sparse-gather", "sparse", "gather", None))
 
 
 def latency_ms(fn, repeats: int, warmup: int = 5) -> tuple[float, float]:
@@ -64,7 +67,8 @@ def inference_benchmark(train_set, test_set, *, dataset: str, epochs: int = 10,
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         jobs = [(n, e) for n in nets for e in ENGINES]
-        for net_name, (engine, fmt, compute) in tqdm(jobs, desc="bench inference", disable=not progress):
+        for net_name, (engine, fmt, compute, threads) in tqdm(jobs, desc="bench inference",
+                                                              disable=not progress):
             model = nets[net_name].eval()
             extra = {}
             if fmt is None:
@@ -74,16 +78,21 @@ def inference_benchmark(train_set, test_set, *, dataset: str, epochs: int = 10,
                 size = None
             else:
                 path = export_onnx(model, Path(tmp) / f"{net_name}-{engine}.onnx", fmt, compute)
-                session = OnnxClassifier(path)
+                session = OnnxClassifier(path, threads=threads)
                 run, size = session, path.stat().st_size
                 if fmt == "int8":
                     extra["integer_kernels"] = integer_kernels(path)
-            accuracy = float((np.concatenate([run(x_test[i:i + 1000]) for i in range(0, len(x_test), 1000)])
-                              .argmax(1) == labels).mean())
+            predicted = np.concatenate([run(x_test[i:i + 1000]) for i in range(0, len(x_test), 1000)]).argmax(1)
+            if fmt is None:
+                reference = predicted
+            accuracy = float((predicted == labels).mean())
+            extra["argmax_agreement"] = float((predicted == reference).mean())  # with torch
             row = {"network": net_name, "engine": engine, "format": fmt, "sparse_compute": compute,
                    "test_accuracy": accuracy, "file_bytes": size, "nnz": model.nnz, **extra}
             for b in batches:
-                repeats = 300 if b == 1 else (100 if b <= 64 else 50)
+                repeats = 300 if b <= 64 else 100
+                if compute == "gather":
+                    repeats = 20  # tens of ms per call
                 row[f"median_ms_batch{b}"], row[f"p90_ms_batch{b}"] = latency_ms(lambda: run(inputs[b]), repeats)
             rows.append(row)
     torch_acc = {n: evaluate(m, test_set)["accuracy"] for n, m in nets.items()}
@@ -92,7 +101,10 @@ def inference_benchmark(train_set, test_set, *, dataset: str, epochs: int = 10,
         mine = {r["engine"]: r for r in rows if r["network"] == n}
         summary[n] = {
             "int8_speedup_vs_fp32_batch64": mine["ort-fp32"]["median_ms_batch64"] / mine["ort-int8"]["median_ms_batch64"],
+            "int8_speedup_vs_fp32_1thread_batch64":
+                mine["ort-fp32-1thread"]["median_ms_batch64"] / mine["ort-int8"]["median_ms_batch64"],
             "int8_accuracy_delta_points": 100 * (mine["ort-int8"]["test_accuracy"] - mine["ort-fp32"]["test_accuracy"]),
+            "int8_argmax_agreement": mine["ort-int8"]["argmax_agreement"],
             "torch_accuracy": torch_acc[n],
         }
     summary["sampled-30pct"].update(quantization_stats(nets["sampled-30pct"]))
