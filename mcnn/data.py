@@ -17,7 +17,6 @@ from __future__ import annotations
 import gzip
 import hashlib
 import os
-import tempfile
 import urllib.error
 import urllib.request
 from dataclasses import dataclass, field
@@ -25,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
+from .atomic import atomic_open
 
 IDX_DTYPES = {
     0x08: np.dtype(">u1"), 0x09: np.dtype(">i1"), 0x0B: np.dtype(">i2"),
@@ -175,24 +176,17 @@ def sha256_of(path) -> str:
 
 def download_file(url: str, dest: Path, sha256: str, timeout: float = 30.0) -> Path:
     """Stream ``url`` into ``dest`` atomically; raise DatasetError unless the SHA-256 matches."""
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=dest.parent, prefix=dest.name + ".", suffix=".tmp")
-    try:
-        digest = hashlib.sha256()
-        with os.fdopen(fd, "wb") as out, urllib.request.urlopen(url, timeout=timeout) as response:
-            for block in iter(lambda: response.read(1 << 20), b""):
-                digest.update(block)
-                out.write(block)
-        if digest.hexdigest() != sha256:
+    digest = hashlib.sha256()
+    with atomic_open(dest, "wb") as out, urllib.request.urlopen(url, timeout=timeout) as response:
+        for block in iter(lambda: response.read(1 << 20), b""):
+            digest.update(block)
+            out.write(block)
+        if digest.hexdigest() != sha256:  # raised inside: the temp file is discarded
             raise DatasetError(
                 f"{url}: SHA-256 {digest.hexdigest()} does not match the expected {sha256}; "
                 "the download is corrupt or the mirror serves another file"
             )
-        os.replace(tmp, dest)
-        return dest
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    return dest
 
 
 def download(spec: IDXDatasetSpec, directory: Path | None = None, timeout: float = 30.0) -> dict:

@@ -33,7 +33,6 @@ The classifier takes what users have: ``images`` float32 (batch, in_features) in
 from __future__ import annotations
 
 import json
-import os
 import tempfile
 from pathlib import Path
 
@@ -44,6 +43,7 @@ from onnx import TensorProto, helper, numpy_helper
 from torch import nn
 
 from . import __version__
+from .atomic import atomic_open
 from .layers import MLP, EdgeLinear
 from .models import LeNet5
 from .quantize import QuantizedLinear
@@ -296,15 +296,8 @@ def export_onnx(model: nn.Module, path, fmt: str = "fp32", sparse_compute: str =
     """Write the model as ONNX to ``path`` atomically; returns the path."""
     proto = build_onnx(model, fmt, sparse_compute, metadata, int8_activations)
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(proto.SerializeToString())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    with atomic_open(path, "wb") as f:
+        f.write(proto.SerializeToString())
     return path
 
 

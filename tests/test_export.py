@@ -172,3 +172,19 @@ def test_scaling_benchmark_smoke(tmp_path):
     assert rows[(128, "path")]["nnz"] < rows[(128, "dense")]["nnz"]
     assert rows[(128, "path")]["total_bytes"] < rows[(128, "dense")]["total_bytes"]
     assert (tmp_path / "scaling.png").exists() and (tmp_path / "scaling.json").exists()
+
+
+def test_inference_benchmark_smoke(tmp_path):
+    from mcnn.bench.inference import inference_benchmark
+    from mcnn.data import ArrayDataset
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(400, 784, generator=g)
+    y = (x[:, :392].sum(1) > x[:, 392:].sum(1)).long()
+    data = ArrayDataset(x, y, 10, "toy")
+    result = inference_benchmark(data, data, dataset="toy", epochs=1, batches=(2,), repeats=2,
+                                 out_dir=tmp_path, progress=False)
+    engines = {(r["network"], r["engine"]) for r in result["rows"]}
+    assert ("sampled-30pct", "ort-int8") in engines and ("sobol-20", "torch") in engines
+    assert all(r["argmax_agreement"] >= 0.9 for r in result["rows"])
+    assert (tmp_path / "inference.png").exists()

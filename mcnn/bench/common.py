@@ -10,6 +10,7 @@ from pathlib import Path
 
 import torch
 
+from ..atomic import atomic_open
 def machine_info() -> dict:
     return {
         "platform": platform.platform(),
@@ -41,18 +42,15 @@ def inference_latency(model, in_features: int, batch: int, repeats: int) -> floa
 
 
 def write_csv(rows: list[dict], path: Path) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    with open(tmp, "w", newline="") as f:
+    with atomic_open(path, "w") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
-    os.replace(tmp, path)
 
 
 def save_figure(fig, path: Path) -> None:
-    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
-    fig.savefig(tmp, dpi=120, bbox_inches="tight")
-    os.replace(tmp, path)
+    with atomic_open(path, "wb") as f:
+        fig.savefig(f, format=Path(path).suffix.lstrip("."), dpi=120, bbox_inches="tight")
 
 
 

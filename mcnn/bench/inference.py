@@ -57,7 +57,7 @@ def _networks(train_set, test_set, epochs: int, seed: int, progress: bool) -> di
 
 def inference_benchmark(train_set, test_set, *, dataset: str, epochs: int = 10,
                         batches=(1, 64, 256), seed: int = 0, out_dir="benchmarks",
-                        progress: bool = True, command: str = "") -> dict:
+                        repeats: int | None = None, progress: bool = True, command: str = "") -> dict:
     """Train/sample the three networks, time every engine, write inference.{json,png}."""
     nets = _networks(train_set, test_set, epochs, seed, progress)
     x_test = test_set.images.numpy()
@@ -90,19 +90,21 @@ def inference_benchmark(train_set, test_set, *, dataset: str, epochs: int = 10,
             row = {"network": net_name, "engine": engine, "format": fmt, "sparse_compute": compute,
                    "test_accuracy": accuracy, "file_bytes": size, "nnz": model.nnz, **extra}
             for b in batches:
-                repeats = 300 if b <= 64 else 100
+                n = 300 if b <= 64 else 100
                 if compute == "gather":
-                    repeats = 20  # tens of ms per call
-                row[f"median_ms_batch{b}"], row[f"p90_ms_batch{b}"] = latency_ms(lambda: run(inputs[b]), repeats)
+                    n = 20  # tens of ms per call
+                row[f"median_ms_batch{b}"], row[f"p90_ms_batch{b}"] = latency_ms(
+                    lambda: run(inputs[b]), repeats or n)
             rows.append(row)
     torch_acc = {n: evaluate(m, test_set)["accuracy"] for n, m in nets.items()}
     summary = {}
+    b = 64 if 64 in batches else max(batches)  # the batch the targets are stated at
     for n in nets:
         mine = {r["engine"]: r for r in rows if r["network"] == n}
+        t = {e: mine[e][f"median_ms_batch{b}"] for e in ("ort-fp32", "ort-fp32-1thread", "ort-int8")}
         summary[n] = {
-            "int8_speedup_vs_fp32_batch64": mine["ort-fp32"]["median_ms_batch64"] / mine["ort-int8"]["median_ms_batch64"],
-            "int8_speedup_vs_fp32_1thread_batch64":
-                mine["ort-fp32-1thread"]["median_ms_batch64"] / mine["ort-int8"]["median_ms_batch64"],
+            f"int8_speedup_vs_fp32_batch{b}": t["ort-fp32"] / t["ort-int8"],
+            f"int8_speedup_vs_fp32_1thread_batch{b}": t["ort-fp32-1thread"] / t["ort-int8"],
             "int8_accuracy_delta_points": 100 * (mine["ort-int8"]["test_accuracy"] - mine["ort-fp32"]["test_accuracy"]),
             "int8_argmax_agreement": mine["ort-int8"]["argmax_agreement"],
             "torch_accuracy": torch_acc[n],
