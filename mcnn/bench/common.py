@@ -22,16 +22,21 @@ def machine_info() -> dict:
     }
 
 
-def median_ms(fn, repeats: int, warmup: int = 3) -> float:
-    """Median wall time of ``fn()`` in milliseconds."""
+def timings_ms(fn, repeats: int, warmup: int = 3) -> list[float]:
+    """Wall times of ``repeats`` calls of ``fn()`` in milliseconds, after ``warmup`` calls."""
     for _ in range(warmup):
         fn()
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         fn()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(times)
+        times.append(1e3 * (time.perf_counter() - t0))
+    return times
+
+
+def median_ms(fn, repeats: int, warmup: int = 3) -> float:
+    """Median wall time of ``fn()`` in milliseconds."""
+    return statistics.median(timings_ms(fn, repeats, warmup))
 
 
 @torch.no_grad()

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import statistics
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +20,7 @@ from ..export import OnnxClassifier, export_onnx, integer_kernels
 from ..layers import PathMLP
 from ..quantize import paths_for_fraction, quantization_stats, sample_model
 from ..train import TrainConfig, atomic_write_json, evaluate, train
-from .common import machine_info, pyplot, save_figure
+from .common import machine_info, pyplot, save_figure, timings_ms
 
 # (engine, ONNX format, sparse compute, ORT intra-op threads; None: OnnxClassifier's default,
 # which is one thread for int8 and ORT's one per core otherwise)
@@ -32,13 +31,7 @@ ENGINES = (("torch", None, None, None), ("ort-fp32", "fp32", "densify", None),
 
 def latency_ms(fn, repeats: int, warmup: int = 5) -> tuple[float, float]:
     """(median, p90) wall time of ``fn()`` in milliseconds."""
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(1e3 * (time.perf_counter() - t0))
+    times = timings_ms(fn, repeats, warmup)
     return statistics.median(times), float(np.percentile(times, 90))
 
 
