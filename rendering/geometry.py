@@ -1,0 +1,111 @@
+"""Ray intersection with the packed scene (quads and spheres), batched over rays.
+
+For a quad p0 + a u + b v with unit normal n, the plane hit is
+t = ((p0 - o) . n) / (d . n), and (a, b) = ((p - p0) . u*, (p - p0) . v*) with the
+dual vectors u* = (v x n) / (u . (v x n)), v* = (n x u) / (v . (n x u)); the hit
+counts for 0 <= a, b <= 1 (edges and corners included). Rays parallel to a plane
+(|d . n| < 1e-12) miss it instead of producing inf/NaN. Spheres use the
+cancellation-free quadratic (Press et al., Numerical Recipes, 5.6).
+All t are found in float64 per test and then the nearest hit in (t_min, t_max) wins.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+
+@dataclass
+class Hit:
+    """Nearest hits of N rays; ``shape`` is -1 where a ray hits nothing."""
+
+    t: torch.Tensor  # (N,) distance along the (unit) direction, inf on a miss
+    shape: torch.Tensor  # (N,) int64 quad index, or Q + sphere index, or -1
+    normal: torch.Tensor  # (N, 3) geometric unit normal as stored (not flipped to the ray)
+    material: torch.Tensor  # (N,) int64 material index (-1 on a miss)
+
+    @property
+    def found(self) -> torch.Tensor:
+        return self.shape >= 0
+
+
+def quad_duals(packed: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    """(Q, 3) dual vectors u*, v* of every quad (cached in ``packed``)."""
+    if "quad_ustar" not in packed:
+        u, v, n = packed["quad_u"].double(), packed["quad_v"].double(), packed["quad_n"].double()
+        vn, nu = torch.linalg.cross(v, n), torch.linalg.cross(n, u)
+        packed["quad_ustar"] = vn / (u * vn).sum(-1, keepdim=True)
+        packed["quad_vstar"] = nu / (v * nu).sum(-1, keepdim=True)
+    return packed["quad_ustar"], packed["quad_vstar"]
+
+
+def _quad_t(packed, o, d, t_min, t_max):
+    """(N, Q) hit distances (inf where missed)."""
+    p0, n = packed["quad_p0"].double(), packed["quad_n"].double()
+    ustar, vstar = quad_duals(packed)
+    denom = d @ n.T  # (N, Q)
+    parallel = denom.abs() < 1e-12
+    t = ((p0 * n).sum(-1)[None, :] - o @ n.T) / torch.where(parallel, torch.ones_like(denom), denom)
+    # p - p0 = o - p0 + t d, projected on the duals
+    a = (o @ ustar.T) - (p0 * ustar).sum(-1)[None, :] + t * (d @ ustar.T)
+    b = (o @ vstar.T) - (p0 * vstar).sum(-1)[None, :] + t * (d @ vstar.T)
+    ok = ~parallel & (t > t_min) & (t < t_max) & (a >= 0) & (a <= 1) & (b >= 0) & (b <= 1)
+    return torch.where(ok, t, torch.full_like(t, float("inf")))
+
+
+def _sphere_t(packed, o, d, t_min, t_max):
+    """(N, S) nearest hit distances of unit-direction rays with spheres."""
+    c, r = packed["sphere_center"].double(), packed["sphere_radius"].double()
+    oc = o[:, None, :] - c[None, :, :]  # (N, S, 3)
+    b = (oc * d[:, None, :]).sum(-1)
+    cc = (oc * oc).sum(-1) - r[None, :] ** 2
+    disc = b * b - cc
+    hit = disc >= 0
+    sq = torch.sqrt(torch.clamp(disc, min=0))
+    q = -(b + torch.copysign(sq, b))  # cancellation-free root
+    t0 = torch.where(q != 0, cc / torch.where(q != 0, q, torch.ones_like(q)), -b)
+    t1 = q
+    lo, hi = torch.minimum(t0, t1), torch.maximum(t0, t1)
+    inf = torch.full_like(lo, float("inf"))
+    t = torch.where((lo > t_min) & (lo < t_max), lo, torch.where((hi > t_min) & (hi < t_max), hi, inf))
+    return torch.where(hit, t, inf)
+
+
+def intersect(packed: dict, origins: torch.Tensor, directions: torch.Tensor,
+              t_min: float | torch.Tensor = 0.0, t_max: float | torch.Tensor = float("inf")) -> Hit:
+    """Nearest hit of rays o + t d, t in (t_min, t_max); ``directions`` must be unit length."""
+    o, d = origins.double(), directions.double()
+    t_min = torch.as_tensor(t_min, dtype=torch.float64).reshape(-1, 1)
+    t_max = torch.as_tensor(t_max, dtype=torch.float64).reshape(-1, 1)
+    parts = []
+    if packed["quad_p0"].shape[0]:
+        parts.append(_quad_t(packed, o, d, t_min, t_max))
+    if packed["sphere_center"].shape[0]:
+        parts.append(_sphere_t(packed, o, d, t_min, t_max))
+    ts = torch.cat(parts, dim=1)  # (N, Q + S)
+    t, shape = ts.min(dim=1)
+    found = torch.isfinite(t)
+    shape = torch.where(found, shape, torch.full_like(shape, -1))
+    n_quads = packed["quad_p0"].shape[0]
+    is_quad = found & (shape < n_quads)
+    is_sphere = found & (shape >= n_quads)
+    normal = torch.zeros_like(o)
+    material = torch.full_like(shape, -1)
+    if n_quads:
+        qi = shape.clamp(0, n_quads - 1)
+        normal = torch.where(is_quad[:, None], packed["quad_n"].double()[qi], normal)
+        material = torch.where(is_quad, packed["quad_material"][qi], material)
+    if packed["sphere_center"].shape[0]:
+        si = (shape - n_quads).clamp(0, packed["sphere_center"].shape[0] - 1)
+        p = o + t.clamp(max=1e30)[:, None] * d
+        sn = (p - packed["sphere_center"].double()[si]) / packed["sphere_radius"].double()[si][:, None]
+        normal = torch.where(is_sphere[:, None], sn, normal)
+        material = torch.where(is_sphere, packed["sphere_material"][si], material)
+    return Hit(t, shape, normal, material)
+
+
+def occluded(packed: dict, origins: torch.Tensor, directions: torch.Tensor,
+             distance: torch.Tensor, epsilon: float) -> torch.Tensor:
+    """(N,) bool: something lies on the segment (epsilon, distance - epsilon) of each ray."""
+    hit = intersect(packed, origins, directions, epsilon, distance - epsilon)
+    return hit.found

@@ -1,0 +1,256 @@
+"""A wavefront path tracer for Lambertian scenes with one-sided area emitters.
+
+Every vertex x of a camera path adds (Kajiya 1986; Veach 1997, ch. 9):
+* emission Le(x, -w) seen by the previous BSDF-sampled direction, weighted by the
+  power heuristic w_bsdf = p_bsdf^2 / (p_bsdf^2 + p_light^2) (``mis``), by 1
+  (``bsdf``), or by 0 after the camera vertex (``nee``, which finds light only by
+  next-event estimation);
+* next-event estimation: a point y on the emitters, chosen with probability
+  proportional to area (p_area = 1 / A), a shadow ray, and
+  beta (rho / pi) Le cos_x cos_y / |x - y|^2 / p_area, weighted by
+  w_light = p_light^2 / (p_light^2 + p_bsdf^2) with the solid-angle densities
+  p_light = p_area |x - y|^2 / cos_y and p_bsdf = cos_x / pi (``mis``), or by 1 (``nee``);
+* cosine-weighted hemisphere sampling of the next direction (p = cos / pi), so the
+  throughput beta is multiplied by rho; after ``rr_depth`` bounces Russian roulette
+  continues with probability q = min(max_c beta_c, 0.95) and divides beta by q.
+
+Rays are traced for a whole wavefront (chunk of camera samples) at once with masks
+for the active paths. Ray origins move off surfaces by ``1e-4`` times the scene's
+extent along the side of the normal they leave from.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import time
+
+import torch
+from tqdm.auto import tqdm
+
+from mcnn.qmc import uniform_from_hash  # Russian roulette draws stay out of the QMC dimensions
+
+from .geometry import intersect, occluded
+from .sampler import make_sampler
+
+STRATEGIES = ("mis", "nee", "bsdf")
+
+
+@dataclass
+class RenderSettings:
+    width: int = 256  # image columns
+    height: int = 256  # image rows; row 0 is the top of the picture
+    spp: int = 64  # samples (camera paths) per pixel
+    max_depth: int = 8  # bounces (path segments after the camera ray)
+    rr_depth: int = 3  # bounces before Russian roulette starts
+    strategy: str = "mis"  # "mis", "nee" or "bsdf"
+    sampler: str = "sobol"  # "sobol" or "independent"
+    seed: int = 0
+    wavefront: int = 1 << 17  # camera paths traced together (bounds memory)
+
+    def __post_init__(self):
+        for name in ("width", "height", "spp", "wavefront"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name}={getattr(self, name)}: must be >= 1")
+        if self.max_depth < 0 or self.rr_depth < 0:
+            raise ValueError(f"max_depth={self.max_depth}, rr_depth={self.rr_depth}: must be >= 0")
+        if self.strategy not in STRATEGIES:
+            raise ValueError(f"strategy={self.strategy!r}: expected one of {', '.join(STRATEGIES)}")
+
+
+def orthonormal_basis(n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(N, 3) tangents t, b with (t, b, n) orthonormal (Duff et al., JCGT 2017)."""
+    sign = torch.where(n[:, 2] >= 0, 1.0, -1.0).to(n.dtype)
+    a = -1.0 / (sign + n[:, 2])
+    b = n[:, 0] * n[:, 1] * a
+    t = torch.stack([1.0 + sign * n[:, 0] ** 2 * a, sign * b, -sign * n[:, 0]], dim=1)
+    bt = torch.stack([b, sign + n[:, 1] ** 2 * a, -n[:, 1]], dim=1)
+    return t, bt
+
+
+def sample_cosine_hemisphere(u: torch.Tensor, n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Directions around unit normals n with pdf cos(theta) / pi; returns (w (N, 3), pdf (N,))."""
+    r, phi = torch.sqrt(u[:, 0]), 2 * math.pi * u[:, 1]
+    z = torch.sqrt(torch.clamp(1 - u[:, 0], min=0))
+    t, b = orthonormal_basis(n)
+    w = (r * torch.cos(phi))[:, None] * t + (r * torch.sin(phi))[:, None] * b + z[:, None] * n
+    return w, z / math.pi
+
+
+def camera_rays(scene, settings: RenderSettings, pixel: torch.Tensor, u: torch.Tensor):
+    """(origins, unit directions) through jittered points of the given pixels."""
+    cam = scene.camera
+    origin = torch.tensor(cam.origin, dtype=torch.float64)
+    forward = torch.tensor(cam.target, dtype=torch.float64) - origin
+    forward = forward / torch.linalg.norm(forward)
+    right = torch.linalg.cross(forward, torch.tensor(cam.up, dtype=torch.float64))
+    right = right / torch.linalg.norm(right)
+    up = torch.linalg.cross(right, forward)
+    half = math.tan(math.radians(cam.vfov_degrees) / 2)
+    aspect = settings.width / settings.height
+    col, row = pixel % settings.width, pixel // settings.width
+    x = (2 * (col.double() + u[:, 0]) / settings.width - 1) * half * aspect
+    y = (1 - 2 * (row.double() + u[:, 1]) / settings.height) * half
+    d = forward[None] + x[:, None] * right[None] + y[:, None] * up[None]
+    return origin.expand_as(d).clone(), d / torch.linalg.norm(d, dim=1, keepdim=True)
+
+
+def _sample_emitters(packed, u: torch.Tensor):
+    """Points on the emitters with p_area = 1 / (total area): (y, n_y, Le index, p_area)."""
+    em = packed["emitters"]
+    area = packed["quad_area"].double()[em]
+    total = float(area.sum())
+    cdf = torch.cumsum(area, 0) / total
+    pick = torch.searchsorted(cdf, u[:, 2].contiguous(), right=True).clamp(max=len(em) - 1)
+    lo = torch.where(pick > 0, cdf[(pick - 1).clamp(min=0)], torch.zeros_like(u[:, 2]))
+    v = ((u[:, 2] - lo) / (cdf[pick] - lo)).clamp(0, 1)  # reuse u2 inside the chosen interval
+    q = em[pick]
+    y = (packed["quad_p0"].double()[q] + v[:, None] * packed["quad_u"].double()[q]
+         + u[:, 3:4] * packed["quad_v"].double()[q])
+    return y, packed["quad_n"].double()[q], packed["quad_material"][q], 1.0 / total
+
+
+def trace(scene, packed, settings: RenderSettings, pixel: torch.Tensor, sample: torch.Tensor,
+          sampler) -> dict:
+    """Radiance and statistics of one camera path per (pixel, sample)."""
+    n = pixel.shape[0]
+    eps = 1e-4 * packed["scale"]
+    rho_of, le_of = packed["reflectance"].double(), packed["emission"].double()
+    has_lights = packed["emitters"].numel() > 0
+    o, d = camera_rays(scene, settings, pixel, sampler.get(pixel, sample, 0, 2))
+    beta = torch.ones(n, 3, dtype=torch.float64)  # path throughput
+    L = torch.zeros(n, 3, dtype=torch.float64)  # radiance estimate
+    pdf_bsdf = torch.ones(n, dtype=torch.float64)  # solid-angle pdf of the last sampled direction
+    active = torch.ones(n, dtype=torch.bool)
+    length = torch.zeros(n, dtype=torch.int64)
+    albedo = torch.zeros(n, 3, dtype=torch.float64)
+    normal = torch.zeros(n, 3, dtype=torch.float64)
+    for depth in range(settings.max_depth + 1):
+        idx = torch.nonzero(active).flatten()
+        if idx.numel() == 0:
+            break
+        hit = intersect(packed, o[idx], d[idx], 0.0)
+        alive = hit.found
+        idx, t = idx[alive], hit.t[alive]
+        ng, mat = hit.normal[alive], hit.material[alive]
+        active[:] = False
+        if idx.numel() == 0:
+            break
+        length[idx] += 1 if depth > 0 else 0
+        di = d[idx]
+        cos_in = -(di * ng).sum(1)  # > 0: the ray hits the front side
+        ns = torch.where((cos_in > 0)[:, None], ng, -ng)  # shading normal on the ray's side
+        p = o[idx] + t[:, None] * di
+        rho = rho_of[mat]
+        # -- emission on the front side of an emitter, seen through the last direction
+        le = le_of[mat] * (cos_in > 0)[:, None]
+        if depth == 0 or settings.strategy == "bsdf":
+            w = torch.ones_like(t)
+        elif settings.strategy == "nee":
+            w = torch.zeros_like(t)
+        else:
+            p_light = (t * t) / (cos_in.abs().clamp(min=1e-12) * float(packed["emitter_area"]))
+            w = pdf_bsdf[idx] ** 2 / (pdf_bsdf[idx] ** 2 + p_light ** 2)
+        L[idx] += beta[idx] * le * w[:, None]
+        if depth == 0:
+            albedo[idx], normal[idx] = rho, ns
+        if depth == settings.max_depth:
+            break
+        u = sampler.get(pixel[idx], sample[idx], depth + 1, 4)
+        origin = p + eps * ns
+        # -- next-event estimation
+        if settings.strategy != "bsdf" and has_lights:
+            y, ny, lmat, p_area = _sample_emitters(packed, u)
+            to = y - origin
+            dist = torch.linalg.norm(to, dim=1).clamp(min=1e-12)
+            wl = to / dist[:, None]
+            cos_x = (wl * ns).sum(1)
+            cos_y = -(wl * ny).sum(1)
+            ok = (cos_x > 0) & (cos_y > 0)
+            if ok.any():
+                k = torch.nonzero(ok).flatten()
+                blocked = occluded(packed, origin[k], wl[k], dist[k], eps)
+                k = k[~blocked]
+                geometry = cos_x[k] * cos_y[k] / dist[k] ** 2
+                contrib = beta[idx[k]] * rho[k] / math.pi * le_of[lmat[k]] * (geometry / p_area)[:, None]
+                if settings.strategy == "mis":
+                    p_light = p_area * dist[k] ** 2 / cos_y[k]
+                    p_b = cos_x[k] / math.pi
+                    contrib = contrib * (p_light ** 2 / (p_light ** 2 + p_b ** 2))[:, None]
+                L[idx[k]] += contrib
+        # -- BSDF sampling of the next direction
+        wo, pdf = sample_cosine_hemisphere(u[:, :2], ns)
+        b = beta[idx] * rho
+        keep = pdf > 0
+        if depth + 1 >= settings.rr_depth:
+            q = b.max(dim=1).values.clamp(max=0.95)
+            keep &= uniform_from_hash(settings.seed, pixel[idx], sample[idx], 0x7A11 + depth) < q
+            b = b / q.clamp(min=1e-12)[:, None]
+        keep &= b.max(dim=1).values > 0
+        idx, b, wo, pdf, origin = idx[keep], b[keep], wo[keep], pdf[keep], origin[keep]
+        beta[idx], o[idx], d[idx], pdf_bsdf[idx] = b, origin, wo, pdf
+        active[idx] = True
+    return {"L": L, "length": length, "albedo": albedo, "normal": normal}
+
+
+def prepare(scene) -> dict:
+    packed = scene.pack(torch.float64)
+    em = packed["emitters"]
+    packed["emitter_area"] = float(packed["quad_area"][em].sum()) if em.numel() else 0.0
+    return packed
+
+
+@dataclass
+class RenderResult:
+    image: torch.Tensor  # (H, W, 3) float64 mean radiance
+    albedo: torch.Tensor  # (H, W, 3) first-hit reflectance
+    normal: torch.Tensor  # (H, W, 3) first-hit shading normal
+    stats: dict
+
+
+def render(scene, settings: RenderSettings, progress: bool = False) -> RenderResult:
+    """Progressive render: ``spp`` passes over all pixels, each traced in wavefront chunks.
+
+    Sums are float64; every chunk is checked for NaN/Inf before it reaches the film.
+    """
+    packed = prepare(scene)
+    sampler = make_sampler(settings.sampler, settings.seed)
+    pixels = settings.width * settings.height
+    total = torch.zeros(pixels, 3, dtype=torch.float64)
+    albedo = torch.zeros(pixels, 3, dtype=torch.float64)
+    normal = torch.zeros(pixels, 3, dtype=torch.float64)
+    zero = segments = rays = 0
+    t0 = time.perf_counter()
+    # a wavefront holds whole passes when the image is small, else a slice of one pass
+    per_chunk = max(1, settings.wavefront // pixels)
+    with tqdm(total=settings.spp, desc="passes", disable=not progress) as bar:
+        for first in range(0, settings.spp, per_chunk):
+            passes = min(per_chunk, settings.spp - first)
+            for start in range(0, pixels, settings.wavefront):
+                stop = min(start + settings.wavefront, pixels)
+                pixel = torch.arange(start, stop).repeat(passes)
+                sample = torch.arange(first, first + passes).repeat_interleave(stop - start)
+                out = trace(scene, packed, settings, pixel, sample, sampler)
+                finite = torch.isfinite(out["L"]).all(1)
+                if not finite.all():
+                    bad = int(pixel[~finite][0])
+                    raise RuntimeError(f"non-finite radiance at pixel {bad} (row {bad // settings.width}, "
+                                       f"column {bad % settings.width}), sample {int(sample[~finite][0])}")
+                total.index_add_(0, pixel, out["L"])
+                albedo.index_add_(0, pixel, out["albedo"])
+                normal.index_add_(0, pixel, out["normal"])
+                zero += int((out["L"].max(dim=1).values <= 0).sum())
+                segments += int(out["length"].sum())
+            bar.update(passes)
+    seconds = time.perf_counter() - t0
+    paths = pixels * settings.spp
+    rays = paths + segments  # camera rays plus one ray per bounce (shadow rays not counted)
+    shape = (settings.height, settings.width, 3)
+    normal = normal / torch.linalg.norm(normal, dim=1, keepdim=True).clamp(min=1e-12)
+    stats = {"seconds": seconds, "spp": settings.spp, "width": settings.width,
+             "height": settings.height, "samples_per_second": paths / seconds,
+             "rays_per_second": rays / seconds, "zero_contribution_fraction": zero / paths,
+             "mean_path_length": segments / paths, "max_depth": settings.max_depth,
+             "strategy": settings.strategy, "sampler": settings.sampler, "seed": settings.seed}
+    return RenderResult((total / settings.spp).reshape(shape), (albedo / settings.spp).reshape(shape),
+                        normal.reshape(shape), stats)

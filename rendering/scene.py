@@ -1,0 +1,230 @@
+"""Scenes as plain data: analytic quads, boxes and spheres, Lambertian materials,
+one-sided area emitters and a pinhole camera; only what a scene needs.
+
+Conventions follow Mitsuba 3: a ``rectangle`` is the square [-1, 1]^2 in the xy-plane
+(normal +z) mapped by a row-major 4x4 ``to_world``; a ``cube`` is [-1, 1]^3 mapped the
+same way; an emitter emits on the side its normal points to. Normals transform by the
+inverse transpose of the linear part, so reflections keep them pointing the intended
+way. ``Scene.pack()`` flattens everything into tensors for the integrator: boxes become
+their six faces, so a scene is quads + spheres.
+
+Scenes load from JSON (``scene_from_dict`` / ``load_scene``) and are validated where
+the value enters: a degenerate shape, a non-finite number, a reflectance outside
+[0, 1] or an emitter with negative radiance is an error naming the shape.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+
+class SceneError(ValueError):
+    """A scene description is invalid."""
+
+
+def _vec3(value, what: str) -> tuple[float, float, float]:
+    try:
+        v = tuple(float(x) for x in value)
+    except (TypeError, ValueError):
+        raise SceneError(f"{what}: expected 3 numbers, got {value!r}") from None
+    if len(v) != 3 or not all(math.isfinite(x) for x in v):
+        raise SceneError(f"{what}: expected 3 finite numbers, got {value!r}")
+    return v
+
+
+def _matrix(value, what: str) -> torch.Tensor:
+    try:
+        m = torch.tensor(value, dtype=torch.float64)
+    except (TypeError, ValueError):
+        raise SceneError(f"{what}: expected a 3x4 or 4x4 matrix, got {value!r}") from None
+    if m.shape == (3, 4):
+        m = torch.cat([m, torch.tensor([[0.0, 0.0, 0.0, 1.0]], dtype=torch.float64)])
+    if m.shape != (4, 4) or not torch.isfinite(m).all():
+        raise SceneError(f"{what}: expected a finite 3x4 or 4x4 row-major matrix, got shape "
+                         f"{tuple(m.shape)}")
+    if abs(float(torch.linalg.det(m[:3, :3]))) < 1e-12:
+        raise SceneError(f"{what}: the matrix is singular (a degenerate shape)")
+    return m
+
+
+@dataclass(frozen=True)
+class Material:
+    """Lambertian reflectance rho in [0, 1]^3 and emitted radiance Le >= 0 (front side)."""
+
+    name: str
+    reflectance: tuple[float, float, float]
+    emission: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def __post_init__(self):
+        rho = _vec3(self.reflectance, f"material {self.name!r} reflectance")
+        le = _vec3(self.emission, f"material {self.name!r} emission")
+        if any(not 0.0 <= r <= 1.0 for r in rho):
+            raise SceneError(f"material {self.name!r}: reflectance {rho} must lie in [0, 1]")
+        if any(e < 0 for e in le):
+            raise SceneError(f"material {self.name!r}: emission {le} must be >= 0")
+        object.__setattr__(self, "reflectance", rho)
+        object.__setattr__(self, "emission", le)
+
+    @property
+    def emits(self) -> bool:
+        return any(e > 0 for e in self.emission)
+
+
+@dataclass(frozen=True)
+class Quad:
+    """A parallelogram p0 + a u + b v, (a, b) in [0, 1]^2, with unit normal n."""
+
+    p0: tuple
+    u: tuple
+    v: tuple
+    normal: tuple
+    material: str
+
+    @classmethod
+    def from_to_world(cls, to_world, material: str, what: str = "rectangle") -> "Quad":
+        """Mitsuba's rectangle: [-1, 1]^2 x {0} (normal +z) mapped by ``to_world``."""
+        m = _matrix(to_world, what)
+        corner = m @ torch.tensor([-1.0, -1.0, 0.0, 1.0], dtype=torch.float64)
+        u = m[:3, :3] @ torch.tensor([2.0, 0.0, 0.0], dtype=torch.float64)
+        v = m[:3, :3] @ torch.tensor([0.0, 2.0, 0.0], dtype=torch.float64)
+        n = torch.linalg.inv(m[:3, :3]).T @ torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+        if torch.linalg.norm(torch.linalg.cross(u, v)) < 1e-12:
+            raise SceneError(f"{what}: zero area")
+        return cls(tuple(corner[:3].tolist()), tuple(u.tolist()), tuple(v.tolist()),
+                   tuple((n / torch.linalg.norm(n)).tolist()), material)
+
+    @property
+    def area(self) -> float:
+        u, v = torch.tensor(self.u), torch.tensor(self.v)
+        return float(torch.linalg.norm(torch.linalg.cross(u, v)))
+
+
+def box_faces(to_world, material: str, what: str = "cube") -> list[Quad]:
+    """The six outward-facing faces of Mitsuba's cube [-1, 1]^3 mapped by ``to_world``."""
+    m = _matrix(to_world, what)
+    faces = []
+    # each face of the unit cube as a rectangle frame: (axis to the face, sign)
+    for axis in range(3):
+        for sign in (-1.0, 1.0):
+            a, b = [(1, 2), (2, 0), (0, 1)][axis]  # in-plane axes, right-handed with axis
+            if sign < 0:
+                a, b = b, a  # flip the winding so the normal points outward
+            frame = torch.zeros(4, 4, dtype=torch.float64)
+            frame[a, 0] = 1.0
+            frame[b, 1] = 1.0
+            frame[axis, 2] = sign
+            frame[axis, 3] = sign
+            frame[3, 3] = 1.0
+            faces.append(Quad.from_to_world((m @ frame).tolist(), material, f"{what} face"))
+    return faces
+
+
+@dataclass(frozen=True)
+class Sphere:
+    center: tuple
+    radius: float
+    material: str
+
+    def __post_init__(self):
+        object.__setattr__(self, "center", _vec3(self.center, "sphere center"))
+        if not (math.isfinite(self.radius) and self.radius > 0):
+            raise SceneError(f"sphere radius {self.radius!r}: expected a finite radius > 0")
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Pinhole camera; image row 0 is the top of the picture."""
+
+    origin: tuple = (0.0, 0.0, 3.9)
+    target: tuple = (0.0, 0.0, 0.0)
+    up: tuple = (0.0, 1.0, 0.0)
+    vfov_degrees: float = 39.3077
+
+    def __post_init__(self):
+        for name in ("origin", "target", "up"):
+            object.__setattr__(self, name, _vec3(getattr(self, name), f"camera {name}"))
+        if not 0 < self.vfov_degrees < 180:
+            raise SceneError(f"camera vfov_degrees={self.vfov_degrees}: expected (0, 180)")
+        forward = torch.tensor(self.target) - torch.tensor(self.origin)
+        if torch.linalg.norm(forward) < 1e-12 or torch.linalg.norm(
+                torch.linalg.cross(forward, torch.tensor(self.up))) < 1e-12:
+            raise SceneError("camera: target must differ from origin and up must not be parallel to the view")
+
+
+@dataclass
+class Scene:
+    materials: dict
+    quads: list = field(default_factory=list)
+    spheres: list = field(default_factory=list)
+    camera: Camera = field(default_factory=Camera)
+    name: str = "scene"
+
+    def __post_init__(self):
+        for shape in [*self.quads, *self.spheres]:
+            if shape.material not in self.materials:
+                raise SceneError(f"shape uses material {shape.material!r}, which the scene does not "
+                                 f"define (materials: {', '.join(self.materials)})")
+        for s in self.spheres:
+            if self.materials[s.material].emits:
+                raise SceneError("emissive spheres are not supported; use an emissive rectangle")
+        if not self.quads and not self.spheres:
+            raise SceneError(f"scene {self.name!r} has no shapes")
+
+    def pack(self, dtype=torch.float32) -> dict:
+        """Tensors for the integrator: quads (Q, ...), spheres (S, ...), per-shape materials."""
+        names = list(self.materials)
+        mat = {n: i for i, n in enumerate(names)}
+        t = lambda rows, width: torch.tensor(rows, dtype=dtype).reshape(-1, width)  # noqa: E731
+        return {
+            "quad_p0": t([q.p0 for q in self.quads], 3), "quad_u": t([q.u for q in self.quads], 3),
+            "quad_v": t([q.v for q in self.quads], 3), "quad_n": t([q.normal for q in self.quads], 3),
+            "quad_area": t([q.area for q in self.quads], 1).flatten(),
+            "quad_material": torch.tensor([mat[q.material] for q in self.quads], dtype=torch.int64),
+            "sphere_center": t([s.center for s in self.spheres], 3),
+            "sphere_radius": t([s.radius for s in self.spheres], 1).flatten(),
+            "sphere_material": torch.tensor([mat[s.material] for s in self.spheres], dtype=torch.int64),
+            "reflectance": t([self.materials[n].reflectance for n in names], 3),
+            "emission": t([self.materials[n].emission for n in names], 3),
+            "emitters": torch.tensor([i for i, q in enumerate(self.quads)
+                                      if self.materials[q.material].emits], dtype=torch.int64),
+            "scale": self.extent(),
+        }
+
+    def extent(self) -> float:
+        """Largest coordinate magnitude of the geometry (for ray offsets)."""
+        pts = [c for q in self.quads for c in (q.p0, tuple(a + b for a, b in zip(q.p0, q.u)),
+                                               tuple(a + b for a, b in zip(q.p0, q.v)))]
+        pts += [tuple(c + s.radius for c in s.center) for s in self.spheres]
+        return max(max(abs(x) for p in pts for x in p), 1e-6)
+
+
+def scene_from_dict(d: dict) -> Scene:
+    """A Scene from its JSON form: {"materials": {name: {...}}, "shapes": [...], "camera": {...}}."""
+    if not isinstance(d, dict) or "materials" not in d or "shapes" not in d:
+        raise SceneError("a scene needs 'materials' and 'shapes'")
+    materials = {name: Material(name, **m) for name, m in d["materials"].items()}
+    quads, spheres = [], []
+    for i, s in enumerate(d["shapes"]):
+        kind, what = s.get("type"), f"shape {i} ({s.get('type')!r})"
+        if kind == "rectangle":
+            quads.append(Quad.from_to_world(s["to_world"], s["material"], what))
+        elif kind == "cube":
+            quads.extend(box_faces(s["to_world"], s["material"], what))
+        elif kind == "sphere":
+            spheres.append(Sphere(s["center"], float(s["radius"]), s["material"]))
+        else:
+            raise SceneError(f"{what}: expected type rectangle, cube or sphere")
+    camera = Camera(**d.get("camera", {}))
+    return Scene(materials, quads, spheres, camera, d.get("name", "scene"))
+
+
+def load_scene(path) -> Scene:
+    path = Path(path)
+    try:
+        return scene_from_dict(json.loads(path.read_text()))
+    except json.JSONDecodeError as err:
+        raise SceneError(f"{path}: not valid JSON ({err})") from err

@@ -1,0 +1,184 @@
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy import stats
+
+from rendering.film import read_exr, rel_mse, write_exr, write_png
+from rendering.geometry import intersect
+from rendering.integrator import RenderSettings, render, sample_cosine_hemisphere
+from rendering.sampler import IndependentSampler, SobolSampler
+from rendering.scene import SceneError, scene_from_dict
+from rendering.scenes import CORNELL_BOX, builtin_scene
+
+
+@pytest.mark.parametrize("strategy", ["mis", "nee", "bsdf"])
+@pytest.mark.parametrize("rr_depth", [3, 100])
+def test_white_furnace(strategy, rr_depth):
+    """Closed enclosure, albedo 0.5, Le = 1 everywhere: L = Le / (1 - rho) = 2."""
+    spp = 64 if rr_depth > 40 else 1024  # Russian roulette is unbiased but adds variance
+    r = render(builtin_scene("furnace"), RenderSettings(width=8, height=8, spp=spp, max_depth=40,
+                                                        rr_depth=rr_depth, strategy=strategy))
+    assert abs(float(r.image.mean()) - 2.0) < 0.02  # within 1 %
+
+
+def test_cosine_sampling_pdf_and_chi_square():
+    g = torch.Generator().manual_seed(0)
+    n = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64).expand(200000, 3)
+    w, pdf = sample_cosine_hemisphere(torch.rand(200000, 2, generator=g, dtype=torch.float64), n)
+    torch.testing.assert_close(pdf, w[:, 2] / math.pi)
+    assert (w[:, 2] >= 0).all()
+    torch.testing.assert_close(torch.linalg.norm(w, dim=1), torch.ones(200000, dtype=torch.float64))
+    # the pdf integrates to one over the hemisphere (midpoint rule in cos(theta), phi)
+    k = 400
+    mu = (torch.arange(k, dtype=torch.float64) + 0.5) / k
+    assert abs(float((mu / math.pi).sum() * (1 / k) * 2 * math.pi) - 1.0) < 1e-9
+    # chi-square of cos(theta) bins: P(cos < c) = c^2
+    edges = np.linspace(0, 1, 21)
+    counts, _ = np.histogram(w[:, 2].numpy(), edges)
+    expected = len(w) * np.diff(edges ** 2)
+    assert stats.chisquare(counts, expected).pvalue > 1e-3
+    # and of phi
+    phi = np.arctan2(w[:, 1].numpy(), w[:, 0].numpy())
+    counts, _ = np.histogram(phi, np.linspace(-math.pi, math.pi, 17))
+    assert stats.chisquare(counts).pvalue > 1e-3
+
+
+def test_strategies_converge_to_the_same_image():
+    scene = builtin_scene("cornell-box")
+    images = {s: render(scene, RenderSettings(width=2, height=2, spp=65536, strategy=s, seed=3)).image
+              for s in ("mis", "nee", "bsdf")}
+    assert rel_mse(images["nee"], images["mis"]) < 1e-3
+    assert rel_mse(images["bsdf"], images["mis"]) < 1e-3
+
+
+def test_samplers_agree_in_the_mean():
+    # the directly seen light covers parts of a few pixels: with independent samples
+    # its coverage is binomial noise of a few %, so average independent seeds
+    scene = builtin_scene("cornell-box")
+    mean = lambda s, seed: float(render(scene, RenderSettings(width=8, height=8, spp=1024, sampler=s,  # noqa: E731
+                                                              seed=seed)).image.mean())
+    sobol = mean("sobol", 5)
+    independent = np.mean([mean("independent", seed) for seed in (5, 6, 7)])
+    assert abs(sobol - independent) / independent < 0.02
+
+
+def test_determinism_and_chunking():
+    scene = builtin_scene("cornell-box")
+    for sampler in ("sobol", "independent"):
+        a = render(scene, RenderSettings(width=16, height=16, spp=4, sampler=sampler, seed=7)).image
+        b = render(scene, RenderSettings(width=16, height=16, spp=4, sampler=sampler, seed=7,
+                                         wavefront=100)).image
+        c = render(scene, RenderSettings(width=16, height=16, spp=4, sampler=sampler, seed=8)).image
+        assert torch.equal(a, b) and not torch.equal(a, c)
+
+
+def test_image_orientation_red_left_ceiling_top():
+    r = render(builtin_scene("cornell-box"), RenderSettings(width=32, height=32, spp=8))
+    albedo = r.albedo.numpy()
+    left, right = albedo[16, 1], albedo[16, -2]
+    assert left[0] > left[1] and right[1] > right[0]  # red wall left, green wall right
+    assert r.normal[1, 16, 1] < -0.9 and r.normal[-2, 16, 1] > 0.9  # ceiling on top, floor below
+
+
+def test_occluded_scene_mostly_zero_contribution():
+    r = render(builtin_scene("occluded"), RenderSettings(width=32, height=32, spp=64))
+    assert r.stats["zero_contribution_fraction"] >= 0.8
+    assert torch.isfinite(r.image).all() and float(r.image.mean()) > 0
+
+
+def _packed(scene):
+    from rendering.integrator import prepare
+
+    return prepare(scene)
+
+
+def test_edges_corners_and_grazing_rays():
+    packed = _packed(builtin_scene("cornell-box"))
+    # straight down onto the floor's corner and edge (x = -1, z = 1) from inside
+    o = torch.tensor([[-1.0, 0.0, 1.0], [0.0, 0.0, 1.0], [0.3, -1.0, 0.5]], dtype=torch.float64)
+    d = torch.tensor([[0.0, -1.0, 0.0], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0]], dtype=torch.float64)
+    hit = intersect(packed, o, d, 1e-9)
+    assert hit.found[0] and hit.found[1]
+    assert torch.isfinite(hit.t).sum() >= 2
+    # the third ray runs inside the floor's plane: no NaN, and it may only hit the box or wall
+    assert not torch.isnan(hit.t).any() and not torch.isnan(hit.normal).any()
+
+
+def test_back_of_one_sided_light_emits_nothing():
+    d = json.loads(json.dumps(CORNELL_BOX))
+    d["shapes"] = [s for s in d["shapes"] if s.get("material") == "light"]
+    d["camera"] = {"origin": [0, 1.5, 0.01], "target": [0, 0.99, 0.01], "up": [0, 0, -1], "vfov_degrees": 20}
+    above = render(scene_from_dict(d), RenderSettings(width=4, height=4, spp=4))
+    assert float(above.image.max()) == 0.0  # the light faces down, the camera looks at its back
+    d["camera"] = {"origin": [0, 0.5, 0.01], "target": [0, 0.99, 0.01], "up": [0, 0, -1], "vfov_degrees": 20}
+    below = render(scene_from_dict(d), RenderSettings(width=4, height=4, spp=4))
+    assert float(below.image.min()) > 0.0
+
+
+def test_no_self_intersection_and_camera_inside_a_box():
+    packed = _packed(builtin_scene("cornell-box"))
+    eps = 1e-4 * packed["scale"]
+    o = torch.tensor([[0.0, -1.0 + eps, 0.0]], dtype=torch.float64)  # just above the floor
+    hit = intersect(packed, o, torch.tensor([[0.6, 0.8, 0.0]], dtype=torch.float64), 0.0)
+    assert hit.found and hit.t > 0.1  # leaves the floor, hits a wall, never the floor itself
+    d = json.loads(json.dumps(CORNELL_BOX))
+    d["camera"] = {"origin": [0.335, -0.7, 0.38], "target": [0.335, -0.7, -1], "up": [0, 1, 0]}
+    r = render(scene_from_dict(d), RenderSettings(width=8, height=8, spp=4))
+    assert torch.isfinite(r.image).all()  # inside a closed box the light cannot be seen
+    assert float(r.image.max()) == 0.0
+
+
+def test_sobol_sampler_stratifies_each_pixel():
+    s = SobolSampler(3)
+    for dim_set in (0, 2):
+        u = s.get(torch.full((64,), 5), torch.arange(64), dim_set, 2)
+        assert ((u > 0) & (u < 1)).all()
+        for k in range(2):
+            assert sorted((u[:, k] * 64).floor().long().tolist()) == list(range(64))
+        cells = ((u[:, 0] * 8).floor() * 8 + (u[:, 1] * 8).floor()).long()
+        assert cells.unique().numel() == 64  # a (0, 6, 2)-net: one point per 8x8 cell
+    a = IndependentSampler(1).get(torch.arange(10), torch.zeros(10, dtype=torch.long), 0, 3)
+    assert a.shape == (10, 3) and ((a >= 0) & (a < 1)).all()
+
+
+@pytest.mark.parametrize("shape,match", [
+    ({"type": "rectangle", "to_world": [[1, 0, 0, 0], [0, 0, 0, 0], [0, 0, 1, 0]], "material": "w"}, "singular"),
+    ({"type": "rectangle", "to_world": [[float("nan"), 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0]], "material": "w"}, "finite"),
+    ({"type": "sphere", "center": [0, 0, 0], "radius": -1, "material": "w"}, "radius"),
+    ({"type": "cone", "material": "w"}, "expected type rectangle, cube or sphere"),
+    ({"type": "sphere", "center": [0, 0, 0], "radius": 1, "material": "missing"}, "does not define"),
+])
+def test_bad_scenes(shape, match):
+    with pytest.raises(SceneError, match=match):
+        scene_from_dict({"materials": {"w": {"reflectance": [0.5, 0.5, 0.5]}}, "shapes": [shape]})
+
+
+def test_bad_materials():
+    with pytest.raises(SceneError, match="emission .* must be >= 0"):
+        scene_from_dict({"materials": {"l": {"reflectance": [0.5] * 3, "emission": [-1, 0, 0]}}, "shapes": []})
+    with pytest.raises(SceneError, match=r"must lie in \[0, 1\]"):
+        scene_from_dict({"materials": {"l": {"reflectance": [1.5, 0, 0]}}, "shapes": []})
+
+
+def test_exr_png_and_cli(tmp_path, capsys):
+    from rendering.cli import main
+
+    img = np.random.default_rng(0).random((5, 7, 3)).astype(np.float32) * 10
+    write_exr(tmp_path / "a.exr", img)
+    np.testing.assert_array_equal(read_exr(tmp_path / "a.exr"), img)
+    assert write_png(tmp_path / "a.png", img).read_bytes()[:4] == b"\x89PNG"
+    out = tmp_path / "out" / "cornell.exr"
+    assert main(["render", "--scene", "cornell-box", "--spp", "2", "--width", "16", "--height", "12",
+                 "--sampler", "sobol", "--max-depth", "8", "--seed", "0", "--out", str(out), "--aovs",
+                 "--no-progress"]) == 0
+    assert read_exr(out).shape == (12, 16, 3)
+    assert (tmp_path / "out" / "cornell.albedo.exr").exists() and (tmp_path / "out" / "cornell.png").exists()
+    meta = json.loads((tmp_path / "out" / "cornell.json").read_text())
+    for key in ("seconds", "spp", "samples_per_second", "rays_per_second",
+                "zero_contribution_fraction", "mean_path_length"):
+        assert key in meta
+    assert main(["render", "--scene", "nowhere", "--out", str(out)]) == 2
+    assert "expected one of" in capsys.readouterr().err
