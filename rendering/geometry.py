@@ -41,14 +41,20 @@ def quad_duals(packed: dict) -> tuple[torch.Tensor, torch.Tensor]:
 
 def _quad_t(packed, o, d, t_min, t_max):
     """(N, Q) hit distances (inf where missed)."""
-    p0, n = packed["quad_p0"].double(), packed["quad_n"].double()
-    ustar, vstar = quad_duals(packed)
-    denom = d @ n.T  # (N, Q)
+    if "quad_frame" not in packed:
+        ustar, vstar = quad_duals(packed)
+        n, p0 = packed["quad_n"].double(), packed["quad_p0"].double()
+        frame = torch.cat([n, ustar, vstar])  # (3Q, 3): the rows project onto n, u*, v*
+        packed["quad_frame"] = frame
+        packed["quad_frame_p0"] = (frame * p0.repeat(3, 1)).sum(-1)  # (3Q,) p0 . n, p0 . u*, p0 . v*
+    q = packed["quad_p0"].shape[0]
+    po = o @ packed["quad_frame"].T - packed["quad_frame_p0"]  # (N, 3Q): (o - p0) . {n, u*, v*}
+    pd = d @ packed["quad_frame"].T  # (N, 3Q): d . {n, u*, v*}
+    denom = pd[:, :q]
     parallel = denom.abs() < 1e-12
-    t = ((p0 * n).sum(-1)[None, :] - o @ n.T) / torch.where(parallel, torch.ones_like(denom), denom)
-    # p - p0 = o - p0 + t d, projected on the duals
-    a = (o @ ustar.T) - (p0 * ustar).sum(-1)[None, :] + t * (d @ ustar.T)
-    b = (o @ vstar.T) - (p0 * vstar).sum(-1)[None, :] + t * (d @ vstar.T)
+    t = -po[:, :q] / torch.where(parallel, torch.ones_like(denom), denom)
+    a = po[:, q:2 * q] + t * pd[:, q:2 * q]
+    b = po[:, 2 * q:] + t * pd[:, 2 * q:]
     ok = ~parallel & (t > t_min) & (t < t_max) & (a >= 0) & (a <= 1) & (b >= 0) & (b <= 1)
     return torch.where(ok, t, torch.full_like(t, float("inf")))
 

@@ -23,12 +23,31 @@ _SOBOL_BITS = 30
 _DIRECTIONS = torch.quasirandom.SobolEngine(4).sobolstate.to(torch.int64)  # (4, 30)
 
 
+def _byte_tables() -> torch.Tensor:
+    """(4 dims, 4 bytes, 256) XOR of the direction numbers of the bits set in each byte."""
+    tables = torch.zeros(4, 4, 256, dtype=torch.int64)
+    values = torch.arange(256)
+    for dim in range(4):
+        for byte in range(4):
+            for bit in range(8):
+                b = 8 * byte + bit
+                if b < _SOBOL_BITS:
+                    tables[dim, byte] ^= torch.where(((values >> bit) & 1).bool(), _DIRECTIONS[dim, b], 0)
+    return tables
+
+
+_TABLES = _byte_tables()
+
+
 def sobol_int32(index: torch.Tensor, dim: int) -> torch.Tensor:
-    """The index-th Sobol' point of dimension ``dim`` (< 4) as 32-bit fixed point."""
-    index = index.to(torch.int64)
-    value = torch.zeros_like(index)
-    for bit in range(_SOBOL_BITS):
-        value ^= torch.where(((index >> bit) & 1).bool(), _DIRECTIONS[dim, bit], 0)
+    """The index-th Sobol' point of dimension ``dim`` (< 4) as 32-bit fixed point.
+
+    x = XOR over the set bits b of the index of the direction numbers v_b (base-2
+    digital construction), taken a byte at a time from precomputed tables.
+    """
+    index = index.to(torch.int64) & ((1 << _SOBOL_BITS) - 1)
+    t = _TABLES[dim]
+    value = t[0][index & 255] ^ t[1][(index >> 8) & 255] ^ t[2][(index >> 16) & 255] ^ t[3][index >> 24]
     return (value << (32 - _SOBOL_BITS)) & MASK32
 
 

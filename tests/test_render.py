@@ -182,3 +182,11 @@ def test_exr_png_and_cli(tmp_path, capsys):
         assert key in meta
     assert main(["render", "--scene", "nowhere", "--out", str(out)]) == 2
     assert "expected one of" in capsys.readouterr().err
+
+
+def test_sobol_points_match_torch_sobol_engine():
+    from rendering.sampler import sobol_int32
+
+    ref = torch.quasirandom.SobolEngine(4, scramble=False).draw(1024, dtype=torch.float64)
+    mine = torch.stack([sobol_int32(torch.arange(1024), d).double() / 2**32 for d in range(4)], 1)
+    assert set(map(tuple, ref.tolist())) == set(map(tuple, mine.tolist()))  # Gray-code order aside
