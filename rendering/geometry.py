@@ -40,23 +40,25 @@ def quad_duals(packed: dict) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def _quad_t(packed, o, d, t_min, t_max):
-    """(N, Q) hit distances (inf where missed)."""
+    """(N, Q) hit distances (inf where missed), computed in float32.
+
+    float32 keeps t to ~1e-7 relative, far below the 1e-4 ray offsets; a ray parallel
+    to a plane divides by zero, and its inf/NaN t fails the range test.
+    """
     if "quad_frame" not in packed:
         ustar, vstar = quad_duals(packed)
         n, p0 = packed["quad_n"].double(), packed["quad_p0"].double()
         frame = torch.cat([n, ustar, vstar])  # (3Q, 3): the rows project onto n, u*, v*
-        packed["quad_frame"] = frame
-        packed["quad_frame_p0"] = (frame * p0.repeat(3, 1)).sum(-1)  # (3Q,) p0 . n, p0 . u*, p0 . v*
+        packed["quad_frame"] = frame.float()
+        packed["quad_frame_p0"] = (frame * p0.repeat(3, 1)).sum(-1).float()  # p0 . {n, u*, v*}
     q = packed["quad_p0"].shape[0]
-    po = o @ packed["quad_frame"].T - packed["quad_frame_p0"]  # (N, 3Q): (o - p0) . {n, u*, v*}
-    pd = d @ packed["quad_frame"].T  # (N, 3Q): d . {n, u*, v*}
-    denom = pd[:, :q]
-    parallel = denom.abs() < 1e-12
-    t = -po[:, :q] / torch.where(parallel, torch.ones_like(denom), denom)
+    po = torch.addmm(-packed["quad_frame_p0"], o.float(), packed["quad_frame"].T)  # (o - p0) . {n, u*, v*}
+    pd = d.float() @ packed["quad_frame"].T  # (N, 3Q): d . {n, u*, v*}
+    t = -po[:, :q] / pd[:, :q]
     a = po[:, q:2 * q] + t * pd[:, q:2 * q]
     b = po[:, 2 * q:] + t * pd[:, 2 * q:]
-    ok = ~parallel & (t > t_min) & (t < t_max) & (a >= 0) & (a <= 1) & (b >= 0) & (b <= 1)
-    return torch.where(ok, t, torch.full_like(t, float("inf")))
+    ok = (t > t_min.float()) & (t < t_max.float()) & (a * (1 - a) >= 0) & (b * (1 - b) >= 0)
+    return torch.where(ok, t, float("inf")).double()
 
 
 def _sphere_t(packed, o, d, t_min, t_max):
