@@ -212,6 +212,10 @@ def render(scene, settings: RenderSettings, progress: bool = False) -> RenderRes
     """Progressive render: ``spp`` passes over all pixels, each traced in wavefront chunks.
 
     Sums are float64; every chunk is checked for NaN/Inf before it reaches the film.
+    Stats: ``samples_per_second`` (camera paths), ``rays_per_second`` (camera and
+    bounce rays, shadow rays not counted), ``zero_contribution_fraction`` (paths whose
+    radiance is 0 in every channel), ``mean_path_length`` (surface hits after the
+    first, per camera path).
     """
     packed = prepare(scene)
     sampler = make_sampler(settings.sampler, settings.seed)
