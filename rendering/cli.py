@@ -32,6 +32,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--wavefront", type=int, default=1 << 17, help="camera paths traced at once")
     r.add_argument("--aovs", action="store_true", help="also write OUT.albedo.exr and OUT.normal.exr")
+    r.add_argument("--guiding", default="none", choices=("none", "q-learning"),
+                   help="path guiding (q-learning: experimental, see rendering/guiding.py)")
+    r.add_argument("--guide-cell-size", type=float, default=None,
+                   help="hash-grid cell size (default: the scene extent / 8)")
     r.add_argument("--no-progress", action="store_true")
     r.add_argument("--out", required=True, help="the .exr file; the .png and .json go beside it")
     b = sub.add_parser("bench", help="run a benchmark").add_subparsers(dest="bench", required=True)
@@ -56,7 +60,13 @@ def cmd_render(args) -> int:
     out = Path(args.out)
     if out.suffix.lower() != ".exr":
         raise ValueError(f"--out {out}: expected a .exr file name")
-    result = render(_scene(args.scene), settings, progress=not args.no_progress)
+    scene = _scene(args.scene)
+    guide = None
+    if args.guiding == "q-learning":
+        from .guiding import QGuide
+
+        guide = QGuide(args.guide_cell_size or scene.extent() / 8)
+    result = render(scene, settings, progress=not args.no_progress, guide=guide)
     write_exr(out, result.image)
     write_png(out.with_suffix(".png"), result.image)
     if args.aovs:

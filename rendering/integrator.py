@@ -111,8 +111,13 @@ def _sample_emitters(packed, u: torch.Tensor):
 
 
 def trace(scene, packed, settings: RenderSettings, pixel: torch.Tensor, sample: torch.Tensor,
-          sampler) -> dict:
-    """Radiance and statistics of one camera path per (pixel, sample)."""
+          sampler, guide=None) -> dict:
+    """Radiance and statistics of one camera path per (pixel, sample).
+
+    With a ``guide`` (rendering.guiding.QGuide) the next direction is drawn from
+    beta p_guide + (1 - beta) cos / pi, that mixed pdf is used in the estimator and in
+    both MIS weights, and every traced segment updates the guide with its target.
+    """
     n = pixel.shape[0]
     eps = 1e-4 * packed["scale"]
     rho_of, le_of = packed["reflectance"].double(), packed["emission"].double()
@@ -125,12 +130,16 @@ def trace(scene, packed, settings: RenderSettings, pixel: torch.Tensor, sample: 
     length = torch.zeros(n, dtype=torch.int64)
     albedo = torch.zeros(n, 3, dtype=torch.float64)
     normal = torch.zeros(n, 3, dtype=torch.float64)
+    pending_cell = torch.full((n,), -1, dtype=torch.int64)  # guide entry the last segment updates
+    pending_patch = torch.zeros(n, dtype=torch.int64)
     for depth in range(settings.max_depth + 1):
         idx = torch.nonzero(active).flatten()
         if idx.numel() == 0:
             break
         hit = intersect(packed, o[idx], d[idx], 0.0)
         alive = hit.found
+        if guide is not None and depth > 0:
+            _update_guide(guide, packed, hit, o[idx], d[idx], pending_cell[idx], pending_patch[idx])
         idx, t = idx[alive], hit.t[alive]
         ng, mat = hit.normal[alive], hit.material[alive]
         active[:] = False
@@ -166,6 +175,9 @@ def trace(scene, packed, settings: RenderSettings, pixel: torch.Tensor, sample: 
             wl = to / dist[:, None]
             cos_x = (wl * ns).sum(1)
             cos_y = -(wl * ny).sum(1)
+            if guide is not None:
+                cell = guide.cells(p, ns)
+                tan, bit = orthonormal_basis(ns)
             ok = (cos_x > 0) & (cos_y > 0)
             if ok.any():
                 k = torch.nonzero(ok).flatten()
@@ -176,11 +188,22 @@ def trace(scene, packed, settings: RenderSettings, pixel: torch.Tensor, sample: 
                 if settings.strategy == "mis":
                     p_light = p_area * dist[k] ** 2 / cos_y[k]
                     p_b = cos_x[k] / math.pi
+                    if guide is not None:
+                        local = torch.stack([(wl[k] * tan[k]).sum(1), (wl[k] * bit[k]).sum(1), cos_x[k]], 1)
+                        p_b = guide.beta * guide.pdf(cell[k], local) + (1 - guide.beta) * p_b
                     contrib = contrib * (p_light ** 2 / (p_light ** 2 + p_b ** 2))[:, None]
                 L[idx[k]] += contrib
-        # -- BSDF sampling of the next direction
-        wo, pdf = sample_cosine_hemisphere(u[:, :2], ns)
-        b = beta[idx] * rho
+        # -- the next direction: cosine sampling, or the guide mixture
+        if guide is None:
+            wo, pdf = sample_cosine_hemisphere(u[:, :2], ns)
+            b = beta[idx] * rho
+        else:
+            if settings.strategy == "bsdf" or not has_lights:
+                cell = guide.cells(p, ns)
+            wo, pdf, patch = _sample_guided(guide, cell, ns, u, pixel[idx], sample[idx], settings.seed, depth)
+            cos_o = (wo * ns).sum(1)
+            b = beta[idx] * rho * (cos_o / math.pi / pdf.clamp(min=1e-300))[:, None]
+            pending_cell[idx], pending_patch[idx] = cell, patch
         keep = pdf > 0
         if depth + 1 >= settings.rr_depth:
             q = b.max(dim=1).values.clamp(max=0.95)
@@ -191,6 +214,38 @@ def trace(scene, packed, settings: RenderSettings, pixel: torch.Tensor, sample: 
         beta[idx], o[idx], d[idx], pdf_bsdf[idx] = b, origin, wo, pdf
         active[idx] = True
     return {"L": L, "length": length, "albedo": albedo, "normal": normal}
+
+
+def _sample_guided(guide, cell, ns, u, pixel, sample, seed, depth):
+    """Directions from beta p_guide + (1 - beta) cos / pi; returns (w, mixed pdf, patch)."""
+    use_guide = u[:, 0] < guide.beta
+    u0_guide = (u[:, 0] / guide.beta).clamp(max=1 - 1e-12)
+    u0_cos = ((u[:, 0] - guide.beta) / max(1 - guide.beta, 1e-12)).clamp(0, 1 - 1e-12)
+    u_sector = uniform_from_hash(seed, pixel, sample, 0x6D1D + depth)
+    local_g, _ = guide.sample(cell, torch.stack([u0_guide, u[:, 1], u_sector], 1))
+    tan, bit = orthonormal_basis(ns)
+    w_cos, _ = sample_cosine_hemisphere(torch.stack([u0_cos, u[:, 1]], 1), ns)
+    w_g = local_g[:, :1] * tan + local_g[:, 1:2] * bit + local_g[:, 2:3] * ns
+    w = torch.where(use_guide[:, None], w_g, w_cos)
+    local = torch.stack([(w * tan).sum(1), (w * bit).sum(1), (w * ns).sum(1)], 1)
+    pdf = guide.beta * guide.pdf(cell, local) + (1 - guide.beta) * local[:, 2].clamp(min=0) / math.pi
+    return w, pdf, guide.patch_of(local)
+
+
+def _update_guide(guide, packed, hit, o, d, cell, patch):
+    """Targets Le(y, -w) + reflected Q at y for the segments just traced (0 on a miss)."""
+    target = torch.zeros(hit.t.shape[0], dtype=torch.float64)
+    found = hit.found
+    if found.any():
+        ng, mat = hit.normal[found], hit.material[found]
+        cos_in = -(d[found] * ng).sum(1)
+        ns = torch.where((cos_in > 0)[:, None], ng, -ng)
+        y = o[found] + hit.t[found][:, None] * d[found]
+        le = packed["emission"].double()[mat].mean(1) * (cos_in > 0)
+        rho = packed["reflectance"].double()[mat].mean(1)
+        target[found] = le + guide.incident_estimate(guide.cells(y, ns), rho)
+    valid = cell >= 0
+    guide.update(cell[valid], patch[valid], target[valid])
 
 
 def prepare(scene) -> dict:
@@ -208,7 +263,7 @@ class RenderResult:
     stats: dict
 
 
-def render(scene, settings: RenderSettings, progress: bool = False) -> RenderResult:
+def render(scene, settings: RenderSettings, progress: bool = False, guide=None) -> RenderResult:
     """Progressive render: ``spp`` passes over all pixels, each traced in wavefront chunks.
 
     Sums are float64; every chunk is checked for NaN/Inf before it reaches the film.
@@ -234,7 +289,7 @@ def render(scene, settings: RenderSettings, progress: bool = False) -> RenderRes
                 stop = min(start + settings.wavefront, pixels)
                 pixel = torch.arange(start, stop).repeat(passes)
                 sample = torch.arange(first, first + passes).repeat_interleave(stop - start)
-                out = trace(scene, packed, settings, pixel, sample, sampler)
+                out = trace(scene, packed, settings, pixel, sample, sampler, guide)
                 finite = torch.isfinite(out["L"]).all(1)
                 if not finite.all():
                     bad = int(pixel[~finite][0])
@@ -255,6 +310,7 @@ def render(scene, settings: RenderSettings, progress: bool = False) -> RenderRes
              "height": settings.height, "samples_per_second": paths / seconds,
              "rays_per_second": rays / seconds, "zero_contribution_fraction": zero / paths,
              "mean_path_length": segments / paths, "max_depth": settings.max_depth,
-             "strategy": settings.strategy, "sampler": settings.sampler, "seed": settings.seed}
+             "strategy": settings.strategy, "sampler": settings.sampler, "seed": settings.seed,
+             "guiding": None if guide is None else {"method": "q-learning", **guide.stats()}}
     return RenderResult((total / settings.spp).reshape(shape), (albedo / settings.spp).reshape(shape),
                         normal.reshape(shape), stats)

@@ -190,3 +190,69 @@ def test_sobol_points_match_torch_sobol_engine():
     ref = torch.quasirandom.SobolEngine(4, scramble=False).draw(1024, dtype=torch.float64)
     mine = torch.stack([sobol_int32(torch.arange(1024), d).double() / 2**32 for d in range(4)], 1)
     assert set(map(tuple, ref.tolist())) == set(map(tuple, mine.tolist()))  # Gray-code order aside
+
+
+def _trained_guide(spp=16):
+    from rendering.guiding import QGuide
+
+    guide = QGuide(cell_size=0.25)
+    render(builtin_scene("cornell-box"), RenderSettings(width=8, height=8, spp=spp), guide=guide)
+    return guide
+
+
+def test_guide_pdf_integrates_to_one_and_matches_samples():
+    guide = _trained_guide()
+    cell = torch.tensor([int(guide.visits.sum(1).argmax())])
+    # integrate the pdf over the hemisphere on a fine (cos theta, phi) grid: dw = dcos dphi
+    m = 256
+    z = ((torch.arange(m, dtype=torch.float64) + 0.5) / m).repeat_interleave(2 * m)
+    phi = ((torch.arange(2 * m, dtype=torch.float64) + 0.5) / (2 * m) * 2 * math.pi).repeat(m)
+    r = torch.sqrt(1 - z * z)
+    local = torch.stack([r * torch.cos(phi), r * torch.sin(phi), z], 1)
+    pdf = guide.pdf(cell.expand(len(z)), local)
+    assert abs(float(pdf.sum() * (1 / m) * (2 * math.pi / (2 * m))) - 1) < 1e-6
+    # chi-square of sampled patches against the patch probabilities
+    g = torch.Generator().manual_seed(0)
+    n = 100000
+    w, p = guide.sample(cell.expand(n), torch.rand(n, 3, generator=g, dtype=torch.float64))
+    counts = torch.bincount(guide.patch_of(w), minlength=guide.n).double()
+    probs = guide._distribution(cell)[0]
+    keep = probs * n > 5
+    expected = probs[keep] * n
+    chi2 = stats.chisquare(counts[keep].numpy(), (expected * counts[keep].sum() / expected.sum()).numpy())
+    assert chi2.pvalue > 1e-3 and (p > 0).all()
+
+
+def test_guide_empty_cell_is_uniform_and_never_zero():
+    from rendering.guiding import QGuide
+
+    guide = QGuide(cell_size=1.0)
+    cell = guide.cells(torch.zeros(3, 3, dtype=torch.float64), torch.tensor([[0, 0, 1.0]] * 3, dtype=torch.float64))
+    local = torch.tensor([[0, 0, 1.0], [1, 0, 1e-9], [0.6, 0, 0.8]], dtype=torch.float64)
+    torch.testing.assert_close(guide.pdf(cell, local), torch.full((3,), 1 / (2 * math.pi), dtype=torch.float64))
+    assert guide.stats()["cells"] == 1
+
+
+def test_guide_q_converges_in_the_furnace():
+    from rendering.guiding import QGuide
+
+    errors = []
+    for spp in (32, 256):
+        guide = QGuide(cell_size=0.5, constant_alpha=0.3)
+        img = render(builtin_scene("furnace"), RenderSettings(width=8, height=8, spp=spp, max_depth=40,
+                                                              rr_depth=100), guide=guide).image
+        assert abs(float(img.mean()) - 2.0) < 0.02
+        seen = guide.visits > 20
+        errors.append(float((guide.Q[seen] - 2.0).abs().mean()) if seen.any() else 2.0)
+    assert errors[1] < errors[0] and errors[1] < 0.15  # incident radiance is 2 everywhere
+
+
+def test_guided_and_unguided_agree_and_are_deterministic():
+    from rendering.guiding import QGuide
+
+    scene = builtin_scene("cornell-box")
+    plain = render(scene, RenderSettings(width=2, height=2, spp=16384, seed=3)).image
+    guided = render(scene, RenderSettings(width=2, height=2, spp=16384, seed=3), guide=QGuide(0.25)).image
+    assert rel_mse(guided, plain) < 1e-3
+    again = render(scene, RenderSettings(width=2, height=2, spp=16384, seed=3), guide=QGuide(0.25)).image
+    assert torch.equal(guided, again)
