@@ -86,8 +86,8 @@ def atomic_write_json(obj, path: Path) -> None:
         f.write("\n")
 
 
-def load_checkpoint(path) -> tuple[nn.Module, dict]:
-    """Rebuild the model of a checkpoint and load its weights."""
+def read_checkpoint(path) -> dict:
+    """The validated checkpoint dict at ``path`` (no model is built)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {path} does not exist")
@@ -97,6 +97,12 @@ def load_checkpoint(path) -> tuple[nn.Module, dict]:
         raise ValueError(f"{path}: not a readable checkpoint ({err})") from err
     if not isinstance(checkpoint, dict) or checkpoint.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path}: not an mcnn checkpoint (expected format {CHECKPOINT_FORMAT})")
+    return checkpoint
+
+
+def load_checkpoint(path) -> tuple[nn.Module, dict]:
+    """Rebuild the model of a checkpoint and load its weights."""
+    checkpoint = read_checkpoint(path)
     model = build_model(checkpoint["model_config"])
     model.load_state_dict(checkpoint["model_state"])
     return model, checkpoint
@@ -184,7 +190,7 @@ def train(model: nn.Module, train_set: ArrayDataset, test_set: ArrayDataset,
     if resume:
         if ckpt_path is None or not ckpt_path.is_file():
             raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}; train without --resume first")
-        _, checkpoint = load_checkpoint(ckpt_path)
+        checkpoint = read_checkpoint(ckpt_path)
         if model_config is not None and checkpoint["model_config"] != model_config:
             raise ValueError(
                 f"{ckpt_path} was trained with model config {checkpoint['model_config']}, "

@@ -29,14 +29,21 @@ class Hit:
         return self.shape >= 0
 
 
-def quad_duals(packed: dict) -> tuple[torch.Tensor, torch.Tensor]:
-    """(Q, 3) dual vectors u*, v* of every quad (cached in ``packed``)."""
-    if "quad_ustar" not in packed:
-        u, v, n = packed["quad_u"].double(), packed["quad_v"].double(), packed["quad_n"].double()
-        vn, nu = torch.linalg.cross(v, n), torch.linalg.cross(n, u)
-        packed["quad_ustar"] = vn / (u * vn).sum(-1, keepdim=True)
-        packed["quad_vstar"] = nu / (v * nu).sum(-1, keepdim=True)
-    return packed["quad_ustar"], packed["quad_vstar"]
+def add_quad_frames(packed: dict) -> dict:
+    """Add the projections every quad test needs to a packed scene (once, before tracing).
+
+    ``quad_frame`` (3Q, 3) stacks n, u* and v* per quad, with the dual vectors
+    u* = (v x n) / (u . (v x n)), v* = (n x u) / (v . (n x u)); ``quad_frame_p0``
+    (3Q,) holds p0 . n, p0 . u*, p0 . v*. Both float32, as the test runs.
+    """
+    u, v, n = packed["quad_u"].double(), packed["quad_v"].double(), packed["quad_n"].double()
+    vn, nu = torch.linalg.cross(v, n), torch.linalg.cross(n, u)
+    ustar = vn / (u * vn).sum(-1, keepdim=True)
+    vstar = nu / (v * nu).sum(-1, keepdim=True)
+    frame = torch.cat([n, ustar, vstar])  # (3Q, 3)
+    packed["quad_frame"] = frame.float()
+    packed["quad_frame_p0"] = (frame * packed["quad_p0"].double().repeat(3, 1)).sum(-1).float()
+    return packed
 
 
 def _quad_t(packed, o, d, t_min, t_max):
@@ -45,12 +52,6 @@ def _quad_t(packed, o, d, t_min, t_max):
     float32 keeps t to ~1e-7 relative, far below the 1e-4 ray offsets; a ray parallel
     to a plane divides by zero, and its inf/NaN t fails the range test.
     """
-    if "quad_frame" not in packed:
-        ustar, vstar = quad_duals(packed)
-        n, p0 = packed["quad_n"].double(), packed["quad_p0"].double()
-        frame = torch.cat([n, ustar, vstar])  # (3Q, 3): the rows project onto n, u*, v*
-        packed["quad_frame"] = frame.float()
-        packed["quad_frame_p0"] = (frame * p0.repeat(3, 1)).sum(-1).float()  # p0 . {n, u*, v*}
     q = packed["quad_p0"].shape[0]
     po = torch.addmm(-packed["quad_frame_p0"], o.float(), packed["quad_frame"].T)  # (o - p0) . {n, u*, v*}
     pd = d.float() @ packed["quad_frame"].T  # (N, 3Q): d . {n, u*, v*}
@@ -81,7 +82,11 @@ def _sphere_t(packed, o, d, t_min, t_max):
 
 def intersect(packed: dict, origins: torch.Tensor, directions: torch.Tensor,
               t_min: float | torch.Tensor = 0.0, t_max: float | torch.Tensor = float("inf")) -> Hit:
-    """Nearest hit of rays o + t d, t in (t_min, t_max); ``directions`` must be unit length."""
+    """Nearest hit of rays o + t d, t in (t_min, t_max); ``directions`` must be unit length.
+
+    ``packed`` is a scene packed by ``rendering.integrator.prepare`` (which adds the
+    quad frames).
+    """
     o, d = origins.double(), directions.double()
     t_min = torch.as_tensor(t_min, dtype=torch.float64).reshape(-1, 1)
     t_max = torch.as_tensor(t_max, dtype=torch.float64).reshape(-1, 1)

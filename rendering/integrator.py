@@ -30,7 +30,7 @@ from tqdm.auto import tqdm
 
 from mcnn.qmc import uniform_from_hash  # Russian roulette draws stay out of the QMC dimensions
 
-from .geometry import intersect, occluded
+from .geometry import add_quad_frames, intersect, occluded
 from .sampler import make_sampler
 
 STRATEGIES = ("mis", "nee", "bsdf")
@@ -138,8 +138,9 @@ def trace(scene, packed, settings: RenderSettings, pixel: torch.Tensor, sample: 
             break
         hit = intersect(packed, o[idx], d[idx], 0.0)
         alive = hit.found
-        if guide is not None and depth > 0:
-            _update_guide(guide, packed, hit, o[idx], d[idx], pending_cell[idx], pending_patch[idx])
+        if guide is not None and depth > 0:  # returns the cells of the new hits, reused below
+            hit_cell = _update_guide(guide, packed, hit, o[idx], d[idx], pending_cell[idx],
+                                     pending_patch[idx])
         idx, t = idx[alive], hit.t[alive]
         ng, mat = hit.normal[alive], hit.material[alive]
         active[:] = False
@@ -167,6 +168,8 @@ def trace(scene, packed, settings: RenderSettings, pixel: torch.Tensor, sample: 
             break
         u = sampler.get(pixel[idx], sample[idx], depth + 1, 4)
         origin = p + eps * ns
+        if guide is not None:
+            cell = hit_cell if depth > 0 else guide.cells(p, ns)
         # -- next-event estimation
         if settings.strategy != "bsdf" and has_lights:
             y, ny, lmat, p_area = _sample_emitters(packed, u)
@@ -176,7 +179,6 @@ def trace(scene, packed, settings: RenderSettings, pixel: torch.Tensor, sample: 
             cos_x = (wl * ns).sum(1)
             cos_y = -(wl * ny).sum(1)
             if guide is not None:
-                cell = guide.cells(p, ns)
                 tan, bit = orthonormal_basis(ns)
             ok = (cos_x > 0) & (cos_y > 0)
             if ok.any():
@@ -198,8 +200,6 @@ def trace(scene, packed, settings: RenderSettings, pixel: torch.Tensor, sample: 
             wo, pdf = sample_cosine_hemisphere(u[:, :2], ns)
             b = beta[idx] * rho
         else:
-            if settings.strategy == "bsdf" or not has_lights:
-                cell = guide.cells(p, ns)
             wo, pdf, patch = _sample_guided(guide, cell, ns, u, pixel[idx], sample[idx], settings.seed, depth)
             cos_o = (wo * ns).sum(1)
             b = beta[idx] * rho * (cos_o / math.pi / pdf.clamp(min=1e-300))[:, None]
@@ -232,10 +232,12 @@ def _sample_guided(guide, cell, ns, u, pixel, sample, seed, depth):
     return w, pdf, guide.patch_of(local)
 
 
-def _update_guide(guide, packed, hit, o, d, cell, patch):
-    """Targets Le(y, -w) + reflected Q at y for the segments just traced (0 on a miss)."""
+def _update_guide(guide, packed, hit, o, d, cell, patch) -> torch.Tensor:
+    """Update with Le(y, -w) + reflected Q at y for the segments just traced (0 on a miss);
+    returns the guide cells of the hits y (in the order of ``hit.found``)."""
     target = torch.zeros(hit.t.shape[0], dtype=torch.float64)
     found = hit.found
+    y_cell = torch.zeros(0, dtype=torch.int64)
     if found.any():
         ng, mat = hit.normal[found], hit.material[found]
         cos_in = -(d[found] * ng).sum(1)
@@ -243,13 +245,16 @@ def _update_guide(guide, packed, hit, o, d, cell, patch):
         y = o[found] + hit.t[found][:, None] * d[found]
         le = packed["emission"].double()[mat].mean(1) * (cos_in > 0)
         rho = packed["reflectance"].double()[mat].mean(1)
-        target[found] = le + guide.incident_estimate(guide.cells(y, ns), rho)
+        y_cell = guide.cells(y, ns)
+        target[found] = le + guide.incident_estimate(y_cell, rho)
     valid = cell >= 0
     guide.update(cell[valid], patch[valid], target[valid])
+    return y_cell
 
 
 def prepare(scene) -> dict:
-    packed = scene.pack(torch.float64)
+    """The scene's tensors for tracing: Scene.pack plus intersection frames and emitter area."""
+    packed = add_quad_frames(scene.pack(torch.float64))
     em = packed["emitters"]
     packed["emitter_area"] = float(packed["quad_area"][em].sum()) if em.numel() else 0.0
     return packed
