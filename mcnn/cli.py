@@ -1,4 +1,5 @@
 """The ``mcnn`` console script; argv is parsed here and nowhere else."""
+
 from __future__ import annotations
 
 import argparse
@@ -16,7 +17,9 @@ def _int_list(text: str) -> list[int]:
     try:
         values = [int(v) for v in text.split(",") if v.strip()]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected comma-separated integers, e.g. 784,300,10")
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected comma-separated integers, e.g. 784,300,10"
+        ) from None
     if not values:
         raise argparse.ArgumentTypeError(f"{text!r}: expected at least one integer")
     return values
@@ -26,7 +29,9 @@ def _float_list(text: str) -> list[float]:
     try:
         values = [float(v) for v in text.split(",") if v.strip()]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected comma-separated numbers, e.g. 10,20,50")
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected comma-separated numbers, e.g. 10,20,50"
+        ) from None
     return [int(v) if v.is_integer() else v for v in values]
 
 
@@ -45,8 +50,12 @@ def _add_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-size", type=int, default=128)
     p.add_argument("--lr", type=float, default=3e-3, help="peak learning rate (default 3e-3)")
     p.add_argument("--optimizer", choices=("adam", "sgd"), default="adam")
-    p.add_argument("--schedule", choices=("cosine", "constant"), default="cosine",
-                   help="learning-rate schedule over all steps (default cosine decay to 0)")
+    p.add_argument(
+        "--schedule",
+        choices=("cosine", "constant"),
+        default="cosine",
+        help="learning-rate schedule over all steps (default cosine decay to 0)",
+    )
     p.add_argument("--no-progress", action="store_true", help="hide the tqdm progress bars")
 
 
@@ -58,11 +67,19 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("train", help="train a path network (or the dense baseline)")
     _add_data_args(t)
     _add_train_args(t)
-    t.add_argument("--sizes", type=_int_list, default=_int_list(DEFAULT_SIZES),
-                   help=f"layer widths, default {DEFAULT_SIZES}")
+    t.add_argument(
+        "--sizes",
+        type=_int_list,
+        default=_int_list(DEFAULT_SIZES),
+        help=f"layer widths, default {DEFAULT_SIZES}",
+    )
     t.add_argument("--walk", default="sobol", choices=("sobol", "uniform", "bidirectional", "dense"))
-    t.add_argument("--paths-per-input", type=float, default=None,
-                   help="paths per input neuron k (P = k * sizes[0]); default 20")
+    t.add_argument(
+        "--paths-per-input",
+        type=float,
+        default=None,
+        help="paths per input neuron k (P = k * sizes[0]); default 20",
+    )
     t.add_argument("--num-paths", type=int, default=None, help="total paths P instead of --paths-per-input")
     t.add_argument("--kernel", default="auto", choices=("auto", "csr", "dense"))
     t.add_argument("--init", default="uniform", choices=("uniform", "constant"))
@@ -73,14 +90,26 @@ def build_parser() -> argparse.ArgumentParser:
     sp = sub.add_parser("sample", help="compress a trained model by weight-proportional path sampling")
     sp.add_argument("--checkpoint", required=True, help="checkpoint.pt of a trained model")
     sp.add_argument("--paths", type=int, default=None, help="number of backward paths P")
-    sp.add_argument("--fraction", type=float, default=None,
-                    help="instead of --paths: the share of FC weights to keep (0, 1]")
+    sp.add_argument(
+        "--fraction",
+        type=float,
+        default=None,
+        help="instead of --paths: the share of FC weights to keep (0, 1]",
+    )
     sp.add_argument("--sampler", default="stratified", choices=("sobol", "stratified", "uniform"))
-    sp.add_argument("--method", default="walk", choices=("walk", "per-neuron"),
-                    help="backward walks from the outputs, or N samples at every neuron")
+    sp.add_argument(
+        "--method",
+        default="walk",
+        choices=("walk", "per-neuron"),
+        help="backward walks from the outputs, or N samples at every neuron",
+    )
     sp.add_argument("--seed", type=int, default=0)
-    sp.add_argument("--finetune-epochs", type=int, default=0,
-                    help="scale-only fine-tune epochs after sampling (default 0: none)")
+    sp.add_argument(
+        "--finetune-epochs",
+        type=int,
+        default=0,
+        help="scale-only fine-tune epochs after sampling (default 0: none)",
+    )
     sp.add_argument("--finetune-lr", type=float, default=3e-3)
     sp.add_argument("--data-dir", default=None)
     sp.add_argument("--no-download", action="store_true")
@@ -90,8 +119,12 @@ def build_parser() -> argparse.ArgumentParser:
     ex = sub.add_parser("export", help="export a checkpoint to ONNX")
     ex.add_argument("--checkpoint", required=True)
     ex.add_argument("--format", default="fp32", choices=("fp32", "int8", "sparse", "auto"))
-    ex.add_argument("--sparse-compute", default="densify", choices=("densify", "gather"),
-                    help="how ORT computes the sparse format (default densify)")
+    ex.add_argument(
+        "--sparse-compute",
+        default="densify",
+        choices=("densify", "gather"),
+        help="how ORT computes the sparse format (default densify)",
+    )
     ex.add_argument("--out", required=True, help="the .onnx file to write")
 
     bench = sub.add_parser("bench", help="run a benchmark").add_subparsers(dest="bench", required=True)
@@ -108,8 +141,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_data_args(s)
     s.add_argument("--fractions", type=_float_list, default=[0.05, 0.1, 0.2, 0.3, 0.5])
     s.add_argument("--samplers", type=_str_list, default=["sobol", "stratified", "uniform"])
-    s.add_argument("--architectures", type=_str_list,
-                   default=["mlp-784-300-300-10", "lenet-300-100", "lenet5"])
+    s.add_argument(
+        "--architectures", type=_str_list, default=["mlp-784-300-300-10", "lenet-300-100", "lenet5"]
+    )
     s.add_argument("--method", default="walk", choices=("walk", "per-neuron"))
     s.add_argument("--epochs", type=int, default=10, help="dense training epochs per architecture")
     s.add_argument("--finetune-epochs", type=int, default=1)
@@ -130,8 +164,12 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--widths", type=_int_list, default=[256, 512, 1024, 2048, 4096, 8192])
     sc.add_argument("--paths-per-neuron", type=int, default=32)
     sc.add_argument("--accuracy-epochs", type=int, default=1)
-    sc.add_argument("--accuracy-max-width", type=int, default=4096,
-                    help="train for accuracy only up to this width (0: skip accuracy)")
+    sc.add_argument(
+        "--accuracy-max-width",
+        type=int,
+        default=4096,
+        help="train for accuracy only up to this width (0: skip accuracy)",
+    )
     sc.add_argument("--out", default="benchmarks")
     sc.add_argument("--no-progress", action="store_true")
 
@@ -152,9 +190,15 @@ def _load(args):
 def _train_config(args, seed: int):
     from .train import TrainConfig
 
-    return TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
-                       optimizer=args.optimizer, schedule=args.schedule, seed=seed,
-                       progress=not args.no_progress)
+    return TrainConfig(
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        optimizer=args.optimizer,
+        schedule=args.schedule,
+        seed=seed,
+        progress=not args.no_progress,
+    )
 
 
 def cmd_train(args) -> int:
@@ -171,19 +215,38 @@ def cmd_train(args) -> int:
         paths_per_input = int(paths_per_input)
     train_set, test_set = _load(args)
     if train_set.images.shape[1] != args.sizes[0]:
-        raise ValueError(f"--sizes starts with {args.sizes[0]} inputs but {args.dataset} images "
-                         f"have {train_set.images.shape[1]} pixels; use --sizes "
-                         f"{train_set.images.shape[1]},...,{train_set.num_classes}")
-    model_config = {"sizes": args.sizes, "walk": args.walk, "paths_per_input": paths_per_input,
-                    "num_paths": num_paths, "seed": args.seed, "kernel": args.kernel,
-                    "init": args.init, "input_mean": float(train_set.images.mean()),
-                    "input_std": float(train_set.images.std())}
+        raise ValueError(
+            f"--sizes starts with {args.sizes[0]} inputs but {args.dataset} images "
+            f"have {train_set.images.shape[1]} pixels; use --sizes "
+            f"{train_set.images.shape[1]},...,{train_set.num_classes}"
+        )
+    model_config = {
+        "sizes": args.sizes,
+        "walk": args.walk,
+        "paths_per_input": paths_per_input,
+        "num_paths": num_paths,
+        "seed": args.seed,
+        "kernel": args.kernel,
+        "init": args.init,
+        "input_mean": float(train_set.images.mean()),
+        "input_std": float(train_set.images.std()),
+    }
     model = build_model(model_config)
-    metrics = train(model, train_set, test_set, _train_config(args, args.seed), out_dir=args.out,
-                    resume=args.resume, model_config=model_config, dataset=args.dataset)
-    print(f"{args.walk} {args.sizes}: test accuracy {100 * metrics['test_accuracy']:.2f} %, "
-          f"nnz {metrics['nnz']} ({100 * metrics['density']:.1f} % of dense), "
-          f"{metrics['train_seconds']:.1f} s -> {args.out}/metrics.json")
+    metrics = train(
+        model,
+        train_set,
+        test_set,
+        _train_config(args, args.seed),
+        out_dir=args.out,
+        resume=args.resume,
+        model_config=model_config,
+        dataset=args.dataset,
+    )
+    print(
+        f"{args.walk} {args.sizes}: test accuracy {100 * metrics['test_accuracy']:.2f} %, "
+        f"nnz {metrics['nnz']} ({100 * metrics['density']:.1f} % of dense), "
+        f"{metrics['train_seconds']:.1f} s -> {args.out}/metrics.json"
+    )
     return 0
 
 
@@ -192,15 +255,25 @@ def cmd_bench_paths(args) -> int:
 
     train_set, test_set = _load(args)
     result = accuracy_vs_paths(
-        train_set, test_set, dataset=args.dataset, sizes=args.sizes,
-        paths_per_input=args.paths_per_input, walks=args.walk, seeds=args.seeds,
-        config=_train_config(args, 0), out_dir=args.out, progress=not args.no_progress,
-        command=_command())
+        train_set,
+        test_set,
+        dataset=args.dataset,
+        sizes=args.sizes,
+        paths_per_input=args.paths_per_input,
+        walks=args.walk,
+        seeds=args.seeds,
+        config=_train_config(args, 0),
+        out_dir=args.out,
+        progress=not args.no_progress,
+        command=_command(),
+    )
     for row in result["summary"]:
         k = row["paths_per_input"]
-        print(f"{row['walk']:>13} k={'-' if k is None else k:>5}: "
-              f"{100 * row['accuracy_mean']:.2f} +- {100 * row['accuracy_std']:.2f} %, "
-              f"density {100 * row['density']:.1f} %, {row['seconds_per_epoch']:.2f} s/epoch")
+        print(
+            f"{row['walk']:>13} k={'-' if k is None else k:>5}: "
+            f"{100 * row['accuracy_mean']:.2f} +- {100 * row['accuracy_std']:.2f} %, "
+            f"density {100 * row['density']:.1f} %, {row['seconds_per_epoch']:.2f} s/epoch"
+        )
     print(f"wrote {args.out}/accuracy_vs_paths.{{json,csv,png}}")
     return 0
 
@@ -210,10 +283,16 @@ def cmd_sample(args) -> int:
     import time
 
     from .data import load_dataset
-    from .quantize import (fc_density, freeze_all_but_scales, model_config_of, paths_for_fraction,
-                           quantization_stats, sample_model)
-    from .train import (CHECKPOINT_FORMAT, TrainConfig, atomic_save, atomic_write_json, evaluate,
-                        load_checkpoint, train)
+    from .files import atomic_save, atomic_write_json
+    from .quantize import (
+        fc_density,
+        freeze_all_but_scales,
+        model_config_of,
+        paths_for_fraction,
+        quantization_stats,
+        sample_model,
+    )
+    from .train import CHECKPOINT_FORMAT, TrainConfig, evaluate, load_checkpoint, train
 
     if (args.paths is None) == (args.fraction is None):
         raise ValueError("give exactly one of --paths N and --fraction F")
@@ -221,38 +300,65 @@ def cmd_sample(args) -> int:
     dataset = source.get("dataset") or "fashion-mnist"
     train_set, test_set = load_dataset(dataset, args.data_dir, download_missing=not args.no_download)
     t0 = time.perf_counter()
-    paths = args.paths if args.paths is not None else paths_for_fraction(
-        model, args.fraction, args.method, args.sampler, args.seed)
+    paths = (
+        args.paths
+        if args.paths is not None
+        else paths_for_fraction(model, args.fraction, args.method, args.sampler, args.seed)
+    )
     sampled = sample_model(model, paths, args.method, args.sampler, args.seed)
     sample_seconds = time.perf_counter() - t0
     source_accuracy = evaluate(model, test_set)["accuracy"]
     accuracy = evaluate(sampled, test_set)["accuracy"]
-    metrics = {"test_accuracy": accuracy, "test_accuracy_before_finetune": accuracy,
-               "source_test_accuracy": source_accuracy, "source_checkpoint": str(args.checkpoint),
-               "nnz": sampled.nnz, "dense_nnz": sampled.dense_nnz, "density": fc_density(sampled),
-               "paths": paths, "sampler": args.sampler, "method": args.method, "seed": args.seed,
-               "fraction": args.fraction, "sample_seconds": sample_seconds, "dataset": dataset,
-               "finetune_epochs": args.finetune_epochs, **quantization_stats(sampled)}
+    metrics = {
+        "test_accuracy": accuracy,
+        "test_accuracy_before_finetune": accuracy,
+        "source_test_accuracy": source_accuracy,
+        "source_checkpoint": str(args.checkpoint),
+        "nnz": sampled.nnz,
+        "dense_nnz": sampled.dense_nnz,
+        "density": fc_density(sampled),
+        "paths": paths,
+        "sampler": args.sampler,
+        "method": args.method,
+        "seed": args.seed,
+        "fraction": args.fraction,
+        "sample_seconds": sample_seconds,
+        "dataset": dataset,
+        "finetune_epochs": args.finetune_epochs,
+        **quantization_stats(sampled),
+    }
     if args.finetune_epochs > 0:
         freeze_all_but_scales(sampled)
-        tuned = train(sampled, train_set, test_set,
-                      TrainConfig(epochs=args.finetune_epochs, lr=args.finetune_lr,
-                                  progress=not args.no_progress))
+        tuned = train(
+            sampled,
+            train_set,
+            test_set,
+            TrainConfig(epochs=args.finetune_epochs, lr=args.finetune_lr, progress=not args.no_progress),
+        )
         metrics.update(test_accuracy=tuned["test_accuracy"], finetune_seconds=tuned["train_seconds"])
         for p in sampled.parameters():
             p.requires_grad_(True)
     ckpt = os.path.join(args.out, "checkpoint.pt")
-    atomic_save({"format": CHECKPOINT_FORMAT,
-                 "model_config": model_config_of(sampled, source["model_config"]),
-                 "model_state": sampled.state_dict(), "epoch": 0, "history": [],
-                 "dataset": dataset, "sampling": {k: metrics[k] for k in ("paths", "sampler", "method", "seed")}},
-                ckpt)
+    atomic_save(
+        {
+            "format": CHECKPOINT_FORMAT,
+            "model_config": model_config_of(sampled, source["model_config"]),
+            "model_state": sampled.state_dict(),
+            "epoch": 0,
+            "history": [],
+            "dataset": dataset,
+            "sampling": {k: metrics[k] for k in ("paths", "sampler", "method", "seed")},
+        },
+        ckpt,
+    )
     metrics["size_bytes"] = os.path.getsize(ckpt)
     atomic_write_json(metrics, os.path.join(args.out, "metrics.json"))
-    print(f"{args.sampler} {args.method}, {paths} paths: test accuracy {100 * metrics['test_accuracy']:.2f} % "
-          f"(dense {100 * source_accuracy:.2f} %), {100 * metrics['density']:.1f} % of weights, "
-          f"ternary neurons {100 * metrics['ternary_fraction']:.0f} %, "
-          f"{metrics['bits_per_weight']:.2f} bits/weight -> {args.out}/metrics.json")
+    print(
+        f"{args.sampler} {args.method}, {paths} paths: test accuracy {100 * metrics['test_accuracy']:.2f} % "
+        f"(dense {100 * source_accuracy:.2f} %), {100 * metrics['density']:.1f} % of weights, "
+        f"ternary neurons {100 * metrics['ternary_fraction']:.0f} %, "
+        f"{metrics['bits_per_weight']:.2f} bits/weight -> {args.out}/metrics.json"
+    )
     return 0
 
 
@@ -261,10 +367,20 @@ def cmd_bench_sampling(args) -> int:
 
     train_set, test_set = _load(args)
     result = sampling_benchmark(
-        train_set, test_set, dataset=args.dataset, architectures=args.architectures,
-        fractions=args.fractions, samplers=args.samplers, method=args.method, epochs=args.epochs,
-        finetune_epochs=args.finetune_epochs, seed=args.seed, out_dir=args.out,
-        progress=not args.no_progress, command=_command())
+        train_set,
+        test_set,
+        dataset=args.dataset,
+        architectures=args.architectures,
+        fractions=args.fractions,
+        samplers=args.samplers,
+        method=args.method,
+        epochs=args.epochs,
+        finetune_epochs=args.finetune_epochs,
+        seed=args.seed,
+        out_dir=args.out,
+        progress=not args.no_progress,
+        command=_command(),
+    )
     print(json.dumps(result["summary"], indent=1))
     print(f"wrote {args.out}/sampling.{{json,csv,png}}")
     return 0
@@ -277,11 +393,19 @@ def cmd_export(args) -> int:
     model, checkpoint = load_checkpoint(args.checkpoint)
     config = checkpoint.get("model_config") or {}
     sampling = checkpoint.get("sampling") or {}
-    metadata = {k: v for k, v in {"walk": config.get("walk"), "paths_per_input": config.get("paths_per_input"),
-                                  "paths": sampling.get("paths"), "sampler": sampling.get("sampler"),
-                                  "seed": config.get("seed", sampling.get("seed")),
-                                  "dataset": checkpoint.get("dataset"),
-                                  "checkpoint": str(args.checkpoint)}.items() if v is not None}
+    metadata = {
+        k: v
+        for k, v in {
+            "walk": config.get("walk"),
+            "paths_per_input": config.get("paths_per_input"),
+            "paths": sampling.get("paths"),
+            "sampler": sampling.get("sampler"),
+            "seed": config.get("seed", sampling.get("seed")),
+            "dataset": checkpoint.get("dataset"),
+            "checkpoint": str(args.checkpoint),
+        }.items()
+        if v is not None
+    }
     path = export_onnx(model, args.out, args.format, args.sparse_compute, metadata)
     line = f"wrote {path} ({path.stat().st_size} bytes, format {args.format})"
     if args.format == "int8":
@@ -294,9 +418,17 @@ def cmd_bench_inference(args) -> int:
     from .bench.inference import inference_benchmark
 
     train_set, test_set = _load(args)
-    result = inference_benchmark(train_set, test_set, dataset=args.dataset, epochs=args.epochs,
-                                 batches=args.batches, seed=args.seed, out_dir=args.out,
-                                 progress=not args.no_progress, command=_command())
+    result = inference_benchmark(
+        train_set,
+        test_set,
+        dataset=args.dataset,
+        epochs=args.epochs,
+        batches=args.batches,
+        seed=args.seed,
+        out_dir=args.out,
+        progress=not args.no_progress,
+        command=_command(),
+    )
     print(json.dumps(result["summary"], indent=1))
     print(f"wrote {args.out}/inference.{{json,png}}")
     return 0
@@ -306,13 +438,23 @@ def cmd_bench_scaling(args) -> int:
     from .bench.scaling import scaling_benchmark
 
     train_set, test_set = _load(args) if args.accuracy_max_width > 0 else (None, None)
-    result = scaling_benchmark(train_set, test_set, widths=args.widths,
-                               paths_per_neuron=args.paths_per_neuron,
-                               accuracy_epochs=args.accuracy_epochs,
-                               accuracy_max_width=args.accuracy_max_width, out_dir=args.out,
-                               progress=not args.no_progress, command=_command())
-    print(json.dumps({k: result[k] for k in ("slopes_width_ge_1024", "dense_over_path",
-                                             "train_step_crossover_width")}, indent=1))
+    result = scaling_benchmark(
+        train_set,
+        test_set,
+        widths=args.widths,
+        paths_per_neuron=args.paths_per_neuron,
+        accuracy_epochs=args.accuracy_epochs,
+        accuracy_max_width=args.accuracy_max_width,
+        out_dir=args.out,
+        progress=not args.no_progress,
+        command=_command(),
+    )
+    print(
+        json.dumps(
+            {k: result[k] for k in ("slopes_width_ge_1024", "dense_over_path", "train_step_crossover_width")},
+            indent=1,
+        )
+    )
     print(f"wrote {args.out}/scaling.{{json,png}}")
     return 0
 
@@ -324,9 +466,13 @@ def _command() -> str:
 def cmd_bench_kernels(args) -> int:
     from .bench.kernels import kernel_crossover
 
-    result = kernel_crossover(densities=args.densities, batch=args.batch, out_dir=args.out,
-                              progress=not args.no_progress,
-                              command=_command())
+    result = kernel_crossover(
+        densities=args.densities,
+        batch=args.batch,
+        out_dir=args.out,
+        progress=not args.no_progress,
+        command=_command(),
+    )
     print(json.dumps(result["crossover_density"]))
     print(f"wrote {args.out}/kernels.{{json,csv,png}}")
     return 0
@@ -336,10 +482,16 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta state")
-    handlers = {"train": cmd_train, "sample": cmd_sample, "export": cmd_export,
-                ("bench", "paths"): cmd_bench_paths, ("bench", "sampling"): cmd_bench_sampling,
-                ("bench", "inference"): cmd_bench_inference, ("bench", "scaling"): cmd_bench_scaling,
-                ("bench", "kernels"): cmd_bench_kernels}
+    handlers = {
+        "train": cmd_train,
+        "sample": cmd_sample,
+        "export": cmd_export,
+        ("bench", "paths"): cmd_bench_paths,
+        ("bench", "sampling"): cmd_bench_sampling,
+        ("bench", "inference"): cmd_bench_inference,
+        ("bench", "scaling"): cmd_bench_scaling,
+        ("bench", "kernels"): cmd_bench_kernels,
+    }
     handler = handlers[args.command] if args.command != "bench" else handlers[("bench", args.bench)]
     try:
         return handler(args)

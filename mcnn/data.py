@@ -12,6 +12,7 @@ complete copy is found and ``download=True``, the files are fetched from the
 dataset's mirrors into the cache, verified by SHA-256 while streaming, and moved
 into place only when the digest matches (temp file, then rename).
 """
+
 from __future__ import annotations
 
 import gzip
@@ -25,11 +26,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .atomic import atomic_open
+from .files import atomic_open, cache_dir
 
 IDX_DTYPES = {
-    0x08: np.dtype(">u1"), 0x09: np.dtype(">i1"), 0x0B: np.dtype(">i2"),
-    0x0C: np.dtype(">i4"), 0x0D: np.dtype(">f4"), 0x0E: np.dtype(">f8"),
+    0x08: np.dtype(">u1"),
+    0x09: np.dtype(">i1"),
+    0x0B: np.dtype(">i2"),
+    0x0C: np.dtype(">i4"),
+    0x0D: np.dtype(">f4"),
+    0x0E: np.dtype(">f8"),
 }
 DEBIAN_DATASETS = Path("/usr/share/datasets")
 
@@ -64,7 +69,7 @@ def read_idx(path) -> np.ndarray:
     header = 4 + 4 * ndim
     if len(raw) < header:
         raise DatasetError(f"{path}: truncated IDX header ({len(raw)} bytes, need {header})")
-    dims = tuple(int.from_bytes(raw[4 + 4 * i: 8 + 4 * i], "big") for i in range(ndim))
+    dims = tuple(int.from_bytes(raw[4 + 4 * i : 8 + 4 * i], "big") for i in range(ndim))
     dtype = IDX_DTYPES[code]
     expected = int(np.prod(dims)) * dtype.itemsize
     found = len(raw) - header
@@ -121,8 +126,10 @@ REGISTRY = {
     "mnist": IDXDatasetSpec(
         name="mnist",
         files=_IDX_FILES,
-        mirrors=("https://ossci-datasets.s3.amazonaws.com/mnist/",
-                 "https://storage.googleapis.com/cvdf-datasets/mnist/"),
+        mirrors=(
+            "https://ossci-datasets.s3.amazonaws.com/mnist/",
+            "https://storage.googleapis.com/cvdf-datasets/mnist/",
+        ),
         sha256={
             "train-images-idx3-ubyte.gz": "440fcabf73cc546fa21475e81ea370265605f56be210a4024d2ca8f203523609",
             "train-labels-idx1-ubyte.gz": "3552534a0a558bbed6aed32b30c495cca23d567ec52cac8be1a0730e8010255c",
@@ -132,11 +139,6 @@ REGISTRY = {
     ),
 }
 DATASETS = tuple(REGISTRY) + ("digits",)
-
-
-def cache_dir() -> Path:
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "mcnn"
 
 
 def search_dirs(data_dir=None) -> list[Path]:
@@ -205,9 +207,7 @@ def download(spec: IDXDatasetSpec, directory: Path | None = None, timeout: float
             except (OSError, urllib.error.URLError, DatasetError) as err:
                 errors.append(f"{mirror}{filename}: {err}")
         else:
-            raise DatasetError(
-                f"could not download {spec.name} file {filename}:\n  " + "\n  ".join(errors)
-            )
+            raise DatasetError(f"could not download {spec.name} file {filename}:\n  " + "\n  ".join(errors))
     return paths
 
 
@@ -239,7 +239,8 @@ def load_idx_dataset(spec: IDXDatasetSpec, data_dir=None, download_missing: bool
     if files is None:
         if not download_missing:
             raise DatasetError(
-                f"{spec.name} not found in " + ", ".join(str(d) for d in search_dirs(data_dir))
+                f"{spec.name} not found in "
+                + ", ".join(str(d) for d in search_dirs(data_dir))
                 + "; pass --data-dir, set MCNN_DATA, or allow the download"
                 + (" (Debian: apt-get install dataset-fashion-mnist)" if spec.name == "fashion-mnist" else "")
             )
@@ -257,8 +258,7 @@ def load_digits_dataset(test_fraction: float = 0.2, seed: int = 0):
     perm = torch.randperm(len(y), generator=torch.Generator().manual_seed(seed))
     n_test = int(round(test_fraction * len(y)))
     test, train = perm[:n_test], perm[n_test:]
-    return (ArrayDataset(x[train], y[train], 10, "digits"),
-            ArrayDataset(x[test], y[test], 10, "digits"))
+    return (ArrayDataset(x[train], y[train], 10, "digits"), ArrayDataset(x[test], y[test], 10, "digits"))
 
 
 def load_dataset(name: str, data_dir=None, download_missing: bool = True):

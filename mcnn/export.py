@@ -30,6 +30,7 @@ layer, so each format says exactly which kernels ONNX Runtime runs:
 The classifier takes what users have: ``images`` float32 (batch, in_features) in
 [0, 1]; the input normalisation is inside the graph; ``logits`` out.
 """
+
 from __future__ import annotations
 
 import json
@@ -43,7 +44,7 @@ from onnx import TensorProto, helper, numpy_helper
 from torch import nn
 
 from . import __version__
-from .atomic import atomic_open
+from .files import atomic_open
 from .layers import MLP, EdgeLinear
 from .models import LeNet5
 from .quantize import QuantizedLinear
@@ -87,12 +88,15 @@ class GraphBuilder:
 def _fc_layers(model: nn.Module) -> list[nn.Module]:
     stack = model.classifier if isinstance(model, LeNet5) else model
     if not isinstance(stack, MLP):
-        raise ExportError(f"cannot export a {type(model).__name__}: expected an mcnn MLP "
-                          "(PathMLP, QuantizedMLP) or LeNet5")
+        raise ExportError(
+            f"cannot export a {type(model).__name__}: expected an mcnn MLP (PathMLP, QuantizedMLP) or LeNet5"
+        )
     for i, layer in enumerate(stack.layers):
         if not isinstance(layer, (nn.Linear, EdgeLinear)):
-            raise ExportError(f"layer {i} is a {type(layer).__name__}, which the exporter does "
-                              "not know; supported: nn.Linear, PathLinear, QuantizedLinear")
+            raise ExportError(
+                f"layer {i} is a {type(layer).__name__}, which the exporter does "
+                "not know; supported: nn.Linear, PathLinear, QuantizedLinear"
+            )
     return list(stack.layers)
 
 
@@ -121,8 +125,9 @@ def int8_weights(layer: nn.Module) -> tuple[np.ndarray, np.ndarray, bool]:
     return q, scale.astype(np.float32), False
 
 
-def _linear(layer, g: GraphBuilder, h: str, fmt: str, sparse_compute: str,
-            int8_activations: str = "per-sample") -> str:
+def _linear(
+    layer, g: GraphBuilder, h: str, fmt: str, sparse_compute: str, int8_activations: str = "per-sample"
+) -> str:
     if fmt == "fp32":
         return _bias(layer, g, g.op("MatMul", [h, g.const("weight", dense_weight_of(layer).T)]))
     if fmt == "int8":
@@ -131,10 +136,15 @@ def _linear(layer, g: GraphBuilder, h: str, fmt: str, sparse_compute: str,
     rows, cols = np.nonzero(w)
     if sparse_compute == "densify":
         flat = (cols * w.shape[0] + rows).astype(np.int32)  # index into W^T (in, out), flattened
-        zeros = g.op("ConstantOfShape", [g.const("size", np.array([w.size], np.int64))],
-                     value=helper.make_tensor("zero", TensorProto.FLOAT, [1], [0.0]))
-        dense = g.op("ScatterElements", [zeros, g.const("index", flat),
-                                         g.const("value", w[rows, cols].astype(np.float32))])
+        zeros = g.op(
+            "ConstantOfShape",
+            [g.const("size", np.array([w.size], np.int64))],
+            value=helper.make_tensor("zero", TensorProto.FLOAT, [1], [0.0]),
+        )
+        dense = g.op(
+            "ScatterElements",
+            [zeros, g.const("index", flat), g.const("value", w[rows, cols].astype(np.float32))],
+        )
         wt = g.op("Reshape", [dense, g.const("shape", np.array([w.shape[1], w.shape[0]], np.int64))])
         return _bias(layer, g, g.op("MatMul", [h, wt]))
     # gather: pad each row to the max fan-in with (index 0, weight 0)
@@ -146,8 +156,11 @@ def _linear(layer, g: GraphBuilder, h: str, fmt: str, sparse_compute: str,
     idx[rows, slot], val[rows, slot] = cols, w[rows, cols]
     picked = g.op("Gather", [h, g.const("index", idx.reshape(-1))], axis=1)  # (B, out*width)
     picked = g.op("Reshape", [picked, g.const("shape", np.array([0, w.shape[0], width], np.int64))])
-    y = g.op("ReduceSum", [g.op("Mul", [picked, g.const("value", val)]),
-                           g.const("axes", np.array([2], np.int64))], keepdims=0)
+    y = g.op(
+        "ReduceSum",
+        [g.op("Mul", [picked, g.const("value", val)]), g.const("axes", np.array([2], np.int64))],
+        keepdims=0,
+    )
     return _bias(layer, g, y)
 
 
@@ -157,39 +170,57 @@ def _quantize_rows(g: GraphBuilder, h: str) -> tuple[str, str]:
     s_b = max_k h_bk / 255 and q_bk = round(h_bk / s_b): every sample gets its own
     scale, so a sample's result never depends on the rest of the batch.
     """
-    peak = g.op("Max", [g.op("ReduceMax", [h], axes=[1], keepdims=1),
-                        g.const("tiny", np.array(1e-30, np.float32))])  # (B, 1)
+    peak = g.op(
+        "Max", [g.op("ReduceMax", [h], axes=[1], keepdims=1), g.const("tiny", np.array(1e-30, np.float32))]
+    )  # (B, 1)
     inverse = g.op("Div", [g.const("levels", np.array(255.0, np.float32)), peak])
     scale = g.op("Div", [peak, g.const("levels", np.array(255.0, np.float32))])
     q = g.op("Cast", [g.op("Round", [g.op("Mul", [h, inverse])])], to=TensorProto.UINT8)
     return q, scale
 
 
-def _matmul_int8(g: GraphBuilder, h: str, q: np.ndarray, w_scale: np.ndarray,
-                 activations: str = "per-sample") -> str:
+def _matmul_int8(
+    g: GraphBuilder, h: str, q: np.ndarray, w_scale: np.ndarray, activations: str = "per-sample"
+) -> str:
     """(B, K) non-negative floats times int8 levels q (out, K) with per-neuron scales."""
     if activations == "per-tensor":
         # DynamicQuantizeLinear -> MatMulInteger -> Cast -> Mul(a_scale * b_scale): the
         # pattern ORT fuses into one DynamicQuantizeMatMul kernel
         hq, hs, hzp = g.op("DynamicQuantizeLinear", [h], "quant", outputs=3)
-        acc = g.op("MatMulInteger", [hq, g.const("weight_q", np.ascontiguousarray(q.T)), hzp,
-                                     g.const("weight_zp", np.zeros(q.shape[0], np.int8))])
+        acc = g.op(
+            "MatMulInteger",
+            [
+                hq,
+                g.const("weight_q", np.ascontiguousarray(q.T)),
+                hzp,
+                g.const("weight_zp", np.zeros(q.shape[0], np.int8)),
+            ],
+        )
         scale = g.op("Mul", [hs, g.const("weight_scale", w_scale.astype(np.float32))])
         return g.op("Mul", [g.op("Cast", [acc], to=TensorProto.FLOAT), scale])
     hq, hs = _quantize_rows(g, h)
-    acc = g.op("MatMulInteger", [hq, g.const("weight_q", np.ascontiguousarray(q.T)),
-                                 g.const("input_zp", np.array(0, np.uint8)),
-                                 g.const("weight_zp", np.zeros(q.shape[0], np.int8))])
+    acc = g.op(
+        "MatMulInteger",
+        [
+            hq,
+            g.const("weight_q", np.ascontiguousarray(q.T)),
+            g.const("input_zp", np.array(0, np.uint8)),
+            g.const("weight_zp", np.zeros(q.shape[0], np.int8)),
+        ],
+    )
     # per-neuron weight scale first, the per-sample scale last: ORT 1.32 fuses
     # Cast+Mul(a_scale * b_scale) into MatMulIntegerToFloat and then mishandles an a_scale
     # of shape (B, 1) (measured: argmax agreement fell to 97 %), so keep that Mul apart
-    y = g.op("Mul", [g.op("Cast", [acc], to=TensorProto.FLOAT),
-                     g.const("weight_scale", w_scale.astype(np.float32))])
+    y = g.op(
+        "Mul",
+        [g.op("Cast", [acc], to=TensorProto.FLOAT), g.const("weight_scale", w_scale.astype(np.float32))],
+    )
     return g.op("Mul", [y, hs])  # (B, out)
 
 
-def _first_layer_int8(layer, g: GraphBuilder, x: str, mean: float, std: float,
-                      int8_activations: str = "per-sample") -> str:
+def _first_layer_int8(
+    layer, g: GraphBuilder, x: str, mean: float, std: float, int8_activations: str = "per-sample"
+) -> str:
     """The first FC layer on raw [0, 1] pixels with the normalisation folded in:
 
     W ((x - mean) / std) + b = (W / std) x + (b - (mean / std) W 1),
@@ -207,9 +238,16 @@ def _features(model: LeNet5, g: GraphBuilder, h: str) -> str:
     h = g.op("Reshape", [h, g.const("shape", np.array([-1, 1, 28, 28], np.int64))])
     for module in model.features:
         if isinstance(module, nn.Conv2d):
-            h = g.op("Conv", [h, g.const("conv_w", module.weight.detach().numpy()),
-                              g.const("conv_b", module.bias.detach().numpy())],
-                     pads=[module.padding[0]] * 4, kernel_shape=list(module.kernel_size))
+            h = g.op(
+                "Conv",
+                [
+                    h,
+                    g.const("conv_w", module.weight.detach().numpy()),
+                    g.const("conv_b", module.bias.detach().numpy()),
+                ],
+                pads=[module.padding[0]] * 4,
+                kernel_shape=list(module.kernel_size),
+            )
         elif isinstance(module, nn.ReLU):
             h = g.op("Relu", [h])
         elif isinstance(module, nn.MaxPool2d):
@@ -236,13 +274,19 @@ def resolve_format(model: nn.Module, fmt: str) -> str:
     return "sparse" if nnz / dense < SPARSE_SIZE_CROSSOVER else "fp32"
 
 
-def build_onnx(model: nn.Module, fmt: str = "fp32", sparse_compute: str = "densify",
-               metadata: dict | None = None, int8_activations: str = "auto") -> onnx.ModelProto:
+def build_onnx(
+    model: nn.Module,
+    fmt: str = "fp32",
+    sparse_compute: str = "densify",
+    metadata: dict | None = None,
+    int8_activations: str = "auto",
+) -> onnx.ModelProto:
     """The checked ONNX model of an mcnn classifier."""
     fmt = resolve_format(model, fmt)
     if int8_activations not in INT8_ACTIVATIONS:
-        raise ExportError(f"int8_activations={int8_activations!r}: expected one of "
-                          f"{', '.join(INT8_ACTIVATIONS)}")
+        raise ExportError(
+            f"int8_activations={int8_activations!r}: expected one of {', '.join(INT8_ACTIVATIONS)}"
+        )
     if sparse_compute not in SPARSE_COMPUTE:
         raise ExportError(f"sparse_compute={sparse_compute!r}: expected one of {', '.join(SPARSE_COMPUTE)}")
     layers = _fc_layers(model)
@@ -269,17 +313,28 @@ def build_onnx(model: nn.Module, fmt: str = "fp32", sparse_compute: str = "densi
             h = g.op("Relu", [h])
     g.nodes.append(helper.make_node("Identity", [h], [OUTPUT_NAME]))
     graph = helper.make_graph(
-        g.nodes, "mcnn_classifier",
+        g.nodes,
+        "mcnn_classifier",
         [helper.make_tensor_value_info(INPUT_NAME, TensorProto.FLOAT, ["batch", in_features])],
         [helper.make_tensor_value_info(OUTPUT_NAME, TensorProto.FLOAT, ["batch", layers[-1].out_features])],
-        g.inits)
-    proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)],
-                              producer_name="mcnn", producer_version=__version__)
-    meta = {"mcnn_version": __version__, "format": fmt, "opset": str(OPSET),
-            "input_name": INPUT_NAME, "input_shape": json.dumps(["batch", in_features]),
-            "input_range": "[0, 1] float32, normalisation inside the graph",
-            "output_name": OUTPUT_NAME,
-            "nnz": str(sum(int((dense_weight_of(l) != 0).sum()) for l in layers))}
+        g.inits,
+    )
+    proto = helper.make_model(
+        graph,
+        opset_imports=[helper.make_opsetid("", OPSET)],
+        producer_name="mcnn",
+        producer_version=__version__,
+    )
+    meta = {
+        "mcnn_version": __version__,
+        "format": fmt,
+        "opset": str(OPSET),
+        "input_name": INPUT_NAME,
+        "input_shape": json.dumps(["batch", in_features]),
+        "input_range": "[0, 1] float32, normalisation inside the graph",
+        "output_name": OUTPUT_NAME,
+        "nnz": str(sum(int((dense_weight_of(l) != 0).sum()) for l in layers)),
+    }
     if fmt == "sparse":
         meta["sparse_compute"] = sparse_compute
     if fmt == "int8":
@@ -291,8 +346,14 @@ def build_onnx(model: nn.Module, fmt: str = "fp32", sparse_compute: str = "densi
     return proto
 
 
-def export_onnx(model: nn.Module, path, fmt: str = "fp32", sparse_compute: str = "densify",
-                metadata: dict | None = None, int8_activations: str = "auto") -> Path:
+def export_onnx(
+    model: nn.Module,
+    path,
+    fmt: str = "fp32",
+    sparse_compute: str = "densify",
+    metadata: dict | None = None,
+    int8_activations: str = "auto",
+) -> Path:
     """Write the model as ONNX to ``path`` atomically; returns the path."""
     proto = build_onnx(model, fmt, sparse_compute, metadata, int8_activations)
     path = Path(path)
@@ -321,8 +382,9 @@ class OnnxClassifier:
             proto = onnx.load(str(path))
             onnx.checker.check_model(proto)
         except Exception as err:  # onnx raises DecodeError, ValidationError, ...
-            raise ValueError(f"{path}: not a valid ONNX model ({type(err).__name__}: {err}); "
-                             "export it again") from err
+            raise ValueError(
+                f"{path}: not a valid ONNX model ({type(err).__name__}: {err}); export it again"
+            ) from err
         self.metadata = {p.key: p.value for p in proto.metadata_props}
         if threads is None and self.metadata.get("format") == "int8":
             threads = 1
@@ -333,8 +395,9 @@ class OnnxClassifier:
             options.intra_op_num_threads = threads
         if optimized_model_path:
             options.optimized_model_filepath = str(optimized_model_path)
-        self.session = ort.InferenceSession(proto.SerializeToString(), options,
-                                            providers=["CPUExecutionProvider"])
+        self.session = ort.InferenceSession(
+            proto.SerializeToString(), options, providers=["CPUExecutionProvider"]
+        )
         inp = self.session.get_inputs()[0]
         self.input_name, self.in_features = inp.name, inp.shape[1]
 
@@ -343,12 +406,16 @@ class OnnxClassifier:
         if isinstance(images, torch.Tensor):
             images = images.detach().cpu().numpy()
         if not isinstance(images, np.ndarray) or images.dtype != np.float32:
-            raise TypeError(f"{self.input_name}: expected a float32 array, got "
-                            f"{getattr(images, 'dtype', type(images).__name__)}; "
-                            "convert with images.astype(np.float32)")
+            raise TypeError(
+                f"{self.input_name}: expected a float32 array, got "
+                f"{getattr(images, 'dtype', type(images).__name__)}; "
+                "convert with images.astype(np.float32)"
+            )
         if images.ndim != 2 or images.shape[1] != self.in_features:
-            raise ValueError(f"{self.input_name}: expected shape (batch, {self.in_features}), got "
-                             f"{images.shape}; flatten images to {self.in_features} values each")
+            raise ValueError(
+                f"{self.input_name}: expected shape (batch, {self.in_features}), got "
+                f"{images.shape}; flatten images to {self.in_features} values each"
+            )
         return self.session.run(None, {self.input_name: np.ascontiguousarray(images)})[0]
 
 

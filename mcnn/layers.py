@@ -16,10 +16,11 @@ dense matrix. Two kernels compute it, chosen by measured speed
 ``kernel="auto"`` takes ``csr`` below the measured crossover density of the layer's
 size (``auto_kernel``) and ``dense`` above.
 """
+
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
@@ -43,8 +44,7 @@ class _CSRLinearFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x, values, crow, col, crow_t, col_t, perm_t, out_features, in_features):
-        W = torch.sparse_csr_tensor(crow, col, values, (out_features, in_features),
-                                    check_invariants=False)
+        W = torch.sparse_csr_tensor(crow, col, values, (out_features, in_features), check_invariants=False)
         ctx.save_for_backward(x, values, crow, col, crow_t, col_t, perm_t)
         ctx.shape = (out_features, in_features)
         return torch.sparse.mm(W, x.t()).t()  # (B, out)
@@ -56,12 +56,14 @@ class _CSRLinearFunction(torch.autograd.Function):
         grad_x = grad_values = None
         grad_y = grad_y.contiguous()
         if ctx.needs_input_grad[0]:
-            Wt = torch.sparse_csr_tensor(crow_t, col_t, values[perm_t], (in_features, out_features),
-                                         check_invariants=False)
+            Wt = torch.sparse_csr_tensor(
+                crow_t, col_t, values[perm_t], (in_features, out_features), check_invariants=False
+            )
             grad_x = torch.sparse.mm(Wt, grad_y.t()).t()  # (B, in)
         if ctx.needs_input_grad[1]:
-            pattern = torch.sparse_csr_tensor(crow, col, torch.zeros_like(values),
-                                              (out_features, in_features), check_invariants=False)
+            pattern = torch.sparse_csr_tensor(
+                crow, col, torch.zeros_like(values), (out_features, in_features), check_invariants=False
+            )
             grad_values = torch.sparse.sampled_addmm(
                 pattern, grad_y.t().contiguous(), x.contiguous(), beta=0.0
             ).values()
@@ -89,8 +91,7 @@ class EdgeLinear(nn.Module):
     implementing ``edge_values()`` (one value per edge, in edge order).
     """
 
-    def __init__(self, in_features: int, out_features: int, edges: EdgeSet | None,
-                 kernel: str = "auto"):
+    def __init__(self, in_features: int, out_features: int, edges: EdgeSet | None, kernel: str = "auto"):
         super().__init__()
         if edges is None:
             edges = EdgeSet.dense(in_features, out_features)
@@ -120,8 +121,9 @@ class EdgeLinear(nn.Module):
         perm_t = torch.argsort(self.cols.long() * self.out_features + rows)
         self.register_buffer("rows", rows, persistent=False)  # (nnz,) int64
         self.register_buffer("perm_t", perm_t, persistent=False)
-        self.register_buffer("crow_t", _crow(self.cols.long()[perm_t], self.in_features).int(),
-                             persistent=False)
+        self.register_buffer(
+            "crow_t", _crow(self.cols.long()[perm_t], self.in_features).int(), persistent=False
+        )
         self.register_buffer("col_t", rows[perm_t].int(), persistent=False)
 
     def edge_values(self) -> torch.Tensor:
@@ -141,8 +143,9 @@ class EdgeLinear(nn.Module):
         return torch.ones(self.nnz, dtype=torch.int64)
 
     def edge_set(self) -> EdgeSet:
-        return EdgeSet(self.in_features, self.out_features, self.rows, self.cols.long(),
-                       self.edge_multiplicity())
+        return EdgeSet(
+            self.in_features, self.out_features, self.rows, self.cols.long(), self.edge_multiplicity()
+        )
 
     def fan_in(self) -> torch.Tensor:
         return torch.bincount(self.rows, minlength=self.out_features)
@@ -175,17 +178,27 @@ class EdgeLinear(nn.Module):
             W = self.dense_weight() if training else self._inference_weight()
             y = F.linear(x2, W, self.bias)
         else:
-            y = _CSRLinearFunction.apply(x2, self.edge_values(), self.crow, self.cols, self.crow_t,
-                                         self.col_t, self.perm_t, self.out_features,
-                                         self.in_features)
+            y = _CSRLinearFunction.apply(
+                x2,
+                self.edge_values(),
+                self.crow,
+                self.cols,
+                self.crow_t,
+                self.col_t,
+                self.perm_t,
+                self.out_features,
+                self.in_features,
+            )
             if self.bias is not None:
                 y = y + self.bias
         return y.reshape(*lead, self.out_features)
 
     def extra_repr(self) -> str:
-        return (f"in_features={self.in_features}, out_features={self.out_features}, "
-                f"nnz={self.nnz}, density={self.density:.4f}, kernel={self.kernel}, "
-                f"bias={self.bias is not None}")
+        return (
+            f"in_features={self.in_features}, out_features={self.out_features}, "
+            f"nnz={self.nnz}, density={self.density:.4f}, kernel={self.kernel}, "
+            f"bias={self.bias is not None}"
+        )
 
 
 class PathLinear(EdgeLinear):
@@ -203,9 +216,17 @@ class PathLinear(EdgeLinear):
         generator: torch.Generator for the initialisation (determinism per seed).
     """
 
-    def __init__(self, in_features: int, out_features: int, edges: EdgeSet | None = None,
-                 bias: bool = True, kernel: str = "auto", init: str = "uniform",
-                 generator: torch.Generator | None = None, dtype=None):
+    def __init__(
+        self,
+        in_features: int,
+        out_features: int,
+        edges: EdgeSet | None = None,
+        bias: bool = True,
+        kernel: str = "auto",
+        init: str = "uniform",
+        generator: torch.Generator | None = None,
+        dtype=None,
+    ):
         super().__init__(in_features, out_features, edges, kernel)
         if init not in INITS:
             raise ValueError(f"init={init!r}: expected one of {', '.join(INITS)}")
@@ -223,8 +244,9 @@ class PathLinear(EdgeLinear):
         return self.multiplicity.long()
 
     @classmethod
-    def from_dense(cls, weight: torch.Tensor, bias: torch.Tensor | None = None,
-                   kernel: str = "auto") -> "PathLinear":
+    def from_dense(
+        cls, weight: torch.Tensor, bias: torch.Tensor | None = None, kernel: str = "auto"
+    ) -> PathLinear:
         """A PathLinear over the nonzeros of a dense (out, in) weight, values copied."""
         rows, cols = torch.nonzero(weight, as_tuple=True)
         edges = EdgeSet(weight.shape[1], weight.shape[0], rows, cols, torch.ones_like(rows))
@@ -272,8 +294,13 @@ class MLP(nn.Module):
     (quantized) networks, so training, evaluation and export treat them alike.
     """
 
-    def __init__(self, sizes: Sequence[int], layers: Sequence[nn.Module],
-                 input_mean: float = 0.0, input_std: float = 1.0):
+    def __init__(
+        self,
+        sizes: Sequence[int],
+        layers: Sequence[nn.Module],
+        input_mean: float = 0.0,
+        input_std: float = 1.0,
+    ):
         super().__init__()
         self.sizes = tuple(int(s) for s in sizes)
         self.normalize = Normalize(input_mean, input_std)
@@ -303,10 +330,18 @@ class PathMLP(MLP):
     class. ``input_mean``/``input_std`` normalise inside the model.
     """
 
-    def __init__(self, sizes: Sequence[int], walk: str = "sobol",
-                 paths_per_input: float | None = None, num_paths: int | None = None,
-                 seed: int = 0, kernel: str = "auto", init: str = "uniform",
-                 input_mean: float = 0.0, input_std: float = 1.0):
+    def __init__(
+        self,
+        sizes: Sequence[int],
+        walk: str = "sobol",
+        paths_per_input: float | None = None,
+        num_paths: int | None = None,
+        seed: int = 0,
+        kernel: str = "auto",
+        init: str = "uniform",
+        input_mean: float = 0.0,
+        input_std: float = 1.0,
+    ):
         sizes = tuple(int(s) for s in sizes)
         generator = torch.Generator().manual_seed(seed)
         if walk == "dense":
@@ -315,10 +350,11 @@ class PathMLP(MLP):
             for layer in layers:
                 _init_linear(layer, generator)
         else:
-            paths = generate_paths(sizes, num_paths, paths_per_input=paths_per_input,
-                                   walk=walk, seed=seed)
-            layers = [PathLinear(e.in_features, e.out_features, e, kernel=kernel, init=init,
-                                 generator=generator) for e in edges_from_paths(paths)]
+            paths = generate_paths(sizes, num_paths, paths_per_input=paths_per_input, walk=walk, seed=seed)
+            layers = [
+                PathLinear(e.in_features, e.out_features, e, kernel=kernel, init=init, generator=generator)
+                for e in edges_from_paths(paths)
+            ]
         super().__init__(sizes, layers, input_mean, input_std)
         self.walk = walk
         self.paths = paths

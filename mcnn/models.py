@@ -8,6 +8,7 @@ baseline, LeNet-5, or a sampled integer/ternary version of one) loads the same w
   state dict;
 * ``lenet5``: LeNet-5 style conv net whose classifier is a path MLP or quantized MLP.
 """
+
 from __future__ import annotations
 
 import math
@@ -27,15 +28,20 @@ class LeNet5(nn.Module):
     sampled; the conv layers stay as they are.
     """
 
-    def __init__(self, classifier: MLP, input_mean: float = 0.0, input_std: float = 1.0,
-                 seed: int = 0):
+    def __init__(self, classifier: MLP, input_mean: float = 0.0, input_std: float = 1.0, seed: int = 0):
         super().__init__()
         if classifier.sizes[0] != 400:
             raise ValueError(f"LeNet5's classifier must take 400 features, not {classifier.sizes[0]}")
         self.normalize = Normalize(input_mean, input_std)
         self.features = nn.Sequential(
-            nn.Conv2d(1, 6, 5, padding=2), nn.ReLU(), nn.MaxPool2d(2),
-            nn.Conv2d(6, 16, 5), nn.ReLU(), nn.MaxPool2d(2), nn.Flatten())
+            nn.Conv2d(1, 6, 5, padding=2),
+            nn.ReLU(),
+            nn.MaxPool2d(2),
+            nn.Conv2d(6, 16, 5),
+            nn.ReLU(),
+            nn.MaxPool2d(2),
+            nn.Flatten(),
+        )
         self.classifier = classifier
         generator = torch.Generator().manual_seed(seed)
         with torch.no_grad():  # nn.Conv2d's default U(-1/sqrt(fan_in), 1/sqrt(fan_in)), seeded

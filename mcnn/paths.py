@@ -26,6 +26,7 @@ Guarantees (checked by the tests):
   so ``Paths.num_repaired`` paths are added; Sobol' walks over power-of-two widths
   never need it.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -54,10 +55,7 @@ class Paths:
 
     def coverage(self) -> list[float]:
         """Fraction of the neurons of each layer that lie on at least one path."""
-        return [
-            float(torch.unique(self.indices[:, l]).numel()) / n
-            for l, n in enumerate(self.widths)
-        ]
+        return [float(torch.unique(self.indices[:, l]).numel()) / n for l, n in enumerate(self.widths)]
 
 
 def check_widths(widths) -> tuple[int, ...]:
@@ -70,9 +68,7 @@ def check_widths(widths) -> tuple[int, ...]:
         )
     for l, n in enumerate(widths):
         if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-            raise ValueError(
-                f"widths[{l}]={n!r}: every layer width must be an integer >= 1"
-            )
+            raise ValueError(f"widths[{l}]={n!r}: every layer width must be an integer >= 1")
     return widths
 
 

@@ -12,6 +12,7 @@ on how work is chunked or ordered.
 * ``sobol_1d``: the first Sobol' dimension (the base-2 van der Corput sequence),
   Owen-scrambled per stream.
 """
+
 from __future__ import annotations
 
 import torch

@@ -12,6 +12,7 @@
   alpha = mean |w| over the kept weights).
 * ``freeze_all_but_scales``: for the scale-only fine-tune.
 """
+
 from __future__ import annotations
 
 import copy
@@ -39,9 +40,16 @@ class QuantizedLinear(EdgeLinear):
     learnable (out,) parameter, so a scale-only fine-tune changes nothing else.
     """
 
-    def __init__(self, in_features: int, out_features: int, edges: EdgeSet,
-                 levels: torch.Tensor, scale: torch.Tensor, bias: torch.Tensor | None,
-                 kernel: str = "auto"):
+    def __init__(
+        self,
+        in_features: int,
+        out_features: int,
+        edges: EdgeSet,
+        levels: torch.Tensor,
+        scale: torch.Tensor,
+        bias: torch.Tensor | None,
+        kernel: str = "auto",
+    ):
         super().__init__(in_features, out_features, edges, kernel)
         levels = torch.as_tensor(levels).flatten()
         if levels.shape != (self.nnz,):
@@ -66,14 +74,27 @@ class QuantizedLinear(EdgeLinear):
         return cls(levels.shape[1], levels.shape[0], edges, levels[rows, cols], scale, bias, kernel)
 
     @classmethod
-    def shell(cls, in_features: int, out_features: int, nnz: int, level_dtype: str = "int8",
-              kernel: str = "auto") -> "QuantizedLinear":
+    def shell(
+        cls, in_features: int, out_features: int, nnz: int, level_dtype: str = "int8", kernel: str = "auto"
+    ) -> QuantizedLinear:
         """An empty layer of the right sizes, to be filled by ``load_state_dict``."""
         flat = torch.arange(nnz)
-        edges = EdgeSet(in_features, out_features, flat // in_features, flat % in_features,
-                        torch.ones(nnz, dtype=torch.int64))
-        layer = cls(in_features, out_features, edges, torch.zeros(nnz, dtype=torch.int64),
-                    torch.zeros(out_features), torch.zeros(out_features), kernel)
+        edges = EdgeSet(
+            in_features,
+            out_features,
+            flat // in_features,
+            flat % in_features,
+            torch.ones(nnz, dtype=torch.int64),
+        )
+        layer = cls(
+            in_features,
+            out_features,
+            edges,
+            torch.zeros(nnz, dtype=torch.int64),
+            torch.zeros(out_features),
+            torch.zeros(out_features),
+            kernel,
+        )
         layer.levels = layer.levels.to(getattr(torch, level_dtype))
         return layer
 
@@ -93,20 +114,33 @@ class QuantizedLinear(EdgeLinear):
 class QuantizedMLP(MLP):
     """An MLP of QuantizedLinear layers; built empty from sizes and per-layer nnz."""
 
-    def __init__(self, sizes, layer_nnz, level_dtypes=None, input_mean: float = 0.0,
-                 input_std: float = 1.0, layers=None):
+    def __init__(
+        self,
+        sizes,
+        layer_nnz,
+        level_dtypes=None,
+        input_mean: float = 0.0,
+        input_std: float = 1.0,
+        layers=None,
+    ):
         sizes = tuple(int(s) for s in sizes)
         if layers is None:
             level_dtypes = level_dtypes or ["int8"] * len(layer_nnz)
-            layers = [QuantizedLinear.shell(a, b, n, d) for a, b, n, d in
-                      zip(sizes[:-1], sizes[1:], layer_nnz, level_dtypes)]
+            layers = [
+                QuantizedLinear.shell(a, b, n, d)
+                for a, b, n, d in zip(sizes[:-1], sizes[1:], layer_nnz, level_dtypes)
+            ]
         super().__init__(sizes, layers, input_mean, input_std)
 
     def config(self) -> dict:
-        return {"kind": "quantized-mlp", "sizes": list(self.sizes),
-                "layer_nnz": [l.nnz for l in self.layers],
-                "level_dtypes": [str(l.levels.dtype).replace("torch.", "") for l in self.layers],
-                "input_mean": float(self.normalize.mean), "input_std": float(self.normalize.std)}
+        return {
+            "kind": "quantized-mlp",
+            "sizes": list(self.sizes),
+            "layer_nnz": [l.nnz for l in self.layers],
+            "level_dtypes": [str(l.levels.dtype).replace("torch.", "") for l in self.layers],
+            "input_mean": float(self.normalize.mean),
+            "input_std": float(self.normalize.std),
+        }
 
 
 def fc_stack(model: nn.Module) -> MLP:
@@ -137,8 +171,11 @@ def _with_fc_layers(model: nn.Module, layers: list[nn.Module]) -> nn.Module:
     stack = fc_stack(model)
     cls = QuantizedMLP if all(isinstance(l, QuantizedLinear) for l in layers) else MLP
     kwargs = dict(input_mean=float(stack.normalize.mean), input_std=float(stack.normalize.std))
-    new_stack = (QuantizedMLP(stack.sizes, None, layers=layers, **kwargs) if cls is QuantizedMLP
-                 else MLP(stack.sizes, layers, **kwargs))
+    new_stack = (
+        QuantizedMLP(stack.sizes, None, layers=layers, **kwargs)
+        if cls is QuantizedMLP
+        else MLP(stack.sizes, layers, **kwargs)
+    )
     if stack is model:
         return new_stack
     new_model = copy.deepcopy(model)
@@ -156,8 +193,14 @@ def model_config_of(model: nn.Module, base_config: dict | None = None) -> dict:
     return {**(base_config or {}), "kind": "lenet5", "classifier": stack.config()}
 
 
-def sample_model(model: nn.Module, num_paths: int, method: str = "walk", sampler: str = "sobol",
-                 seed: int = 0, chunk_size: int = DEFAULT_CHUNK) -> nn.Module:
+def sample_model(
+    model: nn.Module,
+    num_paths: int,
+    method: str = "walk",
+    sampler: str = "sobol",
+    seed: int = 0,
+    chunk_size: int = DEFAULT_CHUNK,
+) -> nn.Module:
     """The sampled integer/ternary version of a trained model (biases kept)."""
     weights, biases = dense_weights(model)
     sampled = sample_network(weights, num_paths, method, sampler, seed, chunk_size)
@@ -170,8 +213,14 @@ def fc_density(model: nn.Module) -> float:
     return stack.nnz / stack.dense_nnz
 
 
-def paths_for_fraction(model: nn.Module, fraction: float, method: str = "walk",
-                       sampler: str = "sobol", seed: int = 0, tolerance: float = 0.002) -> int:
+def paths_for_fraction(
+    model: nn.Module,
+    fraction: float,
+    method: str = "walk",
+    sampler: str = "sobol",
+    seed: int = 0,
+    tolerance: float = 0.002,
+) -> int:
     """Smallest number of paths whose sampled model keeps at least ``fraction`` of the FC weights."""
     if not 0 < fraction <= 1:
         raise ValueError(f"fraction={fraction}: expected a share of the weights in (0, 1]")
@@ -179,8 +228,10 @@ def paths_for_fraction(model: nn.Module, fraction: float, method: str = "walk",
     dense = sum(w.numel() for w in weights)
     nonzero = sum(int((w != 0).sum()) for w in weights)
     if fraction > nonzero / dense:
-        raise ValueError(f"fraction={fraction}: the model has only {nonzero / dense:.4f} of its "
-                         "weights nonzero, so sampling cannot keep more")
+        raise ValueError(
+            f"fraction={fraction}: the model has only {nonzero / dense:.4f} of its "
+            "weights nonzero, so sampling cannot keep more"
+        )
 
     def density(paths: int) -> float:
         sampled = sample_network(weights, paths, method, sampler, seed)
@@ -213,8 +264,9 @@ def magnitude_prune(model: nn.Module, layer_nnz: list[int]) -> nn.Module:
     return _with_fc_layers(model, layers)
 
 
-def ternarize_twn(model: nn.Module, layer_nnz: list[int] | None = None,
-                  delta_factor: float = 0.7) -> nn.Module:
+def ternarize_twn(
+    model: nn.Module, layer_nnz: list[int] | None = None, delta_factor: float = 0.7
+) -> nn.Module:
     """TWN: w_t = alpha * sign(w) where |w| > delta, else 0; one alpha per layer.
 
     delta = delta_factor * mean |W| (the paper's rule), or, with ``layer_nnz``, the
@@ -234,8 +286,9 @@ def ternarize_twn(model: nn.Module, layer_nnz: list[int] | None = None,
         rows, cols = torch.nonzero(keep, as_tuple=True)
         edges = EdgeSet(w.shape[1], w.shape[0], rows, cols, torch.ones_like(rows))
         levels = torch.sign(w[rows, cols]).long()
-        layers.append(QuantizedLinear(w.shape[1], w.shape[0], edges, levels,
-                                      torch.full((w.shape[0],), alpha), b))
+        layers.append(
+            QuantizedLinear(w.shape[1], w.shape[0], edges, levels, torch.full((w.shape[0],), alpha), b)
+        )
     return _with_fc_layers(model, layers)
 
 
@@ -260,6 +313,9 @@ def quantization_stats(model: nn.Module) -> dict:
     neurons = sum(l.out_features for l in quantized)
     bits = sum(float(l.value_bits()[l.rows].sum()) for l in quantized)
     nnz = sum(l.nnz for l in quantized)
-    return {"ternary_fraction": ternary / neurons, "bits_per_weight": bits / max(nnz, 1),
-            "max_level": max((int(l.levels.abs().max()) if l.nnz else 0) for l in quantized),
-            "layer_nnz": [l.nnz for l in stack.layers]}
+    return {
+        "ternary_fraction": ternary / neurons,
+        "bits_per_weight": bits / max(nnz, 1),
+        "max_level": max((int(l.levels.abs().max()) if l.nnz else 0) for l in quantized),
+        "layer_nnz": [l.nnz for l in stack.layers],
+    }

@@ -31,6 +31,7 @@ any chunk size; samples are drawn in chunks of ``chunk_size`` so memory stays
 O(out * in + chunk_size) for any number of paths. Partitions are accumulated in
 float64; a row of zeros has no partition and its neuron gets no samples.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -73,8 +74,9 @@ def row_partitions(weight: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return (cdf + torch.arange(out, dtype=torch.float64)[:, None]).flatten(), norms
 
 
-def unit_points(sampler: str, seed: int, layer: int, rows: torch.Tensor, k: torch.Tensor,
-                budget: torch.Tensor) -> torch.Tensor:
+def unit_points(
+    sampler: str, seed: int, layer: int, rows: torch.Tensor, k: torch.Tensor, budget: torch.Tensor
+) -> torch.Tensor:
     """u_k in [0, 1) for sample k of the neuron ``rows`` with N_j = ``budget`` (all int64)."""
     if sampler == "uniform":
         return uniform_from_hash(seed, layer, rows, k)
@@ -87,8 +89,14 @@ def unit_points(sampler: str, seed: int, layer: int, rows: torch.Tensor, k: torc
     raise ValueError(f"sampler={sampler!r}: expected one of {', '.join(SAMPLERS)}")
 
 
-def sample_counts(weight: torch.Tensor, budget: torch.Tensor, sampler: str = "sobol",
-                  seed: int = 0, layer: int = 0, chunk_size: int = DEFAULT_CHUNK) -> torch.Tensor:
+def sample_counts(
+    weight: torch.Tensor,
+    budget: torch.Tensor,
+    sampler: str = "sobol",
+    seed: int = 0,
+    layer: int = 0,
+    chunk_size: int = DEFAULT_CHUNK,
+) -> torch.Tensor:
     """(out, in) int64 counts m_ji of N_j = budget[j] weight-proportional draws per row."""
     check_weight(weight)
     out, n_in = weight.shape
@@ -131,8 +139,14 @@ class SampledLayer:
         return int((self.levels != 0).sum())
 
 
-def sample_layer(weight: torch.Tensor, budget: torch.Tensor, sampler: str = "sobol",
-                 seed: int = 0, layer: int = 0, chunk_size: int = DEFAULT_CHUNK) -> SampledLayer:
+def sample_layer(
+    weight: torch.Tensor,
+    budget: torch.Tensor,
+    sampler: str = "sobol",
+    seed: int = 0,
+    layer: int = 0,
+    chunk_size: int = DEFAULT_CHUNK,
+) -> SampledLayer:
     counts = sample_counts(weight, budget, sampler, seed, layer, chunk_size)
     norms = weight.detach().abs().double().sum(dim=1)
     used = counts.sum(dim=1)  # equals budget except for all-zero rows
@@ -140,9 +154,14 @@ def sample_layer(weight: torch.Tensor, budget: torch.Tensor, sampler: str = "sob
     return SampledLayer(counts * torch.sign(weight.detach()).long(), scale, used)
 
 
-def sample_network(weights: list[torch.Tensor], num_paths: int, method: str = "walk",
-                   sampler: str = "sobol", seed: int = 0,
-                   chunk_size: int = DEFAULT_CHUNK) -> list[SampledLayer]:
+def sample_network(
+    weights: list[torch.Tensor],
+    num_paths: int,
+    method: str = "walk",
+    sampler: str = "sobol",
+    seed: int = 0,
+    chunk_size: int = DEFAULT_CHUNK,
+) -> list[SampledLayer]:
     """Sample every layer of a network (weights[l] is (n_{l+1}, n_l)), outputs first.
 
     ``walk``: ``num_paths`` backward paths, split evenly over the outputs, then each
@@ -156,13 +175,20 @@ def sample_network(weights: list[torch.Tensor], num_paths: int, method: str = "w
     for l, w in enumerate(weights):
         check_weight(w, f"layer {l} weight")
         if l and w.shape[1] != weights[l - 1].shape[0]:
-            raise ValueError(f"layer {l} takes {w.shape[1]} inputs but layer {l - 1} has "
-                             f"{weights[l - 1].shape[0]} outputs")
+            raise ValueError(
+                f"layer {l} takes {w.shape[1]} inputs but layer {l - 1} has {weights[l - 1].shape[0]} outputs"
+            )
     num_paths = int(num_paths)
     sampled = [None] * len(weights)
     n_out = weights[-1].shape[0]
-    budget = (torch.full((n_out,), num_paths // n_out, dtype=torch.int64)
-              + (torch.arange(n_out) < num_paths % n_out).long()) if method == "walk" else None
+    budget = (
+        (
+            torch.full((n_out,), num_paths // n_out, dtype=torch.int64)
+            + (torch.arange(n_out) < num_paths % n_out).long()
+        )
+        if method == "walk"
+        else None
+    )
     for l in reversed(range(len(weights))):
         if method == "per-neuron":
             budget = torch.full((weights[l].shape[0],), num_paths, dtype=torch.int64)

@@ -6,6 +6,7 @@ edges merge into one weight whose multiplicity m_e counts the paths through it.
 Edges are stored sorted by (row = output neuron, col = input neuron), the order of
 a CSR matrix of shape (out_features, in_features).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -59,11 +60,12 @@ class EdgeSet:
 
     def path_fan_in(self) -> torch.Tensor:
         """(out_features,) paths entering each output neuron (edges counted with multiplicity)."""
-        return torch.bincount(self.rows, weights=self.multiplicity.double(),
-                              minlength=self.out_features).long()
+        return torch.bincount(
+            self.rows, weights=self.multiplicity.double(), minlength=self.out_features
+        ).long()
 
     @classmethod
-    def from_pairs(cls, rows, cols, in_features: int, out_features: int) -> "EdgeSet":
+    def from_pairs(cls, rows, cols, in_features: int, out_features: int) -> EdgeSet:
         """Merge (row, col) pairs, repeated pairs counted, into a sorted edge set."""
         rows = torch.as_tensor(rows, dtype=torch.int64).flatten()
         cols = torch.as_tensor(cols, dtype=torch.int64).flatten()
@@ -77,7 +79,7 @@ class EdgeSet:
         return cls(in_features, out_features, unique // in_features, unique % in_features, counts)
 
     @classmethod
-    def dense(cls, in_features: int, out_features: int) -> "EdgeSet":
+    def dense(cls, in_features: int, out_features: int) -> EdgeSet:
         rows = torch.arange(out_features).repeat_interleave(in_features)
         cols = torch.arange(in_features).repeat(out_features)
         return cls(in_features, out_features, rows, cols, torch.ones_like(rows))
@@ -94,8 +96,12 @@ def edges_from_paths(paths: Paths) -> list[EdgeSet]:
 
 def _summary(counts: torch.Tensor) -> dict:
     c = counts.double()
-    return {"min": int(c.min()), "max": int(c.max()), "mean": float(c.mean()),
-            "std": float(c.std(unbiased=False))}
+    return {
+        "min": int(c.min()),
+        "max": int(c.max()),
+        "mean": float(c.mean()),
+        "std": float(c.std(unbiased=False)),
+    }
 
 
 def fan_statistics(edges: EdgeSet) -> dict:

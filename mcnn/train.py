@@ -7,10 +7,10 @@ A non-finite loss stops training with NonFiniteLossError; the checkpoint of the
 last completed epoch stays untouched (checkpoints are written to a temp file in the
 same directory, then renamed over the old one).
 """
+
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import time
 from dataclasses import dataclass
@@ -21,8 +21,8 @@ import torch.nn.functional as F
 from torch import nn
 from tqdm.auto import tqdm
 
-from .atomic import atomic_open
 from .data import ArrayDataset
+from .files import atomic_save, atomic_write_json
 from .layers import EdgeLinear
 from .models import build_model
 from .topology import fan_statistics
@@ -71,19 +71,8 @@ def make_scheduler(optimizer, config: TrainConfig, steps_per_epoch: int):
     if config.schedule == "constant":
         return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: 1.0)
     return torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda step: 0.5 * (1.0 + math.cos(math.pi * min(step, total) / total)))
-
-
-def atomic_save(obj, path: Path) -> None:
-    """torch.save to a temp file beside ``path``, fsync, then rename over it."""
-    with atomic_open(path, "wb") as f:
-        torch.save(obj, f)
-
-
-def atomic_write_json(obj, path: Path) -> None:
-    with atomic_open(path, "w") as f:
-        json.dump(obj, f, indent=2, sort_keys=True)
-        f.write("\n")
+        optimizer, lambda step: 0.5 * (1.0 + math.cos(math.pi * min(step, total) / total))
+    )
 
 
 def read_checkpoint(path) -> dict:
@@ -124,8 +113,8 @@ def evaluate(model: nn.Module, dataset: ArrayDataset, batch_size: int = 1000) ->
     model.eval()
     loss, correct = 0.0, 0
     for start in range(0, len(dataset), batch_size):
-        x = dataset.images[start:start + batch_size]
-        y = dataset.labels[start:start + batch_size]
+        x = dataset.images[start : start + batch_size]
+        y = dataset.labels[start : start + batch_size]
         logits = model(x)
         loss += float(F.cross_entropy(logits, y, reduction="sum"))
         correct += int((logits.argmax(dim=1) == y).sum())
@@ -141,22 +130,31 @@ def model_summary(model: nn.Module) -> dict:
             stats = fan_statistics(layer.edge_set())
             stats["kernel"] = layer.kernel
         else:
-            stats = {"in_features": layer.in_features, "out_features": layer.out_features,
-                     "nnz": layer.weight.numel(), "density": 1.0, "kernel": "dense"}
+            stats = {
+                "in_features": layer.in_features,
+                "out_features": layer.out_features,
+                "nnz": layer.weight.numel(),
+                "density": 1.0,
+                "kernel": "dense",
+            }
         layers.append(stats)
-    return {"nnz": model.nnz, "dense_nnz": model.dense_nnz,
-            "density": model.nnz / model.dense_nnz, "layers": layers}
+    return {
+        "nnz": model.nnz,
+        "dense_nnz": model.dense_nnz,
+        "density": model.nnz / model.dense_nnz,
+        "layers": layers,
+    }
 
 
 def _train_epoch(model, optimizer, scheduler, dataset, config, epoch, progress):
     model.train()
-    order = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(
-        config.seed * 1_000_003 + epoch))
+    order = torch.randperm(
+        len(dataset), generator=torch.Generator().manual_seed(config.seed * 1_000_003 + epoch)
+    )
     batches = range(0, len(dataset), config.batch_size)
     total, seen = 0.0, 0
-    for b, start in enumerate(tqdm(batches, desc=f"epoch {epoch + 1}", leave=False,
-                                   disable=not progress)):
-        idx = order[start:start + config.batch_size]
+    for b, start in enumerate(tqdm(batches, desc=f"epoch {epoch + 1}", leave=False, disable=not progress)):
+        idx = order[start : start + config.batch_size]
         loss = F.cross_entropy(model(dataset.images[idx]), dataset.labels[idx])
         if not torch.isfinite(loss):
             raise NonFiniteLossError(
@@ -172,9 +170,16 @@ def _train_epoch(model, optimizer, scheduler, dataset, config, epoch, progress):
     return total / max(seen, 1)
 
 
-def train(model: nn.Module, train_set: ArrayDataset, test_set: ArrayDataset,
-          config: TrainConfig, out_dir=None, resume: bool = False,
-          model_config: dict | None = None, dataset: str | None = None) -> dict:
+def train(
+    model: nn.Module,
+    train_set: ArrayDataset,
+    test_set: ArrayDataset,
+    config: TrainConfig,
+    out_dir=None,
+    resume: bool = False,
+    model_config: dict | None = None,
+    dataset: str | None = None,
+) -> dict:
     """Train ``model``; with ``out_dir`` write checkpoint.pt and metrics.json after every epoch.
 
     ``resume=True`` continues from ``out_dir/checkpoint.pt`` (which must belong to the
@@ -207,16 +212,31 @@ def train(model: nn.Module, train_set: ArrayDataset, test_set: ArrayDataset,
         train_loss = _train_epoch(model, optimizer, scheduler, train_set, config, epoch, config.progress)
         seconds = time.perf_counter() - t0
         result = evaluate(model, test_set, config.eval_batch_size)
-        history.append({"epoch": epoch + 1, "train_loss": train_loss, "test_loss": result["loss"],
-                        "test_accuracy": result["accuracy"], "seconds": seconds})
+        history.append(
+            {
+                "epoch": epoch + 1,
+                "train_loss": train_loss,
+                "test_loss": result["loss"],
+                "test_accuracy": result["accuracy"],
+                "seconds": seconds,
+            }
+        )
         metrics = _metrics(history, summary, config, model_config, dataset)
         if out_dir is not None:
-            atomic_save({"format": CHECKPOINT_FORMAT, "model_config": model_config,
-                         "model_state": model.state_dict(),
-                         "optimizer_state": optimizer.state_dict(),
-                         "scheduler_state": scheduler.state_dict(), "epoch": epoch + 1,
-                         "history": history, "train_config": dataclasses.asdict(config),
-                         "dataset": dataset}, ckpt_path)
+            atomic_save(
+                {
+                    "format": CHECKPOINT_FORMAT,
+                    "model_config": model_config,
+                    "model_state": model.state_dict(),
+                    "optimizer_state": optimizer.state_dict(),
+                    "scheduler_state": scheduler.state_dict(),
+                    "epoch": epoch + 1,
+                    "history": history,
+                    "train_config": dataclasses.asdict(config),
+                    "dataset": dataset,
+                },
+                ckpt_path,
+            )
             atomic_write_json(metrics, out_dir / "metrics.json")
     if not metrics:
         result = evaluate(model, test_set, config.eval_batch_size)
@@ -230,7 +250,9 @@ def _metrics(history, summary, config, model_config, dataset, final=None) -> dic
     return {
         "test_accuracy": final["accuracy"] if final else last.get("test_accuracy"),
         "test_loss": final["loss"] if final else last.get("test_loss"),
-        "nnz": summary["nnz"], "dense_nnz": summary["dense_nnz"], "density": summary["density"],
+        "nnz": summary["nnz"],
+        "dense_nnz": summary["dense_nnz"],
+        "density": summary["density"],
         "train_seconds": sum(h["seconds"] for h in history),
         "epochs": len(history),
         "walk": model_config.get("walk"),

@@ -7,6 +7,7 @@ rendered once and cached outside git (``$XDG_CACHE_HOME/mcnn/render``); then eve
 log RMSE against log spp is fitted per curve (plain Monte Carlo: -0.5). The
 throughput target is measured separately on cornell-box at 256x256, max depth 8.
 """
+
 from __future__ import annotations
 
 import math
@@ -15,9 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mcnn.bench.common import machine_info, pyplot, save_figure, write_csv
-from mcnn.data import cache_dir
-from mcnn.train import atomic_write_json
+from mcnn.bench.common import machine_info, pyplot
+from mcnn.files import atomic_save_figure, atomic_write_csv, atomic_write_json, cache_dir
 
 from .film import read_exr, rel_mse, rmse, srgb, write_exr
 from .guiding import QGuide
@@ -30,9 +30,11 @@ def reference_image(scene: str, size: int, spp: int, progress: bool) -> np.ndarr
     path = Path(cache_dir()) / "render" / f"{scene}-{size}x{size}-{spp}spp-reference.exr"
     if path.is_file():
         return read_exr(path)
-    result = render(builtin_scene(scene), RenderSettings(width=size, height=size, spp=spp,
-                                                         sampler="independent", seed=12345),
-                    progress=progress)
+    result = render(
+        builtin_scene(scene),
+        RenderSettings(width=size, height=size, spp=spp, sampler="independent", seed=12345),
+        progress=progress,
+    )
     write_exr(path, result.image)
     return read_exr(path)
 
@@ -41,42 +43,72 @@ def _slope(spps, errors) -> float:
     return float(np.polyfit(np.log(spps), np.log(errors), 1)[0])
 
 
-def convergence_benchmark(scenes=("cornell-box", "occluded"), size: int = 64,
-                          spps=(1, 4, 16, 64, 256), reference_spp: int = 4096,
-                          out_dir="benchmarks", progress: bool = True, command: str = "") -> dict:
+def convergence_benchmark(
+    scenes=("cornell-box", "occluded"),
+    size: int = 64,
+    spps=(1, 4, 16, 64, 256),
+    reference_spp: int = 4096,
+    out_dir="benchmarks",
+    progress: bool = True,
+    command: str = "",
+) -> dict:
     rows = []
     for scene in scenes:
         ref = reference_image(scene, size, reference_spp, progress)
         for sampler in ("independent", "sobol"):
             for strategy in ("bsdf", "nee", "mis"):
                 for spp in spps:
-                    r = render(builtin_scene(scene), RenderSettings(
-                        width=size, height=size, spp=spp, strategy=strategy, sampler=sampler, seed=1))
+                    r = render(
+                        builtin_scene(scene),
+                        RenderSettings(
+                            width=size, height=size, spp=spp, strategy=strategy, sampler=sampler, seed=1
+                        ),
+                    )
                     img = r.image.float().numpy()
-                    rows.append({"scene": scene, "sampler": sampler, "strategy": strategy, "spp": spp,
-                                 "seconds": r.stats["seconds"], "rmse": rmse(img, ref),
-                                 "rel_mse": rel_mse(img, ref),
-                                 "samples_per_second": r.stats["samples_per_second"],
-                                 "zero_contribution_fraction": r.stats["zero_contribution_fraction"],
-                                 "mean_path_length": r.stats["mean_path_length"]})
+                    rows.append(
+                        {
+                            "scene": scene,
+                            "sampler": sampler,
+                            "strategy": strategy,
+                            "spp": spp,
+                            "seconds": r.stats["seconds"],
+                            "rmse": rmse(img, ref),
+                            "rel_mse": rel_mse(img, ref),
+                            "samples_per_second": r.stats["samples_per_second"],
+                            "zero_contribution_fraction": r.stats["zero_contribution_fraction"],
+                            "mean_path_length": r.stats["mean_path_length"],
+                        }
+                    )
     summary = {"slopes": {}}
     for scene in scenes:
         for sampler in ("independent", "sobol"):
             for strategy in ("bsdf", "nee", "mis"):
-                mine = [r for r in rows if (r["scene"], r["sampler"], r["strategy"]) == (scene, sampler, strategy)]
+                mine = [
+                    r for r in rows if (r["scene"], r["sampler"], r["strategy"]) == (scene, sampler, strategy)
+                ]
                 summary["slopes"][f"{scene}/{sampler}/{strategy}"] = _slope(
-                    [r["spp"] for r in mine], [r["rmse"] for r in mine])
+                    [r["spp"] for r in mine], [r["rmse"] for r in mine]
+                )
     by = {(r["scene"], r["sampler"], r["strategy"], r["spp"]): r["rmse"] for r in rows}
     summary["sobol_below_independent_cornell_mis"] = {
         str(s): by[("cornell-box", "sobol", "mis", s)] < by[("cornell-box", "independent", "mis", s)]
-        for s in spps if s >= 16 and "cornell-box" in scenes}
+        for s in spps
+        if s >= 16 and "cornell-box" in scenes
+    }
     throughput = render(builtin_scene("cornell-box"), RenderSettings(width=256, height=256, spp=4))
-    summary["throughput_cornell_256"] = {k: throughput.stats[k] for k in
-                                         ("samples_per_second", "rays_per_second", "seconds", "spp")}
+    summary["throughput_cornell_256"] = {
+        k: throughput.stats[k] for k in ("samples_per_second", "rays_per_second", "seconds", "spp")
+    }
     summary["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    result = {"benchmark": "render_convergence", "command": command, "size": size,
-              "reference_spp": reference_spp, "machine": machine_info(), "summary": summary,
-              "rows": rows}
+    result = {
+        "benchmark": "render_convergence",
+        "command": command,
+        "size": size,
+        "reference_spp": reference_spp,
+        "machine": machine_info(),
+        "summary": summary,
+        "rows": rows,
+    }
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(result, out_dir / "render_convergence.json")
@@ -90,12 +122,28 @@ def _plot(rows, scenes, path: Path) -> None:
     for i, scene in enumerate(scenes):
         for sampler, style in (("independent", "--"), ("sobol", "-")):
             for strategy, color in (("bsdf", "C0"), ("nee", "C1"), ("mis", "C2")):
-                mine = [r for r in rows if (r["scene"], r["sampler"], r["strategy"]) == (scene, sampler, strategy)]
+                mine = [
+                    r for r in rows if (r["scene"], r["sampler"], r["strategy"]) == (scene, sampler, strategy)
+                ]
                 label = f"{sampler} {strategy}"
-                axes[i][0].plot([r["spp"] for r in mine], [r["rmse"] for r in mine], style, color=color,
-                                marker="o", ms=3, label=label)
-                axes[i][1].plot([r["seconds"] for r in mine], [r["rmse"] for r in mine], style,
-                                color=color, marker="o", ms=3, label=label)
+                axes[i][0].plot(
+                    [r["spp"] for r in mine],
+                    [r["rmse"] for r in mine],
+                    style,
+                    color=color,
+                    marker="o",
+                    ms=3,
+                    label=label,
+                )
+                axes[i][1].plot(
+                    [r["seconds"] for r in mine],
+                    [r["rmse"] for r in mine],
+                    style,
+                    color=color,
+                    marker="o",
+                    ms=3,
+                    label=label,
+                )
         for ax, xlabel in zip(axes[i], ("samples per pixel", "seconds")):
             ax.set_xscale("log")
             ax.set_yscale("log")
@@ -104,14 +152,17 @@ def _plot(rows, scenes, path: Path) -> None:
             ax.set_title(scene)
             ax.grid(alpha=0.3, which="both")
         spps = sorted({r["spp"] for r in rows})
-        base = [r["rmse"] for r in rows if (r["scene"], r["sampler"], r["strategy"], r["spp"]) ==
-                (scene, "independent", "mis", spps[0])][0]
-        axes[i][0].plot(spps, [base * math.sqrt(spps[0] / s) for s in spps], ":", color="gray",
-                        label="slope -1/2")
+        base = [
+            r["rmse"]
+            for r in rows
+            if (r["scene"], r["sampler"], r["strategy"], r["spp"]) == (scene, "independent", "mis", spps[0])
+        ][0]
+        axes[i][0].plot(
+            spps, [base * math.sqrt(spps[0] / s) for s in spps], ":", color="gray", label="slope -1/2"
+        )
         axes[i][0].legend(fontsize=7)
-    save_figure(fig, path)
+    atomic_save_figure(fig, path)
     plt.close(fig)
-
 
 
 def _interp_rmse_at(seconds: float, curve: list[dict]) -> float:
@@ -125,10 +176,16 @@ def _interp_rmse_at(seconds: float, curve: list[dict]) -> float:
     return float(math.exp(e[i] + (e[i + 1] - e[i]) * (x - t[i]) / (t[i + 1] - t[i])))
 
 
-def guiding_benchmark(scenes=("occluded", "cornell-box"), size: int = 64,
-                      spps=(16, 32, 64, 128, 256, 512, 1024), reference_spp: int = 16384,
-                      out_dir="benchmarks", progress: bool = True, command: str = "",
-                      guide_options: dict | None = None) -> dict:
+def guiding_benchmark(
+    scenes=("occluded", "cornell-box"),
+    size: int = 64,
+    spps=(16, 32, 64, 128, 256, 512, 1024),
+    reference_spp: int = 16384,
+    out_dir="benchmarks",
+    progress: bool = True,
+    command: str = "",
+    guide_options: dict | None = None,
+) -> dict:
     """Equal-spp and equal-time RMSE of Q-guided against unguided (both MIS, Sobol')
     rendering, each run from scratch (the guide learns online from an empty table).
 
@@ -148,14 +205,21 @@ def guiding_benchmark(scenes=("occluded", "cornell-box"), size: int = 64,
                 r = render(scene, RenderSettings(width=size, height=size, spp=spp, seed=1), guide=guide)
                 img = r.image.float().numpy()
                 images[(scene_name, method, spp)] = img
-                rows.append({"scene": scene_name, "method": method, "spp": spp,
-                             "seconds": r.stats["seconds"], "rmse": rmse(img, ref),
-                             "rel_mse": rel_mse(img, ref),
-                             "samples_per_second": r.stats["samples_per_second"],
-                             "zero_contribution_fraction": r.stats["zero_contribution_fraction"],
-                             "mean_path_length": r.stats["mean_path_length"],
-                             "guide_cells": guide.stats()["cells"] if guide else 0,
-                             "guide_bytes": guide.stats()["bytes"] if guide else 0})
+                rows.append(
+                    {
+                        "scene": scene_name,
+                        "method": method,
+                        "spp": spp,
+                        "seconds": r.stats["seconds"],
+                        "rmse": rmse(img, ref),
+                        "rel_mse": rel_mse(img, ref),
+                        "samples_per_second": r.stats["samples_per_second"],
+                        "zero_contribution_fraction": r.stats["zero_contribution_fraction"],
+                        "mean_path_length": r.stats["mean_path_length"],
+                        "guide_cells": guide.stats()["cells"] if guide else 0,
+                        "guide_bytes": guide.stats()["bytes"] if guide else 0,
+                    }
+                )
     summary = {}
     for scene_name in scenes:
         plain = [r for r in rows if r["scene"] == scene_name and r["method"] == "mis"]
@@ -163,22 +227,34 @@ def guiding_benchmark(scenes=("occluded", "cornell-box"), size: int = 64,
         by_spp = {r["spp"]: r for r in plain}
         summary[scene_name] = {
             "equal_spp_rmse_ratio": {str(g["spp"]): g["rmse"] / by_spp[g["spp"]]["rmse"] for g in guided},
-            "equal_time_rmse_ratio": {str(g["spp"]): g["rmse"] / _interp_rmse_at(g["seconds"], plain)
-                                      for g in guided},
-            "zero_contribution_ratio": {str(g["spp"]): g["zero_contribution_fraction"]
-                                        / max(by_spp[g["spp"]]["zero_contribution_fraction"], 1e-12)
-                                        for g in guided},
-            "time_per_sample_ratio": {str(g["spp"]): by_spp[g["spp"]]["samples_per_second"]
-                                      / g["samples_per_second"] for g in guided},
+            "equal_time_rmse_ratio": {
+                str(g["spp"]): g["rmse"] / _interp_rmse_at(g["seconds"], plain) for g in guided
+            },
+            "zero_contribution_ratio": {
+                str(g["spp"]): g["zero_contribution_fraction"]
+                / max(by_spp[g["spp"]]["zero_contribution_fraction"], 1e-12)
+                for g in guided
+            },
+            "time_per_sample_ratio": {
+                str(g["spp"]): by_spp[g["spp"]]["samples_per_second"] / g["samples_per_second"]
+                for g in guided
+            },
         }
-    result = {"benchmark": "guiding", "command": command, "size": size, "reference_spp": reference_spp,
-              "reference": "MIS path tracing, independent sampler, seed 12345",
-              "guide": {"cell_size": "scene extent / 8", **{k: v for k, v in guide_options.items()}},
-              "machine": machine_info(), "summary": summary, "rows": rows}
+    result = {
+        "benchmark": "guiding",
+        "command": command,
+        "size": size,
+        "reference_spp": reference_spp,
+        "reference": "MIS path tracing, independent sampler, seed 12345",
+        "guide": {"cell_size": "scene extent / 8", **{k: v for k, v in guide_options.items()}},
+        "machine": machine_info(),
+        "summary": summary,
+        "rows": rows,
+    }
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(result, out_dir / "guiding.json")
-    write_csv(rows, out_dir / "guiding.csv")
+    atomic_write_csv(rows, out_dir / "guiding.csv")
     _plot_guiding(rows, scenes, out_dir / "guiding.png")
     side_spp = 256 if 256 in spps else spps[len(spps) // 2]
     _side_by_side(images, refs, scenes, side_spp, out_dir / "guiding_images.png")
@@ -192,14 +268,35 @@ def _plot_guiding(rows, scenes, path: Path) -> None:
         for method, color in (("mis", "C2"), ("q-learning", "C3")):
             mine = [r for r in rows if (r["scene"], r["method"]) == (scene, method)]
             label = "BSDF+NEE (MIS)" if method == "mis" else "Q-guided (MIS)"
-            axes[i][0].plot([r["spp"] for r in mine], [r["rmse"] for r in mine], marker="o", ms=3,
-                            color=color, label=label)
-            axes[i][1].plot([r["seconds"] for r in mine], [r["rmse"] for r in mine], marker="o", ms=3,
-                            color=color, label=label)
-            axes[i][2].plot([r["spp"] for r in mine], [100 * r["zero_contribution_fraction"] for r in mine],
-                            marker="o", ms=3, color=color, label=label)
-        for ax, xlabel, ylabel in zip(axes[i], ("samples per pixel", "seconds", "samples per pixel"),
-                                      ("RMSE vs reference", "RMSE vs reference", "zero-contribution paths (%)")):
+            axes[i][0].plot(
+                [r["spp"] for r in mine],
+                [r["rmse"] for r in mine],
+                marker="o",
+                ms=3,
+                color=color,
+                label=label,
+            )
+            axes[i][1].plot(
+                [r["seconds"] for r in mine],
+                [r["rmse"] for r in mine],
+                marker="o",
+                ms=3,
+                color=color,
+                label=label,
+            )
+            axes[i][2].plot(
+                [r["spp"] for r in mine],
+                [100 * r["zero_contribution_fraction"] for r in mine],
+                marker="o",
+                ms=3,
+                color=color,
+                label=label,
+            )
+        for ax, xlabel, ylabel in zip(
+            axes[i],
+            ("samples per pixel", "seconds", "samples per pixel"),
+            ("RMSE vs reference", "RMSE vs reference", "zero-contribution paths (%)"),
+        ):
             ax.set_xscale("log")
             if ylabel.startswith("RMSE"):
                 ax.set_yscale("log")
@@ -208,7 +305,7 @@ def _plot_guiding(rows, scenes, path: Path) -> None:
             ax.set_title(scene)
             ax.grid(alpha=0.3, which="both")
             ax.legend(fontsize=8)
-    save_figure(fig, path)
+    atomic_save_figure(fig, path)
     plt.close(fig)
 
 
@@ -220,11 +317,14 @@ def _side_by_side(images, refs, scenes, spp: int, path: Path) -> None:
     for i, scene in enumerate(scenes):
         ref = refs[scene]
         exposure = 1.0 / max(float(np.percentile(ref, 99)), 1e-6)
-        panels = ((images[(scene, "mis", spp)], f"BSDF+NEE (MIS), {spp} spp"),
-                  (images[(scene, "q-learning", spp)], f"Q-guided, {spp} spp"), (ref, "reference"))
+        panels = (
+            (images[(scene, "mis", spp)], f"BSDF+NEE (MIS), {spp} spp"),
+            (images[(scene, "q-learning", spp)], f"Q-guided, {spp} spp"),
+            (ref, "reference"),
+        )
         for ax, (img, title) in zip(axes[i], panels):
             ax.imshow(srgb(img, exposure), interpolation="nearest")
             ax.set_title(f"{scene}: {title}" if ax is axes[i][0] else title, fontsize=8)
             ax.axis("off")
-    save_figure(fig, path)
+    atomic_save_figure(fig, path)
     plt.close(fig)

@@ -1,4 +1,5 @@
 """The ``mcnn-render`` console script; argv is parsed here and nowhere else in rendering."""
+
 from __future__ import annotations
 
 import argparse
@@ -9,7 +10,7 @@ import sys
 import time
 from pathlib import Path
 
-from mcnn.atomic import atomic_open
+from mcnn.files import atomic_open, atomic_write_json
 
 
 def _scene(name: str):
@@ -34,12 +35,20 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--wavefront", type=int, default=1 << 17, help="camera paths traced at once")
     r.add_argument("--aovs", action="store_true", help="also write OUT.albedo.exr and OUT.normal.exr")
-    r.add_argument("--guiding", default="none", choices=("none", "q-learning"),
-                   help="path guiding (q-learning: Dahm & Keller's guide, see rendering/guiding.py)")
+    r.add_argument(
+        "--guiding",
+        default="none",
+        choices=("none", "q-learning"),
+        help="path guiding (q-learning: Dahm & Keller's guide, see rendering/guiding.py)",
+    )
     _guide_arguments(r)
-    r.add_argument("--guide-training-spp", type=int, default=0,
-                   help="passes traced first only to train the guide, then frozen for the render "
-                        "(default 0: fully online, the guide learns from the rendered passes)")
+    r.add_argument(
+        "--guide-training-spp",
+        type=int,
+        default=0,
+        help="passes traced first only to train the guide, then frozen for the render "
+        "(default 0: fully online, the guide learns from the rendered passes)",
+    )
     r.add_argument("--no-progress", action="store_true")
     r.add_argument("--out", required=True, help="the .exr file; the .png and .json go beside it")
     d = sub.add_parser("denoise", help="denoise an EXR render with its albedo and normal AOVs (ONNX Runtime)")
@@ -50,8 +59,12 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", required=True, help="denoised .exr; a .png preview goes beside it")
     d.add_argument("--threads", type=int, default=None, help="ONNX Runtime intra-op threads")
     t = sub.add_parser("train-denoiser", help="render training pairs and train a denoiser")
-    t.add_argument("--target", default="noisy", choices=("noisy", "clean"),
-                   help="noisy: Noise2Noise (independent noisy targets); clean: high-spp targets")
+    t.add_argument(
+        "--target",
+        default="noisy",
+        choices=("noisy", "clean"),
+        help="noisy: Noise2Noise (independent noisy targets); clean: high-spp targets",
+    )
     _data_arguments(t)
     t.add_argument("--steps", type=int, default=6000)
     t.add_argument("--batch", type=int, default=16)
@@ -59,7 +72,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--lr", type=float, default=2e-3)
     t.add_argument("--density", type=float, default=0.5, help="Sobol' paths per dense 1x1 weight (1: dense)")
     t.add_argument("--widths", default="32,48,64,80", help="channels per U-Net level")
-    t.add_argument("--kernel", type=int, default=5, help="predicted filter size (0: predict radiance directly)")
+    t.add_argument(
+        "--kernel", type=int, default=5, help="predicted filter size (0: predict radiance directly)"
+    )
     t.add_argument("--out", required=True, help="folder for checkpoint.pt, model.onnx, train.json")
     t.add_argument("--no-progress", action="store_true")
     b = sub.add_parser("bench", help="run a benchmark").add_subparsers(dest="bench", required=True)
@@ -103,33 +118,59 @@ def _data_spec(args, name="train", views=None, clean_spp=None):
     spps = tuple(int(s) for s in args.input_spp.split(",") if s)
     if not spps or min(spps) < 1:
         raise ValueError(f"--input-spp {args.input_spp}: expected positive integers like 4,16,64")
-    return DataSpec(name=name, views=views or args.views, size=args.size, input_spp=spps,
-                    clean_spp=clean_spp or args.clean_spp, seed=args.seed)
+    return DataSpec(
+        name=name,
+        views=views or args.views,
+        size=args.size,
+        input_spp=spps,
+        clean_spp=clean_spp or args.clean_spp,
+        seed=args.seed,
+    )
 
 
 def _guide_arguments(p) -> None:
-    p.add_argument("--guide-cell-size", type=float, default=None,
-                   help="hash-grid cell size (default: the scene extent / 8)")
+    p.add_argument(
+        "--guide-cell-size",
+        type=float,
+        default=None,
+        help="hash-grid cell size (default: the scene extent / 8)",
+    )
     p.add_argument("--guide-beta", type=float, default=0.5, help="share of directions the guide draws")
     p.add_argument("--guide-rows", type=int, default=8, help="patch rows of each hemisphere")
     p.add_argument("--guide-cols", type=int, default=16, help="patch columns of each hemisphere")
-    p.add_argument("--guide-alpha", type=float, default=None,
-                   help="constant learning rate (default: 1 / (1 + visits), the running mean)")
+    p.add_argument(
+        "--guide-alpha",
+        type=float,
+        default=None,
+        help="constant learning rate (default: 1 / (1 + visits), the running mean)",
+    )
 
 
 def _guide_options(args) -> dict:
-    return {"cell_size": args.guide_cell_size, "beta": args.guide_beta, "rows": args.guide_rows,
-            "cols": args.guide_cols, "constant_alpha": args.guide_alpha}
+    return {
+        "cell_size": args.guide_cell_size,
+        "beta": args.guide_beta,
+        "rows": args.guide_rows,
+        "cols": args.guide_cols,
+        "constant_alpha": args.guide_alpha,
+    }
 
 
 def cmd_render(args) -> int:
     from .film import write_exr, write_png
     from .integrator import RenderSettings, render
 
-    settings = RenderSettings(width=args.width, height=args.height, spp=args.spp,
-                              max_depth=args.max_depth, rr_depth=args.rr_depth,
-                              strategy=args.strategy, sampler=args.sampler, seed=args.seed,
-                              wavefront=args.wavefront)
+    settings = RenderSettings(
+        width=args.width,
+        height=args.height,
+        spp=args.spp,
+        max_depth=args.max_depth,
+        rr_depth=args.rr_depth,
+        strategy=args.strategy,
+        sampler=args.sampler,
+        seed=args.seed,
+        wavefront=args.wavefront,
+    )
     out = Path(args.out)
     if out.suffix.lower() != ".exr":
         raise ValueError(f"--out {out}: expected a .exr file name")
@@ -158,10 +199,12 @@ def cmd_render(args) -> int:
     stats = {**result.stats, "scene": args.scene}
     with atomic_open(out.with_suffix(".json"), "w") as f:
         json.dump(stats, f, indent=2, sort_keys=True)
-    print(f"{args.scene}: {stats['samples_per_second'] / 1e6:.3f} M samples/s, "
-          f"{stats['rays_per_second'] / 1e6:.3f} M rays/s, zero-contribution "
-          f"{100 * stats['zero_contribution_fraction']:.1f} %, mean path length "
-          f"{stats['mean_path_length']:.2f} -> {out}")
+    print(
+        f"{args.scene}: {stats['samples_per_second'] / 1e6:.3f} M samples/s, "
+        f"{stats['rays_per_second'] / 1e6:.3f} M rays/s, zero-contribution "
+        f"{100 * stats['zero_contribution_fraction']:.1f} %, mean path length "
+        f"{stats['mean_path_length']:.2f} -> {out}"
+    )
     return 0
 
 
@@ -169,10 +212,14 @@ def cmd_bench_convergence(args) -> int:
     from .bench import convergence_benchmark
 
     result = convergence_benchmark(
-        scenes=[s for s in args.scenes.split(",") if s], size=args.size,
-        spps=[int(s) for s in args.spp.split(",") if s], reference_spp=args.reference_spp,
-        out_dir=args.out, progress=not args.no_progress,
-        command="mcnn-render " + " ".join(shlex.quote(a) for a in sys.argv[1:]))
+        scenes=[s for s in args.scenes.split(",") if s],
+        size=args.size,
+        spps=[int(s) for s in args.spp.split(",") if s],
+        reference_spp=args.reference_spp,
+        out_dir=args.out,
+        progress=not args.no_progress,
+        command="mcnn-render " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
+    )
     print(json.dumps(result["summary"], indent=1))
     print(f"wrote {args.out}/render_convergence.{{json,png}}")
     return 0
@@ -183,10 +230,15 @@ def cmd_bench_guiding(args) -> int:
 
     options = {k: v for k, v in _guide_options(args).items() if v is not None}
     result = guiding_benchmark(
-        scenes=[s for s in args.scenes.split(",") if s], size=args.size,
-        spps=[int(s) for s in args.spp.split(",") if s], reference_spp=args.reference_spp,
-        out_dir=args.out, progress=not args.no_progress, guide_options=options,
-        command="mcnn-render " + " ".join(shlex.quote(a) for a in sys.argv[1:]))
+        scenes=[s for s in args.scenes.split(",") if s],
+        size=args.size,
+        spps=[int(s) for s in args.spp.split(",") if s],
+        reference_spp=args.reference_spp,
+        out_dir=args.out,
+        progress=not args.no_progress,
+        guide_options=options,
+        command="mcnn-render " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
+    )
     print(json.dumps(result["summary"], indent=1))
     print(f"wrote {args.out}/guiding.{{json,csv,png}} and {args.out}/guiding_images.png")
     return 0
@@ -211,37 +263,56 @@ def cmd_denoise(args) -> int:
 
 
 def cmd_train_denoiser(args) -> int:
-    from mcnn.train import atomic_write_json
 
+    from .denoise_data import generation_cost, load_views
     from .denoise_onnx import export_denoiser
     from .denoise_train import DenoiserConfig, train_denoiser
-    from .denoise_data import generation_cost, load_views
 
     spec = _data_spec(args)
-    config = DenoiserConfig(target=args.target, steps=args.steps, batch=args.batch, crop=args.crop,
-                            lr=args.lr, density=args.density, seed=args.seed, kernel=args.kernel,
-                            widths=tuple(int(w) for w in args.widths.split(",") if w))
+    config = DenoiserConfig(
+        target=args.target,
+        steps=args.steps,
+        batch=args.batch,
+        crop=args.crop,
+        lr=args.lr,
+        density=args.density,
+        seed=args.seed,
+        kernel=args.kernel,
+        widths=tuple(int(w) for w in args.widths.split(",") if w),
+    )
     views = load_views(spec, progress=not args.no_progress)
     out = Path(args.out)
     model, history = train_denoiser(views, config, out, progress=not args.no_progress)
     export_denoiser(model, out / "model.onnx", {"target": args.target, "steps": args.steps})
-    report = {"data": {**spec.__dict__, "folder": str(spec.folder())}, "data_cost": generation_cost(views, spec),
-              "train": config.__dict__, "seconds": history["seconds"],
-              "final_loss": sum(history["losses"][-100:]) / len(history["losses"][-100:]), **model.stats()}
+    report = {
+        "data": {**spec.__dict__, "folder": str(spec.folder())},
+        "data_cost": generation_cost(views, spec),
+        "train": config.__dict__,
+        "seconds": history["seconds"],
+        "final_loss": sum(history["losses"][-100:]) / len(history["losses"][-100:]),
+        **model.stats(),
+    }
     atomic_write_json(report, out / "train.json")
-    print(f"trained in {history['seconds']:.0f} s, final loss {report['final_loss']:.4f} -> "
-          f"{out}/checkpoint.pt, {out}/model.onnx")
+    print(
+        f"trained in {history['seconds']:.0f} s, final loss {report['final_loss']:.4f} -> "
+        f"{out}/checkpoint.pt, {out}/model.onnx"
+    )
     return 0
 
 
 def cmd_bench_denoise(args) -> int:
-    from .denoise_train import DenoiserConfig
     from .denoise_bench import denoise_benchmark
+    from .denoise_train import DenoiserConfig
 
     result = denoise_benchmark(
-        _data_spec(args), _data_spec(args, "heldout", args.heldout_views, args.heldout_clean_spp),
-        DenoiserConfig(steps=args.steps, seed=args.seed), out_dir=args.out, runs_dir=args.runs,
-        progress=not args.no_progress, command="mcnn-render " + " ".join(shlex.quote(a) for a in sys.argv[1:]))
+        _data_spec(args),
+        _data_spec(args, "heldout", args.heldout_views, args.heldout_clean_spp),
+        DenoiserConfig(steps=args.steps, seed=args.seed),
+        out_dir=args.out,
+        runs_dir=args.runs,
+        progress=not args.no_progress,
+        command="mcnn-render " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
+    )
     print(json.dumps(result["summary"], indent=1))
     print(f"wrote {args.out}/denoise.{{json,csv,png}}")
     return 0
@@ -250,11 +321,15 @@ def cmd_bench_denoise(args) -> int:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     if args.command == "bench":
-        handler = {"convergence": cmd_bench_convergence, "guiding": cmd_bench_guiding,
-                   "denoise": cmd_bench_denoise}[args.bench]
+        handler = {
+            "convergence": cmd_bench_convergence,
+            "guiding": cmd_bench_guiding,
+            "denoise": cmd_bench_denoise,
+        }[args.bench]
     else:
-        handler = {"render": cmd_render, "denoise": cmd_denoise,
-                   "train-denoiser": cmd_train_denoiser}[args.command]
+        handler = {"render": cmd_render, "denoise": cmd_denoise, "train-denoiser": cmd_train_denoiser}[
+            args.command
+        ]
     try:
         return handler(args)
     except (ValueError, FileNotFoundError, RuntimeError) as err:

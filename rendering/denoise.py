@@ -24,6 +24,7 @@ direct prediction about 29 dB (29.8 for the clean-target model after 3000 steps)
 Training is in ``rendering.denoise_train``, ONNX export and the ONNX Runtime session
 in ``rendering.denoise_onnx``.
 """
+
 from __future__ import annotations
 
 import math
@@ -93,8 +94,14 @@ def features(color: torch.Tensor, albedo: torch.Tensor, normal: torch.Tensor) ->
 class Denoiser(nn.Module):
     """Separable U-Net over (color, albedo, normal); see the module docstring."""
 
-    def __init__(self, widths=(32, 48, 64, 80), density: float = 0.5, seed: int = 0, kernel: int = 5,
-                 demodulate: bool = True):
+    def __init__(
+        self,
+        widths=(32, 48, 64, 80),
+        density: float = 0.5,
+        seed: int = 0,
+        kernel: int = 5,
+        demodulate: bool = True,
+    ):
         super().__init__()
         if kernel < 0 or kernel % 2 == 0 and kernel != 0:
             raise ValueError(f"kernel={kernel}: expected 0 (direct prediction) or an odd size >= 1")
@@ -110,16 +117,23 @@ class Denoiser(nn.Module):
         enc, dec = [], []
         cin = 9
         for w in widths:
-            enc.append(nn.Sequential(SeparableBlock(cin, w, self._pointwise(cin, w)),
-                                     SeparableBlock(w, w, self._pointwise(w, w))))
+            enc.append(
+                nn.Sequential(
+                    SeparableBlock(cin, w, self._pointwise(cin, w)),
+                    SeparableBlock(w, w, self._pointwise(w, w)),
+                )
+            )
             cin = w
         for lvl in reversed(range(len(widths) - 1)):
             a = widths[lvl + 1] + widths[lvl]
-            dec.append(nn.Sequential(SeparableBlock(a, widths[lvl], self._pointwise(a, widths[lvl])),
-                                     SeparableBlock(widths[lvl], widths[lvl],
-                                                    self._pointwise(widths[lvl], widths[lvl]))))
+            dec.append(
+                nn.Sequential(
+                    SeparableBlock(a, widths[lvl], self._pointwise(a, widths[lvl])),
+                    SeparableBlock(widths[lvl], widths[lvl], self._pointwise(widths[lvl], widths[lvl])),
+                )
+            )
         self.encoder, self.decoder = nn.ModuleList(enc), nn.ModuleList(dec)
-        outputs = self.kernel ** 2 if self.kernel else 3
+        outputs = self.kernel**2 if self.kernel else 3
         self.head = Pointwise(nn.Linear(widths[0], outputs))  # dense: every output needs every feature
         with torch.no_grad():
             self.head.layer.weight.mul_(0.1)
@@ -136,8 +150,12 @@ class Denoiser(nn.Module):
         if self.density >= 1:
             layer = nn.Linear(cin, cout)
             return layer
-        paths = generate_paths((cin, cout), max(cin, cout, math.ceil(self.density * cin * cout)),
-                               walk="sobol", seed=self.seed * 1000 + self._made)
+        paths = generate_paths(
+            (cin, cout),
+            max(cin, cout, math.ceil(self.density * cin * cout)),
+            walk="sobol",
+            seed=self.seed * 1000 + self._made,
+        )
         return PathLinear(cin, cout, edges_from_paths(paths)[0], generator=generator)
 
     def forward(self, feat: torch.Tensor) -> torch.Tensor:
@@ -171,7 +189,9 @@ class Denoiser(nn.Module):
         weights = torch.softmax(out, dim=1)  # (N, k^2, H, W)
         albedo = feat[:, 3:6] + DEMODULATE_EPS if self.demodulate else 1.0
         color = torch.expm1(feat[:, :3]) / albedo  # the clamped, finite input radiance
-        patches = F.unfold(F.pad(color, (k // 2,) * 4, mode="reflect" if min(h, w) > k // 2 else "replicate"), k)
+        patches = F.unfold(
+            F.pad(color, (k // 2,) * 4, mode="reflect" if min(h, w) > k // 2 else "replicate"), k
+        )
         return (patches.view(n, 3, k * k, h, w) * weights[:, None]).sum(2) * albedo
 
     def pointwise_layers(self) -> list[nn.Module]:
@@ -182,12 +202,22 @@ class Denoiser(nn.Module):
         nnz = sum(int((torch.as_tensor(dense_weight_of(l)) != 0).sum()) for l in layers)
         dense = sum(l.in_features * l.out_features for l in layers)
         params = sum(p.numel() for p in self.parameters())
-        return {"pointwise_nnz": nnz, "pointwise_dense": dense, "pointwise_density": nnz / dense,
-                "parameters": params, "stride": self.stride}
+        return {
+            "pointwise_nnz": nnz,
+            "pointwise_dense": dense,
+            "pointwise_density": nnz / dense,
+            "parameters": params,
+            "stride": self.stride,
+        }
 
     def config(self) -> dict:
-        return {"widths": list(self.widths), "density": self.density, "seed": self.seed, "kernel": self.kernel,
-                "demodulate": self.demodulate}
+        return {
+            "widths": list(self.widths),
+            "density": self.density,
+            "seed": self.seed,
+            "kernel": self.kernel,
+            "demodulate": self.demodulate,
+        }
 
 
 def pad_to_stride(x: torch.Tensor, stride: int) -> tuple[torch.Tensor, tuple[int, int]]:
@@ -206,15 +236,18 @@ def check_images(color, albedo, normal) -> tuple[np.ndarray, np.ndarray, np.ndar
     for name, a in zip(INPUTS, (color, albedo, normal)):
         a = a.detach().cpu().numpy() if isinstance(a, torch.Tensor) else np.asarray(a)
         if a.ndim != 3 or a.shape[2] != 3:
-            raise ValueError(f"{name}: expected an (height, width, 3) RGB image, got shape {a.shape}; "
-                             "write the AOVs with `mcnn-render render --aovs`")
+            raise ValueError(
+                f"{name}: expected an (height, width, 3) RGB image, got shape {a.shape}; "
+                "write the AOVs with `mcnn-render render --aovs`"
+            )
         if a.shape[0] < 1 or a.shape[1] < 1:
             raise ValueError(f"{name}: empty image of shape {a.shape}")
         arrays.append(a.astype(np.float32, copy=False))
     shapes = {n: a.shape for n, a in zip(INPUTS, arrays)}
     if len(set(shapes.values())) != 1:
-        raise ValueError(f"image sizes differ: {shapes}; color, albedo and normal must come from "
-                         "the same render")
+        raise ValueError(
+            f"image sizes differ: {shapes}; color, albedo and normal must come from the same render"
+        )
     return tuple(arrays)
 
 
@@ -222,14 +255,17 @@ def check_images(color, albedo, normal) -> tuple[np.ndarray, np.ndarray, np.ndar
 def denoise_torch(model: Denoiser, color, albedo, normal) -> np.ndarray:
     """Denoise (H, W, 3) images with the torch model (the reference for ONNX parity)."""
     model.eval()
-    c, a, n = (torch.from_numpy(np.ascontiguousarray(x)).permute(2, 0, 1)[None] for x in
-               check_images(color, albedo, normal))
+    c, a, n = (
+        torch.from_numpy(np.ascontiguousarray(x)).permute(2, 0, 1)[None]
+        for x in check_images(color, albedo, normal)
+    )
     feat, (h, w) = pad_to_stride(features(c, a, n), model.stride)
     return model.radiance(feat)[0, :, :h, :w].permute(1, 2, 0).numpy()
 
 
-def sample_weights(model: Denoiser, samples_per_neuron: int = 0, sampler: str = "stratified",
-                   seed: int = 0) -> Denoiser:
+def sample_weights(
+    model: Denoiser, samples_per_neuron: int = 0, sampler: str = "stratified", seed: int = 0
+) -> Denoiser:
     """A copy whose path-sparse 1x1 layers hold integer weights drawn by weight-proportional
     sampling (mcnn.sampling.sample_layer; one scale per output channel, mcnn
     QuantizedLinear). ``samples_per_neuron`` N per output channel (0: the layer's fan-in).
@@ -255,5 +291,8 @@ def level_stats(model: Denoiser) -> dict:
     if not levels:
         return {}
     lv = torch.cat(levels).abs()
-    return {"unit_level_fraction": float((lv == 1).float().mean()), "max_level": int(lv.max()),
-            "bits_per_level": math.ceil(math.log2(2 * int(lv.max()) + 1))}
+    return {
+        "unit_level_fraction": float((lv == 1).float().mean()),
+        "max_level": int(lv.max()),
+        "bits_per_level": math.ceil(math.log2(2 * int(lv.max()) + 1)),
+    }

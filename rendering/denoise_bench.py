@@ -10,20 +10,20 @@ Intel Open Image Denoise through ``pyoidn`` (HDR, with albedo and normal) when i
 installed. Metrics: PSNR and SSIM on sRGB at exposure 1 (scikit-image), relMSE on
 HDR radiance.
 """
+
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import numpy as np
 
-from mcnn.bench.common import machine_info, pyplot, save_figure, write_csv
-from mcnn.train import atomic_write_json
+from mcnn.bench.common import Timing, machine_info, pyplot, timing
+from mcnn.files import atomic_save_figure, atomic_write_csv, atomic_write_json
 
 from .denoise import level_stats, sample_weights
+from .denoise_data import DataSpec, generation_cost, load_views
 from .denoise_onnx import OnnxDenoiser, export_denoiser
 from .denoise_train import DenoiserConfig, finished_checkpoint, load_checkpoint, train_denoiser
-from .denoise_data import DataSpec, generation_cost, load_views
 from .film import psnr, rel_mse, srgb, ssim
 
 SKIMAGE_GRIDS = {"nl-means": (0.03, 0.06, 0.12, 0.24), "tv": (0.03, 0.1, 0.3), "bilateral": (0.05, 0.1, 0.2)}
@@ -40,8 +40,9 @@ def skimage_denoise(method: str, color: np.ndarray, strength: float) -> np.ndarr
 
     ldr = srgb(color)
     if method == "nl-means":
-        out = denoise_nl_means(ldr, h=strength, patch_size=5, patch_distance=6, channel_axis=-1,
-                               fast_mode=True)
+        out = denoise_nl_means(
+            ldr, h=strength, patch_size=5, patch_distance=6, channel_axis=-1, fast_mode=True
+        )
     elif method == "tv":
         out = denoise_tv_chambolle(ldr, weight=strength, channel_axis=-1)
     elif method == "bilateral":
@@ -58,29 +59,41 @@ def oidn_denoise(color, albedo, normal):
         import pyoidn
     except ImportError:
         return None
-    return pyoidn.denoise(np.ascontiguousarray(color, np.float32), np.ascontiguousarray(albedo, np.float32),
-                          np.ascontiguousarray(normal, np.float32), hdr=True)
-
-
-def _timed(fn):
-    t0 = time.perf_counter()
-    out = fn()
-    return out, time.perf_counter() - t0
+    return pyoidn.denoise(
+        np.ascontiguousarray(color, np.float32),
+        np.ascontiguousarray(albedo, np.float32),
+        np.ascontiguousarray(normal, np.float32),
+        hdr=True,
+    )
 
 
 def _pick_strengths(views, spp_levels) -> dict:
     """Each scikit-image filter's strength with the best mean PSNR on training views."""
     best = {}
     for method, grid in SKIMAGE_GRIDS.items():
-        scores = {s: np.mean([psnr(skimage_denoise(method, v[f"noisy_a_{p}"], s), v["clean"])
-                              for v in views for p in spp_levels]) for s in grid}
+        scores = {
+            s: np.mean(
+                [
+                    psnr(skimage_denoise(method, v[f"noisy_a_{p}"], s), v["clean"])
+                    for v in views
+                    for p in spp_levels
+                ]
+            )
+            for s in grid
+        }
         best[method] = max(scores, key=scores.get)
     return best
 
 
-def denoise_benchmark(train_spec: DataSpec | None = None, heldout_spec: DataSpec | None = None,
-                      train_config: DenoiserConfig | None = None, out_dir="benchmarks",
-                      runs_dir="runs/denoise", progress: bool = True, command: str = "") -> dict:
+def denoise_benchmark(
+    train_spec: DataSpec | None = None,
+    heldout_spec: DataSpec | None = None,
+    train_config: DenoiserConfig | None = None,
+    out_dir="benchmarks",
+    runs_dir="runs/denoise",
+    progress: bool = True,
+    command: str = "",
+) -> dict:
     train_spec = train_spec or DataSpec()
     heldout_spec = heldout_spec or DataSpec(name="heldout", views=8, clean_spp=4096)
     train_config = train_config or DenoiserConfig()
@@ -98,8 +111,12 @@ def denoise_benchmark(train_spec: DataSpec | None = None, heldout_spec: DataSpec
         else:
             model, hist = train_denoiser(train_views, cfg, runs_dir / target, progress)
         models[target] = model
-        training[target] = {"seconds": hist["seconds"], "final_loss": float(np.mean(hist["losses"][-100:])),
-                            "steps": cfg.steps, **model.stats()}
+        training[target] = {
+            "seconds": hist["seconds"],
+            "final_loss": float(np.mean(hist["losses"][-100:])),
+            "steps": cfg.steps,
+            **model.stats(),
+        }
     models["noisy-sampled"] = sample_weights(models["noisy"])
     training["noisy-sampled"] = {**models["noisy-sampled"].stats(), **level_stats(models["noisy-sampled"])}
     sessions = {}
@@ -109,9 +126,11 @@ def denoise_benchmark(train_spec: DataSpec | None = None, heldout_spec: DataSpec
         training[name]["onnx_bytes"] = path.stat().st_size
     strengths = _pick_strengths(train_views[:8], train_spec.input_spp)
 
-    labels = {"noisy": "Noise2Noise (ORT, path-sparse fp32)",
-              "noisy-sampled": "Noise2Noise, integer-sampled 1x1 (ORT)",
-              "clean": "clean-target model (ORT)"}
+    labels = {
+        "noisy": "Noise2Noise (ORT, path-sparse fp32)",
+        "noisy-sampled": "Noise2Noise, integer-sampled 1x1 (ORT)",
+        "clean": "clean-target model (ORT)",
+    }
     rows, crops = [], []
     spps = list(heldout_spec.input_spp)
     crop_spp = 16 if 16 in spps else spps[len(spps) // 2]
@@ -119,88 +138,121 @@ def denoise_benchmark(train_spec: DataSpec | None = None, heldout_spec: DataSpec
         ref = view["clean"]
         for spp in heldout_spec.input_spp:
             color = view[f"noisy_a_{spp}"]
-            outputs = {"noisy input": (color, 0.0)}
+            outputs = {"noisy input": Timing((0.0,), color)}
             for name, sess in sessions.items():
-                outputs[labels[name]] = _timed(lambda s=sess: s(color, view["albedo"], view["normal"]))
+                outputs[labels[name]] = timing(lambda s=sess: s(color, view["albedo"], view["normal"]))
             for method, strength in strengths.items():
-                outputs[f"skimage {method}"] = _timed(lambda m=method, s=strength: skimage_denoise(m, color, s))
-            oidn = _timed(lambda: oidn_denoise(color, view["albedo"], view["normal"]))
-            if oidn[0] is not None:
+                outputs[f"skimage {method}"] = timing(
+                    lambda m=method, s=strength: skimage_denoise(m, color, s)
+                )
+            oidn = timing(lambda: oidn_denoise(color, view["albedo"], view["normal"]))
+            if oidn.result is not None:
                 outputs["OIDN (pyoidn, albedo+normal)"] = oidn
-            for method, (img, seconds) in outputs.items():
-                rows.append({"view": vi, "scene": view["meta"]["scene"], "spp": spp, "method": method,
-                             "psnr": psnr(img, ref), "ssim": ssim(img, ref), "rel_mse": rel_mse(img, ref),
-                             "seconds": seconds})
+            for method, t in outputs.items():
+                img, seconds = t.result, t.seconds
+                rows.append(
+                    {
+                        "view": vi,
+                        "scene": view["meta"]["scene"],
+                        "spp": spp,
+                        "method": method,
+                        "psnr": psnr(img, ref),
+                        "ssim": ssim(img, ref),
+                        "rel_mse": rel_mse(img, ref),
+                        "seconds": seconds,
+                    }
+                )
             if spp == crop_spp and len(crops) < 3:
-                crops.append((vi, {k: v[0] for k, v in outputs.items()}, ref))
+                crops.append((vi, {k: t.result for k, t in outputs.items()}, ref))
 
     methods = list(dict.fromkeys(r["method"] for r in rows))
     table = {}
     for m in methods:
         for spp in heldout_spec.input_spp:
             mine = [r for r in rows if r["method"] == m and r["spp"] == spp]
-            table[f"{m} @ {spp} spp"] = {k: float(np.mean([r[k] for r in mine]))
-                                         for k in ("psnr", "ssim", "rel_mse", "seconds")}
+            table[f"{m} @ {spp} spp"] = {
+                k: float(np.mean([r[k] for r in mine])) for k in ("psnr", "ssim", "rel_mse", "seconds")
+            }
     t256 = _ort_time_256(sessions["noisy"])
     n2n, clean = labels["noisy"], labels["clean"]
     summary = {
-        "n2n_minus_clean_target_db": {str(s): table[f"{n2n} @ {s} spp"]["psnr"] - table[f"{clean} @ {s} spp"]["psnr"]
-                                      for s in heldout_spec.input_spp},
-        "n2n_gain_over_input_db": {str(s): table[f"{n2n} @ {s} spp"]["psnr"] - table[f"noisy input @ {s} spp"]["psnr"]
-                                   for s in spps},
-        "n2n_minus_best_skimage_db": {str(s): table[f"{n2n} @ {s} spp"]["psnr"] - max(
-            table[f"skimage {m} @ {s} spp"]["psnr"] for m in strengths) for s in heldout_spec.input_spp},
+        "n2n_minus_clean_target_db": {
+            str(s): table[f"{n2n} @ {s} spp"]["psnr"] - table[f"{clean} @ {s} spp"]["psnr"]
+            for s in heldout_spec.input_spp
+        },
+        "n2n_gain_over_input_db": {
+            str(s): table[f"{n2n} @ {s} spp"]["psnr"] - table[f"noisy input @ {s} spp"]["psnr"] for s in spps
+        },
+        "n2n_minus_best_skimage_db": {
+            str(s): table[f"{n2n} @ {s} spp"]["psnr"]
+            - max(table[f"skimage {m} @ {s} spp"]["psnr"] for m in strengths)
+            for s in heldout_spec.input_spp
+        },
         "ort_256x256_seconds": t256,
         "skimage_strengths": strengths,
     }
     if any(r["method"].startswith("OIDN") for r in rows):
         oidn_name = [m for m in methods if m.startswith("OIDN")][0]
-        summary["n2n_minus_oidn_db"] = {str(s): table[f"{n2n} @ {s} spp"]["psnr"] - table[f"{oidn_name} @ {s} spp"]["psnr"]
-                                        for s in heldout_spec.input_spp}
-    result = {"benchmark": "denoise", "command": command, "machine": machine_info(),
-              "train_spec": train_spec.__dict__, "heldout_spec": heldout_spec.__dict__,
-              "train_config": train_config.__dict__, "data_cost": cost, "training": training,
-              "summary": summary, "table": table, "rows": rows}
+        summary["n2n_minus_oidn_db"] = {
+            str(s): table[f"{n2n} @ {s} spp"]["psnr"] - table[f"{oidn_name} @ {s} spp"]["psnr"]
+            for s in heldout_spec.input_spp
+        }
+    result = {
+        "benchmark": "denoise",
+        "command": command,
+        "machine": machine_info(),
+        "train_spec": train_spec.__dict__,
+        "heldout_spec": heldout_spec.__dict__,
+        "train_config": train_config.__dict__,
+        "data_cost": cost,
+        "training": training,
+        "summary": summary,
+        "table": table,
+        "rows": rows,
+    }
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(result, out_dir / "denoise.json")
-    write_csv(rows, out_dir / "denoise.csv")
+    atomic_write_csv(rows, out_dir / "denoise.csv")
     _plot(table, methods, heldout_spec.input_spp, crops, out_dir / "denoise.png")
     return result
 
 
 def _ort_time_256(session, repeats: int = 10) -> float:
+    """Median seconds of one 256x256 denoise in ORT (random HDR-like input)."""
     rng = np.random.default_rng(0)
     color = rng.gamma(1.0, 0.5, (256, 256, 3)).astype(np.float32)
     albedo = rng.random((256, 256, 3), dtype=np.float32)
     normal = rng.random((256, 256, 3), dtype=np.float32) * 2 - 1
-    session(color, albedo, normal)
-    times = [_timed(lambda: session(color, albedo, normal))[1] for _ in range(repeats)]
-    return float(np.median(times))
+    return timing(lambda: session(color, albedo, normal), repeats, warmup=1).median_ms / 1e3
 
 
 def _plot(table, methods, spps, crops, path: Path) -> None:
     plt = pyplot()
     fig = plt.figure(figsize=(3 * len(methods) / 1.5, 4 + 2.2 * len(crops)))
-    grid = fig.add_gridspec(1 + len(crops), len(methods) + 1, height_ratios=[2] + [1] * len(crops), hspace=0.45)
+    grid = fig.add_gridspec(
+        1 + len(crops), len(methods) + 1, height_ratios=[2] + [1] * len(crops), hspace=0.45
+    )
     ax = fig.add_subplot(grid[0, :])
-    for i, m in enumerate(methods):
+    for m in methods:
         ax.plot(spps, [table[f"{m} @ {s} spp"]["psnr"] for s in spps], marker="o", label=m)
     ax.set_xscale("log")
     ax.xaxis.set_minor_locator(plt.NullLocator())
     ax.set_xticks(spps, [str(s) for s in spps])
-    ax.set_xlabel("input samples per pixel (images below: held-out views at %d spp)" % spps[len(spps) // 2])
+    ax.set_xlabel(f"input samples per pixel (images below: held-out views at {spps[len(spps) // 2]} spp)")
     ax.set_ylabel("PSNR (dB, sRGB) vs reference")
     ax.set_title("held-out views")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=2)
-    for row, (vi, outputs, ref) in enumerate(crops, start=1):
+    for row, (_vi, outputs, ref) in enumerate(crops, start=1):
         panels = list(outputs.items()) + [("reference", ref)]
-        for col, (name, img) in enumerate(panels[:len(methods) + 1]):
+        for col, (name, img) in enumerate(panels[: len(methods) + 1]):
             a = fig.add_subplot(grid[row, col])
             a.imshow(srgb(img), interpolation="nearest")
-            a.set_title(name.split(" (")[0].replace(", integer-sampled 1x1", "\ninteger-sampled") if row == 1
-                        else "", fontsize=6)
+            a.set_title(
+                name.split(" (")[0].replace(", integer-sampled 1x1", "\ninteger-sampled") if row == 1 else "",
+                fontsize=6,
+            )
             a.axis("off")
-    save_figure(fig, path)
+    atomic_save_figure(fig, path)
     plt.close(fig)

@@ -15,6 +15,7 @@ Views are cached as one ``.npz`` per view under ``$XDG_CACHE_HOME/mcnn/denoise/<
 seconds spent on noisy and on clean renders are recorded per view, so the cost of
 noisy targets against clean ones is measured, not assumed.
 """
+
 from __future__ import annotations
 
 import copy
@@ -28,8 +29,7 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from mcnn.atomic import atomic_open
-from mcnn.data import cache_dir
+from mcnn.files import atomic_open, cache_dir
 
 from .integrator import RenderSettings, render
 from .scene import scene_from_dict
@@ -58,22 +58,25 @@ def random_view(scene_name: str, rng: random.Random) -> dict:
     """A randomised copy of a built-in scene's dict (camera, light, wall colours)."""
     d = copy.deepcopy(BUILTIN[scene_name]())
     d["name"] = f"{scene_name}-view"
-    d["camera"] = {"origin": [rng.uniform(-0.6, 0.6), rng.uniform(-0.5, 0.5), rng.uniform(2.6, 4.2)],
-                   "target": [rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3), 0.0],
-                   "up": [0, 1, 0], "vfov_degrees": rng.uniform(30.0, 45.0)}
+    d["camera"] = {
+        "origin": [rng.uniform(-0.6, 0.6), rng.uniform(-0.5, 0.5), rng.uniform(2.6, 4.2)],
+        "target": [rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3), 0.0],
+        "up": [0, 1, 0],
+        "vfov_degrees": rng.uniform(30.0, 45.0),
+    }
     intensity = rng.uniform(0.3, 3.0)
     tint = [rng.uniform(0.5, 1.5) for _ in range(3)]
     d["materials"]["light"]["emission"] = [c * t * intensity for c, t in zip(LIGHT_RADIANCE, tint)]
     for wall in ("red", "green"):
         d["materials"][wall]["reflectance"] = [rng.uniform(0.03, 0.9) for _ in range(3)]
-    d["materials"]["white"]["reflectance"] = [c * rng.uniform(0.75, 1.0)
-                                              for c in d["materials"]["white"]["reflectance"]]
+    d["materials"]["white"]["reflectance"] = [
+        c * rng.uniform(0.75, 1.0) for c in d["materials"]["white"]["reflectance"]
+    ]
     return d
 
 
 def _render(scene, spec: DataSpec, spp: int, seed: int):
-    settings = RenderSettings(width=spec.size, height=spec.size, spp=spp, seed=seed,
-                              max_depth=spec.max_depth)
+    settings = RenderSettings(width=spec.size, height=spec.size, spp=spp, seed=seed, max_depth=spec.max_depth)
     return render(scene, settings)
 
 
@@ -98,8 +101,17 @@ def generate_view(spec: DataSpec, index: int) -> dict:
     if spec.clean_spp:  # 0: a Noise2Noise-only view, no clean target
         out["clean"] = _render(scene, spec, spec.clean_spp, base + 15).image.float().numpy()
     clean_seconds = time.perf_counter() - t0
-    out["meta"] = np.array(json.dumps({"scene": scene_name, "view": view, "noisy_seconds": noisy_seconds,
-                                       "noisy_seconds_by_spp": by_spp, "clean_seconds": clean_seconds}))
+    out["meta"] = np.array(
+        json.dumps(
+            {
+                "scene": scene_name,
+                "view": view,
+                "noisy_seconds": noisy_seconds,
+                "noisy_seconds_by_spp": by_spp,
+                "clean_seconds": clean_seconds,
+            }
+        )
+    )
     return out
 
 
@@ -133,7 +145,12 @@ def generation_cost(views: list[dict], spec: DataSpec) -> dict:
         times = [t for v in views for t in v["meta"].get("noisy_seconds_by_spp", {}).get(str(s), [])]
         if times:
             per_target[str(s)] = clean / len(views) / (sum(times) / len(times))
-    return {"views": len(views), "noisy_pair_seconds": noisy, "clean_seconds": clean,
-            "noisy_pair_spp": 2 * sum(spec.input_spp), "clean_spp": spec.clean_spp,
-            "clean_over_noisy_time": clean / max(noisy, 1e-12),
-            "clean_over_one_noisy_target": per_target}
+    return {
+        "views": len(views),
+        "noisy_pair_seconds": noisy,
+        "clean_seconds": clean,
+        "noisy_pair_spp": 2 * sum(spec.input_spp),
+        "clean_spp": spec.clean_spp,
+        "clean_over_noisy_time": clean / max(noisy, 1e-12),
+        "clean_over_one_noisy_target": per_target,
+    }

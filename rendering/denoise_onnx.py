@@ -6,6 +6,7 @@ An ONNX graph (opset 17, written with mcnn.export's GraphBuilder): inputs
 layers) weights. ``OnnxDenoiser`` wraps an ONNX Runtime session that validates the
 images, pads them to the stride and crops the result.
 """
+
 from __future__ import annotations
 
 import json
@@ -17,15 +18,26 @@ from onnx import TensorProto, helper
 from torch import nn
 
 from mcnn import __version__
-from mcnn.atomic import atomic_open
 from mcnn.export import OPSET, GraphBuilder, dense_weight_of
+from mcnn.files import atomic_open
 from mcnn.quantize import QuantizedLinear
 
-from .denoise import (DEMODULATE_EPS, INPUTS, LOG_MAX, MAX_RADIANCE, OUTPUT, Denoiser, SeparableBlock,
-                      check_images, default_model_path)
+from .denoise import (
+    DEMODULATE_EPS,
+    INPUTS,
+    LOG_MAX,
+    MAX_RADIANCE,
+    OUTPUT,
+    Denoiser,
+    SeparableBlock,
+    check_images,
+    default_model_path,
+)
 
-def _conv(g: GraphBuilder, x: str, weight: np.ndarray, bias: np.ndarray | None, group: int = 1,
-          pad: int = 0) -> str:
+
+def _conv(
+    g: GraphBuilder, x: str, weight: np.ndarray, bias: np.ndarray | None, group: int = 1, pad: int = 0
+) -> str:
     inputs = [x, g.const("w", weight.astype(np.float32))]
     if bias is not None:
         inputs.append(g.const("b", bias.astype(np.float32)))
@@ -49,8 +61,11 @@ def _apply_kernel_onnx(g: GraphBuilder, model: Denoiser, logits: str, color: str
     """sum_i softmax(logits)_i * shift_i(pad(color / (albedo + eps))) * (albedo + eps)."""
     k, r = model.kernel, model.kernel // 2
     weights = g.op("Softmax", [logits], axis=1)
-    scale = g.op("Add", [albedo, g.const("eps", np.array(DEMODULATE_EPS, np.float32))]) if model.demodulate \
+    scale = (
+        g.op("Add", [albedo, g.const("eps", np.array(DEMODULATE_EPS, np.float32))])
+        if model.demodulate
         else None
+    )
     base = g.op("Div", [color, scale]) if scale else color
     pads = g.const("pads", np.array([0, 0, r, r, 0, 0, r, r], np.int64))
     padded = g.op("Pad", [base, pads], mode="reflect")
@@ -60,11 +75,19 @@ def _apply_kernel_onnx(g: GraphBuilder, model: Denoiser, logits: str, color: str
     for i in range(k * k):
         dy, dx = divmod(i, k)
         starts = g.const("starts", np.array([dy, dx], np.int64))
-        ends = g.const("ends", np.array([dy - 2 * r if dy < 2 * r else big, dx - 2 * r if dx < 2 * r else big],
-                                        np.int64))
+        ends = g.const(
+            "ends", np.array([dy - 2 * r if dy < 2 * r else big, dx - 2 * r if dx < 2 * r else big], np.int64)
+        )
         shifted = g.op("Slice", [padded, starts, ends, axes])
-        w = g.op("Slice", [weights, g.const("i0", np.array([i], np.int64)), g.const("i1", np.array([i + 1], np.int64)),
-                           g.const("ax1", np.array([1], np.int64))])
+        w = g.op(
+            "Slice",
+            [
+                weights,
+                g.const("i0", np.array([i], np.int64)),
+                g.const("i1", np.array([i + 1], np.int64)),
+                g.const("ax1", np.array([1], np.int64)),
+            ],
+        )
         terms.append(g.op("Mul", [shifted, w]))
     out = g.op("Sum", terms)
     return g.op("Mul", [out, scale]) if scale else out
@@ -89,8 +112,13 @@ def build_denoiser_onnx(model: Denoiser, metadata: dict | None = None) -> onnx.M
     scales = g.const("scales", np.array([1, 1, 2, 2], np.float32))
     for i, seq in enumerate(model.decoder):
         lvl = len(model.widths) - 2 - i
-        x = g.op("Resize", [x, "", scales], mode="nearest", nearest_mode="floor",
-                 coordinate_transformation_mode="asymmetric")
+        x = g.op(
+            "Resize",
+            [x, "", scales],
+            mode="nearest",
+            nearest_mode="floor",
+            coordinate_transformation_mode="asymmetric",
+        )
         x = g.op("Concat", [x, skips[lvl]], axis=1)
         for block in seq:
             x = _block_onnx(g, x, block)
@@ -103,16 +131,29 @@ def build_denoiser_onnx(model: Denoiser, metadata: dict | None = None) -> onnx.M
         x = g.op("Max", [g.op("Sub", [g.op("Exp", [x]), one]), zero])
     g.nodes.append(helper.make_node("Identity", [x], [OUTPUT]))
     shape = ["batch", 3, "height", "width"]
-    graph = helper.make_graph(g.nodes, "mcnn_denoiser",
-                              [helper.make_tensor_value_info(n, TensorProto.FLOAT, shape) for n in INPUTS],
-                              [helper.make_tensor_value_info(OUTPUT, TensorProto.FLOAT, shape)], g.inits)
-    proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)],
-                              producer_name="mcnn", producer_version=__version__)
-    meta = {"mcnn_version": __version__, "kind": "denoiser", "stride": str(model.stride),
-            "config": json.dumps(model.config()), "stats": json.dumps(model.stats()),
-            "inputs": "color, albedo, normal: (N, 3, H, W) float32 linear radiance / [0,1] / [-1,1]; "
-                      "H and W multiples of the stride",
-            "quantized": str(any(isinstance(l, QuantizedLinear) for l in model.pointwise_layers()))}
+    graph = helper.make_graph(
+        g.nodes,
+        "mcnn_denoiser",
+        [helper.make_tensor_value_info(n, TensorProto.FLOAT, shape) for n in INPUTS],
+        [helper.make_tensor_value_info(OUTPUT, TensorProto.FLOAT, shape)],
+        g.inits,
+    )
+    proto = helper.make_model(
+        graph,
+        opset_imports=[helper.make_opsetid("", OPSET)],
+        producer_name="mcnn",
+        producer_version=__version__,
+    )
+    meta = {
+        "mcnn_version": __version__,
+        "kind": "denoiser",
+        "stride": str(model.stride),
+        "config": json.dumps(model.config()),
+        "stats": json.dumps(model.stats()),
+        "inputs": "color, albedo, normal: (N, 3, H, W) float32 linear radiance / [0,1] / [-1,1]; "
+        "H and W multiples of the stride",
+        "quantized": str(any(isinstance(l, QuantizedLinear) for l in model.pointwise_layers())),
+    }
     meta.update({k: str(v) for k, v in (metadata or {}).items()})
     helper.set_model_props(proto, meta)
     onnx.checker.check_model(proto, full_check=True)
@@ -135,8 +176,10 @@ class OnnxDenoiser:
 
         path = Path(path) if path else default_model_path()
         if not path.is_file():
-            raise FileNotFoundError(f"{path}: no such ONNX model (train one with "
-                                    "`mcnn-render train-denoiser`, or omit --model for the shipped one)")
+            raise FileNotFoundError(
+                f"{path}: no such ONNX model (train one with "
+                "`mcnn-render train-denoiser`, or omit --model for the shipped one)"
+            )
         try:
             proto = onnx.load(str(path))
             onnx.checker.check_model(proto)
@@ -144,16 +187,19 @@ class OnnxDenoiser:
             raise ValueError(f"{path}: not a valid ONNX model ({type(err).__name__}: {err})") from err
         self.metadata = {p.key: p.value for p in proto.metadata_props}
         if self.metadata.get("kind") != "denoiser":
-            raise ValueError(f"{path}: not an mcnn denoiser (metadata kind="
-                             f"{self.metadata.get('kind')!r}); export one with export_denoiser")
+            raise ValueError(
+                f"{path}: not an mcnn denoiser (metadata kind="
+                f"{self.metadata.get('kind')!r}); export one with export_denoiser"
+            )
         self.stride = int(self.metadata["stride"])
         options = ort.SessionOptions()
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         options.log_severity_level = 3
         if threads:
             options.intra_op_num_threads = threads
-        self.session = ort.InferenceSession(proto.SerializeToString(), options,
-                                            providers=["CPUExecutionProvider"])
+        self.session = ort.InferenceSession(
+            proto.SerializeToString(), options, providers=["CPUExecutionProvider"]
+        )
 
     def __call__(self, color, albedo, normal) -> np.ndarray:
         arrays = check_images(color, albedo, normal)
@@ -161,8 +207,12 @@ class OnnxDenoiser:
         ph, pw = (-h) % self.stride, (-w) % self.stride
         feeds = {}
         for name, a in zip(INPUTS, arrays):
-            a = np.nan_to_num(a, nan=0.0, posinf=MAX_RADIANCE if name == "color" else 1.0,
-                              neginf=-1.0 if name == "normal" else 0.0)
+            a = np.nan_to_num(
+                a,
+                nan=0.0,
+                posinf=MAX_RADIANCE if name == "color" else 1.0,
+                neginf=-1.0 if name == "normal" else 0.0,
+            )
             if ph or pw:
                 mode = "reflect" if ph < h and pw < w else "edge"
                 a = np.pad(a, ((0, ph), (0, pw), (0, 0)), mode=mode)

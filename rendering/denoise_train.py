@@ -8,6 +8,7 @@ targets, the baseline Noise2Noise is measured against.
 Checkpoints (model config, state, training config, step, losses, seconds) are
 written atomically every ``checkpoint_every`` steps.
 """
+
 from __future__ import annotations
 
 import time
@@ -18,9 +19,10 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from mcnn.train import atomic_save
+from mcnn.files import atomic_save
 
 from .denoise import MAX_RADIANCE, Denoiser, features
+
 
 @dataclass
 class DenoiserConfig:
@@ -73,13 +75,21 @@ def training_batch(views, config: DenoiserConfig, rng: np.random.Generator):
     h, w = inp.shape[-2:]
     c = min(config.crop, h, w)
     ys, xs = rng.integers(h - c + 1, size=config.batch), rng.integers(w - c + 1, size=config.batch)
-    crop = lambda t: torch.stack([t[i, :, y:y + c, x:x + c] for i, (y, x) in enumerate(zip(ys, xs))])
+
+    def crop(t):
+        return torch.stack([t[i, :, y : y + c, x : x + c] for i, (y, x) in enumerate(zip(ys, xs))])
+
     target = torch.nan_to_num(crop(tgt), nan=0.0, posinf=MAX_RADIANCE).clamp(0, MAX_RADIANCE)
     return features(crop(inp), crop(albedo), crop(normal)), target
 
 
-def train_denoiser(views: list[dict], config: DenoiserConfig, out_dir=None, progress: bool = True,
-                   model: Denoiser | None = None) -> tuple[Denoiser, dict]:
+def train_denoiser(
+    views: list[dict],
+    config: DenoiserConfig,
+    out_dir=None,
+    progress: bool = True,
+    model: Denoiser | None = None,
+) -> tuple[Denoiser, dict]:
     """Train on cached views (rendering.denoise_data); checkpoints go to out_dir atomically."""
     if not views:
         raise ValueError("no training views: generate some with rendering.denoise_data.load_views")
@@ -90,14 +100,16 @@ def train_denoiser(views: list[dict], config: DenoiserConfig, out_dir=None, prog
     if config.crop % model.stride:
         raise ValueError(f"crop={config.crop}: must be a multiple of the model's stride {model.stride}")
     opt = torch.optim.Adam(model.parameters(), lr=config.lr)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=config.lr, total_steps=config.steps,
-                                                pct_start=0.1)
+    sched = torch.optim.lr_scheduler.OneCycleLR(
+        opt, max_lr=config.lr, total_steps=config.steps, pct_start=0.1
+    )
     rng = np.random.default_rng(config.seed)
     out_dir = Path(out_dir) if out_dir else None
     losses, t0 = [], time.perf_counter()
     model.train()
-    with tqdm(range(config.steps), desc=f"train-denoiser ({config.target} targets)",
-              disable=not progress) as bar:
+    with tqdm(
+        range(config.steps), desc=f"train-denoiser ({config.target} targets)", disable=not progress
+    ) as bar:
         for step in bar:
             feat, target = training_batch(views, config, rng)
             loss = relative_l2(model.radiance(feat), target)
@@ -110,16 +122,28 @@ def train_denoiser(views: list[dict], config: DenoiserConfig, out_dir=None, prog
             losses.append(float(loss.detach()))
             bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}")
             if out_dir and ((step + 1) % config.checkpoint_every == 0 or step + 1 == config.steps):
-                save_checkpoint(model, config, step + 1, losses, out_dir / "checkpoint.pt",
-                                time.perf_counter() - t0)
+                save_checkpoint(
+                    model, config, step + 1, losses, out_dir / "checkpoint.pt", time.perf_counter() - t0
+                )
     history = {"losses": losses, "seconds": time.perf_counter() - t0, "steps": config.steps}
     return model, history
 
 
-def save_checkpoint(model: Denoiser, config: DenoiserConfig, step: int, losses, path: Path,
-                    seconds: float) -> None:
-    atomic_save({"kind": "mcnn-denoiser", "model": model.config(), "state": model.state_dict(),
-                 "train": asdict(config), "step": step, "losses": list(losses), "seconds": seconds}, path)
+def save_checkpoint(
+    model: Denoiser, config: DenoiserConfig, step: int, losses, path: Path, seconds: float
+) -> None:
+    atomic_save(
+        {
+            "kind": "mcnn-denoiser",
+            "model": model.config(),
+            "state": model.state_dict(),
+            "train": asdict(config),
+            "step": step,
+            "losses": list(losses),
+            "seconds": seconds,
+        },
+        path,
+    )
 
 
 def finished_checkpoint(path, config: DenoiserConfig) -> dict | None:
@@ -141,8 +165,9 @@ def load_checkpoint(path) -> Denoiser:
         raise FileNotFoundError(f"{path}: no such denoiser checkpoint")
     ck = torch.load(path, map_location="cpu", weights_only=False)
     if not isinstance(ck, dict) or ck.get("kind") != "mcnn-denoiser":
-        raise ValueError(f"{path}: not an mcnn denoiser checkpoint (train one with "
-                         "`mcnn-render train-denoiser`)")
+        raise ValueError(
+            f"{path}: not an mcnn denoiser checkpoint (train one with `mcnn-render train-denoiser`)"
+        )
     model = Denoiser(**ck["model"])
     model.load_state_dict(ck["state"])
     return model

@@ -6,15 +6,16 @@
   the linear values to [0, 1] times ``exposure``.
 * Metrics: RMSE, relMSE = mean((x - ref)^2 / (ref^2 + 0.01)) (Rousselle et al. 2011),
   and PSNR/SSIM of the tonemapped images via scikit-image.
-Files are written atomically (mcnn.atomic).
+Files are written atomically (mcnn.files).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
 
 import numpy as np
 
-from mcnn.atomic import atomic_open
+from mcnn.files import atomic_open
 
 
 def _array(image) -> np.ndarray:
@@ -77,7 +78,7 @@ def rmse(image, reference) -> float:
 
 def rel_mse(image, reference) -> float:
     a, b = _array(image).astype(np.float64), _array(reference).astype(np.float64)
-    return float(np.mean((a - b) ** 2 / (b ** 2 + 0.01)))
+    return float(np.mean((a - b) ** 2 / (b**2 + 0.01)))
 
 
 def psnr(image, reference) -> float:
@@ -89,5 +90,6 @@ def psnr(image, reference) -> float:
 def ssim(image, reference) -> float:
     from skimage.metrics import structural_similarity
 
-    return float(structural_similarity(srgb(_array(reference)), srgb(_array(image)),
-                                       channel_axis=2, data_range=1.0))
+    return float(
+        structural_similarity(srgb(_array(reference)), srgb(_array(image)), channel_axis=2, data_range=1.0)
+    )

@@ -8,6 +8,7 @@ counts for 0 <= a, b <= 1 (edges and corners included). Rays parallel to a plane
 cancellation-free quadratic (Press et al., Numerical Recipes, 5.6).
 All t are found in float64 per test and then the nearest hit in (t_min, t_max) wins.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -56,8 +57,8 @@ def _quad_t(packed, o, d, t_min, t_max):
     po = torch.addmm(-packed["quad_frame_p0"], o.float(), packed["quad_frame"].T)  # (o - p0) . {n, u*, v*}
     pd = d.float() @ packed["quad_frame"].T  # (N, 3Q): d . {n, u*, v*}
     t = -po[:, :q] / pd[:, :q]
-    a = po[:, q:2 * q] + t * pd[:, q:2 * q]
-    b = po[:, 2 * q:] + t * pd[:, 2 * q:]
+    a = po[:, q : 2 * q] + t * pd[:, q : 2 * q]
+    b = po[:, 2 * q :] + t * pd[:, 2 * q :]
     ok = (t > t_min.float()) & (t < t_max.float()) & (a * (1 - a) >= 0) & (b * (1 - b) >= 0)
     return torch.where(ok, t, float("inf")).double()
 
@@ -80,8 +81,13 @@ def _sphere_t(packed, o, d, t_min, t_max):
     return torch.where(hit, t, inf)
 
 
-def intersect(packed: dict, origins: torch.Tensor, directions: torch.Tensor,
-              t_min: float | torch.Tensor = 0.0, t_max: float | torch.Tensor = float("inf")) -> Hit:
+def intersect(
+    packed: dict,
+    origins: torch.Tensor,
+    directions: torch.Tensor,
+    t_min: float | torch.Tensor = 0.0,
+    t_max: float | torch.Tensor = float("inf"),
+) -> Hit:
     """Nearest hit of rays o + t d, t in (t_min, t_max); ``directions`` must be unit length.
 
     ``packed`` is a scene packed by ``rendering.integrator.prepare`` (which adds the
@@ -117,8 +123,9 @@ def intersect(packed: dict, origins: torch.Tensor, directions: torch.Tensor,
     return Hit(t, shape, normal, material)
 
 
-def occluded(packed: dict, origins: torch.Tensor, directions: torch.Tensor,
-             distance: torch.Tensor, epsilon: float) -> torch.Tensor:
+def occluded(
+    packed: dict, origins: torch.Tensor, directions: torch.Tensor, distance: torch.Tensor, epsilon: float
+) -> torch.Tensor:
     """(N,) bool: something lies on the segment (epsilon, distance - epsilon) of each ray."""
     hit = intersect(packed, origins, directions, epsilon, distance - epsilon)
     return hit.found

@@ -45,12 +45,12 @@ Status (``mcnn-render bench guiding``, README): unbiased and tested, but on the
 built-in scenes at 64x64 it is not better than unguided MIS path tracing (occluded,
 256 spp: RMSE 1.21x unguided; cornell-box: 1.02x at equal spp, 1.15x at equal time).
 """
+
 from __future__ import annotations
 
 import math
 
 import torch
-
 
 
 def square_to_hemisphere(uv: torch.Tensor) -> torch.Tensor:
@@ -91,9 +91,17 @@ class QGuide:
     Q from the paths traced (set False to render with a trained, frozen guide).
     """
 
-    def __init__(self, cell_size: float, rows: int = 8, cols: int = 16, beta: float = 0.5,
-                 constant_alpha: float | None = None, product: bool = False, learning: bool = True,
-                 prior_visits: float = 4.0):
+    def __init__(
+        self,
+        cell_size: float,
+        rows: int = 8,
+        cols: int = 16,
+        beta: float = 0.5,
+        constant_alpha: float | None = None,
+        product: bool = False,
+        learning: bool = True,
+        prior_visits: float = 4.0,
+    ):
         if not (isinstance(cell_size, (int, float)) and math.isfinite(cell_size) and cell_size > 0):
             raise ValueError(f"cell_size={cell_size}: must be a finite number > 0 (scene units)")
         if int(rows) < 1 or int(cols) < 1:
@@ -101,7 +109,9 @@ class QGuide:
         if not 0 < beta <= 1:
             raise ValueError(f"beta={beta}: the guide's share of directions must be in (0, 1]")
         if constant_alpha is not None and not 0 < constant_alpha <= 1:
-            raise ValueError(f"constant_alpha={constant_alpha}: must be in (0, 1] or None for 1 / (1 + visits)")
+            raise ValueError(
+                f"constant_alpha={constant_alpha}: must be in (0, 1] or None for 1 / (1 + visits)"
+            )
         self.cell_size, self.rows, self.cols, self.beta = float(cell_size), int(rows), int(cols), beta
         if not (math.isfinite(prior_visits) and prior_visits >= 0):
             raise ValueError(f"prior_visits={prior_visits}: must be a finite number >= 0")
@@ -116,7 +126,7 @@ class QGuide:
         self._refresh()
 
     @classmethod
-    def for_scene(cls, scene, cell_size: float | None = None, **kw) -> "QGuide":
+    def for_scene(cls, scene, cell_size: float | None = None, **kw) -> QGuide:
         """The guide ``mcnn-render render --guiding q-learning`` uses: cells of
         ``cell_size`` (default: the scene's extent / 8), other options as given."""
         return cls(cell_size or scene.extent() / 8, **kw)
@@ -180,7 +190,9 @@ class QGuide:
         each cell's sum_k Q_k C_k from Q (after every update)."""
         q, v0 = self.Q, self.prior_visits
         if v0 > 0:  # shrink every patch towards its cell's mean target, by visits
-            cell_mean = (self.Q * self.visits).sum(1, keepdim=True) / self.visits.sum(1, keepdim=True).clamp(min=1)
+            cell_mean = (self.Q * self.visits).sum(1, keepdim=True) / self.visits.sum(1, keepdim=True).clamp(
+                min=1
+            )
             q = (self.visits * self.Q + v0 * cell_mean) / (self.visits + v0)
         q = q * self.cos_integral if self.product else q
         total = q.sum(dim=1, keepdim=True)
@@ -247,8 +259,17 @@ class QGuide:
         self._refresh()
 
     def stats(self) -> dict:
-        return {"cells": int(self.Q.shape[0]), "patches_per_cell": self.n,
-                "bytes": int(self.Q.numel() * 8 * 2 + self.P.numel() * 8 + self.cdf_flat.numel() * 8
-                             + self.keys.numel() * 16 + self.irradiance.numel() * 8),
-                "cell_size": self.cell_size, "beta": self.beta,
-                "visits": int(self.visits.sum())}
+        return {
+            "cells": int(self.Q.shape[0]),
+            "patches_per_cell": self.n,
+            "bytes": int(
+                self.Q.numel() * 8 * 2
+                + self.P.numel() * 8
+                + self.cdf_flat.numel() * 8
+                + self.keys.numel() * 16
+                + self.irradiance.numel() * 8
+            ),
+            "cell_size": self.cell_size,
+            "beta": self.beta,
+            "visits": int(self.visits.sum()),
+        }

@@ -18,12 +18,12 @@ Rays are traced for a whole wavefront (chunk of camera samples) at once with mas
 for the active paths. Ray origins move off surfaces by ``1e-4`` times the scene's
 extent along the side of the normal they leave from.
 """
+
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-
 import time
+from dataclasses import dataclass
 
 import torch
 from tqdm.auto import tqdm
@@ -105,13 +105,17 @@ def _sample_emitters(packed, u: torch.Tensor):
     lo = torch.where(pick > 0, cdf[(pick - 1).clamp(min=0)], torch.zeros_like(u[:, 2]))
     v = ((u[:, 2] - lo) / (cdf[pick] - lo)).clamp(0, 1)  # reuse u2 inside the chosen interval
     q = em[pick]
-    y = (packed["quad_p0"].double()[q] + v[:, None] * packed["quad_u"].double()[q]
-         + u[:, 3:4] * packed["quad_v"].double()[q])
+    y = (
+        packed["quad_p0"].double()[q]
+        + v[:, None] * packed["quad_u"].double()[q]
+        + u[:, 3:4] * packed["quad_v"].double()[q]
+    )
     return y, packed["quad_n"].double()[q], packed["quad_material"][q], 1.0 / total
 
 
-def trace(scene, packed, settings: RenderSettings, pixel: torch.Tensor, sample: torch.Tensor,
-          sampler, guide=None) -> dict:
+def trace(
+    scene, packed, settings: RenderSettings, pixel: torch.Tensor, sample: torch.Tensor, sampler, guide=None
+) -> dict:
     """Radiance and statistics of one camera path per (pixel, sample).
 
     With a ``guide`` (rendering.guiding.QGuide) the next direction is drawn from
@@ -165,7 +169,7 @@ def trace(scene, packed, settings: RenderSettings, pixel: torch.Tensor, sample: 
             w = torch.zeros_like(t)
         else:
             p_light = (t * t) / (cos_in.abs().clamp(min=1e-12) * float(packed["emitter_area"]))
-            w = pdf_bsdf[idx] ** 2 / (pdf_bsdf[idx] ** 2 + p_light ** 2)
+            w = pdf_bsdf[idx] ** 2 / (pdf_bsdf[idx] ** 2 + p_light**2)
         L[idx] += beta[idx] * le * w[:, None]
         if depth == 0:
             albedo[idx], normal[idx] = rho, ns
@@ -206,7 +210,7 @@ def trace(scene, packed, settings: RenderSettings, pixel: torch.Tensor, sample: 
                     if guide is not None:
                         local = torch.stack([(wl[k] * tan[k]).sum(1), (wl[k] * bit[k]).sum(1), cos_x[k]], 1)
                         p_b = guide.beta * guide.pdf(cell[k], local) + (1 - guide.beta) * p_b
-                    contrib = contrib * (p_light ** 2 / (p_light ** 2 + p_b ** 2))[:, None]
+                    contrib = contrib * (p_light**2 / (p_light**2 + p_b**2))[:, None]
                 L[idx[k]] += contrib
         # -- the next direction: cosine sampling, or the guide mixture
         if guide is None:
@@ -295,8 +299,10 @@ def render(scene, settings: RenderSettings, progress: bool = False, guide=None) 
                 finite = torch.isfinite(out["L"]).all(1)
                 if not finite.all():
                     bad = int(pixel[~finite][0])
-                    raise RuntimeError(f"non-finite radiance at pixel {bad} (row {bad // settings.width}, "
-                                       f"column {bad % settings.width}), sample {int(sample[~finite][0])}")
+                    raise RuntimeError(
+                        f"non-finite radiance at pixel {bad} (row {bad // settings.width}, "
+                        f"column {bad % settings.width}), sample {int(sample[~finite][0])}"
+                    )
                 total.index_add_(0, pixel, out["L"])
                 albedo.index_add_(0, pixel, out["albedo"])
                 normal.index_add_(0, pixel, out["normal"])
@@ -308,11 +314,24 @@ def render(scene, settings: RenderSettings, progress: bool = False, guide=None) 
     rays = paths + segments  # camera rays plus one ray per bounce (shadow rays not counted)
     shape = (settings.height, settings.width, 3)
     normal = normal / torch.linalg.norm(normal, dim=1, keepdim=True).clamp(min=1e-12)
-    stats = {"seconds": seconds, "spp": settings.spp, "width": settings.width,
-             "height": settings.height, "samples_per_second": paths / seconds,
-             "rays_per_second": rays / seconds, "zero_contribution_fraction": zero / paths,
-             "mean_path_length": segments / paths, "max_depth": settings.max_depth,
-             "strategy": settings.strategy, "sampler": settings.sampler, "seed": settings.seed,
-             "guiding": None if guide is None else {"method": "q-learning", **guide.stats()}}
-    return RenderResult((total / settings.spp).reshape(shape), (albedo / settings.spp).reshape(shape),
-                        normal.reshape(shape), stats)
+    stats = {
+        "seconds": seconds,
+        "spp": settings.spp,
+        "width": settings.width,
+        "height": settings.height,
+        "samples_per_second": paths / seconds,
+        "rays_per_second": rays / seconds,
+        "zero_contribution_fraction": zero / paths,
+        "mean_path_length": segments / paths,
+        "max_depth": settings.max_depth,
+        "strategy": settings.strategy,
+        "sampler": settings.sampler,
+        "seed": settings.seed,
+        "guiding": None if guide is None else {"method": "q-learning", **guide.stats()},
+    }
+    return RenderResult(
+        (total / settings.spp).reshape(shape),
+        (albedo / settings.spp).reshape(shape),
+        normal.reshape(shape),
+        stats,
+    )

@@ -13,6 +13,7 @@ same image bit for bit.
   (seed, pixel, set, dimension). Within one dimension set the points of a pixel are
   a scrambled (0, 2)-sequence in the first two dimensions.
 """
+
 from __future__ import annotations
 
 import torch
@@ -59,8 +60,9 @@ class IndependentSampler:
 
     def get(self, pixel: torch.Tensor, sample: torch.Tensor, dim_set: int, count: int) -> torch.Tensor:
         """(N, count) uniforms for dimension set ``dim_set`` of the given (pixel, sample)."""
-        return torch.stack([uniform_from_hash(self.seed, pixel, sample, dim_set, k)
-                            for k in range(count)], dim=1)
+        return torch.stack(
+            [uniform_from_hash(self.seed, pixel, sample, dim_set, k) for k in range(count)], dim=1
+        )
 
 
 class SobolSampler:

@@ -12,6 +12,7 @@ Scenes load from JSON (``scene_from_dict`` / ``load_scene``) and are validated w
 the value enters: a degenerate shape, a non-finite number, a reflectance outside
 [0, 1] or an emitter with negative radiance is an error naming the shape.
 """
+
 from __future__ import annotations
 
 import json
@@ -44,8 +45,7 @@ def _matrix(value, what: str) -> torch.Tensor:
     if m.shape == (3, 4):
         m = torch.cat([m, torch.tensor([[0.0, 0.0, 0.0, 1.0]], dtype=torch.float64)])
     if m.shape != (4, 4) or not torch.isfinite(m).all():
-        raise SceneError(f"{what}: expected a finite 3x4 or 4x4 row-major matrix, got shape "
-                         f"{tuple(m.shape)}")
+        raise SceneError(f"{what}: expected a finite 3x4 or 4x4 row-major matrix, got shape {tuple(m.shape)}")
     if abs(float(torch.linalg.det(m[:3, :3]))) < 1e-12:
         raise SceneError(f"{what}: the matrix is singular (a degenerate shape)")
     return m
@@ -85,7 +85,7 @@ class Quad:
     material: str
 
     @classmethod
-    def from_to_world(cls, to_world, material: str, what: str = "rectangle") -> "Quad":
+    def from_to_world(cls, to_world, material: str, what: str = "rectangle") -> Quad:
         """Mitsuba's rectangle: [-1, 1]^2 x {0} (normal +z) mapped by ``to_world``."""
         m = _matrix(to_world, what)
         corner = m @ torch.tensor([-1.0, -1.0, 0.0, 1.0], dtype=torch.float64)
@@ -94,8 +94,13 @@ class Quad:
         n = torch.linalg.inv(m[:3, :3]).T @ torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
         if torch.linalg.norm(torch.linalg.cross(u, v)) < 1e-12:
             raise SceneError(f"{what}: zero area")
-        return cls(tuple(corner[:3].tolist()), tuple(u.tolist()), tuple(v.tolist()),
-                   tuple((n / torch.linalg.norm(n)).tolist()), material)
+        return cls(
+            tuple(corner[:3].tolist()),
+            tuple(u.tolist()),
+            tuple(v.tolist()),
+            tuple((n / torch.linalg.norm(n)).tolist()),
+            material,
+        )
 
     @property
     def area(self) -> float:
@@ -150,8 +155,10 @@ class Camera:
         if not 0 < self.vfov_degrees < 180:
             raise SceneError(f"camera vfov_degrees={self.vfov_degrees}: expected (0, 180)")
         forward = torch.tensor(self.target) - torch.tensor(self.origin)
-        if torch.linalg.norm(forward) < 1e-12 or torch.linalg.norm(
-                torch.linalg.cross(forward, torch.tensor(self.up))) < 1e-12:
+        if (
+            torch.linalg.norm(forward) < 1e-12
+            or torch.linalg.norm(torch.linalg.cross(forward, torch.tensor(self.up))) < 1e-12
+        ):
             raise SceneError("camera: target must differ from origin and up must not be parallel to the view")
 
 
@@ -166,8 +173,10 @@ class Scene:
     def __post_init__(self):
         for shape in [*self.quads, *self.spheres]:
             if shape.material not in self.materials:
-                raise SceneError(f"shape uses material {shape.material!r}, which the scene does not "
-                                 f"define (materials: {', '.join(self.materials)})")
+                raise SceneError(
+                    f"shape uses material {shape.material!r}, which the scene does not "
+                    f"define (materials: {', '.join(self.materials)})"
+                )
         for s in self.spheres:
             if self.materials[s.material].emits:
                 raise SceneError("emissive spheres are not supported; use an emissive rectangle")
@@ -180,8 +189,10 @@ class Scene:
         mat = {n: i for i, n in enumerate(names)}
         t = lambda rows, width: torch.tensor(rows, dtype=dtype).reshape(-1, width)  # noqa: E731
         return {
-            "quad_p0": t([q.p0 for q in self.quads], 3), "quad_u": t([q.u for q in self.quads], 3),
-            "quad_v": t([q.v for q in self.quads], 3), "quad_n": t([q.normal for q in self.quads], 3),
+            "quad_p0": t([q.p0 for q in self.quads], 3),
+            "quad_u": t([q.u for q in self.quads], 3),
+            "quad_v": t([q.v for q in self.quads], 3),
+            "quad_n": t([q.normal for q in self.quads], 3),
             "quad_area": t([q.area for q in self.quads], 1).flatten(),
             "quad_material": torch.tensor([mat[q.material] for q in self.quads], dtype=torch.int64),
             "sphere_center": t([s.center for s in self.spheres], 3),
@@ -189,15 +200,19 @@ class Scene:
             "sphere_material": torch.tensor([mat[s.material] for s in self.spheres], dtype=torch.int64),
             "reflectance": t([self.materials[n].reflectance for n in names], 3),
             "emission": t([self.materials[n].emission for n in names], 3),
-            "emitters": torch.tensor([i for i, q in enumerate(self.quads)
-                                      if self.materials[q.material].emits], dtype=torch.int64),
+            "emitters": torch.tensor(
+                [i for i, q in enumerate(self.quads) if self.materials[q.material].emits], dtype=torch.int64
+            ),
             "scale": self.extent(),
         }
 
     def extent(self) -> float:
         """Largest coordinate magnitude of the geometry (for ray offsets)."""
-        pts = [c for q in self.quads for c in (q.p0, tuple(a + b for a, b in zip(q.p0, q.u)),
-                                               tuple(a + b for a, b in zip(q.p0, q.v)))]
+        pts = [
+            c
+            for q in self.quads
+            for c in (q.p0, tuple(a + b for a, b in zip(q.p0, q.u)), tuple(a + b for a, b in zip(q.p0, q.v)))
+        ]
         pts += [tuple(c + s.radius for c in s.center) for s in self.spheres]
         return max(max(abs(x) for p in pts for x in p), 1e-6)
 

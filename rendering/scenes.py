@@ -14,6 +14,7 @@
 * ``furnace``: a closed cube of albedo 0.5 whose every face also emits Le = 1; the
   radiance is Le / (1 - rho) = 2 everywhere (the analytic test).
 """
+
 from __future__ import annotations
 
 import copy
@@ -45,10 +46,16 @@ CORNELL_BOX = {
         _rect([[0, 0, -1, 1], [0, 1, 0, 0], [1, 0, 0, 0]], "green"),  # right wall (x = +1)
         _rect([[0, 0, 1, -1], [0, 1, 0, 0], [-1, 0, 0, 0]], "red"),  # left wall (x = -1)
         _rect([[0.23, 0, 0, 0], [0, 0, -0.19, 0.99], [0, 0.19, 0, 0.01]], "light"),
-        {"type": "cube", "material": "white",  # small box
-         "to_world": [[0.286891, 0, -0.087712, 0.335], [0, 0.3, 0, -0.7], [0.087712, 0, 0.286891, 0.38]]},
-        {"type": "cube", "material": "white",  # large box
-         "to_world": [[0.28491, 0, 0.093949, -0.33], [0, 0.61, 0, -0.4], [-0.093949, 0, 0.28491, -0.28]]},
+        {
+            "type": "cube",
+            "material": "white",  # small box
+            "to_world": [[0.286891, 0, -0.087712, 0.335], [0, 0.3, 0, -0.7], [0.087712, 0, 0.286891, 0.38]],
+        },
+        {
+            "type": "cube",
+            "material": "white",  # large box
+            "to_world": [[0.28491, 0, 0.093949, -0.33], [0, 0.61, 0, -0.4], [-0.093949, 0, 0.28491, -0.28]],
+        },
     ],
     "camera": {"origin": [0, 0, 3.9], "target": [0, 0, 0], "up": [0, 1, 0], "vfov_degrees": 39.3077},
 }
@@ -60,15 +67,39 @@ def _occluded() -> dict:
     shade_y, top = 0.95, 1.0  # shade centre height; the ceiling
     d["shapes"] += [
         # the shade: x in [-0.5, 0.5], z in [-0.45, 0.5], 0.01 thick
-        {"type": "cube", "material": "white",
-         "to_world": [[0.5, 0, 0, 0], [0, 0.005, 0, shade_y], [0, 0, 0.475, 0.025]]},
+        {
+            "type": "cube",
+            "material": "white",
+            "to_world": [[0.5, 0, 0, 0], [0, 0.005, 0, shade_y], [0, 0, 0.475, 0.025]],
+        },
         # side panels from the shade up to the ceiling: left (x = -0.5), right, front (z = 0.5)
-        {"type": "cube", "material": "white",
-         "to_world": [[0.005, 0, 0, -0.5], [0, (top - shade_y) / 2, 0, (top + shade_y) / 2], [0, 0, 0.475, 0.025]]},
-        {"type": "cube", "material": "white",
-         "to_world": [[0.005, 0, 0, 0.5], [0, (top - shade_y) / 2, 0, (top + shade_y) / 2], [0, 0, 0.475, 0.025]]},
-        {"type": "cube", "material": "white",
-         "to_world": [[0.5, 0, 0, 0], [0, (top - shade_y) / 2, 0, (top + shade_y) / 2], [0, 0, 0.005, 0.5]]},
+        {
+            "type": "cube",
+            "material": "white",
+            "to_world": [
+                [0.005, 0, 0, -0.5],
+                [0, (top - shade_y) / 2, 0, (top + shade_y) / 2],
+                [0, 0, 0.475, 0.025],
+            ],
+        },
+        {
+            "type": "cube",
+            "material": "white",
+            "to_world": [
+                [0.005, 0, 0, 0.5],
+                [0, (top - shade_y) / 2, 0, (top + shade_y) / 2],
+                [0, 0, 0.475, 0.025],
+            ],
+        },
+        {
+            "type": "cube",
+            "material": "white",
+            "to_world": [
+                [0.5, 0, 0, 0],
+                [0, (top - shade_y) / 2, 0, (top + shade_y) / 2],
+                [0, 0, 0.005, 0.5],
+            ],
+        },
     ]
     return d
 

@@ -53,14 +53,17 @@ def test_read_idx_raw_and_gzip(tmp_path):
     np.testing.assert_array_equal(read_idx(tmp_path / "f.idx"), f)
 
 
-@pytest.mark.parametrize("mutate,match", [
-    (lambda b: b"\x01\x00" + b[2:], "not an IDX file"),
-    (lambda b: b[:2] + b"\x07" + b[3:], "unknown IDX dtype code 0x07"),
-    (lambda b: b[:-5], "truncated"),
-    (lambda b: b + b"\x00", "trailing bytes"),
-    (lambda b: b[:6], "truncated IDX header"),
-    (lambda b: b"", "not an IDX file"),
-])
+@pytest.mark.parametrize(
+    "mutate,match",
+    [
+        (lambda b: b"\x01\x00" + b[2:], "not an IDX file"),
+        (lambda b: b[:2] + b"\x07" + b[3:], "unknown IDX dtype code 0x07"),
+        (lambda b: b[:-5], "truncated"),
+        (lambda b: b + b"\x00", "trailing bytes"),
+        (lambda b: b[:6], "truncated IDX header"),
+        (lambda b: b"", "not an IDX file"),
+    ],
+)
 def test_corrupt_idx_names_file_and_problem(tmp_path, mutate, match):
     path = tmp_path / "bad-images-idx3-ubyte"
     path.write_bytes(mutate(idx_bytes(np.zeros((3, 4, 4), np.uint8))))
@@ -104,7 +107,9 @@ def test_missing_without_download_is_clear(isolated):
 
 class _Server:
     def __init__(self, root: Path):
-        handler = lambda *a, **k: http.server.SimpleHTTPRequestHandler(*a, directory=str(root), **k)
+        def handler(*a, **k):
+            return http.server.SimpleHTTPRequestHandler(*a, directory=str(root), **k)
+
         http.server.SimpleHTTPRequestHandler.log_message = lambda *a: None
         self.httpd = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
         self.url = f"http://127.0.0.1:{self.httpd.server_address[1]}/"
@@ -122,8 +127,9 @@ class _Server:
 def test_download_from_local_server_verifies_sha256(isolated):
     served = isolated / "www"
     blobs = write_split(served)
-    spec = IDXDatasetSpec(name="toy", files=data._IDX_FILES,
-                          sha256={k: hashlib.sha256(v).hexdigest() for k, v in blobs.items()})
+    spec = IDXDatasetSpec(
+        name="toy", files=data._IDX_FILES, sha256={k: hashlib.sha256(v).hexdigest() for k, v in blobs.items()}
+    )
     with _Server(served) as server:
         spec = replace(spec, mirrors=(server.url,))
         train, test = load_idx_dataset(spec)
@@ -136,8 +142,9 @@ def test_corrupted_download_is_rejected_and_next_mirror_used(isolated):
     good, bad = isolated / "good", isolated / "bad"
     blobs = write_split(good)
     write_split(bad, seed=99)  # same names, other bytes: a corrupt mirror
-    spec = IDXDatasetSpec(name="toy", files=data._IDX_FILES,
-                          sha256={k: hashlib.sha256(v).hexdigest() for k, v in blobs.items()})
+    spec = IDXDatasetSpec(
+        name="toy", files=data._IDX_FILES, sha256={k: hashlib.sha256(v).hexdigest() for k, v in blobs.items()}
+    )
     with _Server(bad) as b:
         with pytest.raises(DatasetError, match="SHA-256 .* does not match"):
             data.download(replace(spec, mirrors=(b.url,)))
@@ -149,8 +156,12 @@ def test_corrupted_download_is_rejected_and_next_mirror_used(isolated):
 
 
 def test_unreachable_mirror_is_clear(isolated):
-    spec = IDXDatasetSpec(name="toy", files=data._IDX_FILES, mirrors=("http://127.0.0.1:9/",),
-                          sha256={f: "0" * 64 for pair in data._IDX_FILES.values() for f in pair})
+    spec = IDXDatasetSpec(
+        name="toy",
+        files=data._IDX_FILES,
+        mirrors=("http://127.0.0.1:9/",),
+        sha256={f: "0" * 64 for pair in data._IDX_FILES.values() for f in pair},
+    )
     with pytest.raises(DatasetError, match="could not download toy file train-images"):
         data.download(spec, timeout=2)
 

@@ -5,16 +5,19 @@ import pytest
 import torch
 
 from rendering.denoise import Denoiser, default_model_path, denoise_torch, level_stats, sample_weights
+from rendering.denoise_data import DataSpec, generation_cost, load_views
 from rendering.denoise_onnx import OnnxDenoiser, export_denoiser
 from rendering.denoise_train import DenoiserConfig, load_checkpoint, relative_l2, train_denoiser
-from rendering.denoise_data import DataSpec, generation_cost, load_views
 from rendering.film import read_exr, rel_mse, write_exr
 
 
 def _images(h, w, seed=0, scale=3.0):
     rng = np.random.default_rng(seed)
-    return (rng.gamma(1.0, scale / 3, (h, w, 3)).astype(np.float32), rng.random((h, w, 3), dtype=np.float32),
-            (rng.random((h, w, 3), dtype=np.float32) * 2 - 1))
+    return (
+        rng.gamma(1.0, scale / 3, (h, w, 3)).astype(np.float32),
+        rng.random((h, w, 3), dtype=np.float32),
+        (rng.random((h, w, 3), dtype=np.float32) * 2 - 1),
+    )
 
 
 @pytest.fixture(scope="module")
@@ -41,13 +44,21 @@ def test_sampled_model_has_integer_levels_and_matches_in_ort(small_model, tmp_pa
     stats = level_stats(tern)
     assert 0 < stats["unit_level_fraction"] <= 1 and stats["max_level"] >= 1
     # with one sample per neuron every row is ternary
-    assert all(bool(l.ternary_rows().all()) for l in sample_weights(small_model, samples_per_neuron=1)
-               .pointwise_layers() if isinstance(l, QuantizedLinear))
+    assert all(
+        bool(l.ternary_rows().all())
+        for l in sample_weights(small_model, samples_per_neuron=1).pointwise_layers()
+        if isinstance(l, QuantizedLinear)
+    )
     # unbiased: the mean of many sampled weights approaches the trained ones
     layer = small_model.pointwise_layers()[1]
     with torch.no_grad():
-        mean = sum(sample_weights(small_model, seed=s).pointwise_layers()[1].dense_weight() for s in range(200)) / 200
-        assert float((mean - layer.dense_weight()).abs().max()) < 0.2 * float(layer.dense_weight().abs().max())
+        mean = (
+            sum(sample_weights(small_model, seed=s).pointwise_layers()[1].dense_weight() for s in range(200))
+            / 200
+        )
+        assert float((mean - layer.dense_weight()).abs().max()) < 0.2 * float(
+            layer.dense_weight().abs().max()
+        )
     color, albedo, normal = _images(20, 24, seed=1)
     out = OnnxDenoiser(export_denoiser(tern, tmp_path / "t.onnx"))(color, albedo, normal)
     np.testing.assert_allclose(out, denoise_torch(tern, color, albedo, normal), rtol=1e-4, atol=1e-5)
@@ -68,10 +79,15 @@ def test_fireflies_hdr_nan_inf_and_black_images_stay_finite(small_model, tmp_pat
             assert np.isfinite(out).all() and (out >= 0).all()
 
 
-@pytest.mark.parametrize("shapes, match", [(((8, 8, 3), (8, 9, 3), (8, 8, 3)), "sizes differ"),
-                                           (((8, 8, 3), (8, 8, 4), (8, 8, 3)), "albedo"),
-                                           (((8, 8), (8, 8, 3), (8, 8, 3)), "color"),
-                                           (((0, 8, 3), (0, 8, 3), (0, 8, 3)), "empty")])
+@pytest.mark.parametrize(
+    "shapes, match",
+    [
+        (((8, 8, 3), (8, 9, 3), (8, 8, 3)), "sizes differ"),
+        (((8, 8, 3), (8, 8, 4), (8, 8, 3)), "albedo"),
+        (((8, 8), (8, 8, 3), (8, 8, 3)), "color"),
+        (((0, 8, 3), (0, 8, 3), (0, 8, 3)), "empty"),
+    ],
+)
 def test_mismatched_or_malformed_aovs_are_clear_errors(small_model, tmp_path, shapes, match):
     session = OnnxDenoiser(export_denoiser(small_model, tmp_path / "d.onnx"))
     arrays = [np.zeros(s, np.float32) for s in shapes]
@@ -96,9 +112,12 @@ def test_relative_l2_is_minimised_by_the_mean():
 def tiny_views(tmp_path_factory):
     patch = pytest.MonkeyPatch()
     patch.setenv("XDG_CACHE_HOME", str(tmp_path_factory.mktemp("cache")))
-    train = load_views(DataSpec(name="train", views=6, size=16, input_spp=(2, 8), clean_spp=256), progress=False)
-    held = load_views(DataSpec(name="heldout", views=2, size=16, input_spp=(2, 8), clean_spp=1024),
-                      progress=False)
+    train = load_views(
+        DataSpec(name="train", views=6, size=16, input_spp=(2, 8), clean_spp=256), progress=False
+    )
+    held = load_views(
+        DataSpec(name="heldout", views=2, size=16, input_spp=(2, 8), clean_spp=1024), progress=False
+    )
     yield train, held
     patch.undo()
 
@@ -115,24 +134,38 @@ def test_views_are_cached_deterministic_and_costed(tiny_views):
     assert cost["clean_over_one_noisy_target"]["2"] > cost["clean_over_one_noisy_target"]["8"] > 1
     no_clean = [{k: v for k, v in view.items() if k != "clean"} for view in train]
     with pytest.raises(ValueError, match="clean targets"):
-        train_denoiser(no_clean, DenoiserConfig(target="clean", steps=1, crop=16, widths=(8, 16)), progress=False)
+        train_denoiser(
+            no_clean, DenoiserConfig(target="clean", steps=1, crop=16, widths=(8, 16)), progress=False
+        )
     assert not np.array_equal(held[0]["clean"], train[0]["clean"])
 
 
 def test_a_tiny_model_trained_noise2noise_lowers_the_error(tiny_views, tmp_path):
     train, held = tiny_views
-    config = DenoiserConfig(target="noisy", steps=200, batch=8, crop=16, lr=5e-3, widths=(8, 16),
-                            density=0.5, seed=0, checkpoint_every=100)
+    config = DenoiserConfig(
+        target="noisy",
+        steps=200,
+        batch=8,
+        crop=16,
+        lr=5e-3,
+        widths=(8, 16),
+        density=0.5,
+        seed=0,
+        checkpoint_every=100,
+    )
     model, history = train_denoiser(train, config, tmp_path, progress=False)
     assert len(history["losses"]) == 200 and np.isfinite(history["losses"]).all()
     before = np.mean([rel_mse(v["noisy_a_2"], v["clean"]) for v in held])
-    after = np.mean([rel_mse(denoise_torch(model, v["noisy_a_2"], v["albedo"], v["normal"]), v["clean"])
-                     for v in held])
+    after = np.mean(
+        [rel_mse(denoise_torch(model, v["noisy_a_2"], v["albedo"], v["normal"]), v["clean"]) for v in held]
+    )
     assert after < 0.8 * before, (before, after)
     restored = load_checkpoint(tmp_path / "checkpoint.pt")
     v = held[0]
-    np.testing.assert_allclose(denoise_torch(restored, v["noisy_a_2"], v["albedo"], v["normal"]),
-                               denoise_torch(model, v["noisy_a_2"], v["albedo"], v["normal"]))
+    np.testing.assert_allclose(
+        denoise_torch(restored, v["noisy_a_2"], v["albedo"], v["normal"]),
+        denoise_torch(model, v["noisy_a_2"], v["albedo"], v["normal"]),
+    )
 
 
 def test_bad_checkpoint_and_model_files(tmp_path):
@@ -158,14 +191,36 @@ def test_shipped_model_and_denoise_cli(tmp_path, capsys):
     color, albedo, normal = _images(20, 30, scale=1.0)
     for name, img in (("noisy", color), ("albedo", albedo), ("normal", normal)):
         write_exr(tmp_path / f"{name}.exr", img)
-    rc = main(["denoise", "--in", str(tmp_path / "noisy.exr"), "--albedo", str(tmp_path / "albedo.exr"),
-               "--normal", str(tmp_path / "normal.exr"), "--out", str(tmp_path / "clean.exr")])
+    rc = main(
+        [
+            "denoise",
+            "--in",
+            str(tmp_path / "noisy.exr"),
+            "--albedo",
+            str(tmp_path / "albedo.exr"),
+            "--normal",
+            str(tmp_path / "normal.exr"),
+            "--out",
+            str(tmp_path / "clean.exr"),
+        ]
+    )
     assert rc == 0 and (tmp_path / "clean.png").is_file()
     out = read_exr(tmp_path / "clean.exr")
     assert out.shape == (20, 30, 3) and np.isfinite(out).all()
     write_exr(tmp_path / "small.exr", albedo[:10])
-    rc = main(["denoise", "--in", str(tmp_path / "noisy.exr"), "--albedo", str(tmp_path / "small.exr"),
-               "--normal", str(tmp_path / "normal.exr"), "--out", str(tmp_path / "c2.exr")])
+    rc = main(
+        [
+            "denoise",
+            "--in",
+            str(tmp_path / "noisy.exr"),
+            "--albedo",
+            str(tmp_path / "small.exr"),
+            "--normal",
+            str(tmp_path / "normal.exr"),
+            "--out",
+            str(tmp_path / "c2.exr"),
+        ]
+    )
     assert rc == 2 and "sizes differ" in capsys.readouterr().err
 
 
@@ -174,14 +229,43 @@ def test_train_denoiser_and_bench_denoise_cli(tmp_path, monkeypatch):
 
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     data = ["--views", "2", "--size", "16", "--input-spp", "2,4", "--clean-spp", "8"]
-    rc = main(["train-denoiser", *data, "--steps", "5", "--widths", "8,16", "--crop", "16",
-               "--out", str(tmp_path / "run"), "--no-progress"])
+    rc = main(
+        [
+            "train-denoiser",
+            *data,
+            "--steps",
+            "5",
+            "--widths",
+            "8,16",
+            "--crop",
+            "16",
+            "--out",
+            str(tmp_path / "run"),
+            "--no-progress",
+        ]
+    )
     assert rc == 0
     report = json.loads((tmp_path / "run" / "train.json").read_text())
     assert report["data_cost"]["views"] == 2 and (tmp_path / "run" / "checkpoint.pt").is_file()
     assert OnnxDenoiser(tmp_path / "run" / "model.onnx").metadata["target"] == "noisy"
-    rc = main(["bench", "denoise", *data, "--heldout-views", "1", "--heldout-clean-spp", "16", "--steps", "3",
-               "--out", str(tmp_path / "bench"), "--runs", str(tmp_path / "runs"), "--no-progress"])
+    rc = main(
+        [
+            "bench",
+            "denoise",
+            *data,
+            "--heldout-views",
+            "1",
+            "--heldout-clean-spp",
+            "16",
+            "--steps",
+            "3",
+            "--out",
+            str(tmp_path / "bench"),
+            "--runs",
+            str(tmp_path / "runs"),
+            "--no-progress",
+        ]
+    )
     assert rc == 0
     result = json.loads((tmp_path / "bench" / "denoise.json").read_text())
     assert set(result["summary"]["n2n_gain_over_input_db"]) == {"2", "4"}

@@ -5,8 +5,15 @@ import torch
 from torch import nn
 
 from mcnn.data import load_dataset
-from mcnn.export import (ExportError, OnnxClassifier, build_onnx, export_onnx, integer_kernels,
-                         optimized_ops, resolve_format)
+from mcnn.export import (
+    ExportError,
+    OnnxClassifier,
+    build_onnx,
+    export_onnx,
+    integer_kernels,
+    optimized_ops,
+    resolve_format,
+)
 from mcnn.layers import MLP, PathMLP
 from mcnn.models import LeNet5
 from mcnn.quantize import sample_model
@@ -24,8 +31,13 @@ def models(digits):
     train_set, test_set = digits
     out = {}
     for walk in ("dense", "sobol"):
-        m = PathMLP((64, 48, 10), walk=walk, paths_per_input=None if walk == "dense" else 6,
-                    input_mean=0.3, input_std=0.4)
+        m = PathMLP(
+            (64, 48, 10),
+            walk=walk,
+            paths_per_input=None if walk == "dense" else 6,
+            input_mean=0.3,
+            input_std=0.4,
+        )
         train(m, train_set, test_set, TrainConfig(epochs=5, lr=1e-2, batch_size=64))
         out[walk] = m
     out["sampled"] = sample_model(out["dense"], 4000, "walk", "stratified")
@@ -58,8 +70,9 @@ def test_int8_runs_integer_kernels_and_keeps_argmax(models, digits, tmp_path, na
     want = torch_logits(models[name], x).argmax(1)
     assert (got == want).mean() >= 0.99
     # per-sample activations: a sample's logits do not depend on the rest of the batch
-    sess = OnnxClassifier(export_onnx(models[name], tmp_path / "ps.onnx", "int8",
-                                      int8_activations="per-sample"))
+    sess = OnnxClassifier(
+        export_onnx(models[name], tmp_path / "ps.onnx", "int8", int8_activations="per-sample")
+    )
     np.testing.assert_array_equal(sess(x[:7])[3], sess(x[3:4])[0])
     assert (sess(x).argmax(1) == want).mean() >= 0.99
 
@@ -153,11 +166,32 @@ def test_export_cli(digits, tmp_path, capsys):
     from mcnn.cli import main
 
     run = tmp_path / "run"
-    assert main(["train", "--dataset", "digits", "--sizes", "64,32,10", "--walk", "sobol",
-                 "--paths-per-input", "4", "--epochs", "1", "--out", str(run), "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "--dataset",
+                "digits",
+                "--sizes",
+                "64,32,10",
+                "--walk",
+                "sobol",
+                "--paths-per-input",
+                "4",
+                "--epochs",
+                "1",
+                "--out",
+                str(run),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     out = tmp_path / "model.onnx"
-    assert main(["export", "--checkpoint", str(run / "checkpoint.pt"), "--format", "int8",
-                 "--out", str(out)]) == 0
+    assert (
+        main(["export", "--checkpoint", str(run / "checkpoint.pt"), "--format", "int8", "--out", str(out)])
+        == 0
+    )
     assert "ORT integer kernels: DynamicQuantizeMatMul" in capsys.readouterr().out
     sess = OnnxClassifier(out)
     assert sess.metadata["walk"] == "sobol" and sess.metadata["paths_per_input"] == "4"
@@ -182,8 +216,9 @@ def test_inference_benchmark_smoke(tmp_path):
     x = torch.rand(400, 784, generator=g)
     y = (x[:, :392].sum(1) > x[:, 392:].sum(1)).long()
     data = ArrayDataset(x, y, 10, "toy")
-    result = inference_benchmark(data, data, dataset="toy", epochs=1, batches=(2,), repeats=2,
-                                 out_dir=tmp_path, progress=False)
+    result = inference_benchmark(
+        data, data, dataset="toy", epochs=1, batches=(2,), repeats=2, out_dir=tmp_path, progress=False
+    )
     engines = {(r["network"], r["engine"]) for r in result["rows"]}
     assert ("sampled-30pct", "ort-int8") in engines and ("sobol-20", "torch") in engines
     assert all(r["argmax_agreement"] >= 0.9 for r in result["rows"])

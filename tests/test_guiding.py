@@ -36,16 +36,18 @@ def test_square_map_is_an_area_preserving_bijection():
     # the pole, the rim and the square's corners and centre map without NaN
     edge = torch.tensor([[0.5, 0.5], [0, 0], [1, 1], [0, 1], [1, 0], [0.5, 0], [0, 0.5]], dtype=torch.float64)
     assert torch.isfinite(square_to_hemisphere(edge)).all()
-    assert torch.isfinite(hemisphere_to_square(torch.tensor([[0, 0, 1.0], [1, 0, 0], [0, -1, 0]],
-                                                            dtype=torch.float64))).all()
+    assert torch.isfinite(
+        hemisphere_to_square(torch.tensor([[0, 0, 1.0], [1, 0, 0], [0, -1, 0]], dtype=torch.float64))
+    ).all()
 
 
 def test_patches_have_equal_solid_angle_and_cos_integrals_sum_to_pi():
     guide = QGuide(cell_size=1.0)
     local, dw = _hemisphere_grid(512)
     area = torch.bincount(guide.patch_of(local), minlength=guide.n).double() * dw
-    torch.testing.assert_close(area, torch.full((guide.n,), 2 * math.pi / guide.n, dtype=torch.float64),
-                               atol=2e-3, rtol=0)
+    torch.testing.assert_close(
+        area, torch.full((guide.n,), 2 * math.pi / guide.n, dtype=torch.float64), atol=2e-3, rtol=0
+    )
     assert abs(float(guide.cos_integral.sum()) - math.pi) < 1e-3
     # a direction sampled inside patch k lies in patch k
     cell = torch.full((4096,), -1, dtype=torch.int64)
@@ -61,8 +63,9 @@ def test_guide_pdf_integrates_to_one_and_matches_samples():
     local, dw = _hemisphere_grid(512)  # a grid in (cos theta, phi), independent of the patch map
     assert abs(float(guide.pdf(cell.expand(len(local)), local).sum() * dw) - 1) < 1e-4
     n = 100000
-    w, p = guide.sample(cell.expand(n), torch.rand(n, 3, generator=torch.Generator().manual_seed(0),
-                                                   dtype=torch.float64))
+    w, p = guide.sample(
+        cell.expand(n), torch.rand(n, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    )
     counts = torch.bincount(guide.patch_of(w), minlength=guide.n).double()
     probs = guide.P[cell[0]]
     keep = probs * n > 5
@@ -73,15 +76,18 @@ def test_guide_pdf_integrates_to_one_and_matches_samples():
 
 def test_guide_empty_and_unknown_cells_are_uniform_and_never_zero():
     guide = QGuide(cell_size=1.0)
-    cell = guide.cells(torch.zeros(3, 3, dtype=torch.float64), torch.tensor([[0, 0, 1.0]] * 3, dtype=torch.float64))
+    cell = guide.cells(
+        torch.zeros(3, 3, dtype=torch.float64), torch.tensor([[0, 0, 1.0]] * 3, dtype=torch.float64)
+    )
     local = torch.tensor([[0, 0, 1.0], [1, 0, 1e-9], [0.6, 0, 0.8]], dtype=torch.float64)
     uniform = torch.full((3,), 1 / (2 * math.pi), dtype=torch.float64)
     torch.testing.assert_close(guide.pdf(cell, local), uniform)
     assert guide.stats()["cells"] == 1
     # a frozen guide does not allocate: unseen cells are -1 and sampled uniformly
     guide.learning = False
-    far = guide.cells(torch.full((3, 3), 5.0, dtype=torch.float64), torch.tensor([[0, 0, 1.0]] * 3,
-                                                                                dtype=torch.float64))
+    far = guide.cells(
+        torch.full((3, 3), 5.0, dtype=torch.float64), torch.tensor([[0, 0, 1.0]] * 3, dtype=torch.float64)
+    )
     assert (far == -1).all() and guide.stats()["cells"] == 1
     torch.testing.assert_close(guide.pdf(far, local), uniform)
     assert torch.isfinite(guide.sample(far, torch.rand(3, 3, dtype=torch.float64))[0]).all()
@@ -102,11 +108,17 @@ def test_guide_zero_and_extreme_q_values():
         guide.update(torch.tensor([0]), torch.tensor([0]), torch.tensor([float("nan")], dtype=torch.float64))
 
 
-@pytest.mark.parametrize("kw, match", [({"cell_size": 0}, "cell_size"), ({"cell_size": float("nan")}, "cell_size"),
-                                       ({"cell_size": 1, "beta": 0}, "beta"),
-                                       ({"cell_size": 1, "rows": 0}, "rows"),
-                                       ({"cell_size": 1, "constant_alpha": 2}, "constant_alpha"),
-                                       ({"cell_size": 1, "prior_visits": -1}, "prior_visits")])
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        ({"cell_size": 0}, "cell_size"),
+        ({"cell_size": float("nan")}, "cell_size"),
+        ({"cell_size": 1, "beta": 0}, "beta"),
+        ({"cell_size": 1, "rows": 0}, "rows"),
+        ({"cell_size": 1, "constant_alpha": 2}, "constant_alpha"),
+        ({"cell_size": 1, "prior_visits": -1}, "prior_visits"),
+    ],
+)
 def test_bad_guide_parameters(kw, match):
     with pytest.raises(ValueError, match=match):
         QGuide(**kw)
@@ -119,8 +131,11 @@ def test_guide_q_converges_in_the_furnace():
     errors, means = [], []
     for spp in (32, 256):
         guide = QGuide(cell_size=1.0, rows=4, cols=8)
-        img = render(builtin_scene("furnace"), RenderSettings(width=8, height=8, spp=spp, max_depth=40,
-                                                              rr_depth=100, wavefront=1024), guide=guide).image
+        img = render(
+            builtin_scene("furnace"),
+            RenderSettings(width=8, height=8, spp=spp, max_depth=40, rr_depth=100, wavefront=1024),
+            guide=guide,
+        ).image
         assert abs(float(img.mean()) - 2.0) < 0.03
         seen = guide.visits > 50
         errors.append(float((guide.Q[seen] - 1.0).abs().mean()))
@@ -157,17 +172,49 @@ def test_guiding_benchmark_and_cli(tmp_path, monkeypatch, capsys):
     from rendering.cli import main
 
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
-    rc = main(["bench", "guiding", "--scenes", "cornell-box", "--size", "8", "--spp", "4,8",
-               "--reference-spp", "64", "--out", str(tmp_path), "--no-progress"])
+    rc = main(
+        [
+            "bench",
+            "guiding",
+            "--scenes",
+            "cornell-box",
+            "--size",
+            "8",
+            "--spp",
+            "4,8",
+            "--reference-spp",
+            "64",
+            "--out",
+            str(tmp_path),
+            "--no-progress",
+        ]
+    )
     assert rc == 0
     result = json.loads((tmp_path / "guiding.json").read_text())
     summary = result["summary"]["cornell-box"]
     assert set(summary["equal_spp_rmse_ratio"]) == {"4", "8"}
     assert all(math.isfinite(v) and v > 0 for v in summary["equal_time_rmse_ratio"].values())
     assert (tmp_path / "guiding.png").is_file() and (tmp_path / "guiding_images.png").is_file()
-    rc = main(["render", "--scene", "cornell-box", "--spp", "4", "--width", "8", "--height", "8",
-               "--guiding", "q-learning", "--guide-training-spp", "4", "--no-progress",
-               "--out", str(tmp_path / "g.exr")])
+    rc = main(
+        [
+            "render",
+            "--scene",
+            "cornell-box",
+            "--spp",
+            "4",
+            "--width",
+            "8",
+            "--height",
+            "8",
+            "--guiding",
+            "q-learning",
+            "--guide-training-spp",
+            "4",
+            "--no-progress",
+            "--out",
+            str(tmp_path / "g.exr"),
+        ]
+    )
     stats = json.loads((tmp_path / "g.json").read_text())
     assert rc == 0 and stats["guiding"]["cells"] > 0 and stats["guiding"]["training"]["spp"] == 4
     assert main(["render", "--guide-training-spp", "4", "--out", str(tmp_path / "x.exr")]) == 2

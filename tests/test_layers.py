@@ -8,8 +8,9 @@ from mcnn.topology import EdgeSet
 
 def random_edges(n_in, n_out, nnz, seed=0, repeats=True):
     g = torch.Generator().manual_seed(seed)
-    return EdgeSet.from_pairs(torch.randint(0, n_out, (nnz,), generator=g),
-                              torch.randint(0, n_in, (nnz,), generator=g), n_in, n_out)
+    return EdgeSet.from_pairs(
+        torch.randint(0, n_out, (nnz,), generator=g), torch.randint(0, n_in, (nnz,), generator=g), n_in, n_out
+    )
 
 
 def dense_reference(layer: PathLinear) -> nn.Linear:
@@ -135,7 +136,8 @@ def test_inference_cache_follows_parameter_updates():
         layer.weight.mul_(2.0)  # an in-place update bumps the version: the cache is rebuilt
         b = layer(x)
     torch.testing.assert_close(b - layer.bias, 2 * (a - layer.bias))
-    layer.load_state_dict({k: v * 0 for k, v in layer.state_dict().items()
-                           if k in ("weight", "bias")}, strict=False)
+    layer.load_state_dict(
+        {k: v * 0 for k, v in layer.state_dict().items() if k in ("weight", "bias")}, strict=False
+    )
     with torch.no_grad():
         assert layer(x).abs().max() == 0

@@ -1,6 +1,7 @@
 import pytest
 import torch
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from mcnn.paths import WALKS, generate_paths
 from mcnn.topology import edges_from_paths, fan_statistics
@@ -16,8 +17,12 @@ def test_deterministic_per_seed(walk):
 
 
 @settings(max_examples=40, deadline=None)
-@given(widths=st.lists(st.integers(1, 40), min_size=2, max_size=5),
-       extra=st.integers(0, 60), walk=st.sampled_from(WALKS), seed=st.integers(0, 2**16))
+@given(
+    widths=st.lists(st.integers(1, 40), min_size=2, max_size=5),
+    extra=st.integers(0, 60),
+    walk=st.sampled_from(WALKS),
+    seed=st.integers(0, 2**16),
+)
 def test_coverage_and_connectivity(widths, extra, walk, seed):
     """P >= max width covers every neuron; every edge lies on a full path."""
     p = generate_paths(widths, max(widths) + extra, walk=walk, seed=seed)
@@ -43,7 +48,7 @@ def test_sobol_power_of_two_blocks_are_permutations(m, k):
     p = generate_paths((n, n, n, n), k * n, walk="sobol", seed=7)
     assert p.num_repaired == 0
     for b in range(k):
-        block = p.indices[b * n:(b + 1) * n]
+        block = p.indices[b * n : (b + 1) * n]
         for l in range(4):
             assert torch.equal(block[:, l].sort().values, torch.arange(n))
     for e in edges_from_paths(p):
@@ -89,15 +94,21 @@ def test_paths_per_input():
     assert p.num_paths - p.num_repaired == 20
 
 
-@pytest.mark.parametrize("kwargs,match", [
-    (dict(widths=(784, 300, 10), num_paths=299), "cannot cover layer 1 of width 784|cannot cover layer 0"),
-    (dict(widths=(10, 5), num_paths=0), "num_paths=0"),
-    (dict(widths=(10, 5), paths_per_input=0), "paths_per_input=0"),
-    (dict(widths=(10,), num_paths=10), "at least two layers"),
-    (dict(widths=(10, 0, 3), num_paths=10), r"widths\[1\]=0"),
-    (dict(widths=(10, 5), num_paths=10, walk="levy"), "walk='levy'"),
-    (dict(widths=(10, 5), num_paths=10, paths_per_input=1), "exactly one"),
-])
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (
+            dict(widths=(784, 300, 10), num_paths=299),
+            "cannot cover layer 1 of width 784|cannot cover layer 0",
+        ),
+        (dict(widths=(10, 5), num_paths=0), "num_paths=0"),
+        (dict(widths=(10, 5), paths_per_input=0), "paths_per_input=0"),
+        (dict(widths=(10,), num_paths=10), "at least two layers"),
+        (dict(widths=(10, 0, 3), num_paths=10), r"widths\[1\]=0"),
+        (dict(widths=(10, 5), num_paths=10, walk="levy"), "walk='levy'"),
+        (dict(widths=(10, 5), num_paths=10, paths_per_input=1), "exactly one"),
+    ],
+)
 def test_bad_input(kwargs, match):
     widths = kwargs.pop("widths")
     with pytest.raises(ValueError, match=match):

@@ -7,9 +7,17 @@ from mcnn.cli import main
 from mcnn.data import ArrayDataset, load_dataset
 from mcnn.layers import PathMLP
 from mcnn.models import LeNet5
-from mcnn.quantize import (QuantizedLinear, QuantizedMLP, fc_density, freeze_all_but_scales,
-                           magnitude_prune, paths_for_fraction, quantization_stats, sample_model,
-                           ternarize_twn)
+from mcnn.quantize import (
+    QuantizedLinear,
+    QuantizedMLP,
+    fc_density,
+    freeze_all_but_scales,
+    magnitude_prune,
+    paths_for_fraction,
+    quantization_stats,
+    sample_model,
+    ternarize_twn,
+)
 from mcnn.train import TrainConfig, evaluate, load_checkpoint, train
 
 
@@ -106,11 +114,37 @@ def test_sample_cli_checkpoint_round_trip(trained, tmp_path):
     dense = PathMLP(**cfg)
     train(dense, train_set, test_set, TrainConfig(epochs=2), out_dir=src, model_config=cfg, dataset="digits")
     out = tmp_path / "sampled"
-    assert main(["sample", "--checkpoint", str(src / "checkpoint.pt"), "--fraction", "0.3",
-                 "--sampler", "sobol", "--seed", "0", "--out", str(out), "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "sample",
+                "--checkpoint",
+                str(src / "checkpoint.pt"),
+                "--fraction",
+                "0.3",
+                "--sampler",
+                "sobol",
+                "--seed",
+                "0",
+                "--out",
+                str(out),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     metrics = json.loads((out / "metrics.json").read_text())
-    for key in ("test_accuracy", "nnz", "dense_nnz", "density", "ternary_fraction",
-                "bits_per_weight", "paths", "sampler", "size_bytes"):
+    for key in (
+        "test_accuracy",
+        "nnz",
+        "dense_nnz",
+        "density",
+        "ternary_fraction",
+        "bits_per_weight",
+        "paths",
+        "sampler",
+        "size_bytes",
+    ):
         assert key in metrics
     assert metrics["sampler"] == "sobol" and 0.3 <= metrics["density"] < 0.34
     loaded, _ = load_checkpoint(out / "checkpoint.pt")
@@ -142,9 +176,17 @@ def test_sampling_benchmark_writes_outputs(tmp_path):
     x = torch.rand(300, 784, generator=g)
     y = (x[:, :392].sum(1) > x[:, 392:].sum(1)).long()  # a learnable toy rule
     data = ArrayDataset(x, y, 10, "toy")
-    result = sampling_benchmark(data, data, dataset="toy", architectures=("lenet-300-100", "lenet5"),
-                                fractions=(0.3,), samplers=("stratified", "sobol"), epochs=1,
-                                out_dir=tmp_path, progress=False)
+    result = sampling_benchmark(
+        data,
+        data,
+        dataset="toy",
+        architectures=("lenet-300-100", "lenet5"),
+        fractions=(0.3,),
+        samplers=("stratified", "sobol"),
+        epochs=1,
+        out_dir=tmp_path,
+        progress=False,
+    )
     methods = {(r["architecture"], r["method"], r["finetuned"]) for r in result["rows"]}
     assert ("lenet5", "sampling-sobol", True) in methods
     assert ("lenet-300-100", "magnitude-prune", False) in methods

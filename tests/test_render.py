@@ -19,8 +19,10 @@ from rendering.scenes import CORNELL_BOX, builtin_scene
 def test_white_furnace(strategy, rr_depth):
     """Closed enclosure, albedo 0.5, Le = 1 everywhere: L = Le / (1 - rho) = 2."""
     spp = 64 if rr_depth > 40 else 1024  # Russian roulette is unbiased but adds variance
-    r = render(builtin_scene("furnace"), RenderSettings(width=8, height=8, spp=spp, max_depth=40,
-                                                        rr_depth=rr_depth, strategy=strategy))
+    r = render(
+        builtin_scene("furnace"),
+        RenderSettings(width=8, height=8, spp=spp, max_depth=40, rr_depth=rr_depth, strategy=strategy),
+    )
     assert abs(float(r.image.mean()) - 2.0) < 0.02  # within 1 %
 
 
@@ -38,7 +40,7 @@ def test_cosine_sampling_pdf_and_chi_square():
     # chi-square of cos(theta) bins: P(cos < c) = c^2
     edges = np.linspace(0, 1, 21)
     counts, _ = np.histogram(w[:, 2].numpy(), edges)
-    expected = len(w) * np.diff(edges ** 2)
+    expected = len(w) * np.diff(edges**2)
     assert stats.chisquare(counts, expected).pvalue > 1e-3
     # and of phi
     phi = np.arctan2(w[:, 1].numpy(), w[:, 0].numpy())
@@ -48,8 +50,10 @@ def test_cosine_sampling_pdf_and_chi_square():
 
 def test_strategies_converge_to_the_same_image():
     scene = builtin_scene("cornell-box")
-    images = {s: render(scene, RenderSettings(width=2, height=2, spp=65536, strategy=s, seed=3)).image
-              for s in ("mis", "nee", "bsdf")}
+    images = {
+        s: render(scene, RenderSettings(width=2, height=2, spp=65536, strategy=s, seed=3)).image
+        for s in ("mis", "nee", "bsdf")
+    }
     assert rel_mse(images["nee"], images["mis"]) < 1e-3
     assert rel_mse(images["bsdf"], images["mis"]) < 1e-3
 
@@ -58,8 +62,21 @@ def test_samplers_agree_in_the_mean():
     # the directly seen light covers parts of a few pixels: with independent samples
     # its coverage is binomial noise of a few %, so average independent seeds
     scene = builtin_scene("cornell-box")
-    mean = lambda s, seed: float(render(scene, RenderSettings(width=8, height=8, spp=1024, sampler=s,  # noqa: E731
-                                                              seed=seed)).image.mean())
+
+    def mean(s, seed):
+        return float(
+            render(
+                scene,
+                RenderSettings(
+                    width=8,
+                    height=8,
+                    spp=1024,
+                    sampler=s,
+                    seed=seed,
+                ),
+            ).image.mean()
+        )
+
     sobol = mean("sobol", 5)
     independent = np.mean([mean("independent", seed) for seed in (5, 6, 7)])
     assert abs(sobol - independent) / independent < 0.02
@@ -69,8 +86,9 @@ def test_determinism_and_chunking():
     scene = builtin_scene("cornell-box")
     for sampler in ("sobol", "independent"):
         a = render(scene, RenderSettings(width=16, height=16, spp=4, sampler=sampler, seed=7)).image
-        b = render(scene, RenderSettings(width=16, height=16, spp=4, sampler=sampler, seed=7,
-                                         wavefront=100)).image
+        b = render(
+            scene, RenderSettings(width=16, height=16, spp=4, sampler=sampler, seed=7, wavefront=100)
+        ).image
         c = render(scene, RenderSettings(width=16, height=16, spp=4, sampler=sampler, seed=8)).image
         assert torch.equal(a, b) and not torch.equal(a, c)
 
@@ -144,13 +162,26 @@ def test_sobol_sampler_stratifies_each_pixel():
     assert a.shape == (10, 3) and ((a >= 0) & (a < 1)).all()
 
 
-@pytest.mark.parametrize("shape,match", [
-    ({"type": "rectangle", "to_world": [[1, 0, 0, 0], [0, 0, 0, 0], [0, 0, 1, 0]], "material": "w"}, "singular"),
-    ({"type": "rectangle", "to_world": [[float("nan"), 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0]], "material": "w"}, "finite"),
-    ({"type": "sphere", "center": [0, 0, 0], "radius": -1, "material": "w"}, "radius"),
-    ({"type": "cone", "material": "w"}, "expected type rectangle, cube or sphere"),
-    ({"type": "sphere", "center": [0, 0, 0], "radius": 1, "material": "missing"}, "does not define"),
-])
+@pytest.mark.parametrize(
+    "shape,match",
+    [
+        (
+            {"type": "rectangle", "to_world": [[1, 0, 0, 0], [0, 0, 0, 0], [0, 0, 1, 0]], "material": "w"},
+            "singular",
+        ),
+        (
+            {
+                "type": "rectangle",
+                "to_world": [[float("nan"), 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0]],
+                "material": "w",
+            },
+            "finite",
+        ),
+        ({"type": "sphere", "center": [0, 0, 0], "radius": -1, "material": "w"}, "radius"),
+        ({"type": "cone", "material": "w"}, "expected type rectangle, cube or sphere"),
+        ({"type": "sphere", "center": [0, 0, 0], "radius": 1, "material": "missing"}, "does not define"),
+    ],
+)
 def test_bad_scenes(shape, match):
     with pytest.raises(SceneError, match=match):
         scene_from_dict({"materials": {"w": {"reflectance": [0.5, 0.5, 0.5]}}, "shapes": [shape]})
@@ -158,7 +189,9 @@ def test_bad_scenes(shape, match):
 
 def test_bad_materials():
     with pytest.raises(SceneError, match="emission .* must be >= 0"):
-        scene_from_dict({"materials": {"l": {"reflectance": [0.5] * 3, "emission": [-1, 0, 0]}}, "shapes": []})
+        scene_from_dict(
+            {"materials": {"l": {"reflectance": [0.5] * 3, "emission": [-1, 0, 0]}}, "shapes": []}
+        )
     with pytest.raises(SceneError, match=r"must lie in \[0, 1\]"):
         scene_from_dict({"materials": {"l": {"reflectance": [1.5, 0, 0]}}, "shapes": []})
 
@@ -171,14 +204,43 @@ def test_exr_png_and_cli(tmp_path, capsys):
     np.testing.assert_array_equal(read_exr(tmp_path / "a.exr"), img)
     assert write_png(tmp_path / "a.png", img).read_bytes()[:4] == b"\x89PNG"
     out = tmp_path / "out" / "cornell.exr"
-    assert main(["render", "--scene", "cornell-box", "--spp", "2", "--width", "16", "--height", "12",
-                 "--sampler", "sobol", "--max-depth", "8", "--seed", "0", "--out", str(out), "--aovs",
-                 "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "render",
+                "--scene",
+                "cornell-box",
+                "--spp",
+                "2",
+                "--width",
+                "16",
+                "--height",
+                "12",
+                "--sampler",
+                "sobol",
+                "--max-depth",
+                "8",
+                "--seed",
+                "0",
+                "--out",
+                str(out),
+                "--aovs",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     assert read_exr(out).shape == (12, 16, 3)
     assert (tmp_path / "out" / "cornell.albedo.exr").exists() and (tmp_path / "out" / "cornell.png").exists()
     meta = json.loads((tmp_path / "out" / "cornell.json").read_text())
-    for key in ("seconds", "spp", "samples_per_second", "rays_per_second",
-                "zero_contribution_fraction", "mean_path_length"):
+    for key in (
+        "seconds",
+        "spp",
+        "samples_per_second",
+        "rays_per_second",
+        "zero_contribution_fraction",
+        "mean_path_length",
+    ):
         assert key in meta
     assert main(["render", "--scene", "nowhere", "--out", str(out)]) == 2
     assert "expected one of" in capsys.readouterr().err

@@ -1,17 +1,22 @@
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy import stats
 
 from mcnn.sampling import SAMPLERS, sample_counts, sample_layer, sample_network
 
 
 def W_small():
-    return torch.tensor([[0.5, -0.25, 0.0, 1.0, -2.0, 0.25],
-                         [3.0, 0.1, -0.1, 0.0, 0.0, 0.05],
-                         [-1.0, 1.0, -1.0, 1.0, -1.0, 1.0],
-                         [0.0, 0.0, 0.0, 0.0, 0.0, 7.0]])
+    return torch.tensor(
+        [
+            [0.5, -0.25, 0.0, 1.0, -2.0, 0.25],
+            [3.0, 0.1, -0.1, 0.0, 0.0, 0.05],
+            [-1.0, 1.0, -1.0, 1.0, -1.0, 1.0],
+            [0.0, 0.0, 0.0, 0.0, 0.0, 7.0],
+        ]
+    )
 
 
 @pytest.mark.parametrize("sampler", SAMPLERS)
@@ -24,8 +29,12 @@ def test_estimate_is_unbiased(sampler):
     assert ((mean - W.double()).abs() <= 5 * stderr + 1e-12).all()
     # a single layer's expected output equals the dense output
     x = torch.randn(7, 6, dtype=torch.float64)
-    torch.testing.assert_close((x @ draws.transpose(1, 2)).mean(0), x @ W.double().T,
-                               atol=float(5 * (x.abs() @ stderr.T).max()), rtol=0)
+    torch.testing.assert_close(
+        (x @ draws.transpose(1, 2)).mean(0),
+        x @ W.double().T,
+        atol=float(5 * (x.abs() @ stderr.T).max()),
+        rtol=0,
+    )
 
 
 def test_chi_square_of_indices_against_partition():

@@ -13,19 +13,41 @@ def digits():
 
 
 def config_for(walk="sobol"):
-    return {"sizes": [64, 32, 10], "walk": walk, "paths_per_input": None if walk == "dense" else 4,
-            "seed": 0, "input_mean": 0.3, "input_std": 0.4}
+    return {
+        "sizes": [64, 32, 10],
+        "walk": walk,
+        "paths_per_input": None if walk == "dense" else 4,
+        "seed": 0,
+        "input_mean": 0.3,
+        "input_std": 0.4,
+    }
 
 
 def test_training_learns_and_writes_outputs(digits, tmp_path):
     train_set, test_set = digits
     cfg = config_for()
-    metrics = train(build_model(cfg), train_set, test_set, TrainConfig(epochs=5, lr=3e-2, batch_size=64),
-                    out_dir=tmp_path, model_config=cfg, dataset="digits")
+    metrics = train(
+        build_model(cfg),
+        train_set,
+        test_set,
+        TrainConfig(epochs=5, lr=3e-2, batch_size=64),
+        out_dir=tmp_path,
+        model_config=cfg,
+        dataset="digits",
+    )
     assert metrics["test_accuracy"] > 0.88
     written = json.loads((tmp_path / "metrics.json").read_text())
-    for key in ("test_accuracy", "nnz", "dense_nnz", "density", "train_seconds", "epochs",
-                "walk", "paths_per_input", "seed"):
+    for key in (
+        "test_accuracy",
+        "nnz",
+        "dense_nnz",
+        "density",
+        "train_seconds",
+        "epochs",
+        "walk",
+        "paths_per_input",
+        "seed",
+    ):
         assert key in written
     assert written["epochs"] == 5 and written["walk"] == "sobol" and written["nnz"] < written["dense_nnz"]
     model, checkpoint = load_checkpoint(tmp_path / "checkpoint.pt")
@@ -46,14 +68,15 @@ def test_resume_reaches_the_same_weights(digits, tmp_path):
         calls["n"] += 1
         if calls["n"] > steps_per_epoch + 5:
             raise KeyboardInterrupt
+
     interrupted.register_forward_hook(interrupt)
     with pytest.raises(KeyboardInterrupt):
-        train(interrupted, train_set, test_set, TrainConfig(epochs=3), out_dir=tmp_path,
-              model_config=cfg)
+        train(interrupted, train_set, test_set, TrainConfig(epochs=3), out_dir=tmp_path, model_config=cfg)
     assert load_checkpoint(tmp_path / "checkpoint.pt")[1]["epoch"] == 1
     resumed = build_model(cfg)
-    metrics = train(resumed, train_set, test_set, TrainConfig(epochs=3), out_dir=tmp_path,
-                    resume=True, model_config=cfg)
+    metrics = train(
+        resumed, train_set, test_set, TrainConfig(epochs=3), out_dir=tmp_path, resume=True, model_config=cfg
+    )
     assert metrics["epochs"] == 3
     for a, b in zip(straight.state_dict().values(), resumed.state_dict().values()):
         assert torch.equal(a, b)
@@ -65,8 +88,15 @@ def test_resume_with_other_config_is_refused(digits, tmp_path):
     train(build_model(cfg), train_set, test_set, TrainConfig(epochs=1), out_dir=tmp_path, model_config=cfg)
     other = {**cfg, "seed": 1}
     with pytest.raises(ValueError, match="trained with model config"):
-        train(build_model(other), train_set, test_set, TrainConfig(epochs=2), out_dir=tmp_path,
-              resume=True, model_config=other)
+        train(
+            build_model(other),
+            train_set,
+            test_set,
+            TrainConfig(epochs=2),
+            out_dir=tmp_path,
+            resume=True,
+            model_config=other,
+        )
 
 
 def test_non_finite_loss_stops_and_keeps_last_checkpoint(digits, tmp_path):
@@ -83,8 +113,9 @@ def test_non_finite_loss_stops_and_keeps_last_checkpoint(digits, tmp_path):
 
     model.register_forward_hook(poison)
     with pytest.raises(NonFiniteLossError, match="epoch 2, batch 3"):
-        train(model, train_set, test_set, TrainConfig(epochs=2), out_dir=tmp_path,
-              resume=True, model_config=cfg)
+        train(
+            model, train_set, test_set, TrainConfig(epochs=2), out_dir=tmp_path, resume=True, model_config=cfg
+        )
     assert (tmp_path / "checkpoint.pt").read_bytes() == before
     assert load_checkpoint(tmp_path / "checkpoint.pt")[1]["epoch"] == 1
 

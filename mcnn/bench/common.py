@@ -1,16 +1,18 @@
-"""Shared helpers of the benchmarks: machine facts, robust timing, atomic writers."""
+"""Shared helpers of the benchmarks: machine facts, the timer, the plotting backend."""
+
 from __future__ import annotations
 
-import csv
 import os
 import platform
 import statistics
 import time
-from pathlib import Path
+from dataclasses import dataclass
+from typing import Any
 
+import numpy as np
 import torch
 
-from ..atomic import atomic_open
+
 def machine_info() -> dict:
     return {
         "platform": platform.platform(),
@@ -22,42 +24,46 @@ def machine_info() -> dict:
     }
 
 
-def timings_ms(fn, repeats: int, warmup: int = 3) -> list[float]:
-    """Wall times of ``repeats`` calls of ``fn()`` in milliseconds, after ``warmup`` calls."""
+@dataclass(frozen=True)
+class Timing:
+    """Wall times of repeated calls of one function (after warm-up), and its last result."""
+
+    times_ms: tuple[float, ...]
+    result: Any = None
+
+    @property
+    def median_ms(self) -> float:
+        return statistics.median(self.times_ms)
+
+    @property
+    def p90_ms(self) -> float:
+        return float(np.percentile(self.times_ms, 90))
+
+    @property
+    def seconds(self) -> float:
+        """Total wall time of the timed calls in seconds."""
+        return sum(self.times_ms) / 1e3
+
+
+def timing(fn, repeats: int = 1, warmup: int = 0) -> Timing:
+    """Time ``repeats`` calls of ``fn()`` after ``warmup`` untimed ones (the one timer of mcnn)."""
+    if repeats < 1:
+        raise ValueError(f"repeats={repeats}: need at least one timed call")
     for _ in range(warmup):
         fn()
-    times = []
+    times, result = [], None
     for _ in range(repeats):
         t0 = time.perf_counter()
-        fn()
+        result = fn()
         times.append(1e3 * (time.perf_counter() - t0))
-    return times
-
-
-def median_ms(fn, repeats: int, warmup: int = 3) -> float:
-    """Median wall time of ``fn()`` in milliseconds."""
-    return statistics.median(timings_ms(fn, repeats, warmup))
+    return Timing(tuple(times), result)
 
 
 @torch.no_grad()
 def inference_latency(model, in_features: int, batch: int, repeats: int) -> float:
     model.eval()
     x = torch.rand(batch, in_features, generator=torch.Generator().manual_seed(0))
-    return median_ms(lambda: model(x), repeats)
-
-
-def write_csv(rows: list[dict], path: Path) -> None:
-    with atomic_open(path, "w") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-
-
-def save_figure(fig, path: Path) -> None:
-    with atomic_open(path, "wb") as f:
-        fig.savefig(f, format=Path(path).suffix.lstrip("."), dpi=120, bbox_inches="tight")
-
-
+    return timing(lambda: model(x), repeats, warmup=3).median_ms
 
 
 def pyplot():

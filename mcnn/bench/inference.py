@@ -6,9 +6,9 @@ levels). Engines: torch (the model itself: nn.Linear, PathLinear or QuantizedLin
 and ORT with the fp32, int8, sparse/densify and sparse/gather exports. Each row has
 its test accuracy and file size.
 """
+
 from __future__ import annotations
 
-import statistics
 import tempfile
 from pathlib import Path
 
@@ -17,30 +17,31 @@ import torch
 from tqdm.auto import tqdm
 
 from ..export import OnnxClassifier, export_onnx, integer_kernels
+from ..files import atomic_save_figure, atomic_write_json
 from ..layers import PathMLP
 from ..quantize import paths_for_fraction, quantization_stats, sample_model
-from ..train import TrainConfig, atomic_write_json, evaluate, train
-from .common import machine_info, pyplot, save_figure, timings_ms
+from ..train import TrainConfig, evaluate, train
+from .common import machine_info, pyplot, timing
 
 # (engine, ONNX format, sparse compute, ORT intra-op threads; None: OnnxClassifier's default,
 # which is one thread for int8 and ORT's one per core otherwise)
-ENGINES = (("torch", None, None, None), ("ort-fp32", "fp32", "densify", None),
-           ("ort-fp32-1thread", "fp32", "densify", 1), ("ort-int8", "int8", "densify", None),
-           ("ort-sparse", "sparse", "densify", None), ("ort-sparse-gather", "sparse", "gather", None))
-
-
-def latency_ms(fn, repeats: int, warmup: int = 5) -> tuple[float, float]:
-    """(median, p90) wall time of ``fn()`` in milliseconds."""
-    times = timings_ms(fn, repeats, warmup)
-    return statistics.median(times), float(np.percentile(times, 90))
+ENGINES = (
+    ("torch", None, None, None),
+    ("ort-fp32", "fp32", "densify", None),
+    ("ort-fp32-1thread", "fp32", "densify", 1),
+    ("ort-int8", "int8", "densify", None),
+    ("ort-sparse", "sparse", "densify", None),
+    ("ort-sparse-gather", "sparse", "gather", None),
+)
 
 
 def _networks(train_set, test_set, epochs: int, seed: int, progress: bool) -> dict:
     mean, std = float(train_set.images.mean()), float(train_set.images.std())
     nets = {}
     for name, walk, k in (("dense", "dense", None), ("sobol-20", "sobol", 20)):
-        model = PathMLP((784, 300, 300, 10), walk=walk, paths_per_input=k, seed=seed,
-                        input_mean=mean, input_std=std)
+        model = PathMLP(
+            (784, 300, 300, 10), walk=walk, paths_per_input=k, seed=seed, input_mean=mean, input_std=std
+        )
         train(model, train_set, test_set, TrainConfig(epochs=epochs, seed=seed, progress=progress))
         nets[name] = model
     paths = paths_for_fraction(nets["dense"], 0.3, "walk", "stratified", seed)
@@ -48,9 +49,19 @@ def _networks(train_set, test_set, epochs: int, seed: int, progress: bool) -> di
     return nets
 
 
-def inference_benchmark(train_set, test_set, *, dataset: str, epochs: int = 10,
-                        batches=(1, 64, 256), seed: int = 0, out_dir="benchmarks",
-                        repeats: int | None = None, progress: bool = True, command: str = "") -> dict:
+def inference_benchmark(
+    train_set,
+    test_set,
+    *,
+    dataset: str,
+    epochs: int = 10,
+    batches=(1, 64, 256),
+    seed: int = 0,
+    out_dir="benchmarks",
+    repeats: int | None = None,
+    progress: bool = True,
+    command: str = "",
+) -> dict:
     """Train/sample the three networks, time every engine, write inference.{json,png}."""
     nets = _networks(train_set, test_set, epochs, seed, progress)
     x_test = test_set.images.numpy()
@@ -60,14 +71,17 @@ def inference_benchmark(train_set, test_set, *, dataset: str, epochs: int = 10,
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         jobs = [(n, e) for n in nets for e in ENGINES]
-        for net_name, (engine, fmt, compute, threads) in tqdm(jobs, desc="bench inference",
-                                                              disable=not progress):
+        for net_name, (engine, fmt, compute, threads) in tqdm(
+            jobs, desc="bench inference", disable=not progress
+        ):
             model = nets[net_name].eval()
             extra = {}
             if fmt is None:
+
                 def run(x):
                     with torch.no_grad():
                         return model(torch.from_numpy(x)).numpy()
+
                 size = None
             else:
                 path = export_onnx(model, Path(tmp) / f"{net_name}-{engine}.onnx", fmt, compute)
@@ -75,19 +89,29 @@ def inference_benchmark(train_set, test_set, *, dataset: str, epochs: int = 10,
                 run, size = session, path.stat().st_size
                 if fmt == "int8":
                     extra["integer_kernels"] = integer_kernels(path)
-            predicted = np.concatenate([run(x_test[i:i + 1000]) for i in range(0, len(x_test), 1000)]).argmax(1)
+            predicted = np.concatenate(
+                [run(x_test[i : i + 1000]) for i in range(0, len(x_test), 1000)]
+            ).argmax(1)
             if fmt is None:
                 reference = predicted
             accuracy = float((predicted == labels).mean())
             extra["argmax_agreement"] = float((predicted == reference).mean())  # with torch
-            row = {"network": net_name, "engine": engine, "format": fmt, "sparse_compute": compute,
-                   "test_accuracy": accuracy, "file_bytes": size, "nnz": model.nnz, **extra}
+            row = {
+                "network": net_name,
+                "engine": engine,
+                "format": fmt,
+                "sparse_compute": compute,
+                "test_accuracy": accuracy,
+                "file_bytes": size,
+                "nnz": model.nnz,
+                **extra,
+            }
             for b in batches:
                 n = 300 if b <= 64 else 100
                 if compute == "gather":
                     n = 20  # tens of ms per call
-                row[f"median_ms_batch{b}"], row[f"p90_ms_batch{b}"] = latency_ms(
-                    lambda: run(inputs[b]), repeats or n)
+                t = timing(lambda: run(inputs[b]), repeats or n, warmup=5)
+                row[f"median_ms_batch{b}"], row[f"p90_ms_batch{b}"] = t.median_ms, t.p90_ms
             rows.append(row)
     torch_acc = {n: evaluate(m, test_set)["accuracy"] for n, m in nets.items()}
     summary = {}
@@ -98,14 +122,22 @@ def inference_benchmark(train_set, test_set, *, dataset: str, epochs: int = 10,
         summary[n] = {
             f"int8_speedup_vs_fp32_batch{b}": t["ort-fp32"] / t["ort-int8"],
             f"int8_speedup_vs_fp32_1thread_batch{b}": t["ort-fp32-1thread"] / t["ort-int8"],
-            "int8_accuracy_delta_points": 100 * (mine["ort-int8"]["test_accuracy"] - mine["ort-fp32"]["test_accuracy"]),
+            "int8_accuracy_delta_points": 100
+            * (mine["ort-int8"]["test_accuracy"] - mine["ort-fp32"]["test_accuracy"]),
             "int8_argmax_agreement": mine["ort-int8"]["argmax_agreement"],
             "torch_accuracy": torch_acc[n],
         }
     summary["sampled-30pct"].update(quantization_stats(nets["sampled-30pct"]))
-    result = {"benchmark": "inference", "command": command, "dataset": dataset, "epochs": epochs,
-              "machine": machine_info(), "threads": {"torch": torch.get_num_threads(), "ort": "default"},
-              "summary": summary, "rows": rows}
+    result = {
+        "benchmark": "inference",
+        "command": command,
+        "dataset": dataset,
+        "epochs": epochs,
+        "machine": machine_info(),
+        "threads": {"torch": torch.get_num_threads(), "ort": "default"},
+        "summary": summary,
+        "rows": rows,
+    }
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(result, out_dir / "inference.json")
@@ -120,8 +152,10 @@ def _plot(rows, nets, batches, path: Path) -> None:
     width = 0.8 / len(engines)
     for ax, b in zip(axes[0], batches):
         for k, engine in enumerate(engines):
-            vals = [next(r[f"median_ms_batch{b}"] for r in rows if r["network"] == n and r["engine"] == engine)
-                    for n in nets]
+            vals = [
+                next(r[f"median_ms_batch{b}"] for r in rows if r["network"] == n and r["engine"] == engine)
+                for n in nets
+            ]
             ax.bar(np.arange(len(nets)) + (k - len(engines) / 2 + 0.5) * width, vals, width, label=engine)
         ax.set_xticks(np.arange(len(nets)), nets)
         ax.set_yscale("log")
@@ -130,5 +164,5 @@ def _plot(rows, nets, batches, path: Path) -> None:
         ax.grid(alpha=0.3, axis="y", which="both")
     axes[0][0].legend(fontsize=7)
     fig.suptitle("784/300/300/10 inference: torch vs ONNX Runtime formats")
-    save_figure(fig, path)
+    atomic_save_figure(fig, path)
     plt.close(fig)

@@ -4,6 +4,7 @@ Test accuracy (mean and std over seeds) against paths per input, with nnz, train
 seconds per epoch and inference latency (batch 1 and 256), after Keller (SIGGRAPH
 2018) and Keller & Van keirsbilck (MCQMC 2020).
 """
+
 from __future__ import annotations
 
 import statistics
@@ -11,47 +12,79 @@ from pathlib import Path
 
 from tqdm.auto import tqdm
 
+from ..files import atomic_save_figure, atomic_write_csv, atomic_write_json
 from ..models import build_model
-from ..train import TrainConfig, atomic_write_json, train
-from .common import inference_latency, machine_info, pyplot, save_figure, write_csv
+from ..train import TrainConfig, train
+from .common import inference_latency, machine_info, pyplot
 
 
-def accuracy_vs_paths(train_set, test_set, *, dataset: str, sizes=(784, 300, 300, 10),
-                      paths_per_input=(10, 20, 50, 100, 200, 300),
-                      walks=("sobol", "uniform", "dense"), seeds: int = 3,
-                      config: TrainConfig | None = None, out_dir="benchmarks",
-                      progress: bool = True, command: str = "") -> dict:
+def accuracy_vs_paths(
+    train_set,
+    test_set,
+    *,
+    dataset: str,
+    sizes=(784, 300, 300, 10),
+    paths_per_input=(10, 20, 50, 100, 200, 300),
+    walks=("sobol", "uniform", "dense"),
+    seeds: int = 3,
+    config: TrainConfig | None = None,
+    out_dir="benchmarks",
+    progress: bool = True,
+    command: str = "",
+) -> dict:
     """Train every (walk, paths per input, seed) and write accuracy_vs_paths.{json,csv,png}."""
     config = config or TrainConfig()
     mean, std = float(train_set.images.mean()), float(train_set.images.std())
-    jobs = [(walk, None if walk == "dense" else k, seed)
-            for seed in range(seeds) for walk in walks
-            for k in ([None] if walk == "dense" else paths_per_input)]
+    jobs = [
+        (walk, None if walk == "dense" else k, seed)
+        for seed in range(seeds)
+        for walk in walks
+        for k in ([None] if walk == "dense" else paths_per_input)
+    ]
     runs = []
     for walk, k, seed in tqdm(jobs, desc="bench paths", disable=not progress):
-        model_config = {"sizes": list(sizes), "walk": walk, "paths_per_input": k, "seed": seed,
-                        "input_mean": mean, "input_std": std}
+        model_config = {
+            "sizes": list(sizes),
+            "walk": walk,
+            "paths_per_input": k,
+            "seed": seed,
+            "input_mean": mean,
+            "input_std": std,
+        }
         model = build_model(model_config)
         cfg = TrainConfig(**{**config.__dict__, "seed": seed, "progress": False})
         metrics = train(model, train_set, test_set, cfg, model_config=model_config, dataset=dataset)
-        runs.append({
-            "walk": walk, "paths_per_input": k, "seed": seed,
-            "num_paths": model.paths.num_paths if model.paths is not None else None,
-            "test_accuracy": metrics["test_accuracy"], "nnz": metrics["nnz"],
-            "density": metrics["density"],
-            "seconds_per_epoch": metrics["train_seconds"] / max(metrics["epochs"], 1),
-            "latency_ms_batch1": inference_latency(model, sizes[0], 1, 300),
-            "latency_ms_batch256": inference_latency(model, sizes[0], 256, 50),
-            "kernels": [layer["kernel"] for layer in metrics["layers"]],
-        })
+        runs.append(
+            {
+                "walk": walk,
+                "paths_per_input": k,
+                "seed": seed,
+                "num_paths": model.paths.num_paths if model.paths is not None else None,
+                "test_accuracy": metrics["test_accuracy"],
+                "nnz": metrics["nnz"],
+                "density": metrics["density"],
+                "seconds_per_epoch": metrics["train_seconds"] / max(metrics["epochs"], 1),
+                "latency_ms_batch1": inference_latency(model, sizes[0], 1, 300),
+                "latency_ms_batch256": inference_latency(model, sizes[0], 256, 50),
+                "kernels": [layer["kernel"] for layer in metrics["layers"]],
+            }
+        )
     summary = _summarise(runs)
-    result = {"benchmark": "accuracy_vs_paths", "command": command, "dataset": dataset,
-              "sizes": list(sizes), "seeds": seeds, "train_config": config.__dict__,
-              "machine": machine_info(), "summary": summary, "runs": runs}
+    result = {
+        "benchmark": "accuracy_vs_paths",
+        "command": command,
+        "dataset": dataset,
+        "sizes": list(sizes),
+        "seeds": seeds,
+        "train_config": config.__dict__,
+        "machine": machine_info(),
+        "summary": summary,
+        "runs": runs,
+    }
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(result, out_dir / "accuracy_vs_paths.json")
-    write_csv(summary, out_dir / "accuracy_vs_paths.csv")
+    atomic_write_csv(summary, out_dir / "accuracy_vs_paths.csv")
     _plot_accuracy_vs_paths(summary, dataset, sizes, out_dir / "accuracy_vs_paths.png")
     return result
 
@@ -63,16 +96,20 @@ def _summarise(runs: list[dict]) -> list[dict]:
     rows = []
     for (walk, k), group in groups.items():
         acc = [r["test_accuracy"] for r in group]
-        rows.append({
-            "walk": walk, "paths_per_input": k, "seeds": len(group),
-            "accuracy_mean": statistics.fmean(acc),
-            "accuracy_std": statistics.stdev(acc) if len(acc) > 1 else 0.0,
-            "nnz": round(statistics.fmean(r["nnz"] for r in group)),
-            "density": statistics.fmean(r["density"] for r in group),
-            "seconds_per_epoch": statistics.median(r["seconds_per_epoch"] for r in group),
-            "latency_ms_batch1": statistics.median(r["latency_ms_batch1"] for r in group),
-            "latency_ms_batch256": statistics.median(r["latency_ms_batch256"] for r in group),
-        })
+        rows.append(
+            {
+                "walk": walk,
+                "paths_per_input": k,
+                "seeds": len(group),
+                "accuracy_mean": statistics.fmean(acc),
+                "accuracy_std": statistics.stdev(acc) if len(acc) > 1 else 0.0,
+                "nnz": round(statistics.fmean(r["nnz"] for r in group)),
+                "density": statistics.fmean(r["density"] for r in group),
+                "seconds_per_epoch": statistics.median(r["seconds_per_epoch"] for r in group),
+                "latency_ms_batch1": statistics.median(r["latency_ms_batch1"] for r in group),
+                "latency_ms_batch256": statistics.median(r["latency_ms_batch256"] for r in group),
+            }
+        )
     return rows
 
 
@@ -80,8 +117,7 @@ def _plot_accuracy_vs_paths(summary, dataset, sizes, path: Path) -> None:
     plt = pyplot()
     fig, (ax_paths, ax_time) = plt.subplots(1, 2, figsize=(11, 4.2))
     for walk in dict.fromkeys(r["walk"] for r in summary):
-        rows = sorted((r for r in summary if r["walk"] == walk),
-                      key=lambda r: r["paths_per_input"] or 0)
+        rows = sorted((r for r in summary if r["walk"] == walk), key=lambda r: r["paths_per_input"] or 0)
         acc = [100 * r["accuracy_mean"] for r in rows]
         err = [100 * r["accuracy_std"] for r in rows]
         secs = [r["seconds_per_epoch"] for r in rows]
@@ -103,5 +139,5 @@ def _plot_accuracy_vs_paths(summary, dataset, sizes, path: Path) -> None:
         ax.grid(alpha=0.3)
         ax.legend()
     fig.suptitle(f"{dataset}, {'/'.join(map(str, sizes))}: accuracy against paths and time")
-    save_figure(fig, path)
+    atomic_save_figure(fig, path)
     plt.close(fig)
