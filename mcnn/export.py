@@ -1,6 +1,6 @@
 """ONNX export of mcnn models and ONNX Runtime sessions that check their input.
 
-The graph is written with ``onnx.helper`` (opset ``OPSET``), one node group per
+The graph is written with ``onnx.helper`` (opset ``mcnn.onnx_graph.OPSET``), one node group per
 layer, so each format says exactly which kernels ONNX Runtime runs:
 
 * ``fp32``: MatMul + Add with dense float weights, the baseline every ONNX user has.
@@ -40,16 +40,14 @@ from pathlib import Path
 import numpy as np
 import onnx
 import torch
-from onnx import TensorProto, helper, numpy_helper
+from onnx import TensorProto, helper
 from torch import nn
 
-from . import __version__
-from .files import atomic_open
-from .layers import MLP, EdgeLinear
+from .layers import MLP, dense_weight_of
 from .models import LeNet5
-from .quantize import QuantizedLinear
+from .onnx_graph import GraphBuilder, finish_model, open_session, save_model
+from .quantize import QuantizedLinear, fc_layers
 
-OPSET = 17
 INPUT_NAME = "images"
 OUTPUT_NAME = "logits"
 FORMATS = ("fp32", "int8", "sparse", "auto")
@@ -64,45 +62,15 @@ class ExportError(ValueError):
     """The model cannot be exported as asked."""
 
 
-class GraphBuilder:
-    """Accumulates nodes and initializers with unique names."""
-
-    def __init__(self):
-        self.nodes, self.inits, self.count = [], [], 0
-
-    def name(self, hint: str) -> str:
-        self.count += 1
-        return f"{hint}_{self.count}"
-
-    def const(self, hint: str, array: np.ndarray) -> str:
-        name = self.name(hint)
-        self.inits.append(numpy_helper.from_array(np.ascontiguousarray(array), name))
-        return name
-
-    def op(self, op_type: str, inputs, hint: str | None = None, outputs: int = 1, **attrs):
-        names = [self.name(hint or op_type.lower()) for _ in range(outputs)]
-        self.nodes.append(helper.make_node(op_type, list(inputs), names, **attrs))
-        return names[0] if outputs == 1 else names
-
-
 def _fc_layers(model: nn.Module) -> list[nn.Module]:
-    stack = model.classifier if isinstance(model, LeNet5) else model
-    if not isinstance(stack, MLP):
+    if not isinstance(model, (MLP, LeNet5)):
         raise ExportError(
             f"cannot export a {type(model).__name__}: expected an mcnn MLP (PathMLP, QuantizedMLP) or LeNet5"
         )
-    for i, layer in enumerate(stack.layers):
-        if not isinstance(layer, (nn.Linear, EdgeLinear)):
-            raise ExportError(
-                f"layer {i} is a {type(layer).__name__}, which the exporter does "
-                "not know; supported: nn.Linear, PathLinear, QuantizedLinear"
-            )
-    return list(stack.layers)
-
-
-def dense_weight_of(layer: nn.Module) -> np.ndarray:
-    w = layer.dense_weight() if isinstance(layer, EdgeLinear) else layer.weight
-    return w.detach().float().numpy()  # (out, in)
+    try:
+        return fc_layers(model)
+    except TypeError as err:
+        raise ExportError(f"{err}: the exporter knows no other layer") from None
 
 
 def _bias(layer: nn.Module, g: GraphBuilder, h: str) -> str:
@@ -311,24 +279,9 @@ def build_onnx(
             h = _linear(layer, g, h, fmt, sparse_compute, hidden_activations)
         if i < len(layers) - 1:
             h = g.op("Relu", [h])
-    g.nodes.append(helper.make_node("Identity", [h], [OUTPUT_NAME]))
-    graph = helper.make_graph(
-        g.nodes,
-        "mcnn_classifier",
-        [helper.make_tensor_value_info(INPUT_NAME, TensorProto.FLOAT, ["batch", in_features])],
-        [helper.make_tensor_value_info(OUTPUT_NAME, TensorProto.FLOAT, ["batch", layers[-1].out_features])],
-        g.inits,
-    )
-    proto = helper.make_model(
-        graph,
-        opset_imports=[helper.make_opsetid("", OPSET)],
-        producer_name="mcnn",
-        producer_version=__version__,
-    )
     meta = {
-        "mcnn_version": __version__,
+        "kind": "classifier",
         "format": fmt,
-        "opset": str(OPSET),
         "input_name": INPUT_NAME,
         "input_shape": json.dumps(["batch", in_features]),
         "input_range": "[0, 1] float32, normalisation inside the graph",
@@ -340,9 +293,14 @@ def build_onnx(
     if fmt == "int8":
         meta["int8_activations"] = int8_activations
         meta["int8_exact"] = json.dumps([int8_weights(l)[2] for l in layers])
-    meta.update({k: str(v) for k, v in (metadata or {}).items()})
-    helper.set_model_props(proto, meta)
-    onnx.checker.check_model(proto, full_check=True)
+    meta.update(metadata or {})
+    proto = finish_model(
+        g,
+        "mcnn_classifier",
+        {INPUT_NAME: ["batch", in_features]},
+        {OUTPUT_NAME: (h, ["batch", layers[-1].out_features])},
+        meta,
+    )
     return proto
 
 
@@ -355,11 +313,7 @@ def export_onnx(
     int8_activations: str = "auto",
 ) -> Path:
     """Write the model as ONNX to ``path`` atomically; returns the path."""
-    proto = build_onnx(model, fmt, sparse_compute, metadata, int8_activations)
-    path = Path(path)
-    with atomic_open(path, "wb") as f:
-        f.write(proto.SerializeToString())
-    return path
+    return save_model(build_onnx(model, fmt, sparse_compute, metadata, int8_activations), path)
 
 
 class OnnxClassifier:
@@ -373,30 +327,13 @@ class OnnxClassifier:
     """
 
     def __init__(self, path, threads: int | None = None, optimized_model_path=None):
-        import onnxruntime as ort
+        if threads is None:  # one thread for int8, ORT's default otherwise
 
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"{path}: no such ONNX file")
-        try:
-            proto = onnx.load(str(path))
-            onnx.checker.check_model(proto)
-        except Exception as err:  # onnx raises DecodeError, ValidationError, ...
-            raise ValueError(
-                f"{path}: not a valid ONNX model ({type(err).__name__}: {err}); export it again"
-            ) from err
-        self.metadata = {p.key: p.value for p in proto.metadata_props}
-        if threads is None and self.metadata.get("format") == "int8":
-            threads = 1
-        options = ort.SessionOptions()
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        options.log_severity_level = 3  # errors only (not the optimized-model notice)
-        if threads:
-            options.intra_op_num_threads = threads
-        if optimized_model_path:
-            options.optimized_model_filepath = str(optimized_model_path)
-        self.session = ort.InferenceSession(
-            proto.SerializeToString(), options, providers=["CPUExecutionProvider"]
+            def threads(meta):
+                return 1 if meta.get("format") == "int8" else None
+
+        self.session, self.metadata = open_session(
+            path, "classifier", "export one with `mcnn export`", threads, optimized_model_path
         )
         inp = self.session.get_inputs()[0]
         self.input_name, self.in_features = inp.name, inp.shape[1]

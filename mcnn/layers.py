@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -227,6 +228,8 @@ class PathLinear(EdgeLinear):
         generator: torch.Generator | None = None,
         dtype=None,
     ):
+        if edges is None:  # fully connected, as nn.Linear
+            edges = EdgeSet.dense(in_features, out_features)
         super().__init__(in_features, out_features, edges, kernel)
         if init not in INITS:
             raise ValueError(f"init={init!r}: expected one of {', '.join(INITS)}")
@@ -262,15 +265,13 @@ class PathLinear(EdgeLinear):
         fan_in = self.fan_in().clamp(min=1).to(self.weight.dtype)
         bound = 1.0 / fan_in.sqrt()  # (out,)
         if self.init == "uniform":
-            u = torch.rand(self.nnz, generator=generator, dtype=self.weight.dtype)
-            self.weight.copy_((2 * u - 1) * bound[self.rows])
+            uniform_init_(self.weight, bound[self.rows], generator)
         else:
             position = torch.arange(self.nnz) - self.crow.long()[self.rows]  # index within its row
             sign = 1.0 - 2.0 * (position % 2).to(self.weight.dtype)
             self.weight.copy_(sign * bound[self.rows])
         if self.bias is not None:
-            u = torch.rand(self.out_features, generator=generator, dtype=self.weight.dtype)
-            self.bias.copy_((2 * u - 1) * bound)
+            uniform_init_(self.bias, bound, generator)
 
 
 class Normalize(nn.Module):
@@ -360,6 +361,12 @@ class PathMLP(MLP):
         self.paths = paths
 
 
+def dense_weight_of(layer: nn.Module) -> np.ndarray:
+    """The (out, in) float32 weight of an nn.Linear or EdgeLinear, as numpy (for exporters)."""
+    w = layer.dense_weight() if isinstance(layer, EdgeLinear) else layer.weight
+    return w.detach().float().numpy()
+
+
 def layer_nnz(layer: nn.Module) -> int:
     """Number of stored weights of a linear layer (bias not counted)."""
     if isinstance(layer, EdgeLinear):
@@ -368,8 +375,18 @@ def layer_nnz(layer: nn.Module) -> int:
 
 
 @torch.no_grad()
+def uniform_init_(tensor: torch.Tensor, bound, generator: torch.Generator | None = None) -> torch.Tensor:
+    """tensor <- U(-bound, bound), ``bound`` broadcast against it, drawn from ``generator``.
+
+    With bound = 1 / sqrt(fan_in) this is nn.Linear's and nn.Conv2d's default
+    initialisation (He et al. 2015's kaiming_uniform with a = sqrt(5)), made seedable.
+    """
+    u = torch.rand(tensor.shape, generator=generator, dtype=tensor.dtype)
+    return tensor.copy_((2 * u - 1) * bound)
+
+
 def _init_linear(layer: nn.Linear, generator: torch.Generator) -> None:
     """nn.Linear's default U(-1/sqrt(fan_in), 1/sqrt(fan_in)), drawn from ``generator``."""
     bound = 1.0 / math.sqrt(layer.in_features)
-    layer.weight.copy_((2 * torch.rand(layer.weight.shape, generator=generator) - 1) * bound)
-    layer.bias.copy_((2 * torch.rand(layer.bias.shape, generator=generator) - 1) * bound)
+    uniform_init_(layer.weight, bound, generator)
+    uniform_init_(layer.bias, bound, generator)

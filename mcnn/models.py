@@ -16,7 +16,7 @@ import math
 import torch
 from torch import nn
 
-from .layers import MLP, Normalize, PathMLP
+from .layers import MLP, Normalize, PathMLP, uniform_init_
 
 
 class LeNet5(nn.Module):
@@ -47,8 +47,8 @@ class LeNet5(nn.Module):
         with torch.no_grad():  # nn.Conv2d's default U(-1/sqrt(fan_in), 1/sqrt(fan_in)), seeded
             for conv in (self.features[0], self.features[3]):
                 bound = 1.0 / math.sqrt(conv.weight[0].numel())
-                conv.weight.copy_((2 * torch.rand(conv.weight.shape, generator=generator) - 1) * bound)
-                conv.bias.copy_((2 * torch.rand(conv.bias.shape, generator=generator) - 1) * bound)
+                uniform_init_(conv.weight, bound, generator)
+                uniform_init_(conv.bias, bound, generator)
 
     @property
     def layers(self):

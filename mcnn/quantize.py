@@ -152,16 +152,22 @@ def fc_stack(model: nn.Module) -> MLP:
     raise TypeError(f"{type(model).__name__} has no MLP of fully connected layers to sample")
 
 
+def fc_layers(model: nn.Module) -> list[nn.Module]:
+    """The fully connected layers of ``model`` in order, each nn.Linear or an EdgeLinear."""
+    layers = list(fc_stack(model).layers)
+    for i, layer in enumerate(layers):
+        if not isinstance(layer, (nn.Linear, EdgeLinear)):
+            raise TypeError(
+                f"layer {i} is a {type(layer).__name__}; expected nn.Linear, PathLinear or QuantizedLinear"
+            )
+    return layers
+
+
 def dense_weights(model: nn.Module) -> tuple[list[torch.Tensor], list[torch.Tensor | None]]:
     """(out, in) weights and biases of the fully connected layers, in order."""
     weights, biases = [], []
-    for i, layer in enumerate(fc_stack(model).layers):
-        if isinstance(layer, EdgeLinear):
-            weights.append(layer.dense_weight().detach())
-        elif isinstance(layer, nn.Linear):
-            weights.append(layer.weight.detach())
-        else:
-            raise TypeError(f"layer {i} is a {type(layer).__name__}; expected nn.Linear or PathLinear")
+    for layer in fc_layers(model):
+        weights.append((layer.dense_weight() if isinstance(layer, EdgeLinear) else layer.weight).detach())
         biases.append(None if layer.bias is None else layer.bias.detach())
     return weights, biases
 

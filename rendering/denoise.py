@@ -36,8 +36,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from mcnn.export import dense_weight_of
-from mcnn.layers import EdgeLinear, PathLinear
+from mcnn.layers import EdgeLinear, PathLinear, dense_weight_of
 from mcnn.paths import generate_paths
 from mcnn.quantize import QuantizedLinear
 from mcnn.sampling import sample_layer
@@ -199,7 +198,7 @@ class Denoiser(nn.Module):
 
     def stats(self) -> dict:
         layers = self.pointwise_layers()
-        nnz = sum(int((torch.as_tensor(dense_weight_of(l)) != 0).sum()) for l in layers)
+        nnz = sum(int((dense_weight_of(l) != 0).sum()) for l in layers)
         dense = sum(l.in_features * l.out_features for l in layers)
         params = sum(p.numel() for p in self.parameters())
         return {

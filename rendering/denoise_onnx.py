@@ -1,6 +1,6 @@
 """ONNX export of the denoiser and its ONNX Runtime session.
 
-An ONNX graph (opset 17, written with mcnn.export's GraphBuilder): inputs
+An ONNX graph (opset 17, written with mcnn.onnx_graph's GraphBuilder): inputs
 ``color``, ``albedo``, ``normal`` (N, 3, H, W) float32, output ``denoised``; the
 1x1 layers become 1x1 Conv nodes with their dense (mostly zero for path-sparse
 layers) weights. ``OnnxDenoiser`` wraps an ONNX Runtime session that validates the
@@ -14,12 +14,10 @@ from pathlib import Path
 
 import numpy as np
 import onnx
-from onnx import TensorProto, helper
 from torch import nn
 
-from mcnn import __version__
-from mcnn.export import OPSET, GraphBuilder, dense_weight_of
-from mcnn.files import atomic_open
+from mcnn.layers import dense_weight_of
+from mcnn.onnx_graph import GraphBuilder, finish_model, open_session, save_model
 from mcnn.quantize import QuantizedLinear
 
 from .denoise import (
@@ -129,23 +127,8 @@ def build_denoiser_onnx(model: Denoiser, metadata: dict | None = None) -> onnx.M
         x = g.op("Add", [head, log_color])
         x = g.op("Min", [x, g.const("logmax", np.array(LOG_MAX, np.float32))])
         x = g.op("Max", [g.op("Sub", [g.op("Exp", [x]), one]), zero])
-    g.nodes.append(helper.make_node("Identity", [x], [OUTPUT]))
     shape = ["batch", 3, "height", "width"]
-    graph = helper.make_graph(
-        g.nodes,
-        "mcnn_denoiser",
-        [helper.make_tensor_value_info(n, TensorProto.FLOAT, shape) for n in INPUTS],
-        [helper.make_tensor_value_info(OUTPUT, TensorProto.FLOAT, shape)],
-        g.inits,
-    )
-    proto = helper.make_model(
-        graph,
-        opset_imports=[helper.make_opsetid("", OPSET)],
-        producer_name="mcnn",
-        producer_version=__version__,
-    )
     meta = {
-        "mcnn_version": __version__,
         "kind": "denoiser",
         "stride": str(model.stride),
         "config": json.dumps(model.config()),
@@ -153,53 +136,24 @@ def build_denoiser_onnx(model: Denoiser, metadata: dict | None = None) -> onnx.M
         "inputs": "color, albedo, normal: (N, 3, H, W) float32 linear radiance / [0,1] / [-1,1]; "
         "H and W multiples of the stride",
         "quantized": str(any(isinstance(l, QuantizedLinear) for l in model.pointwise_layers())),
+        **(metadata or {}),
     }
-    meta.update({k: str(v) for k, v in (metadata or {}).items()})
-    helper.set_model_props(proto, meta)
-    onnx.checker.check_model(proto, full_check=True)
-    return proto
+    return finish_model(g, "mcnn_denoiser", {n: shape for n in INPUTS}, {OUTPUT: (x, shape)}, meta)
 
 
 def export_denoiser(model: Denoiser, path, metadata: dict | None = None) -> Path:
-    proto = build_denoiser_onnx(model, metadata)
-    path = Path(path)
-    with atomic_open(path, "wb") as f:
-        f.write(proto.SerializeToString())
-    return path
+    """Write the denoiser's ONNX model to ``path`` atomically; returns the path."""
+    return save_model(build_denoiser_onnx(model, metadata), path)
 
 
 class OnnxDenoiser:
     """ONNX Runtime session over an exported denoiser; (H, W, 3) arrays in and out."""
 
     def __init__(self, path=None, threads: int | None = None):
-        import onnxruntime as ort
-
+        hint = "train one with `mcnn-render train-denoiser`, or omit --model for the shipped one"
         path = Path(path) if path else default_model_path()
-        if not path.is_file():
-            raise FileNotFoundError(
-                f"{path}: no such ONNX model (train one with "
-                "`mcnn-render train-denoiser`, or omit --model for the shipped one)"
-            )
-        try:
-            proto = onnx.load(str(path))
-            onnx.checker.check_model(proto)
-        except Exception as err:
-            raise ValueError(f"{path}: not a valid ONNX model ({type(err).__name__}: {err})") from err
-        self.metadata = {p.key: p.value for p in proto.metadata_props}
-        if self.metadata.get("kind") != "denoiser":
-            raise ValueError(
-                f"{path}: not an mcnn denoiser (metadata kind="
-                f"{self.metadata.get('kind')!r}); export one with export_denoiser"
-            )
+        self.session, self.metadata = open_session(path, "denoiser", hint, threads)
         self.stride = int(self.metadata["stride"])
-        options = ort.SessionOptions()
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        options.log_severity_level = 3
-        if threads:
-            options.intra_op_num_threads = threads
-        self.session = ort.InferenceSession(
-            proto.SerializeToString(), options, providers=["CPUExecutionProvider"]
-        )
 
     def __call__(self, color, albedo, normal) -> np.ndarray:
         arrays = check_images(color, albedo, normal)
