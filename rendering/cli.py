@@ -113,7 +113,7 @@ def _data_arguments(p) -> None:
 
 
 def _data_spec(args, name="train", views=None, clean_spp=None):
-    from .denoise_data import DataSpec
+    from .denoise.data import DataSpec
 
     spps = tuple(int(s) for s in args.input_spp.split(",") if s)
     if not spps or min(spps) < 1:
@@ -209,7 +209,7 @@ def cmd_render(args) -> int:
 
 
 def cmd_bench_convergence(args) -> int:
-    from .bench import convergence_benchmark
+    from .bench.convergence import convergence_benchmark
 
     result = convergence_benchmark(
         scenes=[s for s in args.scenes.split(",") if s],
@@ -226,7 +226,7 @@ def cmd_bench_convergence(args) -> int:
 
 
 def cmd_bench_guiding(args) -> int:
-    from .bench import guiding_benchmark
+    from .bench.guiding import guiding_benchmark
 
     options = {k: v for k, v in _guide_options(args).items() if v is not None}
     result = guiding_benchmark(
@@ -245,7 +245,7 @@ def cmd_bench_guiding(args) -> int:
 
 
 def cmd_denoise(args) -> int:
-    from .denoise_onnx import OnnxDenoiser
+    from .denoise.export import OnnxDenoiser
     from .film import read_exr, write_exr, write_png
 
     out = Path(args.out)
@@ -264,9 +264,9 @@ def cmd_denoise(args) -> int:
 
 def cmd_train_denoiser(args) -> int:
 
-    from .denoise_data import generation_cost, load_views
-    from .denoise_onnx import export_denoiser
-    from .denoise_train import DenoiserConfig, train_denoiser
+    from .denoise.data import generation_cost, load_views
+    from .denoise.export import export_denoiser
+    from .denoise.train import DenoiserConfig, train_denoiser
 
     spec = _data_spec(args)
     config = DenoiserConfig(
@@ -301,8 +301,8 @@ def cmd_train_denoiser(args) -> int:
 
 
 def cmd_bench_denoise(args) -> int:
-    from .denoise_bench import denoise_benchmark
-    from .denoise_train import DenoiserConfig
+    from .denoise.bench import denoise_benchmark
+    from .denoise.train import DenoiserConfig
 
     result = denoise_benchmark(
         _data_spec(args),

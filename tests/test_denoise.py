@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import torch
 
-from rendering.denoise import Denoiser, default_model_path, denoise_torch, level_stats, sample_weights
-from rendering.denoise_data import DataSpec, generation_cost, load_views
-from rendering.denoise_onnx import OnnxDenoiser, export_denoiser
-from rendering.denoise_train import DenoiserConfig, load_checkpoint, relative_l2, train_denoiser
+from rendering.denoise.data import DataSpec, generation_cost, load_views
+from rendering.denoise.export import OnnxDenoiser, export_denoiser
+from rendering.denoise.model import Denoiser, default_model_path, denoise_torch, level_stats, sample_weights
+from rendering.denoise.train import DenoiserConfig, load_checkpoint, relative_l2, train_denoiser
 from rendering.film import read_exr, rel_mse, write_exr
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import platform
 import statistics
@@ -57,6 +58,14 @@ def timing(fn, repeats: int = 1, warmup: int = 0) -> Timing:
         result = fn()
         times.append(1e3 * (time.perf_counter() - t0))
     return Timing(tuple(times), result)
+
+
+def loglog_slope(x, y) -> float | None:
+    """Least-squares slope of log y against log x over the pairs with x, y > 0 (None if < 2)."""
+    pts = [(math.log(a), math.log(b)) for a, b in zip(x, y) if a and b and a > 0 and b > 0]
+    if len(pts) < 2:
+        return None
+    return float(np.polyfit([p[0] for p in pts], [p[1] for p in pts], 1)[0])
 
 
 @torch.no_grad()

@@ -14,11 +14,9 @@ for the widths up to ``accuracy_max_width``.
 from __future__ import annotations
 
 import gc
-import math
 import tempfile
 from pathlib import Path
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from tqdm.auto import tqdm
@@ -27,7 +25,7 @@ from ..export import OnnxClassifier, export_onnx
 from ..files import atomic_save_figure, atomic_write_json
 from ..layers import PathMLP
 from ..train import TrainConfig, train
-from .common import machine_info, pyplot, timing
+from .common import loglog_slope, machine_info, pyplot, timing
 
 
 def model_bytes(model, optimizer) -> dict:
@@ -72,14 +70,6 @@ def _measure(model, batch: int, repeats: int, tmp: Path, fmt: str, compute: str)
     out["onnx_bytes"] = path.stat().st_size
     path.unlink()
     return out
-
-
-def slope(widths, values) -> float | None:
-    """Least-squares slope of log(value) against log(width)."""
-    pts = [(math.log(w), math.log(v)) for w, v in zip(widths, values) if v and v > 0]
-    if len(pts) < 2:
-        return None
-    return float(np.polyfit([p[0] for p in pts], [p[1] for p in pts], 1)[0])
 
 
 def scaling_benchmark(
@@ -139,7 +129,7 @@ def scaling_benchmark(
         mine = [r for r in rows if r["kind"] == kind and r["width"] >= 1024]
         ws = [r["width"] for r in mine]
         summary[kind] = {
-            key: slope(ws, [r[key] for r in mine])
+            key: loglog_slope(ws, [r[key] for r in mine])
             for key in ("train_step_ms", "torch_inference_ms", "ort_inference_ms", "total_bytes")
         }
     by = {(r["width"], r["kind"]): r for r in rows}

@@ -20,7 +20,7 @@ from mcnn.layers import dense_weight_of
 from mcnn.onnx_graph import GraphBuilder, finish_model, open_session, save_model
 from mcnn.quantize import QuantizedLinear
 
-from .denoise import (
+from .model import (
     DEMODULATE_EPS,
     INPUTS,
     LOG_MAX,

@@ -31,9 +31,9 @@ from tqdm.auto import tqdm
 
 from mcnn.files import atomic_open, cache_dir
 
-from .integrator import RenderSettings, render
-from .scene import scene_from_dict
-from .scenes import BUILTIN, LIGHT_RADIANCE
+from ..integrator import RenderSettings, render
+from ..scene import scene_from_dict
+from ..scenes import BUILTIN, LIGHT_RADIANCE
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,7 @@ from tqdm.auto import tqdm
 
 from mcnn.files import atomic_save
 
-from .denoise import MAX_RADIANCE, Denoiser, features
+from .model import MAX_RADIANCE, Denoiser, features
 
 
 @dataclass
@@ -90,9 +90,9 @@ def train_denoiser(
     progress: bool = True,
     model: Denoiser | None = None,
 ) -> tuple[Denoiser, dict]:
-    """Train on cached views (rendering.denoise_data); checkpoints go to out_dir atomically."""
+    """Train on cached views (rendering.denoise.data); checkpoints go to out_dir atomically."""
     if not views:
-        raise ValueError("no training views: generate some with rendering.denoise_data.load_views")
+        raise ValueError("no training views: generate some with rendering.denoise.data.load_views")
     if config.target == "clean" and not all("clean" in v for v in views):
         raise ValueError("target='clean' needs views with clean targets (DataSpec.clean_spp > 0)")
     torch.manual_seed(config.seed)

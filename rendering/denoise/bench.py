@@ -20,11 +20,11 @@ import numpy as np
 from mcnn.bench.common import Timing, machine_info, pyplot, timing
 from mcnn.files import atomic_save_figure, atomic_write_csv, atomic_write_json
 
-from .denoise import level_stats, sample_weights
-from .denoise_data import DataSpec, generation_cost, load_views
-from .denoise_onnx import OnnxDenoiser, export_denoiser
-from .denoise_train import DenoiserConfig, finished_checkpoint, load_checkpoint, train_denoiser
-from .film import psnr, rel_mse, srgb, ssim
+from ..film import psnr, rel_mse, srgb, ssim
+from .data import DataSpec, generation_cost, load_views
+from .export import OnnxDenoiser, export_denoiser
+from .model import level_stats, sample_weights
+from .train import DenoiserConfig, finished_checkpoint, load_checkpoint, train_denoiser
 
 SKIMAGE_GRIDS = {"nl-means": (0.03, 0.06, 0.12, 0.24), "tv": (0.03, 0.1, 0.3), "bilateral": (0.05, 0.1, 0.2)}
 

@@ -21,8 +21,8 @@ direct prediction about 29 dB (29.8 for the clean-target model after 3000 steps)
 5 x 5 kernels 32.3 dB, kernels + demodulation 33.3 dB (35.0 after 3000 steps);
 9 x 9 kernels were no better than 5 x 5, nor were wider levels (48/64/96/128).
 
-Training is in ``rendering.denoise_train``, ONNX export and the ONNX Runtime session
-in ``rendering.denoise_onnx``.
+Training is in ``rendering.denoise.train``, ONNX export and the ONNX Runtime session
+in ``rendering.denoise.export``.
 """
 
 from __future__ import annotations

@@ -1,0 +1,9 @@
+"""Rendering benchmarks (``mcnn-render bench ...``): convergence (RMSE against spp and time, per sampler and
+strategy) and guiding (Q-learning guide against BSDF+NEE (MIS) path tracing).
+
+For each scene, a high-spp reference (MIS, independent sampler, its own seed) is
+rendered once and cached outside git (``$XDG_CACHE_HOME/mcnn/render``); then every
+(sampler, strategy, spp) renders with seed 1 and is compared with it. The slope of
+log RMSE against log spp is fitted per curve (plain Monte Carlo: -0.5). The
+throughput target is measured separately on cornell-box at 256x256, max depth 8.
+"""

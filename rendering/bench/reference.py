@@ -1,0 +1,27 @@
+"""High-spp reference images of the built-in scenes, rendered once and cached outside git."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from mcnn.files import cache_dir
+
+from ..film import read_exr, write_exr
+from ..integrator import RenderSettings, render
+from ..scenes import builtin_scene
+
+
+def reference_image(scene: str, size: int, spp: int, progress: bool) -> np.ndarray:
+    """MIS, independent sampler, seed 12345, cached in $XDG_CACHE_HOME/mcnn/render."""
+    path = Path(cache_dir()) / "render" / f"{scene}-{size}x{size}-{spp}spp-reference.exr"
+    if path.is_file():
+        return read_exr(path)
+    result = render(
+        builtin_scene(scene),
+        RenderSettings(width=size, height=size, spp=spp, sampler="independent", seed=12345),
+        progress=progress,
+    )
+    write_exr(path, result.image)
+    return read_exr(path)
