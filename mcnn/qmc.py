@@ -20,6 +20,14 @@ import torch
 MASK32 = 0xFFFFFFFF
 INV_2_32 = 1.0 / 4294967296.0
 
+# Salts: one named stream key per use of the hash, so no two uses draw the same numbers.
+SALT_STRATIFIED_SHIFT = 0x5EED  # sampling: the per-row shift of systematic sampling
+SALT_ROULETTE = 0x7A11  # integrator: Russian roulette (kept out of the QMC dimensions)
+SALT_GUIDE_PATCH = 0x6D1D  # integrator: the point inside a guide patch
+SALT_GUIDE_TRAINING = 0x9E37  # rendering: the seed of a guide's training passes
+SALT_EPOCH_SHUFFLE = 0x5F1E  # train: the order of the training set in each epoch
+SALT_DENOISER_LAYER = 0xD1A7  # denoiser: the paths and initialisation of each 1x1 layer
+
 
 def hash32(x: torch.Tensor) -> torch.Tensor:
     """lowbias32 on the low 32 bits of an int64 tensor; returns values in [0, 2^32)."""
@@ -61,6 +69,11 @@ def _laine_karras(x: torch.Tensor, seed: torch.Tensor) -> torch.Tensor:
 def owen_scramble32(x: torch.Tensor, seed: torch.Tensor) -> torch.Tensor:
     """Nested uniform scramble of 32-bit fixed-point values x (x / 2^32 in [0, 1))."""
     return reverse_bits32(_laine_karras(reverse_bits32(x), seed & MASK32))
+
+
+def derive_seed(*keys) -> int:
+    """A 32-bit seed (Python int) from hashed keys: seeds of sub-streams, never ``seed + c``."""
+    return int(hash_combine(*keys))
 
 
 def uniform_from_hash(*keys) -> torch.Tensor:

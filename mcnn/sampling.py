@@ -38,7 +38,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .qmc import hash_combine, sobol_1d, uniform_from_hash
+from .qmc import SALT_STRATIFIED_SHIFT, hash_combine, sobol_1d, uniform_from_hash
 
 SAMPLERS = ("sobol", "stratified", "uniform")
 METHODS = ("walk", "per-neuron")
@@ -82,7 +82,7 @@ def unit_points(
         return uniform_from_hash(seed, layer, rows, k)
     stream = hash_combine(seed, layer, rows)
     if sampler == "stratified":
-        shift = uniform_from_hash(stream, 0x5EED)
+        shift = uniform_from_hash(stream, SALT_STRATIFIED_SHIFT)
         return ((k.double() + shift) / budget.double()).clamp(max=1.0 - 2**-53)
     if sampler == "sobol":
         return sobol_1d(k, stream)

@@ -25,6 +25,7 @@ from .data import ArrayDataset
 from .files import atomic_save, atomic_write_json
 from .layers import EdgeLinear
 from .models import build_model
+from .qmc import SALT_EPOCH_SHUFFLE, derive_seed
 from .topology import fan_statistics
 
 CHECKPOINT_FORMAT = "mcnn-checkpoint-v1"
@@ -149,7 +150,8 @@ def model_summary(model: nn.Module) -> dict:
 def _train_epoch(model, optimizer, scheduler, dataset, config, epoch, progress):
     model.train()
     order = torch.randperm(
-        len(dataset), generator=torch.Generator().manual_seed(config.seed * 1_000_003 + epoch)
+        len(dataset),
+        generator=torch.Generator().manual_seed(derive_seed(config.seed, SALT_EPOCH_SHUFFLE, epoch)),
     )
     batches = range(0, len(dataset), config.batch_size)
     total, seen = 0.0, 0

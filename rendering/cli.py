@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import shlex
 import sys
@@ -158,7 +157,7 @@ def _guide_options(args) -> dict:
 
 def cmd_render(args) -> int:
     from .film import write_exr, write_png
-    from .integrator import RenderSettings, render
+    from .integrator import RenderSettings, render, train_guide
 
     settings = RenderSettings(
         width=args.width,
@@ -183,14 +182,12 @@ def cmd_render(args) -> int:
 
         guide = QGuide.for_scene(scene, **_guide_options(args))
         if args.guide_training_spp:
-            train = dataclasses.replace(settings, spp=args.guide_training_spp, seed=settings.seed + 0x9E37)
-            training = render(scene, train, progress=not args.no_progress, guide=guide).stats
-            guide.learning = False
+            training = train_guide(scene, settings, guide, args.guide_training_spp, not args.no_progress)
     elif args.guide_training_spp:
         raise ValueError("--guide-training-spp needs --guiding q-learning")
     result = render(scene, settings, progress=not args.no_progress, guide=guide)
     if training is not None:
-        result.stats["guiding"]["training"] = {"spp": training["spp"], "seconds": training["seconds"]}
+        result.stats["guiding"]["training"] = training
     write_exr(out, result.image)
     write_png(out.with_suffix(".png"), result.image)
     if args.aovs:

@@ -21,6 +21,7 @@ extent along the side of the normal they leave from.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -28,7 +29,8 @@ from dataclasses import dataclass
 import torch
 from tqdm.auto import tqdm
 
-from mcnn.qmc import uniform_from_hash  # Russian roulette draws stay out of the QMC dimensions
+# hashed draws (Russian roulette, points inside guide patches) stay out of the QMC dimensions
+from mcnn.qmc import SALT_GUIDE_PATCH, SALT_GUIDE_TRAINING, SALT_ROULETTE, derive_seed, uniform_from_hash
 
 from .geometry import add_quad_frames, intersect, occluded
 from .sampler import make_sampler
@@ -227,7 +229,7 @@ def trace(
         keep = pdf > 0
         if depth + 1 >= settings.rr_depth:
             q = b.max(dim=1).values.clamp(max=0.95)
-            keep &= uniform_from_hash(settings.seed, pixel[idx], sample[idx], 0x7A11 + depth) < q
+            keep &= uniform_from_hash(settings.seed, pixel[idx], sample[idx], SALT_ROULETTE, depth) < q
             b = b / q.clamp(min=1e-12)[:, None]
         keep &= b.max(dim=1).values > 0
         idx, b, wo, pdf, origin = idx[keep], b[keep], wo[keep], pdf[keep], origin[keep]
@@ -241,7 +243,7 @@ def _sample_guided(guide, cell, ns, u, pixel, sample, seed, depth):
     use_guide = u[:, 0] < guide.beta
     u0_guide = (u[:, 0] / guide.beta).clamp(max=1 - 1e-12)
     u0_cos = ((u[:, 0] - guide.beta) / max(1 - guide.beta, 1e-12)).clamp(0, 1 - 1e-12)
-    u_inside = uniform_from_hash(seed, pixel, sample, 0x6D1D + depth)
+    u_inside = uniform_from_hash(seed, pixel, sample, SALT_GUIDE_PATCH, depth)
     local_g = guide.sample_local(cell, torch.stack([u0_guide, u[:, 1], u_inside], 1))
     r, phi = torch.sqrt(u0_cos), 2 * math.pi * u[:, 1]  # cosine-weighted, in the local frame
     local_c = torch.stack([r * torch.cos(phi), r * torch.sin(phi), torch.sqrt((1 - u0_cos).clamp(min=0))], 1)
@@ -335,3 +337,17 @@ def render(scene, settings: RenderSettings, progress: bool = False, guide=None) 
         normal.reshape(shape),
         stats,
     )
+
+
+def train_guide(scene, settings: RenderSettings, guide, spp: int, progress: bool = False) -> dict:
+    """Trace ``spp`` passes only to train ``guide``, then freeze it; returns their stats.
+
+    The passes use their own seed (derived from ``settings.seed``), so the image
+    rendered afterwards with the frozen guide holds none of the training samples.
+    """
+    if spp < 1:
+        raise ValueError(f"guide training spp={spp}: must be >= 1")
+    training = dataclasses.replace(settings, spp=spp, seed=derive_seed(settings.seed, SALT_GUIDE_TRAINING))
+    stats = render(scene, training, progress=progress, guide=guide).stats
+    guide.learning = False
+    return {"spp": stats["spp"], "seconds": stats["seconds"]}

@@ -150,7 +150,9 @@ def test_guided_and_unguided_agree_and_are_deterministic(strategy):
     settings = RenderSettings(width=2, height=2, spp=16384, seed=3, strategy=strategy)
     plain = render(scene, settings).image
     guided = render(scene, settings, guide=QGuide(0.25)).image
-    assert rel_mse(guided, plain) < (1e-3 if strategy == "mis" else 3e-3)
+    # BSDF sampling alone sees the small light rarely: two independent unguided renders
+    # of this 2x2 image differ by relMSE 1e-3..6e-3 (measured over 4 seeds)
+    assert rel_mse(guided, plain) < (1e-3 if strategy == "mis" else 1e-2)
     again = render(scene, settings, guide=QGuide(0.25)).image
     assert torch.equal(guided, again)
 

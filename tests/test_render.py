@@ -55,7 +55,9 @@ def test_strategies_converge_to_the_same_image():
         for s in ("mis", "nee", "bsdf")
     }
     assert rel_mse(images["nee"], images["mis"]) < 1e-3
-    assert rel_mse(images["bsdf"], images["mis"]) < 1e-3
+    # BSDF sampling alone is the noisy one: two independent BSDF-only renders of this 2x2
+    # image differ by relMSE 2e-4..2e-3 (measured over 4 seeds); a bias would exceed 1e-2
+    assert rel_mse(images["bsdf"], images["mis"]) < 4e-3
 
 
 def test_samplers_agree_in_the_mean():

@@ -38,6 +38,7 @@ from torch import nn
 
 from mcnn.layers import EdgeLinear, PathLinear, dense_weight_of
 from mcnn.paths import generate_paths
+from mcnn.qmc import SALT_DENOISER_LAYER, derive_seed
 from mcnn.quantize import QuantizedLinear
 from mcnn.sampling import sample_layer
 from mcnn.topology import edges_from_paths
@@ -145,7 +146,8 @@ class Denoiser(nn.Module):
     def _pointwise(self, cin: int, cout: int) -> nn.Module:
         """nn.Linear at density 1, else a PathLinear over Sobol' paths (seeded per layer)."""
         self._made += 1
-        generator = torch.Generator().manual_seed(self.seed * 1000 + self._made)
+        seed = derive_seed(self.seed, SALT_DENOISER_LAYER, self._made)
+        generator = torch.Generator().manual_seed(seed)
         if self.density >= 1:
             layer = nn.Linear(cin, cout)
             return layer
@@ -153,7 +155,7 @@ class Denoiser(nn.Module):
             (cin, cout),
             max(cin, cout, math.ceil(self.density * cin * cout)),
             walk="sobol",
-            seed=self.seed * 1000 + self._made,
+            seed=seed,
         )
         return PathLinear(cin, cout, edges_from_paths(paths)[0], generator=generator)
 
