@@ -53,9 +53,15 @@ def read_exr(path) -> np.ndarray:
 
 
 def srgb(linear: np.ndarray, exposure: float = 1.0) -> np.ndarray:
-    """sRGB-encoded values in [0, 1] of linear radiance (clamped)."""
+    """sRGB-encoded values in [0, 1] of linear radiance (clamped); IEC 61966-2-1's curve."""
     x = np.clip(np.nan_to_num(linear * exposure, nan=0.0, posinf=1.0), 0.0, 1.0)
     return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+
+
+def linear_from_srgb(encoded: np.ndarray) -> np.ndarray:
+    """The inverse of ``srgb`` on [0, 1] (exposure 1): linear values of sRGB-encoded ones."""
+    x = np.clip(encoded, 0.0, 1.0)
+    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
 
 
 def write_png(path, image, exposure: float = 1.0) -> Path:

@@ -20,17 +20,13 @@ import numpy as np
 from mcnn.bench.common import Timing, machine_info, pyplot, timing
 from mcnn.files import atomic_save_figure, atomic_write_csv, atomic_write_json
 
-from ..film import psnr, rel_mse, srgb, ssim
+from ..film import linear_from_srgb, psnr, rel_mse, srgb, ssim
 from .data import DataSpec, generation_cost, load_views
 from .export import OnnxDenoiser, export_denoiser
 from .model import level_stats, sample_weights
 from .train import DenoiserConfig, finished_checkpoint, load_checkpoint, train_denoiser
 
 SKIMAGE_GRIDS = {"nl-means": (0.03, 0.06, 0.12, 0.24), "tv": (0.03, 0.1, 0.3), "bilateral": (0.05, 0.1, 0.2)}
-
-
-def _linear_from_srgb(x: np.ndarray) -> np.ndarray:
-    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
 
 
 def skimage_denoise(method: str, color: np.ndarray, strength: float) -> np.ndarray:
@@ -49,7 +45,7 @@ def skimage_denoise(method: str, color: np.ndarray, strength: float) -> np.ndarr
         out = denoise_bilateral(ldr, sigma_color=strength, sigma_spatial=2, channel_axis=-1)
     else:
         raise ValueError(f"method={method!r}: expected one of {', '.join(SKIMAGE_GRIDS)}")
-    linear = _linear_from_srgb(np.clip(out, 0, 1)).astype(np.float32)
+    linear = linear_from_srgb(out).astype(np.float32)
     return np.where(color > 1, color, linear)
 
 

@@ -30,6 +30,7 @@ from .model import (
     SeparableBlock,
     check_images,
     default_model_path,
+    sanitize,
 )
 
 
@@ -161,12 +162,7 @@ class OnnxDenoiser:
         ph, pw = (-h) % self.stride, (-w) % self.stride
         feeds = {}
         for name, a in zip(INPUTS, arrays):
-            a = np.nan_to_num(
-                a,
-                nan=0.0,
-                posinf=MAX_RADIANCE if name == "color" else 1.0,
-                neginf=-1.0 if name == "normal" else 0.0,
-            )
+            a = sanitize(a, name)
             if ph or pw:
                 mode = "reflect" if ph < h and pw < w else "edge"
                 a = np.pad(a, ((0, ph), (0, pw), (0, 0)), mode=mode)

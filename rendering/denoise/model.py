@@ -47,6 +47,7 @@ DEMODULATE_EPS = 0.01  # radiance / (albedo + eps) is filtered, then multiplied 
 MAX_RADIANCE = 1e6  # inputs are clamped here before log(1 + x)
 LOG_MAX = math.log1p(MAX_RADIANCE)
 INPUTS = ("color", "albedo", "normal")
+INPUT_RANGES = {"color": (0.0, MAX_RADIANCE), "albedo": (0.0, 1.0), "normal": (-1.0, 1.0)}
 OUTPUT = "denoised"
 
 
@@ -83,11 +84,21 @@ class SeparableBlock(nn.Module):
         return F.relu(y) if self.relu else y
 
 
+def sanitize(x, name: str):
+    """``x`` (torch or numpy) made finite and clamped to the range of input ``name``.
+
+    NaN becomes 0 and +-Inf the range's ends (``INPUT_RANGES``): what the network,
+    its ONNX graph and its training targets all see in place of non-finite values.
+    """
+    lo, hi = INPUT_RANGES[name]
+    if isinstance(x, torch.Tensor):
+        return torch.nan_to_num(x, nan=0.0, posinf=hi, neginf=lo).clamp(lo, hi)
+    return np.clip(np.nan_to_num(x, nan=0.0, posinf=hi, neginf=lo), lo, hi)
+
+
 def features(color: torch.Tensor, albedo: torch.Tensor, normal: torch.Tensor) -> torch.Tensor:
     """(N, 9, H, W) network input: log(1 + clamped radiance), albedo, normal."""
-    color = torch.nan_to_num(color, nan=0.0, posinf=MAX_RADIANCE, neginf=0.0).clamp(0, MAX_RADIANCE)
-    albedo = torch.nan_to_num(albedo, nan=0.0, posinf=1.0, neginf=0.0).clamp(0, 1)
-    normal = torch.nan_to_num(normal, nan=0.0, posinf=1.0, neginf=-1.0).clamp(-1, 1)
+    color, albedo, normal = (sanitize(x, n) for x, n in zip((color, albedo, normal), INPUTS))
     return torch.cat([torch.log1p(color), albedo, normal], dim=1)
 
 

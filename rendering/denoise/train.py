@@ -21,7 +21,7 @@ from tqdm.auto import tqdm
 
 from mcnn.files import atomic_save
 
-from .model import MAX_RADIANCE, Denoiser, features
+from .model import Denoiser, features, sanitize
 
 
 @dataclass
@@ -79,7 +79,7 @@ def training_batch(views, config: DenoiserConfig, rng: np.random.Generator):
     def crop(t):
         return torch.stack([t[i, :, y : y + c, x : x + c] for i, (y, x) in enumerate(zip(ys, xs))])
 
-    target = torch.nan_to_num(crop(tgt), nan=0.0, posinf=MAX_RADIANCE).clamp(0, MAX_RADIANCE)
+    target = sanitize(crop(tgt), "color")
     return features(crop(inp), crop(albedo), crop(normal)), target
 
 
