@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import shlex
 import sys
 import warnings
 
 from . import __version__
+from .cli_args import add_default_argument, command_line
 
 DEFAULT_SIZES = "784,300,300,10"
 
@@ -46,25 +46,32 @@ def _add_data_args(p: argparse.ArgumentParser) -> None:
 
 
 def _add_train_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--epochs", type=int, default=10)
-    p.add_argument("--batch-size", type=int, default=128)
-    p.add_argument("--lr", type=float, default=3e-3, help="peak learning rate (default 3e-3)")
-    p.add_argument("--optimizer", choices=("adam", "sgd"), default="adam")
-    p.add_argument(
+    from .train import TrainConfig
+
+    add_default_argument(p, "--epochs", TrainConfig, help="passes over the training set")
+    add_default_argument(p, "--batch-size", TrainConfig, help="examples per optimizer step")
+    add_default_argument(p, "--lr", TrainConfig, help="peak learning rate")
+    add_default_argument(p, "--optimizer", TrainConfig, choices=("adam", "sgd"))
+    add_default_argument(
+        p,
         "--schedule",
+        TrainConfig,
         choices=("cosine", "constant"),
-        default="cosine",
-        help="learning-rate schedule over all steps (default cosine decay to 0)",
+        help="learning-rate schedule over all steps (cosine: decay to 0)",
     )
     p.add_argument("--no-progress", action="store_true", help="hide the tqdm progress bars")
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .layers import INITS, KERNELS, PathMLP
+    from .train import TrainConfig
+
     parser = argparse.ArgumentParser(prog="mcnn", description="Sparse Monte Carlo neural networks")
     parser.add_argument("--version", action="version", version=f"mcnn {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     t = sub.add_parser("train", help="train a path network (or the dense baseline)")
+    t.set_defaults(func=cmd_train)
     _add_data_args(t)
     _add_train_args(t)
     t.add_argument(
@@ -73,7 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=_int_list(DEFAULT_SIZES),
         help=f"layer widths, default {DEFAULT_SIZES}",
     )
-    t.add_argument("--walk", default="sobol", choices=("sobol", "uniform", "bidirectional", "dense"))
+    add_default_argument(t, "--walk", PathMLP, choices=("sobol", "uniform", "bidirectional", "dense"))
     t.add_argument(
         "--paths-per-input",
         type=float,
@@ -81,13 +88,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="paths per input neuron k (P = k * sizes[0]); default 20",
     )
     t.add_argument("--num-paths", type=int, default=None, help="total paths P instead of --paths-per-input")
-    t.add_argument("--kernel", default="auto", choices=("auto", "csr", "dense"))
-    t.add_argument("--init", default="uniform", choices=("uniform", "constant"))
+    add_default_argument(t, "--kernel", PathMLP, choices=KERNELS)
+    add_default_argument(t, "--init", PathMLP, choices=INITS)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--out", required=True, help="directory for checkpoint.pt and metrics.json")
     t.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
 
     sp = sub.add_parser("sample", help="compress a trained model by weight-proportional path sampling")
+    sp.set_defaults(func=cmd_sample)
     sp.add_argument("--checkpoint", required=True, help="checkpoint.pt of a trained model")
     sp.add_argument("--paths", type=int, default=None, help="number of backward paths P")
     sp.add_argument(
@@ -110,13 +118,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=0,
         help="scale-only fine-tune epochs after sampling (default 0: none)",
     )
-    sp.add_argument("--finetune-lr", type=float, default=3e-3)
+    add_default_argument(sp, "--finetune-lr", TrainConfig, "lr", help="scale-only fine-tune learning rate")
     sp.add_argument("--data-dir", default=None)
     sp.add_argument("--no-download", action="store_true")
     sp.add_argument("--no-progress", action="store_true")
     sp.add_argument("--out", required=True, help="directory for checkpoint.pt and metrics.json")
 
     ex = sub.add_parser("export", help="export a checkpoint to ONNX")
+    ex.set_defaults(func=cmd_export)
     ex.add_argument("--checkpoint", required=True)
     ex.add_argument("--format", default="fp32", choices=("fp32", "int8", "sparse", "auto"))
     ex.add_argument(
@@ -129,6 +138,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     bench = sub.add_parser("bench", help="run a benchmark").add_subparsers(dest="bench", required=True)
     b = bench.add_parser("paths", help="accuracy against paths per input")
+    b.set_defaults(func=cmd_bench_paths)
     _add_data_args(b)
     _add_train_args(b)
     b.add_argument("--sizes", type=_int_list, default=_int_list(DEFAULT_SIZES))
@@ -138,6 +148,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--out", default="benchmarks", help="directory for the JSON, CSV and PNG")
 
     s = bench.add_parser("sampling", help="sampled networks vs pruning and TWN at equal nnz")
+    s.set_defaults(func=cmd_bench_sampling)
     _add_data_args(s)
     s.add_argument("--fractions", type=_float_list, default=[0.05, 0.1, 0.2, 0.3, 0.5])
     s.add_argument("--samplers", type=_str_list, default=["sobol", "stratified", "uniform"])
@@ -152,6 +163,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-progress", action="store_true")
 
     i = bench.add_parser("inference", help="torch vs ONNX Runtime latency and accuracy")
+    i.set_defaults(func=cmd_bench_inference)
     _add_data_args(i)
     i.add_argument("--epochs", type=int, default=10)
     i.add_argument("--batches", type=_int_list, default=[1, 64, 256])
@@ -160,6 +172,7 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--no-progress", action="store_true")
 
     sc = bench.add_parser("scaling", help="dense vs path nets over hidden widths")
+    sc.set_defaults(func=cmd_bench_scaling)
     _add_data_args(sc)
     sc.add_argument("--widths", type=_int_list, default=[256, 512, 1024, 2048, 4096, 8192])
     sc.add_argument("--paths-per-neuron", type=int, default=32)
@@ -174,6 +187,7 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--no-progress", action="store_true")
 
     k = bench.add_parser("kernels", help="PathLinear CSR vs dense-masked kernel crossover")
+    k.set_defaults(func=cmd_bench_kernels)
     k.add_argument("--densities", type=_float_list, default=[0.01, 0.03, 0.1, 0.2, 0.3, 0.5])
     k.add_argument("--batch", type=int, default=128)
     k.add_argument("--out", default="benchmarks")
@@ -265,7 +279,7 @@ def cmd_bench_paths(args) -> int:
         config=_train_config(args, 0),
         out_dir=args.out,
         progress=not args.no_progress,
-        command=_command(),
+        command=args.command_line,
     )
     for row in result["summary"]:
         k = row["paths_per_input"]
@@ -283,7 +297,7 @@ def cmd_sample(args) -> int:
     import time
 
     from .data import load_dataset
-    from .files import atomic_save, atomic_write_json
+    from .files import atomic_write_json
     from .quantize import (
         fc_density,
         freeze_all_but_scales,
@@ -292,7 +306,7 @@ def cmd_sample(args) -> int:
         quantization_stats,
         sample_model,
     )
-    from .train import CHECKPOINT_FORMAT, TrainConfig, evaluate, load_checkpoint, train
+    from .train import TrainConfig, evaluate, load_checkpoint, save_checkpoint, train
 
     if (args.paths is None) == (args.fraction is None):
         raise ValueError("give exactly one of --paths N and --fraction F")
@@ -338,18 +352,12 @@ def cmd_sample(args) -> int:
         metrics.update(test_accuracy=tuned["test_accuracy"], finetune_seconds=tuned["train_seconds"])
         for p in sampled.parameters():
             p.requires_grad_(True)
-    ckpt = os.path.join(args.out, "checkpoint.pt")
-    atomic_save(
-        {
-            "format": CHECKPOINT_FORMAT,
-            "model_config": model_config_of(sampled, source["model_config"]),
-            "model_state": sampled.state_dict(),
-            "epoch": 0,
-            "history": [],
-            "dataset": dataset,
-            "sampling": {k: metrics[k] for k in ("paths", "sampler", "method", "seed")},
-        },
-        ckpt,
+    ckpt = save_checkpoint(
+        os.path.join(args.out, "checkpoint.pt"),
+        sampled,
+        model_config_of(sampled, source["model_config"]),
+        dataset=dataset,
+        sampling={k: metrics[k] for k in ("paths", "sampler", "method", "seed")},
     )
     metrics["size_bytes"] = os.path.getsize(ckpt)
     atomic_write_json(metrics, os.path.join(args.out, "metrics.json"))
@@ -379,7 +387,7 @@ def cmd_bench_sampling(args) -> int:
         seed=args.seed,
         out_dir=args.out,
         progress=not args.no_progress,
-        command=_command(),
+        command=args.command_line,
     )
     print(json.dumps(result["summary"], indent=1))
     print(f"wrote {args.out}/sampling.{{json,csv,png}}")
@@ -427,7 +435,7 @@ def cmd_bench_inference(args) -> int:
         seed=args.seed,
         out_dir=args.out,
         progress=not args.no_progress,
-        command=_command(),
+        command=args.command_line,
     )
     print(json.dumps(result["summary"], indent=1))
     print(f"wrote {args.out}/inference.{{json,png}}")
@@ -447,7 +455,7 @@ def cmd_bench_scaling(args) -> int:
         accuracy_max_width=args.accuracy_max_width,
         out_dir=args.out,
         progress=not args.no_progress,
-        command=_command(),
+        command=args.command_line,
     )
     print(
         json.dumps(
@@ -459,10 +467,6 @@ def cmd_bench_scaling(args) -> int:
     return 0
 
 
-def _command() -> str:
-    return "mcnn " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-
-
 def cmd_bench_kernels(args) -> int:
     from .bench.kernels import kernel_crossover
 
@@ -471,7 +475,7 @@ def cmd_bench_kernels(args) -> int:
         batch=args.batch,
         out_dir=args.out,
         progress=not args.no_progress,
-        command=_command(),
+        command=args.command_line,
     )
     print(json.dumps(result["crossover_density"]))
     print(f"wrote {args.out}/kernels.{{json,csv,png}}")
@@ -479,23 +483,13 @@ def cmd_bench_kernels(args) -> int:
 
 
 def main(argv=None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser().parse_args(argv)
+    args.command_line = command_line("mcnn", argv)
     warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta state")
-    handlers = {
-        "train": cmd_train,
-        "sample": cmd_sample,
-        "export": cmd_export,
-        ("bench", "paths"): cmd_bench_paths,
-        ("bench", "sampling"): cmd_bench_sampling,
-        ("bench", "inference"): cmd_bench_inference,
-        ("bench", "scaling"): cmd_bench_scaling,
-        ("bench", "kernels"): cmd_bench_kernels,
-    }
-    handler = handlers[args.command] if args.command != "bench" else handlers[("bench", args.bench)]
     try:
-        return handler(args)
-    except (ValueError, FileNotFoundError, RuntimeError, TypeError) as err:
+        return args.func(args)
+    except (ValueError, FileNotFoundError, RuntimeError) as err:  # bad input; programming errors propagate
         print(f"mcnn {args.command}: error: {err}", file=sys.stderr)
         return 2
 

@@ -76,6 +76,38 @@ def make_scheduler(optimizer, config: TrainConfig, steps_per_epoch: int):
     )
 
 
+def save_checkpoint(
+    path,
+    model: nn.Module,
+    model_config: dict | None,
+    *,
+    dataset: str | None,
+    epoch: int = 0,
+    history: list | None = None,
+    **extra,
+) -> Path:
+    """Write an mcnn checkpoint atomically: what ``load_checkpoint`` rebuilds the model from.
+
+    Holds ``format``, ``model_config`` (see ``models.build_model``), ``model_state``,
+    ``epoch``, ``history``, ``dataset`` and any ``extra`` entries (optimizer and
+    scheduler state of a training run, the sampling options of a sampled model).
+    """
+    path = Path(path)
+    atomic_save(
+        {
+            "format": CHECKPOINT_FORMAT,
+            "model_config": model_config,
+            "model_state": model.state_dict(),
+            "epoch": epoch,
+            "history": history or [],
+            "dataset": dataset,
+            **extra,
+        },
+        path,
+    )
+    return path
+
+
 def read_checkpoint(path) -> dict:
     """The validated checkpoint dict at ``path`` (no model is built)."""
     path = Path(path)
@@ -225,19 +257,16 @@ def train(
         )
         metrics = _metrics(history, summary, config, model_config, dataset)
         if out_dir is not None:
-            atomic_save(
-                {
-                    "format": CHECKPOINT_FORMAT,
-                    "model_config": model_config,
-                    "model_state": model.state_dict(),
-                    "optimizer_state": optimizer.state_dict(),
-                    "scheduler_state": scheduler.state_dict(),
-                    "epoch": epoch + 1,
-                    "history": history,
-                    "train_config": dataclasses.asdict(config),
-                    "dataset": dataset,
-                },
+            save_checkpoint(
                 ckpt_path,
+                model,
+                model_config,
+                dataset=dataset,
+                epoch=epoch + 1,
+                history=history,
+                optimizer_state=optimizer.state_dict(),
+                scheduler_state=scheduler.state_dict(),
+                train_config=dataclasses.asdict(config),
             )
             atomic_write_json(metrics, out_dir / "metrics.json")
     if not metrics:

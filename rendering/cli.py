@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import shlex
 import sys
 import time
 from pathlib import Path
 
+from mcnn.cli_args import add_default_argument, command_line, int_tuple
 from mcnn.files import atomic_open, atomic_write_json
 
 
@@ -20,19 +20,30 @@ def _scene(name: str):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .denoise.train import DenoiserConfig
+    from .integrator import STRATEGIES, RenderSettings
+    from .sampler import SAMPLERS
+
     parser = argparse.ArgumentParser(prog="mcnn-render", description="quasi-Monte Carlo path tracer")
     sub = parser.add_subparsers(dest="command", required=True)
     r = sub.add_parser("render", help="render a scene to EXR + PNG + JSON")
+    r.set_defaults(func=cmd_render)
     r.add_argument("--scene", default="cornell-box", help="cornell-box, occluded, furnace, or a .json file")
-    r.add_argument("--spp", type=int, default=64)
-    r.add_argument("--width", type=int, default=256)
-    r.add_argument("--height", type=int, default=256)
-    r.add_argument("--sampler", default="sobol", choices=("sobol", "independent"))
-    r.add_argument("--strategy", default="mis", choices=("mis", "nee", "bsdf"))
-    r.add_argument("--max-depth", type=int, default=8)
-    r.add_argument("--rr-depth", type=int, default=3)
-    r.add_argument("--seed", type=int, default=0)
-    r.add_argument("--wavefront", type=int, default=1 << 17, help="camera paths traced at once")
+    add_default_argument(r, "--spp", RenderSettings, help="samples per pixel")
+    add_default_argument(r, "--width", RenderSettings)
+    add_default_argument(r, "--height", RenderSettings)
+    add_default_argument(r, "--sampler", RenderSettings, choices=tuple(SAMPLERS))
+    add_default_argument(r, "--strategy", RenderSettings, choices=STRATEGIES)
+    add_default_argument(
+        r,
+        "--max-depth",
+        RenderSettings,
+        help="bounces after the camera ray, pbrt's convention; Mitsuba 3's max_depth counts "
+        "one more (its max_depth 8 is our --max-depth 7)",
+    )
+    add_default_argument(r, "--rr-depth", RenderSettings, help="bounces before Russian roulette")
+    add_default_argument(r, "--seed", RenderSettings)
+    add_default_argument(r, "--wavefront", RenderSettings, help="camera paths traced at once")
     r.add_argument("--aovs", action="store_true", help="also write OUT.albedo.exr and OUT.normal.exr")
     r.add_argument(
         "--guiding",
@@ -51,6 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-progress", action="store_true")
     r.add_argument("--out", required=True, help="the .exr file; the .png and .json go beside it")
     d = sub.add_parser("denoise", help="denoise an EXR render with its albedo and normal AOVs (ONNX Runtime)")
+    d.set_defaults(func=cmd_denoise)
     d.add_argument("--model", default=None, help="denoiser .onnx (default: the model shipped with mcnn)")
     d.add_argument("--in", dest="input", required=True, help="noisy radiance .exr")
     d.add_argument("--albedo", required=True, help="albedo AOV .exr (mcnn-render render --aovs)")
@@ -58,6 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", required=True, help="denoised .exr; a .png preview goes beside it")
     d.add_argument("--threads", type=int, default=None, help="ONNX Runtime intra-op threads")
     t = sub.add_parser("train-denoiser", help="render training pairs and train a denoiser")
+    t.set_defaults(func=cmd_train_denoiser)
     t.add_argument(
         "--target",
         default="noisy",
@@ -65,19 +78,20 @@ def build_parser() -> argparse.ArgumentParser:
         help="noisy: Noise2Noise (independent noisy targets); clean: high-spp targets",
     )
     _data_arguments(t)
-    t.add_argument("--steps", type=int, default=6000)
-    t.add_argument("--batch", type=int, default=16)
-    t.add_argument("--crop", type=int, default=48)
-    t.add_argument("--lr", type=float, default=2e-3)
-    t.add_argument("--density", type=float, default=0.5, help="Sobol' paths per dense 1x1 weight (1: dense)")
-    t.add_argument("--widths", default="32,48,64,80", help="channels per U-Net level")
-    t.add_argument(
-        "--kernel", type=int, default=5, help="predicted filter size (0: predict radiance directly)"
+    add_default_argument(t, "--steps", DenoiserConfig, help="optimizer steps")
+    add_default_argument(t, "--batch", DenoiserConfig, help="crops per step")
+    add_default_argument(t, "--crop", DenoiserConfig, help="crop size (a multiple of the stride)")
+    add_default_argument(t, "--lr", DenoiserConfig)
+    add_default_argument(t, "--density", DenoiserConfig, help="Sobol' paths per dense 1x1 weight (1: dense)")
+    add_default_argument(t, "--widths", DenoiserConfig, type=int_tuple, help="channels per U-Net level")
+    add_default_argument(
+        t, "--kernel", DenoiserConfig, help="predicted filter size (0: predict radiance directly)"
     )
     t.add_argument("--out", required=True, help="folder for checkpoint.pt, model.onnx, train.json")
     t.add_argument("--no-progress", action="store_true")
     b = sub.add_parser("bench", help="run a benchmark").add_subparsers(dest="bench", required=True)
     c = b.add_parser("convergence", help="RMSE against spp and time vs a cached reference")
+    c.set_defaults(func=cmd_bench_convergence)
     c.add_argument("--scenes", default="cornell-box,occluded")
     c.add_argument("--size", type=int, default=64, help="image width and height")
     c.add_argument("--spp", default="1,4,16,64,256")
@@ -85,6 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--out", default="benchmarks")
     c.add_argument("--no-progress", action="store_true")
     g = b.add_parser("guiding", help="Q-guided vs BSDF+NEE (MIS): equal-spp and equal-time RMSE")
+    g.set_defaults(func=cmd_bench_guiding)
     g.add_argument("--scenes", default="occluded,cornell-box")
     g.add_argument("--size", type=int, default=64, help="image width and height")
     g.add_argument("--spp", default="16,32,64,128,256,512,1024")
@@ -93,10 +108,11 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--no-progress", action="store_true")
     _guide_arguments(g)
     n = b.add_parser("denoise", help="denoisers on held-out views: PSNR/SSIM/relMSE and time")
+    n.set_defaults(func=cmd_bench_denoise)
     _data_arguments(n)
     n.add_argument("--heldout-views", type=int, default=8)
     n.add_argument("--heldout-clean-spp", type=int, default=4096)
-    n.add_argument("--steps", type=int, default=6000)
+    add_default_argument(n, "--steps", DenoiserConfig, help="optimizer steps of each model")
     n.add_argument("--out", default="benchmarks")
     n.add_argument("--runs", default="runs/denoise", help="where the benchmark's models are written")
     n.add_argument("--no-progress", action="store_true")
@@ -104,18 +120,20 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _data_arguments(p) -> None:
-    p.add_argument("--views", type=int, default=64, help="training views (rendered once, cached)")
-    p.add_argument("--size", type=int, default=64, help="view width and height")
-    p.add_argument("--input-spp", default="4,16,64", help="spp of the noisy renders")
-    p.add_argument("--clean-spp", type=int, default=512, help="spp of the clean targets")
-    p.add_argument("--seed", type=int, default=0)
+    from .denoise.data import DataSpec
+
+    add_default_argument(p, "--views", DataSpec, help="training views (rendered once, cached)")
+    add_default_argument(p, "--size", DataSpec, help="view width and height")
+    add_default_argument(p, "--input-spp", DataSpec, type=int_tuple, help="spp of the noisy renders")
+    add_default_argument(p, "--clean-spp", DataSpec, help="spp of the clean targets")
+    add_default_argument(p, "--seed", DataSpec)
 
 
 def _data_spec(args, name="train", views=None, clean_spp=None):
     from .denoise.data import DataSpec
 
-    spps = tuple(int(s) for s in args.input_spp.split(",") if s)
-    if not spps or min(spps) < 1:
+    spps = tuple(args.input_spp)
+    if min(spps) < 1:
         raise ValueError(f"--input-spp {args.input_spp}: expected positive integers like 4,16,64")
     return DataSpec(
         name=name,
@@ -134,9 +152,11 @@ def _guide_arguments(p) -> None:
         default=None,
         help="hash-grid cell size (default: the scene extent / 8)",
     )
-    p.add_argument("--guide-beta", type=float, default=0.5, help="share of directions the guide draws")
-    p.add_argument("--guide-rows", type=int, default=8, help="patch rows of each hemisphere")
-    p.add_argument("--guide-cols", type=int, default=16, help="patch columns of each hemisphere")
+    from .guiding import QGuide
+
+    add_default_argument(p, "--guide-beta", QGuide, "beta", help="share of directions the guide draws")
+    add_default_argument(p, "--guide-rows", QGuide, "rows", help="patch rows of each hemisphere")
+    add_default_argument(p, "--guide-cols", QGuide, "cols", help="patch columns of each hemisphere")
     p.add_argument(
         "--guide-alpha",
         type=float,
@@ -215,7 +235,7 @@ def cmd_bench_convergence(args) -> int:
         reference_spp=args.reference_spp,
         out_dir=args.out,
         progress=not args.no_progress,
-        command="mcnn-render " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
+        command=args.command_line,
     )
     print(json.dumps(result["summary"], indent=1))
     print(f"wrote {args.out}/render_convergence.{{json,png}}")
@@ -234,7 +254,7 @@ def cmd_bench_guiding(args) -> int:
         out_dir=args.out,
         progress=not args.no_progress,
         guide_options=options,
-        command="mcnn-render " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
+        command=args.command_line,
     )
     print(json.dumps(result["summary"], indent=1))
     print(f"wrote {args.out}/guiding.{{json,csv,png}} and {args.out}/guiding_images.png")
@@ -275,7 +295,7 @@ def cmd_train_denoiser(args) -> int:
         density=args.density,
         seed=args.seed,
         kernel=args.kernel,
-        widths=tuple(int(w) for w in args.widths.split(",") if w),
+        widths=tuple(args.widths),
     )
     views = load_views(spec, progress=not args.no_progress)
     out = Path(args.out)
@@ -308,7 +328,7 @@ def cmd_bench_denoise(args) -> int:
         out_dir=args.out,
         runs_dir=args.runs,
         progress=not args.no_progress,
-        command="mcnn-render " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
+        command=args.command_line,
     )
     print(json.dumps(result["summary"], indent=1))
     print(f"wrote {args.out}/denoise.{{json,csv,png}}")
@@ -316,20 +336,12 @@ def cmd_bench_denoise(args) -> int:
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)
-    if args.command == "bench":
-        handler = {
-            "convergence": cmd_bench_convergence,
-            "guiding": cmd_bench_guiding,
-            "denoise": cmd_bench_denoise,
-        }[args.bench]
-    else:
-        handler = {"render": cmd_render, "denoise": cmd_denoise, "train-denoiser": cmd_train_denoiser}[
-            args.command
-        ]
+    args.command_line = command_line("mcnn-render", argv)
     try:
-        return handler(args)
-    except (ValueError, FileNotFoundError, RuntimeError) as err:
+        return args.func(args)
+    except (ValueError, FileNotFoundError, RuntimeError) as err:  # bad input; programming errors propagate
         print(f"mcnn-render {args.command}: error: {err}", file=sys.stderr)
         return 2
 

@@ -1,0 +1,63 @@
+"""argparse helpers shared by the ``mcnn`` and ``mcnn-render`` console scripts.
+
+Defaults are stated once, where the library states them (a config dataclass or a
+function's signature), and the parser reads them from there. Only the console
+scripts import this module; the library never parses argv.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import inspect
+import shlex
+
+
+def default_of(source, name: str):
+    """The default of ``name``: a field of a config dataclass or a parameter of a callable."""
+    if dataclasses.is_dataclass(source):
+        fields = {f.name: f for f in dataclasses.fields(source)}
+        if name not in fields:
+            raise KeyError(f"{source.__name__} has no field {name!r}")
+        f = fields[name]
+        return f.default if f.default is not dataclasses.MISSING else f.default_factory()
+    default = inspect.signature(source).parameters[name].default
+    if default is inspect.Parameter.empty:
+        raise KeyError(f"{source.__qualname__}'s parameter {name!r} has no default")
+    return default
+
+
+def add_default_argument(
+    p: argparse.ArgumentParser, flag: str, source, name: str | None = None, help: str = "", **kw
+) -> None:
+    """``p.add_argument(flag, ...)`` with the default of ``source``'s ``name``.
+
+    ``name`` defaults to the flag without dashes (``--max-depth`` -> ``max_depth``);
+    the type is the default's unless ``type`` is given; the help ends with the default.
+    """
+    name = name or flag.lstrip("-").replace("-", "_")
+    default = default_of(source, name)
+    if "type" not in kw and "action" not in kw and isinstance(default, (int, float, str)):
+        kw["type"] = type(default)
+    if isinstance(default, bool) and "action" not in kw:
+        raise TypeError(f"{flag}: a bool default needs an explicit action")
+    shown = ",".join(map(str, default)) if isinstance(default, (tuple, list)) else default
+    p.add_argument(flag, default=default, help=f"{help} (default {shown})".strip(), **kw)
+
+
+def int_tuple(text: str) -> tuple[int, ...]:
+    """Comma-separated integers, e.g. ``784,300,10``."""
+    try:
+        values = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected comma-separated integers, e.g. 784,300,10"
+        ) from None
+    if not values:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected at least one integer")
+    return values
+
+
+def command_line(prog: str, argv) -> str:
+    """The command as a user would type it again (shell-quoted)."""
+    return " ".join([prog] + [shlex.quote(a) for a in argv])
