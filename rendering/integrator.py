@@ -70,6 +70,11 @@ def orthonormal_basis(n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return t, bt
 
 
+def cosine_hemisphere_pdf(w: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
+    """Solid-angle pdf max(0, w . n) / pi of cosine-weighted directions (N, 3) about normals n."""
+    return (w * n).sum(dim=1).clamp(min=0) / math.pi
+
+
 def sample_cosine_hemisphere(u: torch.Tensor, n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Directions around unit normals n with pdf cos(theta) / pi; returns (w (N, 3), pdf (N,))."""
     r, phi = torch.sqrt(u[:, 0]), 2 * math.pi * u[:, 1]

@@ -35,6 +35,16 @@ def test_onnx_runtime_matches_torch_at_any_size(small_model, tmp_path, h, w):
     np.testing.assert_allclose(ort_out, ref, rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.parametrize("options", [{"kernel": 0}, {"demodulate": False}, {"kernel": 3, "density": 1.0}])
+def test_every_head_and_input_option_matches_in_ort(options, tmp_path):
+    """Direct prediction (kernel=0), no albedo demodulation, a dense 3x3-kernel model."""
+    model = Denoiser(widths=(8, 12), seed=4, **{"density": 0.5, **options})
+    color, albedo, normal = _images(19, 22, seed=5)
+    out = OnnxDenoiser(export_denoiser(model, tmp_path / "d.onnx"))(color, albedo, normal)
+    assert np.isfinite(out).all() and out.std() > 1e-3  # a real image, not a constant
+    np.testing.assert_allclose(out, denoise_torch(model, color, albedo, normal), rtol=1e-4, atol=1e-5)
+
+
 def test_sampled_model_has_integer_levels_and_matches_in_ort(small_model, tmp_path):
     from mcnn.quantize import QuantizedLinear
 

@@ -56,8 +56,11 @@ def test_patches_have_equal_solid_angle_and_cos_integrals_sum_to_pi():
     assert (guide.patch_of(guide.sample_local(cell, u)) == k).float().mean() > 0.999
 
 
-def test_guide_pdf_integrates_to_one_and_matches_samples():
-    guide = _trained_guide()
+@pytest.mark.parametrize("product", [False, True])
+def test_guide_pdf_integrates_to_one_and_matches_samples(product):
+    """P_k ~ q_k, or with product=True ~ q_k C_k (times the patch's cosine integral), where
+    q_k = (v_k Q_k + v0 mean) / (v_k + v0) is Q shrunk towards its visit-weighted mean."""
+    guide = _trained_guide(product=product)
     cell = torch.tensor([int(guide.visits.sum(1).argmax())])
     assert guide.P[cell[0]].max() > 2 / guide.n  # a learned, non-uniform distribution
     local, dw = _hemisphere_grid(512)  # a grid in (cos theta, phi), independent of the patch map
@@ -68,6 +71,9 @@ def test_guide_pdf_integrates_to_one_and_matches_samples():
     )
     counts = torch.bincount(guide.patch_of(w), minlength=guide.n).double()
     probs = guide.P[cell[0]]
+    Q, v, v0 = guide.Q[cell[0]], guide.visits[cell[0]], guide.prior_visits
+    q = (v * Q + v0 * (Q * v).sum() / v.sum()) / (v + v0) * (guide.cos_integral if product else 1)
+    torch.testing.assert_close(probs, q / q.sum())
     keep = probs * n > 5
     expected = probs[keep] * n
     chi2 = stats.chisquare(counts[keep].numpy(), (expected * counts[keep].sum() / expected.sum()).numpy())

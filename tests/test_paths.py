@@ -72,7 +72,9 @@ def test_non_power_of_two_widths_report_spread():
     # length 1/n holds floor(2^m/n) - 1 .. ceil(2^m/n) + 1 points of a (0,1)-sequence
     spread = stats["path_fan_in"]["max"] - stats["path_fan_in"]["min"]
     assert spread <= 2 * bin(p.num_paths).count("1")
-    assert stats["fan_in"]["std"] >= 0.0
+    fan_in = torch.bincount(edges_from_paths(p)[1].rows, minlength=300).double()
+    assert stats["fan_in"]["std"] == pytest.approx(float(fan_in.std(unbiased=False)))
+    assert stats["fan_in"]["std"] > 0  # 300 is not a power of two: fan-in is not equal
 
 
 def test_sobol_spreads_paths_more_evenly_than_uniform():

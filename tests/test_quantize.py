@@ -191,6 +191,6 @@ def test_sampling_benchmark_writes_outputs(tmp_path):
     assert ("lenet5", "sampling-sobol", True) in methods
     assert ("lenet-300-100", "magnitude-prune", False) in methods
     assert ("lenet-300-100", "twn-delta-0.7", False) in methods
-    assert all(r["seconds"] >= 0 for r in result["rows"])
+    assert all(0 < r["seconds"] < 60 for r in result["rows"])  # measured, per method
     assert (tmp_path / "sampling.png").read_bytes()[:4] == b"\x89PNG"
     assert (tmp_path / "sampling.csv").read_text().startswith("architecture,method")

@@ -8,10 +8,10 @@ from scipy import stats
 
 from rendering.film import read_exr, rel_mse, write_exr, write_png
 from rendering.geometry import intersect
-from rendering.integrator import RenderSettings, render, sample_cosine_hemisphere
+from rendering.integrator import RenderSettings, cosine_hemisphere_pdf, render, sample_cosine_hemisphere
 from rendering.sampler import IndependentSampler, SobolSampler
 from rendering.scene import SceneError, scene_from_dict
-from rendering.scenes import CORNELL_BOX, builtin_scene
+from rendering.scenes import CORNELL_BOX, FURNACE, builtin_scene
 
 
 @pytest.mark.parametrize("strategy", ["mis", "nee", "bsdf"])
@@ -33,10 +33,19 @@ def test_cosine_sampling_pdf_and_chi_square():
     torch.testing.assert_close(pdf, w[:, 2] / math.pi)
     assert (w[:, 2] >= 0).all()
     torch.testing.assert_close(torch.linalg.norm(w, dim=1), torch.ones(200000, dtype=torch.float64))
-    # the pdf integrates to one over the hemisphere (midpoint rule in cos(theta), phi)
+    torch.testing.assert_close(pdf, cosine_hemisphere_pdf(w, n))
+    # cosine_hemisphere_pdf integrates to one over the sphere (midpoint rule in
+    # (cos(theta), phi), d omega = d cos d phi), normals tilted off the axes
     k = 400
-    mu = (torch.arange(k, dtype=torch.float64) + 0.5) / k
-    assert abs(float((mu / math.pi).sum() * (1 / k) * 2 * math.pi) - 1.0) < 1e-9
+    mu = 2 * (torch.arange(k, dtype=torch.float64) + 0.5) / k - 1  # cos(theta) in (-1, 1)
+    phi = 2 * math.pi * (torch.arange(k, dtype=torch.float64) + 0.5) / k
+    mu, phi = (a.reshape(-1) for a in torch.meshgrid(mu, phi, indexing="ij"))
+    s = torch.sqrt(1 - mu**2)
+    dirs = torch.stack([s * torch.cos(phi), s * torch.sin(phi), mu], dim=1)
+    for normal in ([0.0, 0.0, 1.0], [0.6, 0.0, -0.8], [0.48, 0.6, 0.64]):
+        nn_ = torch.tensor([normal], dtype=torch.float64).expand_as(dirs)
+        integral = float(cosine_hemisphere_pdf(dirs, nn_).sum() * (2 / k) * (2 * math.pi / k))
+        assert abs(integral - 1.0) < 1e-4, (normal, integral)
     # chi-square of cos(theta) bins: P(cos < c) = c^2
     edges = np.linspace(0, 1, 21)
     counts, _ = np.histogram(w[:, 2].numpy(), edges)
@@ -123,8 +132,12 @@ def test_edges_corners_and_grazing_rays():
     hit = intersect(packed, o, d, 1e-9)
     assert hit.found[0] and hit.found[1]
     assert torch.isfinite(hit.t).sum() >= 2
-    # the third ray runs inside the floor's plane: no NaN, and it may only hit the box or wall
+    # the third ray runs inside the floor's plane: no NaN, and it hits what a ray just
+    # above the floor hits (the small box's side), not the floor it grazes
     assert not torch.isnan(hit.t).any() and not torch.isnan(hit.normal).any()
+    above = intersect(packed, o[2:] + torch.tensor([0.0, 1e-3, 0.0], dtype=torch.float64), d[2:], 1e-9)
+    assert hit.found[2] and int(hit.shape[2]) == int(above.shape[0]) != 0
+    assert abs(float(hit.t[2] - above.t[0])) < 1e-6
 
 
 def test_back_of_one_sided_light_emits_nothing():
@@ -254,3 +267,27 @@ def test_sobol_points_match_torch_sobol_engine():
     ref = torch.quasirandom.SobolEngine(4, scramble=False).draw(1024, dtype=torch.float64)
     mine = torch.stack([sobol_int32(torch.arange(1024), d).double() / 2**32 for d in range(4)], 1)
     assert set(map(tuple, ref.tolist())) == set(map(tuple, mine.tolist()))  # Gray-code order aside
+
+
+@pytest.mark.parametrize("strategy", ["mis", "nee", "bsdf"])
+def test_sphere_under_a_uniform_sky_reflects_rho_times_le(strategy):
+    """A diffuse sphere (albedo rho) in a closed box of black walls that emit Le: every
+    direction above the convex sphere sees a wall, so it leaves L = rho Le exactly;
+    pixels on the walls read Le. Spheres are traced, shaded and found by NEE."""
+    d = json.loads(json.dumps(FURNACE))
+    d["materials"] = {
+        "sky": {"reflectance": [0, 0, 0], "emission": [1, 1, 1]},
+        "ball": {"reflectance": [0.6, 0.3, 0.1]},
+    }
+    for shape in d["shapes"]:
+        shape["material"] = "sky"
+    d["shapes"].append({"type": "sphere", "center": [0, 0, -0.4], "radius": 0.3, "material": "ball"})
+    image = render(
+        scene_from_dict(d), RenderSettings(width=16, height=16, spp=64, strategy=strategy, seed=1)
+    ).image
+    center = image[6:10, 6:10].reshape(-1, 3)  # the sphere covers the image's middle
+    corner = image[0, 0]
+    torch.testing.assert_close(corner, torch.ones(3, dtype=image.dtype))
+    torch.testing.assert_close(
+        center.mean(0), torch.tensor([0.6, 0.3, 0.1], dtype=image.dtype), rtol=0.03, atol=0
+    )

@@ -146,3 +146,22 @@ def test_huge_path_count_in_bounded_chunks():
     for a, b in zip(small, large):
         assert torch.equal(a.levels, b.levels)
     assert int(small[0].levels.abs().sum()) == n
+
+
+def test_per_neuron_budgets_are_equal_and_unbiased():
+    weights = [torch.randn(20, 30, generator=torch.Generator().manual_seed(1)), torch.randn(4, 20)]
+    sampled = sample_network(weights, 64, "per-neuron", "stratified")
+    for layer, w in zip(sampled, weights):
+        assert layer.budget.tolist() == [64] * w.shape[0]
+        assert layer.levels.abs().sum(1).tolist() == [64] * w.shape[0]
+    # unbiased: the mean over seeds of w^_ji is within 5 standard errors of w_ji, where
+    # var(w^_ji) = ||w_j||_1^2 p (1 - p) / N for p = |w_ji| / ||w_j||_1 (uniform points)
+    w, n, seeds = weights[0].double(), 64, 200
+    mean = (
+        sum(sample_network([w], n, "per-neuron", "uniform", seed=s)[0].estimate() for s in range(seeds))
+        / seeds
+    )
+    norm = w.abs().sum(1, keepdim=True)
+    p = w.abs() / norm
+    sigma = norm * torch.sqrt(p * (1 - p) / n / seeds)
+    assert ((mean - w).abs() <= 5 * sigma + 1e-12).all()
