@@ -20,6 +20,7 @@ size (``auto_kernel``) and ``dense`` above.
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Sequence
 
 import numpy as np
@@ -37,6 +38,9 @@ SMALL_LAYER_CROSSOVER = 0.1
 LARGE_LAYER_CROSSOVER = 0.25
 LARGE_LAYER_WEIGHTS = 1 << 20  # in * out from which a layer counts as large
 KERNELS = ("auto", "csr", "dense")
+# torch warns on every first CSR construction that the API is in beta; the CSR ops used
+# here (sparse.mm, sampled_addmm) are tested against dense references, so say it once here
+warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta state")
 INITS = ("uniform", "constant")
 
 

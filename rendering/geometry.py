@@ -3,10 +3,11 @@
 For a quad p0 + a u + b v with unit normal n, the plane hit is
 t = ((p0 - o) . n) / (d . n), and (a, b) = ((p - p0) . u*, (p - p0) . v*) with the
 dual vectors u* = (v x n) / (u . (v x n)), v* = (n x u) / (v . (n x u)); the hit
-counts for 0 <= a, b <= 1 (edges and corners included). Rays parallel to a plane
-(|d . n| < 1e-12) miss it instead of producing inf/NaN. Spheres use the
-cancellation-free quadratic (Press et al., Numerical Recipes, 5.6).
-All t are found in float64 per test and then the nearest hit in (t_min, t_max) wins.
+counts for 0 <= a, b <= 1 (edges and corners included), tested in float32 as
+a (1 - a) >= 0 and b (1 - b) >= 0. A ray parallel to a plane divides by zero, and
+its inf/NaN t fails the range test, so it misses. Spheres use the cancellation-free
+quadratic (Press et al., Numerical Recipes, 5.6) in float64. The nearest hit in
+(t_min, t_max) over all shapes wins.
 """
 
 from __future__ import annotations

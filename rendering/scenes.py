@@ -2,7 +2,7 @@
 ``furnace``. Each is a JSON-shaped dict, so users can save one and edit it.
 
 * ``cornell-box``: geometry, reflectances, emitter and camera exactly as Mitsuba 3's
-  ``cornell_box()`` (see ../shared/DESIGN.md): walls, floor and ceiling are the
+  ``cornell_box()`` (``mitsuba.cornell_box()`` in its Python API): walls, floor and ceiling are the
   square [-1, 1]^2 mapped by 4x4 matrices; the light is a 0.46 x 0.38 rectangle at
   y = 0.99 emitting downwards; two white boxes.
 * ``occluded``: the Cornell box with its light shut in a lamp housing: a white

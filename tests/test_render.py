@@ -26,6 +26,21 @@ def test_white_furnace(strategy, rr_depth):
     assert abs(float(r.image.mean()) - 2.0) < 0.02  # within 1 %
 
 
+@pytest.mark.parametrize("max_depth", [0, 1, 2, 7])
+def test_max_depth_counts_bounces(max_depth):
+    """--max-depth d counts bounces after the camera ray (pbrt's convention): in the
+    furnace (rho = 0.5, Le = 1 everywhere, no Russian roulette) it gives the d + 1 terms
+    L = Le sum_{i<=d} rho^i = 2 (1 - 0.5^(d+1)). Mitsuba 3's max_depth m counts the
+    camera segment too and gives m terms, so its max_depth d + 1 is our d."""
+    expected = 2 * (1 - 0.5 ** (max_depth + 1))
+    for strategy in ("mis", "bsdf"):
+        settings = RenderSettings(
+            width=4, height=4, spp=256, max_depth=max_depth, rr_depth=99, strategy=strategy
+        )
+        image = render(builtin_scene("furnace"), settings).image
+        assert abs(float(image.mean()) - expected) < 0.01 * expected, (strategy, float(image.mean()))
+
+
 def test_cosine_sampling_pdf_and_chi_square():
     g = torch.Generator().manual_seed(0)
     n = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64).expand(200000, 3)

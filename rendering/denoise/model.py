@@ -15,11 +15,9 @@ applied to the noisy radiance demodulated by the albedo, c / (albedo + 0.01), th
 multiplied back, so the result is a convex combination of nearby input pixels and
 surface colour edges survive. ``kernel=0`` predicts log(1 + radiance) directly, as
 a residual over the input. Non-finite inputs are zeroed and radiance is clamped to
-[0, MAX_RADIANCE] first, so fireflies cannot produce NaN/Inf. Measured on the
-benchmark's held-out views at 16 spp (input 28.7 dB PSNR), Noise2Noise, 800 steps:
-direct prediction about 29 dB (29.8 for the clean-target model after 3000 steps),
-5 x 5 kernels 32.3 dB, kernels + demodulation 33.3 dB (35.0 after 3000 steps);
-9 x 9 kernels were no better than 5 x 5, nor were wider levels (48/64/96/128).
+[0, MAX_RADIANCE] first, so fireflies cannot produce NaN/Inf. What each choice
+measured (direct prediction, kernel sizes, demodulation, widths) is in the README's
+denoiser section.
 
 Training is in ``rendering.denoise.train``, ONNX export and the ONNX Runtime session
 in ``rendering.denoise.export``.

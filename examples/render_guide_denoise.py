@@ -1,0 +1,56 @@
+"""Render the Cornell box, guide it, denoise it, and write EXR and PNG files.
+
+1. renders the Cornell box at 16 spp with BSDF + NEE (MIS) and its albedo and
+   normal AOVs;
+2. trains a Q-learning guide (Dahm & Keller 2017) on separate passes, freezes it and
+   renders the same image guided;
+3. denoises the unguided render with the shipped Noise2Noise model in ONNX Runtime;
+4. writes everything as EXR (linear HDR) with PNG previews, and prints the RMSE of
+   each against a 256-spp render.
+
+Takes about 20 seconds on 2 cores at 128x128 (measured); ``--small`` (32x32) about 4 seconds.
+
+    python examples/render_guide_denoise.py [--small] [--out DIR]
+"""
+
+import argparse
+from pathlib import Path
+
+from rendering.denoise import OnnxDenoiser
+from rendering.film import rmse, write_exr, write_png
+from rendering.guiding import QGuide
+from rendering.integrator import RenderSettings, render, train_guide
+from rendering.scenes import builtin_scene
+
+parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+parser.add_argument("--small", action="store_true", help="32x32 instead of 128x128")
+parser.add_argument("--out", default="out/example", help="folder for the EXR and PNG files")
+args = parser.parse_args()
+
+size = 32 if args.small else 128
+scene = builtin_scene("cornell-box")
+settings = RenderSettings(width=size, height=size, spp=16, seed=0)
+noisy = render(scene, settings)
+reference = render(scene, RenderSettings(width=size, height=size, spp=256, seed=1)).image
+
+guide = QGuide.for_scene(scene)
+training = train_guide(scene, settings, guide, spp=32)  # separate passes, then frozen
+guided = render(scene, settings, guide=guide)
+
+denoised = OnnxDenoiser()(noisy.image.numpy(), noisy.albedo.numpy(), noisy.normal.numpy())
+
+out = Path(args.out)
+for name, image in [
+    ("noisy", noisy.image),
+    ("guided", guided.image),
+    ("denoised", denoised),
+    ("reference", reference),
+]:
+    write_exr(out / f"{name}.exr", image)
+    write_png(out / f"{name}.png", image)
+    print(f"{name:>9}: RMSE {rmse(image, reference):.4f} -> {out / name}.exr, .png")
+write_exr(out / "albedo.exr", noisy.albedo)
+write_exr(out / "normal.exr", noisy.normal)
+print(
+    f"guide: trained on {training['spp']} spp in {training['seconds']:.1f} s, {guide.stats()['cells']} cells"
+)
