@@ -1,9 +1,11 @@
 """Export path and sampled nets to ONNX and run them in ONNX Runtime, with timing.
 
-Trains a Sobol' path net (20 paths per input) for one epoch, samples a dense net to
-integer levels, exports each in every format (fp32, int8, sparse) and times one
-batch of 64 in ONNX Runtime against torch. The logits of every format agree with
-torch (fp32 to 1e-5; int8 in argmax).
+Trains a Sobol' path net (20 paths per input) and a block path net (16 x 16 blocks,
+about the same nnz) for one epoch, samples a dense net to integer levels, exports
+each in every format it has (fp32, int8, sparse, block for block nets, and auto,
+which picks the fastest by a measured rule) and times one batch of 64 in ONNX
+Runtime against torch. The logits of every format agree with torch (fp32 to 1e-5;
+int8 in argmax).
 
 Takes about 10 seconds on 2 cores (measured); ``--small`` about 4 seconds.
 
@@ -34,19 +36,21 @@ if args.small:
     train_set = ArrayDataset(train_set.images[:3000], train_set.labels[:3000], 10, "fashion-mnist-3k")
 mean, std = float(train_set.images.mean()), float(train_set.images.std())
 path_net = PathMLP((784, 300, 300, 10), walk="sobol", paths_per_input=20, input_mean=mean, input_std=std)
+block_net = PathMLP((784, 300, 300, 10), walk="sobol", num_paths=61, block=16, input_mean=mean, input_std=std)
 dense = PathMLP((784, 300, 300, 10), walk="dense", input_mean=mean, input_std=std)
-for model in (path_net, dense):
+for model in (path_net, block_net, dense):
     train(model, train_set, test_set, TrainConfig(epochs=1))
 sampled = sample_model(dense, paths_for_fraction(dense, 0.3, "walk", "stratified"), "walk", "stratified")
 
 out = Path(args.out or tempfile.mkdtemp(prefix="mcnn-export-"))
 x = test_set.images[:64].numpy()
-for name, model in [("path-sobol-20", path_net.eval()), ("sampled-30pct", sampled.eval())]:
+nets = [("path-sobol-20", path_net.eval()), ("block-16", block_net.eval()), ("sampled-30pct", sampled.eval())]
+for name, model in nets:
     with torch.no_grad():
         reference = model(torch.from_numpy(x)).numpy()
         t_torch = timing(lambda: model(torch.from_numpy(x)), 50, warmup=5).median_ms
     print(f"{name}: torch {t_torch:.3f} ms per batch of 64")
-    for fmt in FORMATS:
+    for fmt in [f for f in FORMATS if f != "block" or name.startswith("block")]:
         path = export_onnx(model, out / f"{name}-{fmt}.onnx", fmt)
         session = OnnxClassifier(path)
         logits = session(x)

@@ -88,6 +88,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="paths per input neuron k (P = k * sizes[0]); default 20",
     )
     t.add_argument("--num-paths", type=int, default=None, help="total paths P instead of --paths-per-input")
+    t.add_argument(
+        "--block",
+        type=int,
+        default=None,
+        help="walk over blocks of B neurons, each path edge a dense B x B block; --num-paths then "
+        "counts block paths, --paths-per-input k gives P = k * sizes[0] / B (default: neuron paths)",
+    )
     add_default_argument(t, "--kernel", PathMLP, choices=KERNELS)
     add_default_argument(t, "--init", PathMLP, choices=INITS)
     t.add_argument("--seed", type=int, default=0)
@@ -145,6 +152,13 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--paths-per-input", type=_float_list, default=[10, 20, 50, 100, 200, 300])
     b.add_argument("--walk", type=_str_list, default=["sobol", "uniform", "dense"])
     b.add_argument("--seeds", type=int, default=3)
+    b.add_argument(
+        "--block",
+        type=_int_list,
+        default=[],
+        help="block sizes B (comma-separated) whose Sobol' block walks get rows at the nnz of each "
+        "--paths-per-input (P = k * sizes[0] / B^2 block paths); default none",
+    )
     b.add_argument("--out", default="benchmarks", help="directory for the JSON, CSV and PNG")
 
     s = bench.add_parser("sampling", help="sampled networks vs pruning and TWN at equal nnz")
@@ -176,6 +190,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_data_args(sc)
     sc.add_argument("--widths", type=_int_list, default=[256, 512, 1024, 2048, 4096, 8192])
     sc.add_argument("--paths-per-neuron", type=int, default=32)
+    sc.add_argument("--block", type=int, default=16, help="block size B of the block path nets")
+    sc.add_argument(
+        "--block-paths-per-block", type=int, default=4, help="block paths per hidden block (P = c w / B)"
+    )
     sc.add_argument("--accuracy-epochs", type=int, default=1)
     sc.add_argument(
         "--accuracy-max-width",
@@ -245,6 +263,8 @@ def cmd_train(args) -> int:
         "input_mean": float(train_set.images.mean()),
         "input_std": float(train_set.images.std()),
     }
+    if args.block is not None:
+        model_config["block"] = args.block
     model = build_model(model_config)
     metrics = train(
         model,
@@ -275,6 +295,7 @@ def cmd_bench_paths(args) -> int:
         sizes=args.sizes,
         paths_per_input=args.paths_per_input,
         walks=args.walk,
+        blocks=args.block,
         seeds=args.seeds,
         config=_train_config(args, 0),
         out_dir=args.out,
@@ -451,6 +472,8 @@ def cmd_bench_scaling(args) -> int:
         test_set,
         widths=args.widths,
         paths_per_neuron=args.paths_per_neuron,
+        block=args.block,
+        block_paths_per_block=args.block_paths_per_block,
         accuracy_epochs=args.accuracy_epochs,
         accuracy_max_width=args.accuracy_max_width,
         out_dir=args.out,

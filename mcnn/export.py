@@ -43,19 +43,26 @@ import torch
 from onnx import TensorProto, helper
 from torch import nn
 
+from .blocks import BlockPathLinear
 from .layers import MLP, dense_weight_of
 from .models import LeNet5
+from .onnx_feature_major import feature_major_mlp
 from .onnx_graph import GraphBuilder, finish_model, open_session, save_model
 from .quantize import QuantizedLinear, fc_layers
 
 INPUT_NAME = "images"
 OUTPUT_NAME = "logits"
-FORMATS = ("fp32", "int8", "sparse", "auto")
+FORMATS = ("fp32", "int8", "sparse", "block", "auto")
 SPARSE_COMPUTE = ("densify", "gather")
 INT8_ACTIVATIONS = ("auto", "per-sample", "per-tensor")
-# file size of ``sparse`` (8 bytes per nonzero) beats ``fp32`` (4 bytes per weight)
-# below this density; both run the same dense MatMul once ORT has folded the scatter
-SPARSE_SIZE_CROSSOVER = 0.5
+# ``auto`` takes the block form when it saves this many dense multiply-adds per sample
+# over this many dense weights (measured crossover, see resolve_format)
+BLOCK_MIN_SPEEDUP = 10.0
+BLOCK_MIN_WEIGHTS = 1 << 20
+AUTO_RULE = (
+    "int8 for sampled or dense-compute models; block when the block form saves >= "
+    f"{BLOCK_MIN_SPEEDUP:g}x the dense multiply-adds over >= {BLOCK_MIN_WEIGHTS} weights"
+)
 
 
 class ExportError(ValueError):
@@ -115,21 +122,7 @@ def _linear(
         )
         wt = g.op("Reshape", [dense, g.const("shape", np.array([w.shape[1], w.shape[0]], np.int64))])
         return _bias(layer, g, g.op("MatMul", [h, wt]))
-    # gather: pad each row to the max fan-in with (index 0, weight 0)
-    fan_in = np.bincount(rows, minlength=w.shape[0])
-    width = max(int(fan_in.max(initial=0)), 1)
-    idx = np.zeros((w.shape[0], width), np.int32)
-    val = np.zeros((w.shape[0], width), np.float32)
-    slot = np.arange(len(rows)) - np.concatenate([[0], np.cumsum(fan_in)[:-1]])[rows]
-    idx[rows, slot], val[rows, slot] = cols, w[rows, cols]
-    picked = g.op("Gather", [h, g.const("index", idx.reshape(-1))], axis=1)  # (B, out*width)
-    picked = g.op("Reshape", [picked, g.const("shape", np.array([0, w.shape[0], width], np.int64))])
-    y = g.op(
-        "ReduceSum",
-        [g.op("Mul", [picked, g.const("value", val)]), g.const("axes", np.array([2], np.int64))],
-        keepdims=0,
-    )
-    return _bias(layer, g, y)
+    raise ExportError(f"sparse_compute={sparse_compute!r} is built feature-major, not per layer")
 
 
 def _quantize_rows(g: GraphBuilder, h: str) -> tuple[str, str]:
@@ -228,18 +221,47 @@ def _features(model: LeNet5, g: GraphBuilder, h: str) -> str:
     return h
 
 
+def block_speedup(layers: list[nn.Module]) -> float:
+    """Dense multiply-adds per sample over those of the block form (padded blocks counted)."""
+    dense = sum(l.in_features * l.out_features for l in layers)
+    block = sum(
+        l.nb_out * l.fan_width * l.block**2
+        if isinstance(l, BlockPathLinear)
+        else l.in_features * l.out_features
+        for l in layers
+    )
+    return dense / block
+
+
 def resolve_format(model: nn.Module, fmt: str) -> str:
-    """``auto``: int8 for sampled integer models, sparse below the size crossover, else fp32."""
+    """``auto``: the format measured fastest in ONNX Runtime for this model (``AUTO_RULE``).
+
+    Sampled integer models take ``int8`` (exact levels on integer kernels). Models with
+    block path layers take ``block`` when it saves at least ``BLOCK_MIN_SPEEDUP`` times
+    the dense multiply-adds over at least ``BLOCK_MIN_WEIGHTS`` dense weights: ORT's
+    batched MatMul over B x B blocks costs about that many times more per multiply-add
+    than its dense int8 kernel (``mcnn bench inference``/``scaling``, 2 cores). Every
+    other model takes ``int8``, the fastest dense form at every width measured (neuron
+    path nets included: no sparse form of theirs beats ORT's dense integer kernels).
+    """
     if fmt not in FORMATS:
         raise ExportError(f"format={fmt!r}: expected one of {', '.join(FORMATS)}")
+    layers = _fc_layers(model)
+    if fmt == "block" and not any(isinstance(l, BlockPathLinear) for l in layers):
+        raise ExportError("format='block' needs block path layers: train with --block B (PathMLP(block=B))")
     if fmt != "auto":
         return fmt
-    layers = _fc_layers(model)
     if all(isinstance(l, QuantizedLinear) for l in layers):
         return "int8"
-    nnz = sum(int((dense_weight_of(l) != 0).sum()) for l in layers)
-    dense = sum(l.in_features * l.out_features for l in layers)
-    return "sparse" if nnz / dense < SPARSE_SIZE_CROSSOVER else "fp32"
+    dense_weights = sum(l.in_features * l.out_features for l in layers)
+    if (
+        any(isinstance(l, BlockPathLinear) for l in layers)
+        and not isinstance(model, LeNet5)
+        and dense_weights >= BLOCK_MIN_WEIGHTS
+        and block_speedup(layers) >= BLOCK_MIN_SPEEDUP
+    ):
+        return "block"
+    return "int8"
 
 
 def build_onnx(
@@ -250,7 +272,7 @@ def build_onnx(
     int8_activations: str = "auto",
 ) -> onnx.ModelProto:
     """The checked ONNX model of an mcnn classifier."""
-    fmt = resolve_format(model, fmt)
+    requested, fmt = fmt, resolve_format(model, fmt)
     if int8_activations not in INT8_ACTIVATIONS:
         raise ExportError(
             f"int8_activations={int8_activations!r}: expected one of {', '.join(INT8_ACTIVATIONS)}"
@@ -269,7 +291,10 @@ def build_onnx(
     if isinstance(model, LeNet5):
         h = _features(model, g, h)
     hidden_activations = "per-sample" if int8_activations == "auto" else int8_activations
-    for i, layer in enumerate(layers):
+    feature_major = fmt == "block" or (fmt == "sparse" and sparse_compute == "gather")
+    if feature_major:
+        h = feature_major_mlp(g, layers, h, "gather" if fmt == "sparse" else "dense")
+    for i, layer in enumerate([] if feature_major else layers):
         if fold and i == 0:  # raw pixels: per-tensor is exact when the batch holds a 1.0
             first = "per-tensor" if int8_activations == "auto" else int8_activations
             h = _first_layer_int8(layer, g, h, mean, std, first)
@@ -288,8 +313,13 @@ def build_onnx(
         "output_name": OUTPUT_NAME,
         "nnz": str(sum(int((dense_weight_of(l) != 0).sum()) for l in layers)),
     }
+    if requested == "auto":
+        meta["auto_rule"] = AUTO_RULE
+    meta["requested_format"] = requested
     if fmt == "sparse":
         meta["sparse_compute"] = sparse_compute
+    if fmt == "block":
+        meta["blocks"] = json.dumps([getattr(l, "block", None) for l in layers])
     if fmt == "int8":
         meta["int8_activations"] = int8_activations
         meta["int8_exact"] = json.dumps([int8_weights(l)[2] for l in layers])

@@ -13,8 +13,12 @@ dense matrix. Two kernels compute it, chosen by measured speed
   ~ batch * in * out, faster when the pattern is dense enough that sparse indexing
   costs more than it saves.
 
-``kernel="auto"`` takes ``csr`` below the measured crossover density of the layer's
-size (``auto_kernel``) and ``dense`` above.
+``kernel="auto"`` trains with ``csr`` below the measured crossover density of the
+layer's size (``auto_kernel``) and ``dense`` above; a forward pass without gradients
+picks its kernel per call from the layer's shape, density and the batch size
+(``inference_kernel``), so inference is never slower than the dense twin's by more
+than the rule's error. Block path layers (whole B x B blocks per edge) are in
+``mcnn.blocks``; every layer implements the ``SparseLinear`` interface.
 """
 
 from __future__ import annotations
@@ -82,13 +86,70 @@ def auto_kernel(edges: EdgeSet) -> str:
     return "csr" if edges.density < crossover else "dense"
 
 
+def inference_kernel(in_features: int, out_features: int, density: float, batch: int) -> str:
+    """The faster kernel of a forward pass without gradients, by a rule measured here.
+
+    One forward pass, torch 2.13 on 2 cores (``mcnn bench kernels``, inference rows):
+    CSR costs about 0.03 ms per call before any work, so small layers (< 2^20
+    weights) take the cached dense weight at batch <= 16 and whenever the layer is
+    narrow (out < 64) or denser than 8 %; large layers take CSR below 15 % density
+    at any batch (4096 x 4096 at 10 %: 1.0 against 1.2 ms at batch 1, 3.2 against
+    8.7 ms at batch 64).
+    """
+    if in_features * out_features < LARGE_LAYER_WEIGHTS:
+        return "csr" if batch > 16 and out_features >= 64 and density < 0.08 else "dense"
+    return "csr" if density < 0.15 else "dense"
+
+
+class SparseLinear(nn.Module):
+    """What every mcnn linear layer offers besides ``forward``: y = x W^T + b with W sparse.
+
+    Subclasses store W their own way (an edge set of single weights, or of B x B
+    blocks) and implement ``dense_weight`` (differentiable), ``nnz`` and ``edge_set``;
+    exporters, sampling and statistics use only this interface.
+    """
+
+    in_features: int
+    out_features: int
+    kernel: str
+
+    def dense_weight(self) -> torch.Tensor:
+        """(out, in) dense W, differentiable in the stored values."""
+        raise NotImplementedError
+
+    @property
+    def nnz(self) -> int:
+        """Stored weights (structural nonzeros of W)."""
+        raise NotImplementedError
+
+    def edge_set(self) -> EdgeSet:
+        """W's pattern as single-weight edges with their path multiplicities."""
+        raise NotImplementedError
+
+    @property
+    def density(self) -> float:
+        return self.nnz / (self.in_features * self.out_features)
+
+    def _inference_weight(self) -> torch.Tensor:
+        """dense_weight(), cached while no gradient is recorded and the parameters are unchanged."""
+        key = tuple((id(p), p._version) for p in self.parameters(recurse=False))
+        cached = getattr(self, "_dense_cache", None)
+        if cached is None or cached[0] != key:
+            with torch.no_grad():
+                self._dense_cache = cached = (key, self.dense_weight())
+        return cached[1]
+
+    def _records_gradients(self) -> bool:
+        return torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters())
+
+
 def _crow(rows: torch.Tensor, num_rows: int) -> torch.Tensor:
     """CSR row pointer of sorted row ids."""
     counts = torch.bincount(rows, minlength=num_rows)
     return torch.cat([torch.zeros(1, dtype=torch.int64), torch.cumsum(counts, 0)])
 
 
-class EdgeLinear(nn.Module):
+class EdgeLinear(SparseLinear):
     """y = x W^T + b for W (out, in) nonzero only on a fixed edge set.
 
     Holds the pattern (rows, cols, CSR row pointers, the permutation to W^T's CSR)
@@ -110,6 +171,7 @@ class EdgeLinear(nn.Module):
         if edges.nnz >= 2**31:
             raise ValueError(f"{edges.nnz} edges: a layer holds at most 2^31 - 1 (int32 indices)")
         self.in_features, self.out_features = in_features, out_features
+        self.auto = kernel == "auto"  # training by auto_kernel, inference by inference_kernel
         self.kernel = kernel if kernel != "auto" else auto_kernel(edges)
         # Saved state: the CSR pattern of W in int32 (8 bytes per edge with its value
         # excluded); the rest is derived and rebuilt after load_state_dict.
@@ -139,10 +201,6 @@ class EdgeLinear(nn.Module):
     def nnz(self) -> int:
         return int(self.rows.numel())
 
-    @property
-    def density(self) -> float:
-        return self.nnz / (self.in_features * self.out_features)
-
     def edge_multiplicity(self) -> torch.Tensor:
         """(nnz,) paths through each edge (ones where the layer has no path counts)."""
         return torch.ones(self.nnz, dtype=torch.int64)
@@ -161,15 +219,6 @@ class EdgeLinear(nn.Module):
         W = values.new_zeros(self.out_features, self.in_features)
         return W.index_put((self.rows, self.cols), values)
 
-    def _inference_weight(self) -> torch.Tensor:
-        """dense_weight(), cached while no gradient is recorded and the parameters are unchanged."""
-        key = tuple((id(p), p._version) for p in self.parameters(recurse=False))
-        cached = getattr(self, "_dense_cache", None)
-        if cached is None or cached[0] != key:
-            with torch.no_grad():
-                self._dense_cache = cached = (key, self.dense_weight())
-        return cached[1]
-
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.shape[-1] != self.in_features:
             raise ValueError(
@@ -178,8 +227,11 @@ class EdgeLinear(nn.Module):
             )
         lead = x.shape[:-1]
         x2 = x.reshape(-1, self.in_features)  # (B, in)
-        if self.kernel == "dense" or x2.shape[0] == 0:
-            training = torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters())
+        training = self._records_gradients()
+        kernel = self.kernel
+        if self.auto and not training:
+            kernel = inference_kernel(self.in_features, self.out_features, self.density, x2.shape[0])
+        if kernel == "dense" or x2.shape[0] == 0:
             W = self.dense_weight() if training else self._inference_weight()
             y = F.linear(x2, W, self.bias)
         else:
@@ -321,18 +373,44 @@ class MLP(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         h = self.normalize(x)
+        if self._feature_major_chain(h.reshape(-1, h.shape[-1]).shape[0]):
+            return self._forward_feature_major(h)
         for i, layer in enumerate(self.layers):
             h = layer(h)
             if i < len(self.layers) - 1:
                 h = torch.relu(h)
         return h
 
+    def _feature_major_chain(self, batch: int) -> bool:
+        """Whether every layer is a block layer of one block size running its block kernel."""
+        layers = list(self.layers)
+        return (
+            all(getattr(l, "feature_major", False) for l in layers)
+            and len({l.block for l in layers}) == 1
+            and all(l.call_kernel(batch) == "block" for l in layers)
+            and batch > 0
+        )
+
+    def _forward_feature_major(self, h: torch.Tensor) -> torch.Tensor:
+        """Block layers in turn on (features, batch) activations: one transpose in, one out."""
+        lead = h.shape[:-1]
+        layers = list(self.layers)
+        ht = layers[0].to_feature_major(h.reshape(-1, h.shape[-1]))
+        for i, layer in enumerate(layers):
+            ht = layer.forward_feature_major(ht)
+            if i < len(layers) - 1:
+                ht = torch.relu(ht)
+        return layers[-1].from_feature_major(ht).reshape(*lead, self.sizes[-1])
+
 
 class PathMLP(MLP):
     """An MLP whose layers are PathLinear over paths drawn through ``sizes``.
 
     ``walk="dense"`` gives the fully connected baseline (nn.Linear layers) in the same
-    class. ``input_mean``/``input_std`` normalise inside the model.
+    class. ``block=B``: paths run through blocks of B neurons (widths ceil(n / B)) and
+    every path edge is a dense B x B block (``mcnn.blocks.BlockPathLinear``);
+    ``num_paths`` then counts block paths and ``paths_per_input`` k gives P = k n_0 / B.
+    ``input_mean``/``input_std`` normalise inside the model.
     """
 
     def __init__(
@@ -346,10 +424,21 @@ class PathMLP(MLP):
         init: str = "uniform",
         input_mean: float = 0.0,
         input_std: float = 1.0,
+        block: int | None = None,
     ):
         sizes = tuple(int(s) for s in sizes)
         generator = torch.Generator().manual_seed(seed)
-        if walk == "dense":
+        if block is not None and walk != "dense":
+            from .blocks import block_path_layers, block_paths_for, block_widths
+
+            if init != "uniform":
+                raise ValueError(f"init={init!r}: block path layers support init='uniform' only")
+            widths = block_widths(sizes, block)
+            count = block_paths_for(sizes, block, paths_per_input, num_paths)
+            paths = generate_paths(widths, count, walk=walk, seed=seed)
+            layer_kernel = "auto" if kernel in ("auto", "csr") else kernel
+            layers = block_path_layers(sizes, block, paths, layer_kernel, generator)
+        elif walk == "dense":
             paths = None
             layers = [nn.Linear(a, b) for a, b in zip(sizes[:-1], sizes[1:])]
             for layer in layers:
@@ -363,17 +452,18 @@ class PathMLP(MLP):
         super().__init__(sizes, layers, input_mean, input_std)
         self.walk = walk
         self.paths = paths
+        self.block = block if walk != "dense" else None
 
 
 def dense_weight_of(layer: nn.Module) -> np.ndarray:
     """The (out, in) float32 weight of an nn.Linear or EdgeLinear, as numpy (for exporters)."""
-    w = layer.dense_weight() if isinstance(layer, EdgeLinear) else layer.weight
+    w = layer.dense_weight() if isinstance(layer, SparseLinear) else layer.weight
     return w.detach().float().numpy()
 
 
 def layer_nnz(layer: nn.Module) -> int:
     """Number of stored weights of a linear layer (bias not counted)."""
-    if isinstance(layer, EdgeLinear):
+    if isinstance(layer, SparseLinear):
         return layer.nnz
     return int(layer.weight.numel())
 

@@ -21,7 +21,7 @@ import torch
 from torch import nn
 from torch.nn.utils import prune
 
-from .layers import MLP, EdgeLinear, PathLinear
+from .layers import MLP, EdgeLinear, PathLinear, SparseLinear
 from .sampling import DEFAULT_CHUNK, SampledLayer, sample_network
 from .topology import EdgeSet
 
@@ -153,12 +153,13 @@ def fc_stack(model: nn.Module) -> MLP:
 
 
 def fc_layers(model: nn.Module) -> list[nn.Module]:
-    """The fully connected layers of ``model`` in order, each nn.Linear or an EdgeLinear."""
+    """The fully connected layers of ``model`` in order, each nn.Linear or a SparseLinear."""
     layers = list(fc_stack(model).layers)
     for i, layer in enumerate(layers):
-        if not isinstance(layer, (nn.Linear, EdgeLinear)):
+        if not isinstance(layer, (nn.Linear, SparseLinear)):
             raise TypeError(
-                f"layer {i} is a {type(layer).__name__}; expected nn.Linear, PathLinear or QuantizedLinear"
+                f"layer {i} is a {type(layer).__name__}; expected nn.Linear, PathLinear, "
+                "BlockPathLinear or QuantizedLinear"
             )
     return layers
 
@@ -167,7 +168,7 @@ def dense_weights(model: nn.Module) -> tuple[list[torch.Tensor], list[torch.Tens
     """(out, in) weights and biases of the fully connected layers, in order."""
     weights, biases = [], []
     for layer in fc_layers(model):
-        weights.append((layer.dense_weight() if isinstance(layer, EdgeLinear) else layer.weight).detach())
+        weights.append((layer.dense_weight() if isinstance(layer, SparseLinear) else layer.weight).detach())
         biases.append(None if layer.bias is None else layer.bias.detach())
     return weights, biases
 

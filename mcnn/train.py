@@ -23,7 +23,7 @@ from tqdm.auto import tqdm
 
 from .data import ArrayDataset
 from .files import atomic_save, atomic_write_json
-from .layers import EdgeLinear
+from .layers import SparseLinear
 from .models import build_model
 from .qmc import SALT_EPOCH_SHUFFLE, derive_seed
 from .topology import fan_statistics
@@ -159,9 +159,12 @@ def model_summary(model: nn.Module) -> dict:
     """nnz, density and per-layer fan statistics of the fully connected layers."""
     layers = []
     for layer in model.layers:
-        if isinstance(layer, EdgeLinear):
+        if isinstance(layer, SparseLinear):
             stats = fan_statistics(layer.edge_set())
             stats["kernel"] = layer.kernel
+            if getattr(layer, "block", None):
+                stats["block"] = layer.block
+                stats["block_edges"] = layer.num_block_edges
         else:
             stats = {
                 "in_features": layer.in_features,

@@ -44,8 +44,8 @@ def test_compress_by_sampling():
 
 def test_export_onnx(tmp_path):
     out = run_example("export_onnx.py", "--out", str(tmp_path))
-    assert out.count("argmax agreement 100.0 %") + out.count("argmax agreement 99.") >= 8
-    assert len(list(tmp_path.glob("*.onnx"))) == 8
+    assert out.count("argmax agreement 100.0 %") + out.count("argmax agreement 99.") >= 13
+    assert len(list(tmp_path.glob("*.onnx"))) == 13  # 4 formats each, + block for the block net
 
 
 def test_pathlinear_in_your_cnn():

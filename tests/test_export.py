@@ -40,6 +40,8 @@ def models(digits):
         )
         train(m, train_set, test_set, TrainConfig(epochs=5, lr=1e-2, batch_size=64))
         out[walk] = m
+    out["block"] = PathMLP((64, 48, 10), walk="sobol", num_paths=16, block=8, input_mean=0.3, input_std=0.4)
+    train(out["block"], train_set, test_set, TrainConfig(epochs=5, lr=1e-2, batch_size=64))
     out["sampled"] = sample_model(out["dense"], 4000, "walk", "stratified")
     return out
 
@@ -49,9 +51,15 @@ def torch_logits(model, x):
         return model(torch.from_numpy(x)).numpy()
 
 
-@pytest.mark.parametrize("name", ["dense", "sobol", "sampled"])
-@pytest.mark.parametrize("fmt,compute", [("fp32", "densify"), ("sparse", "densify"), ("sparse", "gather")])
+@pytest.mark.parametrize("name", ["dense", "sobol", "sampled", "block"])
+@pytest.mark.parametrize(
+    "fmt,compute", [("fp32", "densify"), ("sparse", "densify"), ("sparse", "gather"), ("block", "densify")]
+)
 def test_float_formats_match_torch(models, digits, tmp_path, name, fmt, compute):
+    if fmt == "block" and name != "block":
+        with pytest.raises(ExportError, match="needs block path layers"):
+            export_onnx(models[name], tmp_path / "m.onnx", fmt)
+        return
     x = digits[1].images.numpy()
     path = export_onnx(models[name], tmp_path / "m.onnx", fmt, compute, metadata={"walk": name})
     got = OnnxClassifier(path)(x)
@@ -59,7 +67,7 @@ def test_float_formats_match_torch(models, digits, tmp_path, name, fmt, compute)
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5 * np.abs(want).max())
 
 
-@pytest.mark.parametrize("name", ["dense", "sampled"])
+@pytest.mark.parametrize("name", ["dense", "sampled", "block"])
 def test_int8_runs_integer_kernels_and_keeps_argmax(models, digits, tmp_path, name):
     x = digits[1].images.numpy()
     path = export_onnx(models[name], tmp_path / "m.onnx", "int8")
@@ -101,10 +109,18 @@ def test_sparse_file_grows_with_nnz(models, tmp_path):
     assert sparse < 1.2 * nnz_ratio * dense + 2000
 
 
-def test_auto_format(models):
+def test_auto_format_follows_the_measured_rule(models, tmp_path):
     assert resolve_format(models["sampled"], "auto") == "int8"
-    assert resolve_format(models["dense"], "auto") == "fp32"
-    assert resolve_format(models["sobol"], "auto") in ("sparse", "fp32")
+    assert resolve_format(models["dense"], "auto") == "int8"  # dense int8 kernels win small nets
+    assert resolve_format(models["sobol"], "auto") == "int8"
+    assert resolve_format(models["block"], "auto") == "int8"  # below BLOCK_MIN_WEIGHTS
+    wide = PathMLP((784, 2048, 2048, 10), walk="sobol", num_paths=512, block=16)
+    assert resolve_format(wide, "auto") == "block"  # 1/32 of the dense multiply-adds
+    dense_blocks = PathMLP((784, 2048, 2048, 10), walk="sobol", num_paths=16384, block=16)
+    assert resolve_format(dense_blocks, "auto") == "int8"  # blocks cover most of W
+    path = export_onnx(models["sobol"], tmp_path / "a.onnx", "auto")
+    meta = OnnxClassifier(path).metadata
+    assert meta["format"] == "int8" and meta["requested_format"] == "auto" and "auto_rule" in meta
 
 
 def test_lenet5_exports(tmp_path):
@@ -205,6 +221,10 @@ def test_scaling_benchmark_smoke(tmp_path):
     rows = {(r["width"], r["kind"]): r for r in result["rows"]}
     assert rows[(128, "path")]["nnz"] < rows[(128, "dense")]["nnz"]
     assert rows[(128, "path")]["total_bytes"] < rows[(128, "dense")]["total_bytes"]
+    assert rows[(128, "block")]["nnz"] < rows[(128, "dense")]["nnz"]
+    assert set(rows[(128, "block")]["ort"]) == {"block", "int8", "auto"}
+    assert set(rows[(128, "dense")]["ort"]) == {"fp32", "int8"}
+    assert "ort_speedup_vs_dense_int8_batch64" in result["dense_over_path"]["128/block"]
     assert (tmp_path / "scaling.png").exists() and (tmp_path / "scaling.json").exists()
 
 

@@ -141,3 +141,27 @@ def test_inference_cache_follows_parameter_updates():
     )
     with torch.no_grad():
         assert layer(x).abs().max() == 0
+
+
+def test_inference_rule_and_kernel_benchmark(tmp_path):
+    from mcnn.bench.kernels import kernel_crossover
+    from mcnn.layers import inference_kernel
+
+    # the measured rule: small layers take the dense cache at small batches or when narrow
+    assert inference_kernel(784, 300, 0.05, 1) == "dense"
+    assert inference_kernel(784, 300, 0.05, 64) == "csr"
+    assert inference_kernel(300, 10, 0.05, 256) == "dense"
+    assert inference_kernel(4096, 4096, 0.01, 1) == "csr"
+    assert inference_kernel(4096, 4096, 0.3, 64) == "dense"
+    result = kernel_crossover(
+        shapes=((64, 48),),
+        densities=(0.1, 0.5),
+        inference_batches=(1, 8),
+        repeats=2,
+        out_dir=tmp_path,
+        progress=False,
+    )
+    row = result["rows"][0]
+    assert {"csr_ms", "dense_ms", "block16_ms", "csr_infer_ms_batch8", "rule_pick_batch8"} <= set(row)
+    assert result["inference_rule_regret"]["max"] >= 1.0
+    assert (tmp_path / "kernels.png").read_bytes()[:4] == b"\x89PNG"

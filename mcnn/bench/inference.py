@@ -1,10 +1,12 @@
 """Inference latency (median, p90) at batch 1, 64 and 256, torch against ONNX Runtime.
 
 Networks (784/300/300/10 on Fashion-MNIST): the dense MLP, a Sobol' path MLP with 20
-paths per input, and the dense MLP sampled to 30 % of its weights (integer/ternary
-levels). Engines: torch (the model itself: nn.Linear, PathLinear or QuantizedLinear),
-and ORT with the fp32, int8, sparse/densify and sparse/gather exports. Each row has
-its test accuracy and file size.
+paths per input, a Sobol' block path MLP (B = 16) at about the same nnz, and the
+dense MLP sampled to 30 % of its weights (integer/ternary levels). Engines: torch
+(the model itself), and ORT with the fp32, int8, sparse/densify, sparse/gather,
+block (block nets only) and auto exports. Each row has its test accuracy, argmax
+agreement with torch and file size; the summary compares every network's auto
+export with the dense net's int8 export, its fastest, measured in the same run.
 """
 
 from __future__ import annotations
@@ -32,6 +34,8 @@ ENGINES = (
     ("ort-int8", "int8", "densify", None),
     ("ort-sparse", "sparse", "densify", None),
     ("ort-sparse-gather", "sparse", "gather", None),
+    ("ort-block", "block", "densify", None),
+    ("ort-auto", "auto", "densify", None),
 )
 
 
@@ -44,6 +48,11 @@ def _networks(train_set, test_set, epochs: int, seed: int, progress: bool) -> di
         )
         train(model, train_set, test_set, TrainConfig(epochs=epochs, seed=seed, progress=progress))
         nets[name] = model
+    block = PathMLP(  # 20 x 784 / 16^2 = 61 block paths: about the nnz of sobol-20
+        (784, 300, 300, 10), walk="sobol", num_paths=61, block=16, seed=seed, input_mean=mean, input_std=std
+    )
+    train(block, train_set, test_set, TrainConfig(epochs=epochs, seed=seed, progress=progress))
+    nets["sobol-block16"] = block
     paths = paths_for_fraction(nets["dense"], 0.3, "walk", "stratified", seed)
     nets["sampled-30pct"] = sample_model(nets["dense"], paths, "walk", "stratified", seed)
     return nets
@@ -70,7 +79,7 @@ def inference_benchmark(
     inputs = {b: x_test[rng.choice(len(x_test), b, replace=False)] for b in batches}
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        jobs = [(n, e) for n in nets for e in ENGINES]
+        jobs = [(n, e) for n in nets for e in ENGINES if e[1] != "block" or "block" in n]
         for net_name, (engine, fmt, compute, threads) in tqdm(
             jobs, desc="bench inference", disable=not progress
         ):
@@ -96,6 +105,8 @@ def inference_benchmark(
                 reference = predicted
             accuracy = float((predicted == labels).mean())
             extra["argmax_agreement"] = float((predicted == reference).mean())  # with torch
+            if fmt is not None:
+                extra["chosen_format"] = session.metadata["format"]
             row = {
                 "network": net_name,
                 "engine": engine,
@@ -116,6 +127,8 @@ def inference_benchmark(
     torch_acc = {n: evaluate(m, test_set)["accuracy"] for n, m in nets.items()}
     summary = {}
     b = 64 if 64 in batches else max(batches)  # the batch the targets are stated at
+    dense_int8 = next(r for r in rows if r["network"] == "dense" and r["engine"] == "ort-int8")
+    dense_torch = next(r for r in rows if r["network"] == "dense" and r["engine"] == "torch")
     for n in nets:
         mine = {r["engine"]: r for r in rows if r["network"] == n}
         t = {e: mine[e][f"median_ms_batch{b}"] for e in ("ort-fp32", "ort-fp32-1thread", "ort-int8")}
@@ -126,6 +139,17 @@ def inference_benchmark(
             * (mine["ort-int8"]["test_accuracy"] - mine["ort-fp32"]["test_accuracy"]),
             "int8_argmax_agreement": mine["ort-int8"]["argmax_agreement"],
             "torch_accuracy": torch_acc[n],
+            "auto_format": mine["ort-auto"]["chosen_format"],
+            **{
+                f"auto_speedup_vs_dense_int8_batch{bb}": dense_int8[f"median_ms_batch{bb}"]
+                / mine["ort-auto"][f"median_ms_batch{bb}"]
+                for bb in batches
+            },
+            **{
+                f"torch_speedup_vs_dense_torch_batch{bb}": dense_torch[f"median_ms_batch{bb}"]
+                / mine["torch"][f"median_ms_batch{bb}"]
+                for bb in batches
+            },
         }
     summary["sampled-30pct"].update(quantization_stats(nets["sampled-30pct"]))
     result = {
@@ -153,7 +177,10 @@ def _plot(rows, nets, batches, path: Path) -> None:
     for ax, b in zip(axes[0], batches):
         for k, engine in enumerate(engines):
             vals = [
-                next(r[f"median_ms_batch{b}"] for r in rows if r["network"] == n and r["engine"] == engine)
+                next(
+                    (r[f"median_ms_batch{b}"] for r in rows if r["network"] == n and r["engine"] == engine),
+                    np.nan,  # the block form exists for block nets only
+                )
                 for n in nets
             ]
             ax.bar(np.arange(len(nets)) + (k - len(engines) / 2 + 0.5) * width, vals, width, label=engine)

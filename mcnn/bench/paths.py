@@ -2,7 +2,11 @@
 
 Test accuracy (mean and std over seeds) against paths per input, with nnz, training
 seconds per epoch and inference latency (batch 1 and 256), after Keller (SIGGRAPH
-2018) and Keller & Van keirsbilck (MCQMC 2020).
+2018) and Keller & Van keirsbilck (MCQMC 2020). Block walks (``blocks``: block sizes
+B, rows ``sobol-block{B}``) run at the nnz of each neuron row: k paths per input stand
+for P = k n_0 / B^2 block paths (at least the widest layer's block count), each edge
+a dense B x B block, so a block row and the neuron row of the same k hold about the
+same number of weights (the rows report the exact nnz).
 """
 
 from __future__ import annotations
@@ -12,6 +16,7 @@ from pathlib import Path
 
 from tqdm.auto import tqdm
 
+from ..blocks import block_widths
 from ..files import atomic_save_figure, atomic_write_csv, atomic_write_json
 from ..models import build_model
 from ..train import TrainConfig, train
@@ -26,6 +31,7 @@ def accuracy_vs_paths(
     sizes=(784, 300, 300, 10),
     paths_per_input=(10, 20, 50, 100, 200, 300),
     walks=("sobol", "uniform", "dense"),
+    blocks=(),
     seeds: int = 3,
     config: TrainConfig | None = None,
     out_dir="benchmarks",
@@ -36,27 +42,33 @@ def accuracy_vs_paths(
     config = config or TrainConfig()
     mean, std = float(train_set.images.mean()), float(train_set.images.std())
     jobs = [
-        (walk, None if walk == "dense" else k, seed)
+        (walk, None if walk == "dense" else k, seed, None)
         for seed in range(seeds)
         for walk in walks
         for k in ([None] if walk == "dense" else paths_per_input)
     ]
+    jobs += [("sobol", k, seed, b) for seed in range(seeds) for b in blocks for k in paths_per_input]
     runs = []
-    for walk, k, seed in tqdm(jobs, desc="bench paths", disable=not progress):
+    for walk, k, seed, block in tqdm(jobs, desc="bench paths", disable=not progress):
         model_config = {
             "sizes": list(sizes),
             "walk": walk,
-            "paths_per_input": k,
             "seed": seed,
             "input_mean": mean,
             "input_std": std,
         }
+        if block is None:
+            model_config["paths_per_input"] = k
+        else:  # the nnz of k neuron paths per input: P = k n_0 / B^2 block paths
+            widest = max(block_widths(sizes, block))
+            model_config.update(block=block, num_paths=max(round(k * sizes[0] / block**2), widest))
         model = build_model(model_config)
         cfg = TrainConfig(**{**config.__dict__, "seed": seed, "progress": False})
         metrics = train(model, train_set, test_set, cfg, model_config=model_config, dataset=dataset)
         runs.append(
             {
-                "walk": walk,
+                "walk": walk if block is None else f"{walk}-block{block}",
+                "block": block,
                 "paths_per_input": k,
                 "seed": seed,
                 "num_paths": model.paths.num_paths if model.paths is not None else None,

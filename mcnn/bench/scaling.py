@@ -1,14 +1,23 @@
 """Linear in time and space: dense against path networks as the width grows.
 
-784 -> w -> w -> 10 for w = 256, 512, ..., 8192. The path network has a fixed
-number of Sobol' paths per hidden neuron (P = k w, default k = 32), so its nnz is
-~ k (784 + 2 w) and its cost ~ w, where the dense network's is ~ w^2. Measured per
-width: one Adam training step (batch 128), inference in torch and ONNX Runtime
-(batch 64; dense: fp32, path: sparse/gather, whose cost ~ nnz), and memory of
-parameters + Adam state (+ the path net's index buffers). Log-log slopes against
-width come from the widths >= 1024; the crossover is the first width where the path
-net's training step is faster. Accuracy after ``accuracy_epochs`` on Fashion-MNIST
-for the widths up to ``accuracy_max_width``.
+784 -> w -> w -> 10 for w = 256, 512, ..., 8192, three networks per width:
+
+* ``dense``: nn.Linear layers, cost ~ w^2;
+* ``path``: Sobol' neuron walks with a fixed number of paths per hidden neuron
+  (P = k w, default k = 32), nnz ~ k (784 + 2 w);
+* ``block``: Sobol' walks over blocks of B neurons (default B = 16) with
+  ``block_paths_per_block`` paths per hidden block (P = c w / B, default c = 4, at
+  least the 784 / B input blocks), each
+  edge a dense B x B block, nnz ~ c B (784 + 2 w).
+
+Measured per width: one Adam training step (batch 128); torch inference at batch 1
+and 64; ONNX Runtime at batch 1 and 64 for every export form (dense: fp32, int8;
+path: int8, sparse/gather, auto; block: block, int8, auto) with file sizes; memory of
+parameters + Adam state (+ index buffers). Every path and block row is compared with
+the *dense net's fastest export* (int8) measured in the same run. Log-log slopes
+against width come from the widths >= 1024; the crossover is the first width where
+the path net's training step is faster. Accuracy after ``accuracy_epochs`` on
+Fashion-MNIST for the widths up to ``accuracy_max_width``.
 """
 
 from __future__ import annotations
@@ -21,11 +30,20 @@ import torch
 import torch.nn.functional as F
 from tqdm.auto import tqdm
 
+from ..blocks import block_widths
 from ..export import OnnxClassifier, export_onnx
 from ..files import atomic_save_figure, atomic_write_json
 from ..layers import PathMLP
 from ..train import TrainConfig, train
 from .common import loglog_slope, machine_info, pyplot, timing
+
+KINDS = ("dense", "path", "block")
+# ONNX forms timed per kind: (label, format, sparse_compute)
+ORT_FORMS = {
+    "dense": (("fp32", "fp32", "densify"), ("int8", "int8", "densify")),
+    "path": (("int8", "int8", "densify"), ("sparse-gather", "sparse", "gather"), ("auto", "auto", "densify")),
+    "block": (("block", "block", "densify"), ("int8", "int8", "densify"), ("auto", "auto", "densify")),
+}
 
 
 def model_bytes(model, optimizer) -> dict:
@@ -46,7 +64,26 @@ def model_bytes(model, optimizer) -> dict:
     }
 
 
-def _measure(model, batch: int, repeats: int, tmp: Path, fmt: str, compute: str) -> dict:
+def build(kind: str, width: int, paths_per_neuron: int, block: int, block_paths_per_block: int, mean, std):
+    sizes = (784, width, width, 10)
+    if kind == "dense":
+        return PathMLP(sizes, walk="dense", input_mean=mean, input_std=std)
+    if kind == "path":
+        return PathMLP(
+            sizes, walk="sobol", num_paths=paths_per_neuron * width, input_mean=mean, input_std=std
+        )
+    widest = max(block_widths(sizes, block))  # every block of every layer on a path
+    return PathMLP(
+        sizes,
+        walk="sobol",
+        num_paths=max(block_paths_per_block * width // block, widest),
+        block=block,
+        input_mean=mean,
+        input_std=std,
+    )
+
+
+def _measure(model, kind: str, batch: int, repeats: int, tmp: Path) -> dict:
     g = torch.Generator().manual_seed(0)
     x = torch.rand(batch, 784, generator=g)
     y = torch.randint(0, 10, (batch,), generator=g)
@@ -59,16 +96,26 @@ def _measure(model, batch: int, repeats: int, tmp: Path, fmt: str, compute: str)
 
     out = {"train_step_ms": timing(step, repeats, warmup=2).median_ms}
     out.update(model_bytes(model, optimizer))
-    xb = x[:64]
+    model.eval()
     with torch.no_grad():
-        out["torch_inference_ms"] = timing(lambda: model(xb), repeats, warmup=2).median_ms
-    path = export_onnx(model, tmp / "model.onnx", fmt, compute)
-    session = OnnxClassifier(path)
-    xn = xb.numpy()
-    out["ort_inference_ms"] = timing(lambda: session(xn), repeats, warmup=2).median_ms
-    out["ort_format"] = f"{fmt}/{compute}" if fmt == "sparse" else fmt
-    out["onnx_bytes"] = path.stat().st_size
-    path.unlink()
+        for b in (1, 64):
+            xb = x[:b]
+            out[f"torch_inference_ms_batch{b}"] = timing(lambda: model(xb), 5 * repeats, warmup=3).median_ms
+    out["torch_inference_ms"] = out["torch_inference_ms_batch64"]
+    out["ort"] = {}
+    for label, fmt, compute in ORT_FORMS[kind]:
+        path = export_onnx(model, tmp / "model.onnx", fmt, compute)
+        session = OnnxClassifier(path)
+        form = {"format": session.metadata["format"], "bytes": path.stat().st_size}
+        for b in (1, 64):
+            xn = x[:b].numpy()
+            form[f"batch{b}_ms"] = timing(lambda: session(xn), 5 * repeats, warmup=3).median_ms
+        out["ort"][label] = form
+        path.unlink()
+    best = "int8" if kind == "dense" else "auto"  # what `mcnn export --format auto` gives
+    out["ort_inference_ms"] = out["ort"][best]["batch64_ms"]
+    out["ort_inference_ms_batch1"] = out["ort"][best]["batch1_ms"]
+    out["onnx_bytes"] = out["ort"][best]["bytes"]
     return out
 
 
@@ -78,6 +125,8 @@ def scaling_benchmark(
     *,
     widths=(256, 512, 1024, 2048, 4096, 8192),
     paths_per_neuron: int = 32,
+    block: int = 16,
+    block_paths_per_block: int = 4,
     batch: int = 128,
     repeats: int = 10,
     accuracy_epochs: int = 1,
@@ -86,22 +135,15 @@ def scaling_benchmark(
     progress: bool = True,
     command: str = "",
 ) -> dict:
-    """Measure dense and path nets at every width; write scaling.{json,png}."""
+    """Measure dense, path and block nets at every width; write scaling.{json,png}."""
     rows = []
     mean = float(train_set.images.mean()) if train_set is not None else 0.0
     std = float(train_set.images.std()) if train_set is not None else 1.0
+    args = (paths_per_neuron, block, block_paths_per_block, mean, std)
     with tempfile.TemporaryDirectory() as tmp:
-        jobs = [(w, kind) for w in widths for kind in ("dense", "path")]
+        jobs = [(w, kind) for w in widths for kind in KINDS]
         for width, kind in tqdm(jobs, desc="bench scaling", disable=not progress):
-            sizes = (784, width, width, 10)
-            if kind == "dense":
-                model = PathMLP(sizes, walk="dense", input_mean=mean, input_std=std)
-                fmt, compute = "fp32", "densify"
-            else:
-                model = PathMLP(
-                    sizes, walk="sobol", num_paths=paths_per_neuron * width, input_mean=mean, input_std=std
-                )
-                fmt, compute = "sparse", "gather"
+            model = build(kind, width, *args)
             row = {
                 "width": width,
                 "kind": kind,
@@ -109,72 +151,86 @@ def scaling_benchmark(
                 "density": model.nnz / model.dense_nnz,
                 "kernels": [getattr(l, "kernel", "dense") for l in model.layers],
             }
-            row.update(_measure(model, batch, repeats, Path(tmp), fmt, compute))
+            row.update(_measure(model, kind, batch, repeats, Path(tmp)))
             if train_set is not None and width <= accuracy_max_width:
-                fresh = PathMLP(
-                    sizes,
-                    walk="dense" if kind == "dense" else "sobol",
-                    num_paths=None if kind == "dense" else paths_per_neuron * width,
-                    input_mean=mean,
-                    input_std=std,
-                )
+                fresh = build(kind, width, *args)
                 metrics = train(fresh, train_set, test_set, TrainConfig(epochs=accuracy_epochs))
                 row["test_accuracy"] = metrics["test_accuracy"]
                 row["epoch_seconds"] = metrics["train_seconds"] / accuracy_epochs
             rows.append(row)
             del model
             gc.collect()
-    summary = {}
-    for kind in ("dense", "path"):
+    result = {
+        "benchmark": "scaling",
+        "command": command,
+        "paths_per_neuron": paths_per_neuron,
+        "block": block,
+        "block_paths_per_block": block_paths_per_block,
+        "batch": batch,
+        "accuracy_epochs": accuracy_epochs,
+        "machine": machine_info(),
+        **summarise(rows, widths),
+        "rows": rows,
+    }
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(result, out_dir / "scaling.json")
+    _plot(rows, result["slopes_width_ge_1024"], out_dir / "scaling.png")
+    return result
+
+
+def summarise(rows: list[dict], widths) -> dict:
+    """Slopes (widths >= 1024), ratios against dense, and the training-step crossover."""
+    slopes = {}
+    for kind in KINDS:
         mine = [r for r in rows if r["kind"] == kind and r["width"] >= 1024]
         ws = [r["width"] for r in mine]
-        summary[kind] = {
+        slopes[kind] = {
             key: loglog_slope(ws, [r[key] for r in mine])
             for key in ("train_step_ms", "torch_inference_ms", "ort_inference_ms", "total_bytes")
         }
     by = {(r["width"], r["kind"]): r for r in rows}
     ratios = {}
     for w in widths:
-        d, p = by[(w, "dense")], by[(w, "path")]
-        ratios[str(w)] = {
-            "train_step_speedup": d["train_step_ms"] / p["train_step_ms"],
-            "memory_ratio": d["total_bytes"] / p["total_bytes"],
-            "torch_inference_speedup": d["torch_inference_ms"] / p["torch_inference_ms"],
-            "ort_inference_speedup": d["ort_inference_ms"] / p["ort_inference_ms"],
-        }
+        d = by[(w, "dense")]
+        for kind in ("path", "block"):
+            p = by[(w, kind)]
+            key = str(w) if kind == "path" else f"{w}/block"
+            ratios[key] = {
+                "train_step_speedup": d["train_step_ms"] / p["train_step_ms"],
+                "memory_ratio": d["total_bytes"] / p["total_bytes"],
+                "torch_inference_speedup": d["torch_inference_ms"] / p["torch_inference_ms"],
+                "torch_inference_speedup_batch1": d["torch_inference_ms_batch1"]
+                / p["torch_inference_ms_batch1"],
+                "ort_speedup_vs_dense_int8_batch64": d["ort"]["int8"]["batch64_ms"] / p["ort_inference_ms"],
+                "ort_speedup_vs_dense_int8_batch1": d["ort"]["int8"]["batch1_ms"]
+                / p["ort_inference_ms_batch1"],
+                "ort_format": p["ort"]["auto"]["format"],
+                "accuracy_delta_points": (
+                    100 * (p["test_accuracy"] - d["test_accuracy"]) if "test_accuracy" in p else None
+                ),
+            }
     crossover = next((w for w in widths if ratios[str(w)]["train_step_speedup"] > 1), None)
-    result = {
-        "benchmark": "scaling",
-        "command": command,
-        "paths_per_neuron": paths_per_neuron,
-        "batch": batch,
-        "accuracy_epochs": accuracy_epochs,
-        "machine": machine_info(),
-        "slopes_width_ge_1024": summary,
+    return {
+        "slopes_width_ge_1024": slopes,
         "dense_over_path": ratios,
         "train_step_crossover_width": crossover,
-        "rows": rows,
     }
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(result, out_dir / "scaling.json")
-    _plot(rows, summary, out_dir / "scaling.png")
-    return result
 
 
-def _plot(rows, summary, path: Path) -> None:
+def _plot(rows, slopes, path: Path) -> None:
     plt = pyplot()
     keys = (
         ("train_step_ms", "training step, batch 128 (ms)"),
         ("torch_inference_ms", "torch inference, batch 64 (ms)"),
-        ("ort_inference_ms", "ORT inference, batch 64 (ms)"),
+        ("ort_inference_ms", "ORT, batch 64, fastest export (ms)"),
         ("total_bytes", "parameters + Adam state (bytes)"),
     )
     fig, axes = plt.subplots(1, len(keys), figsize=(4.6 * len(keys), 4), squeeze=False)
     for ax, (key, label) in zip(axes[0], keys):
-        for kind, marker in (("dense", "s"), ("path", "o")):
+        for kind, marker in (("dense", "s"), ("path", "o"), ("block", "^")):
             mine = sorted((r for r in rows if r["kind"] == kind), key=lambda r: r["width"])
-            s = summary[kind][key]
+            s = slopes[kind][key]
             ax.plot(
                 [r["width"] for r in mine],
                 [r[key] for r in mine],
@@ -187,6 +243,9 @@ def _plot(rows, summary, path: Path) -> None:
         ax.set_title(label, fontsize=9)
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=8)
-    fig.suptitle("Linear in time and space: dense vs Sobol' path nets (32 paths per neuron)")
+    fig.suptitle(
+        "Linear in time and space: dense (ORT: int8) vs Sobol' neuron paths (32 per neuron) "
+        "and block paths (B = 16, 4 per block)"
+    )
     atomic_save_figure(fig, path)
     plt.close(fig)
