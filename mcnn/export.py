@@ -10,12 +10,14 @@ layer, so each format says exactly which kernels ONNX Runtime runs:
   weights (and larger levels) get a symmetric per-neuron scale max|w_j| / 127.
   Activations (all non-negative: raw [0, 1] pixels, with the normalisation folded
   into the first layer's weights and bias, then ReLU outputs) are quantized to uint8:
+  - ``static`` (pixels only): Clip to the documented [0, 1], QuantizeLinear with the
+    fixed scale 1/255 (exact for 8-bit images), MatMulInteger; no statistic of the
+    batch enters, so one bad image cannot change its neighbours' logits;
   - ``per-tensor``: DynamicQuantizeLinear (one scale per batch), a pattern ORT fuses
-    into one DynamicQuantizeMatMul kernel; exact for 8-bit pixels when the batch
-    holds a pixel at 1.0;
+    into one DynamicQuantizeMatMul kernel; a sample's result depends on its batch;
   - ``per-sample``: one scale per sample (max / 255) by ReduceMax/Mul/Round/Cast,
     then MatMulInteger; a sample's logits never depend on its batch;
-  - ``auto`` (default): per-tensor for the pixels, per-sample for hidden layers.
+  - ``auto`` (default): static for the pixels, per-sample for hidden layers.
   The logits layer (about 1 % of the weights) stays fp32: quantizing it flipped
   0.1 % of the test set's argmaxes. ``integer_kernels`` lists the integer ops that
   ORT's optimised graph runs.
@@ -54,7 +56,7 @@ INPUT_NAME = "images"
 OUTPUT_NAME = "logits"
 FORMATS = ("fp32", "int8", "sparse", "block", "auto")
 SPARSE_COMPUTE = ("densify", "gather")
-INT8_ACTIVATIONS = ("auto", "per-sample", "per-tensor")
+INT8_ACTIVATIONS = ("auto", "static", "per-sample", "per-tensor")
 # ``auto`` takes the block form when it saves this many dense multiply-adds per sample
 # over this many dense weights (measured crossover, see resolve_format)
 BLOCK_MIN_SPEEDUP = 10.0
@@ -144,6 +146,31 @@ def _matmul_int8(
     g: GraphBuilder, h: str, q: np.ndarray, w_scale: np.ndarray, activations: str = "per-sample"
 ) -> str:
     """(B, K) non-negative floats times int8 levels q (out, K) with per-neuron scales."""
+    if activations == "static":
+        # inputs documented in [0, 1]: Clip, then one fixed scale 1/255 (exact for 8-bit
+        # pixels); no statistic of the batch enters, so samples never affect each other
+        clipped = g.op(
+            "Clip", [h, g.const("lo", np.array(0, np.float32)), g.const("hi", np.array(1, np.float32))]
+        )
+        hq = g.op(
+            "QuantizeLinear",
+            [
+                clipped,
+                g.const("input_scale", np.array(1 / 255, np.float32)),
+                g.const("input_zp", np.array(0, np.uint8)),
+            ],
+        )
+        acc = g.op(
+            "MatMulInteger",
+            [
+                hq,
+                g.const("weight_q", np.ascontiguousarray(q.T)),
+                g.const("input_zp", np.array(0, np.uint8)),
+                g.const("weight_zp", np.zeros(q.shape[0], np.int8)),
+            ],
+        )
+        scale = (w_scale.astype(np.float64) / 255).astype(np.float32)
+        return g.op("Mul", [g.op("Cast", [acc], to=TensorProto.FLOAT), g.const("scale", scale)])
     if activations == "per-tensor":
         # DynamicQuantizeLinear -> MatMulInteger -> Cast -> Mul(a_scale * b_scale): the
         # pattern ORT fuses into one DynamicQuantizeMatMul kernel
@@ -295,8 +322,8 @@ def build_onnx(
     if feature_major:
         h = feature_major_mlp(g, layers, h, "gather" if fmt == "sparse" else "dense")
     for i, layer in enumerate([] if feature_major else layers):
-        if fold and i == 0:  # raw pixels: per-tensor is exact when the batch holds a 1.0
-            first = "per-tensor" if int8_activations == "auto" else int8_activations
+        if fold and i == 0:  # raw pixels in [0, 1]: a static 1/255 scale is exact for 8-bit images
+            first = "static" if int8_activations == "auto" else int8_activations
             h = _first_layer_int8(layer, g, h, mean, std, first)
         elif fmt == "int8" and i == len(layers) - 1:
             h = _linear(layer, g, h, "fp32", sparse_compute)  # the logits layer stays fp32
@@ -382,6 +409,19 @@ class OnnxClassifier:
             raise ValueError(
                 f"{self.input_name}: expected shape (batch, {self.in_features}), got "
                 f"{images.shape}; flatten images to {self.in_features} values each"
+            )
+        bad = ~np.isfinite(images).all(axis=1)
+        if bad.any():
+            first = int(np.flatnonzero(bad)[0])
+            raise ValueError(
+                f"{self.input_name}: {int(bad.sum())} image(s) hold NaN/Inf values (first: row {first}); "
+                "clean or drop them before inference"
+            )
+        if images.size and (images.min() < 0 or images.max() > 1):
+            rows = np.flatnonzero((images < 0).any(axis=1) | (images > 1).any(axis=1))
+            raise ValueError(
+                f"{self.input_name}: values must lie in [0, 1] (found {float(images.min()):.4g} .. "
+                f"{float(images.max()):.4g}, first bad row {int(rows[0])}); divide 8-bit images by 255"
             )
         return self.session.run(None, {self.input_name: np.ascontiguousarray(images)})[0]
 

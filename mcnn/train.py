@@ -50,8 +50,8 @@ class TrainConfig:
     def __post_init__(self):
         if self.epochs < 0 or self.batch_size < 1 or self.eval_batch_size < 1:
             raise ValueError(f"{self}: need epochs >= 0, batch_size >= 1, eval_batch_size >= 1")
-        if not self.lr > 0:
-            raise ValueError(f"lr={self.lr}: the learning rate must be > 0")
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise ValueError(f"lr={self.lr}: the learning rate must be a finite number > 0")
         if self.optimizer not in ("adam", "sgd"):
             raise ValueError(f"optimizer={self.optimizer!r}: expected 'adam' or 'sgd'")
         if self.schedule not in ("cosine", "constant"):
@@ -114,7 +114,7 @@ def read_checkpoint(path) -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {path} does not exist")
     try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # torch raises several types for a damaged file
         raise ValueError(f"{path}: not a readable checkpoint ({err})") from err
     if not isinstance(checkpoint, dict) or checkpoint.get("format") != CHECKPOINT_FORMAT:
@@ -128,6 +128,40 @@ def load_checkpoint(path) -> tuple[nn.Module, dict]:
     model = build_model(checkpoint["model_config"])
     model.load_state_dict(checkpoint["model_state"])
     return model, checkpoint
+
+
+# What a resumed run must share with the checkpoint's: the optimizer and scheduler
+# state continue from the file, so a new lr, batch size, optimizer, schedule, weight
+# decay or shuffling seed would be written into metrics.json without taking effect.
+# ``epochs`` may change: the schedule then runs from the current step as if it had
+# been planned for the new length (cosine: lr = 0.5 (1 + cos(pi t / T_new))).
+RESUME_FIXED = ("batch_size", "lr", "optimizer", "schedule", "weight_decay", "seed")
+
+
+def _check_resumable(path: Path, checkpoint: dict, config: TrainConfig) -> None:
+    saved = checkpoint.get("train_config") or {}
+    changed = {
+        k: (saved[k], getattr(config, k))
+        for k in RESUME_FIXED
+        if k in saved and saved[k] != getattr(config, k)
+    }
+    if changed:
+        what = ", ".join(f"{k} {old!r} -> {new!r}" for k, (old, new) in changed.items())
+        raise ValueError(
+            f"{path}: --resume continues the run with its own settings, but {what} differ; "
+            "resume with the original values, or train anew into another --out (e.g. with a lower --lr)"
+        )
+
+
+def check_finite_weights(model: nn.Module, epoch: int) -> None:
+    """Raise NonFiniteLossError naming the first parameter with NaN/Inf (nothing is saved)."""
+    for name, p in model.named_parameters():
+        if not torch.isfinite(p).all():
+            index = int(torch.nonzero(~torch.isfinite(p.detach().flatten()))[0])
+            raise NonFiniteLossError(
+                f"parameter {name} holds NaN/Inf (flat index {index}) after epoch {epoch}; the last "
+                "checkpoint is kept; lower the learning rate (--lr) or check the inputs"
+            )
 
 
 def check_finite(dataset: ArrayDataset, what: str) -> None:
@@ -238,6 +272,7 @@ def train(
                 f"{ckpt_path} was trained with model config {checkpoint['model_config']}, "
                 f"not {model_config}; resume with the same options or use a new --out"
             )
+        _check_resumable(ckpt_path, checkpoint, config)
         model.load_state_dict(checkpoint["model_state"])
         optimizer.load_state_dict(checkpoint["optimizer_state"])
         scheduler.load_state_dict(checkpoint["scheduler_state"])
@@ -259,6 +294,7 @@ def train(
             }
         )
         metrics = _metrics(history, summary, config, model_config, dataset)
+        check_finite_weights(model, epoch + 1)
         if out_dir is not None:
             save_checkpoint(
                 ckpt_path,

@@ -208,7 +208,7 @@ def test_export_cli(digits, tmp_path, capsys):
         main(["export", "--checkpoint", str(run / "checkpoint.pt"), "--format", "int8", "--out", str(out)])
         == 0
     )
-    assert "ORT integer kernels: DynamicQuantizeMatMul" in capsys.readouterr().out
+    assert "ORT integer kernels: MatMulInteger" in capsys.readouterr().out
     sess = OnnxClassifier(out)
     assert sess.metadata["walk"] == "sobol" and sess.metadata["paths_per_input"] == "4"
     assert sess(digits[1].images.numpy()).shape == (len(digits[1]), 10)
@@ -243,3 +243,35 @@ def test_inference_benchmark_smoke(tmp_path):
     assert ("sampled-30pct", "ort-int8") in engines and ("sobol-20", "torch") in engines
     assert all(r["argmax_agreement"] >= 0.9 for r in result["rows"])
     assert (tmp_path / "inference.png").exists()
+
+
+def test_a_bad_image_never_changes_its_neighbours_logits(models, digits, tmp_path):
+    """In the graph itself (users may call ORT directly): an Inf pixel or an image scaled
+    0..255 in row 0 leaves every other row's int8 logits unchanged."""
+    import onnxruntime as ort
+
+    x = digits[1].images.numpy()[:64].copy()
+    path = export_onnx(models["dense"], tmp_path / "m.onnx", "int8")
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    clean = session.run(None, {"images": x})[0]
+    for poison in (np.inf, 255.0):
+        bad = x.copy()
+        bad[0] = bad[0] * poison if poison != np.inf else np.where(bad[0] > 0, np.inf, 0)
+        np.testing.assert_array_equal(session.run(None, {"images": bad})[0][1:], clean[1:])
+
+
+def test_classifier_rejects_non_finite_and_out_of_range_input(models, digits, tmp_path):
+    session = OnnxClassifier(export_onnx(models["dense"], tmp_path / "m.onnx", "fp32"))
+    x = digits[1].images.numpy()[:8].copy()
+    x[3, 5] = np.nan
+    with pytest.raises(ValueError, match="NaN/Inf values .first: row 3"):
+        session(x)
+    with pytest.raises(ValueError, match=r"\[0, 1\].*divide 8-bit images by 255"):
+        session(digits[1].images.numpy()[:8] * 255)
+
+
+def test_classifier_refuses_a_denoiser_file():
+    from rendering.denoise import default_model_path
+
+    with pytest.raises(ValueError, match="denoiser model, not a classifier"):
+        OnnxClassifier(default_model_path())

@@ -137,3 +137,67 @@ def test_bad_config_and_checkpoint(tmp_path):
         load_checkpoint(tmp_path / "junk.pt")
     with pytest.raises(FileNotFoundError):
         load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_a_malicious_checkpoint_is_refused_without_running_code(tmp_path):
+    """torch.load(weights_only=True): a pickle that would run a command is rejected."""
+    import pickle
+
+    from mcnn.train import read_checkpoint
+
+    marker = tmp_path / "pwned"
+
+    class Exploit:
+        def __reduce__(self):
+            import os
+
+            return (os.system, (f"touch {marker}",))
+
+    bad = tmp_path / "checkpoint.pt"
+    torch.save(
+        {"format": "mcnn-checkpoint-v1", "payload": Exploit()}, bad, pickle_protocol=pickle.DEFAULT_PROTOCOL
+    )
+    with pytest.raises(ValueError, match="not a readable checkpoint"):
+        read_checkpoint(bad)
+    assert not marker.exists()
+
+
+def test_resume_refuses_a_new_lr_and_inf_lr_is_rejected(digits, tmp_path):
+    train_set, test_set = digits
+    cfg = config_for()
+    train(build_model(cfg), train_set, test_set, TrainConfig(epochs=1), out_dir=tmp_path, model_config=cfg)
+    with pytest.raises(ValueError, match=r"lr 0.003 -> 0.0001 differ"):
+        train(
+            build_model(cfg),
+            train_set,
+            test_set,
+            TrainConfig(epochs=2, lr=1e-4),
+            out_dir=tmp_path,
+            resume=True,
+            model_config=cfg,
+        )
+    with pytest.raises(ValueError, match="finite number > 0"):
+        TrainConfig(lr=float("inf"))
+
+
+def test_a_checkpoint_is_written_only_with_finite_weights(digits, tmp_path):
+    """The epoch's last step makes the weights NaN while every loss was finite: the
+    loss check cannot see it, the weight check before the checkpoint does."""
+    train_set, test_set = digits
+    cfg = config_for("dense")
+    model = build_model(cfg)
+    train(model, train_set, test_set, TrainConfig(epochs=1), out_dir=tmp_path, model_config=cfg)
+    before = (tmp_path / "checkpoint.pt").read_bytes()
+    steps = -(-len(train_set) // TrainConfig().batch_size)
+    calls = {"n": 0}
+
+    def poison_last_step(grad):
+        calls["n"] += 1
+        return torch.full_like(grad, float("nan")) if calls["n"] == steps else grad
+
+    model.layers[0].weight.register_hook(poison_last_step)
+    with pytest.raises(NonFiniteLossError, match="parameter layers.0.weight holds NaN"):
+        train(
+            model, train_set, test_set, TrainConfig(epochs=2), out_dir=tmp_path, resume=True, model_config=cfg
+        )
+    assert (tmp_path / "checkpoint.pt").read_bytes() == before

@@ -151,7 +151,7 @@ def finished_checkpoint(path, config: DenoiserConfig) -> dict | None:
     path = Path(path)
     if not path.is_file():
         return None
-    ck = torch.load(path, map_location="cpu", weights_only=False)
+    ck = torch.load(path, map_location="cpu", weights_only=True)
     train = {**asdict(config), "widths": list(config.widths)}
     saved = {**ck.get("train", {}), "widths": list(ck.get("train", {}).get("widths", []))}
     if saved != train or ck.get("step") != config.steps or "seconds" not in ck:
@@ -163,7 +163,7 @@ def load_checkpoint(path) -> Denoiser:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such denoiser checkpoint")
-    ck = torch.load(path, map_location="cpu", weights_only=False)
+    ck = torch.load(path, map_location="cpu", weights_only=True)
     if not isinstance(ck, dict) or ck.get("kind") != "mcnn-denoiser":
         raise ValueError(
             f"{path}: not an mcnn denoiser checkpoint (train one with `mcnn-render train-denoiser`)"
