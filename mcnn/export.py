@@ -248,6 +248,17 @@ def _features(model: LeNet5, g: GraphBuilder, h: str) -> str:
     return h
 
 
+def _check_finite(model: nn.Module) -> None:
+    """Refuse a model with NaN/Inf weights, naming the tensor and the first bad index."""
+    for name, t in list(model.named_parameters()) + list(model.named_buffers()):
+        if t.is_floating_point() and not torch.isfinite(t).all():
+            index = int(torch.nonzero(~torch.isfinite(t.detach().flatten()))[0])
+            raise ExportError(
+                f"{name} holds NaN/Inf (flat index {index}): the exported model would output NaN; "
+                "export the last good checkpoint, or retrain with a lower --lr"
+            )
+
+
 def block_speedup(layers: list[nn.Module]) -> float:
     """Dense multiply-adds per sample over those of the block form (padded blocks counted)."""
     dense = sum(l.in_features * l.out_features for l in layers)
@@ -300,6 +311,7 @@ def build_onnx(
 ) -> onnx.ModelProto:
     """The checked ONNX model of an mcnn classifier."""
     requested, fmt = fmt, resolve_format(model, fmt)
+    _check_finite(model)
     if int8_activations not in INT8_ACTIVATIONS:
         raise ExportError(
             f"int8_activations={int8_activations!r}: expected one of {', '.join(INT8_ACTIVATIONS)}"

@@ -97,3 +97,11 @@ def test_bench_paths_cli_writes_json_csv_png(tmp_path):
     assert all(r["seeds"] == 2 for r in result["summary"])
     assert (tmp_path / "accuracy_vs_paths.csv").read_text().startswith("walk,paths_per_input")
     assert (tmp_path / "accuracy_vs_paths.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_train_with_zero_epochs_is_bad_input(tmp_path, capsys):
+    code = main(
+        ["train", "--dataset", "digits", "--sizes", "64,32,10", "--epochs", "0", "--out", str(tmp_path / "r")]
+    )
+    assert code == 2 and "epochs=0" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()

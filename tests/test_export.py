@@ -275,3 +275,14 @@ def test_classifier_refuses_a_denoiser_file():
 
     with pytest.raises(ValueError, match="denoiser model, not a classifier"):
         OnnxClassifier(default_model_path())
+
+
+def test_export_refuses_non_finite_weights(models, tmp_path):
+    import copy
+
+    bad = copy.deepcopy(models["dense"])
+    with torch.no_grad():
+        bad.layers[1].weight[3, 7] = float("nan")
+    with pytest.raises(ExportError, match=r"layers.1.weight holds NaN/Inf \(flat index 151\)"):
+        export_onnx(bad, tmp_path / "bad.onnx", "fp32")
+    assert not (tmp_path / "bad.onnx").exists()

@@ -141,7 +141,6 @@ def test_bad_config_and_checkpoint(tmp_path):
 
 def test_a_malicious_checkpoint_is_refused_without_running_code(tmp_path):
     """torch.load(weights_only=True): a pickle that would run a command is rejected."""
-    import pickle
 
     from mcnn.train import read_checkpoint
 
@@ -154,9 +153,7 @@ def test_a_malicious_checkpoint_is_refused_without_running_code(tmp_path):
             return (os.system, (f"touch {marker}",))
 
     bad = tmp_path / "checkpoint.pt"
-    torch.save(
-        {"format": "mcnn-checkpoint-v1", "payload": Exploit()}, bad, pickle_protocol=pickle.DEFAULT_PROTOCOL
-    )
+    torch.save({"format": "mcnn-checkpoint-v1", "payload": Exploit()}, bad)
     with pytest.raises(ValueError, match="not a readable checkpoint"):
         read_checkpoint(bad)
     assert not marker.exists()
