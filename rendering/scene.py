@@ -46,7 +46,10 @@ def _matrix(value, what: str) -> torch.Tensor:
         m = torch.cat([m, torch.tensor([[0.0, 0.0, 0.0, 1.0]], dtype=torch.float64)])
     if m.shape != (4, 4) or not torch.isfinite(m).all():
         raise SceneError(f"{what}: expected a finite 3x4 or 4x4 row-major matrix, got shape {tuple(m.shape)}")
-    if abs(float(torch.linalg.det(m[:3, :3]))) < 1e-12:
+    # singular relative to the matrix's own scale (Hadamard: |det| <= product of column
+    # norms), so a scene scaled by 1e-4 or 1e4 is judged as the unscaled one
+    columns = torch.linalg.norm(m[:3, :3], dim=0)
+    if not columns.min() > 0 or abs(float(torch.linalg.det(m[:3, :3]))) < 1e-9 * float(columns.prod()):
         raise SceneError(f"{what}: the matrix is singular (a degenerate shape)")
     return m
 
@@ -92,7 +95,7 @@ class Quad:
         u = m[:3, :3] @ torch.tensor([2.0, 0.0, 0.0], dtype=torch.float64)
         v = m[:3, :3] @ torch.tensor([0.0, 2.0, 0.0], dtype=torch.float64)
         n = torch.linalg.inv(m[:3, :3]).T @ torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
-        if torch.linalg.norm(torch.linalg.cross(u, v)) < 1e-12:
+        if torch.linalg.norm(torch.linalg.cross(u, v)) <= 1e-9 * torch.linalg.norm(u) * torch.linalg.norm(v):
             raise SceneError(f"{what}: zero area")
         return cls(
             tuple(corner[:3].tolist()),
@@ -155,10 +158,10 @@ class Camera:
         if not 0 < self.vfov_degrees < 180:
             raise SceneError(f"camera vfov_degrees={self.vfov_degrees}: expected (0, 180)")
         forward = torch.tensor(self.target) - torch.tensor(self.origin)
-        if (
-            torch.linalg.norm(forward) < 1e-12
-            or torch.linalg.norm(torch.linalg.cross(forward, torch.tensor(self.up))) < 1e-12
-        ):
+        up = torch.tensor(self.up)
+        if not torch.linalg.norm(forward) > 0 or torch.linalg.norm(
+            torch.linalg.cross(forward, up)
+        ) <= 1e-9 * torch.linalg.norm(forward) * torch.linalg.norm(up):
             raise SceneError("camera: target must differ from origin and up must not be parallel to the view")
 
 

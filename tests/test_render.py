@@ -306,3 +306,25 @@ def test_sphere_under_a_uniform_sky_reflects_rho_times_le(strategy):
     torch.testing.assert_close(
         center.mean(0), torch.tensor([0.6, 0.3, 0.1], dtype=image.dtype), rtol=0.03, atol=0
     )
+
+
+def _scaled_cornell_box(scale: float) -> dict:
+    d = json.loads(json.dumps(CORNELL_BOX))
+    for shape in d["shapes"]:
+        shape["to_world"] = [[scale * v for v in row] for row in shape["to_world"][:3]]
+    d["camera"]["origin"] = [scale * v for v in d["camera"]["origin"]]
+    d["camera"]["target"] = [scale * v for v in d["camera"]["target"]]
+    return d
+
+
+@pytest.mark.parametrize("scale", [1e-4, 1e3])
+def test_scaled_scenes_are_valid_and_render_the_same_image(scale):
+    """Degeneracy tests are relative to each matrix's scale; radiance does not change with scale."""
+    settings = RenderSettings(width=6, height=6, spp=64, seed=2)
+    plain = render(scene_from_dict(_scaled_cornell_box(1.0)), settings).image
+    scaled = render(scene_from_dict(_scaled_cornell_box(scale)), settings).image
+    assert rel_mse(scaled, plain) < 1e-3
+    flat = _scaled_cornell_box(scale)
+    flat["shapes"][0]["to_world"][1] = [0.0, 0.0, 0.0, -scale]  # a rectangle squashed to a line
+    with pytest.raises(SceneError, match="singular"):
+        scene_from_dict(flat)
