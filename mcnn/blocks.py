@@ -213,8 +213,8 @@ class BlockPathLinear(SparseLinear):
     def _weights_for_call(self) -> torch.Tensor:
         if self._records_gradients():
             return self.padded_weight()
-        key = tuple((id(p), p._version) for p in self.parameters(recurse=False))
-        cached = getattr(self, "_padded_cache", None)
+        key = tuple((id(p), p._version) for p in self._parameters.values() if p is not None)
+        cached = self.__dict__.get("_padded_cache")
         if cached is None or cached[0] != key:
             with torch.no_grad():
                 self._padded_cache = cached = (key, self.padded_weight())

@@ -132,15 +132,18 @@ class SparseLinear(nn.Module):
 
     def _inference_weight(self) -> torch.Tensor:
         """dense_weight(), cached while no gradient is recorded and the parameters are unchanged."""
-        key = tuple((id(p), p._version) for p in self.parameters(recurse=False))
-        cached = getattr(self, "_dense_cache", None)
+        key = tuple((id(p), p._version) for p in self._parameters.values() if p is not None)
+        cached = self.__dict__.get("_dense_cache")
         if cached is None or cached[0] != key:
             with torch.no_grad():
                 self._dense_cache = cached = (key, self.dense_weight())
         return cached[1]
 
     def _records_gradients(self) -> bool:
-        return torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters())
+        """Whether this call builds a graph (own parameters only: cheap on every call)."""
+        return torch.is_grad_enabled() and any(
+            p.requires_grad for p in self._parameters.values() if p is not None
+        )
 
 
 def _crow(rows: torch.Tensor, num_rows: int) -> torch.Tensor:
@@ -192,6 +195,7 @@ class EdgeLinear(SparseLinear):
             "crow_t", _crow(self.cols.long()[perm_t], self.in_features).int(), persistent=False
         )
         self.register_buffer("col_t", rows[perm_t].int(), persistent=False)
+        self._density = rows.numel() / (self.in_features * self.out_features)
 
     def edge_values(self) -> torch.Tensor:
         """(nnz,) the weights W[rows[e], cols[e]]."""
@@ -225,29 +229,29 @@ class EdgeLinear(SparseLinear):
                 f"input has {x.shape[-1]} features in its last dimension (shape {tuple(x.shape)}), "
                 f"{type(self).__name__} expects {self.in_features}"
             )
-        lead = x.shape[:-1]
-        x2 = x.reshape(-1, self.in_features)  # (B, in)
         training = self._records_gradients()
         kernel = self.kernel
-        if self.auto and not training:
-            kernel = inference_kernel(self.in_features, self.out_features, self.density, x2.shape[0])
-        if kernel == "dense" or x2.shape[0] == 0:
+        if self.auto and not training:  # per call, by the measured rule (cheap: a few comparisons)
+            batch = x.numel() // self.in_features
+            kernel = inference_kernel(self.in_features, self.out_features, self._density, batch)
+        if kernel == "dense" or x.numel() == 0:
             W = self.dense_weight() if training else self._inference_weight()
-            y = F.linear(x2, W, self.bias)
-        else:
-            y = _CSRLinearFunction.apply(
-                x2,
-                self.edge_values(),
-                self.crow,
-                self.cols,
-                self.crow_t,
-                self.col_t,
-                self.perm_t,
-                self.out_features,
-                self.in_features,
-            )
-            if self.bias is not None:
-                y = y + self.bias
+            return F.linear(x, W, self.bias)  # any leading dimensions
+        lead = x.shape[:-1]
+        x2 = x.reshape(-1, self.in_features)  # (B, in)
+        y = _CSRLinearFunction.apply(
+            x2,
+            self.edge_values(),
+            self.crow,
+            self.cols,
+            self.crow_t,
+            self.col_t,
+            self.perm_t,
+            self.out_features,
+            self.in_features,
+        )
+        if self.bias is not None:
+            y = y + self.bias
         return y.reshape(*lead, self.out_features)
 
     def extra_repr(self) -> str:
@@ -373,7 +377,9 @@ class MLP(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         h = self.normalize(x)
-        if self._feature_major_chain(h.reshape(-1, h.shape[-1]).shape[0]):
+        if getattr(self.layers[0], "feature_major", False) and self._feature_major_chain(
+            h.numel() // h.shape[-1]
+        ):
             return self._forward_feature_major(h)
         for i, layer in enumerate(self.layers):
             h = layer(h)

@@ -50,8 +50,8 @@ class TrainConfig:
     def __post_init__(self):
         if self.epochs < 1 or self.batch_size < 1 or self.eval_batch_size < 1:
             raise ValueError(
-                f"epochs={self.epochs}, batch_size={self.batch_size}, eval_batch_size={self.eval_batch_size}: "
-                "each must be >= 1"
+                f"epochs={self.epochs}, batch_size={self.batch_size}, "
+                f"eval_batch_size={self.eval_batch_size}: each must be >= 1"
             )
         if not (math.isfinite(self.lr) and self.lr > 0):
             raise ValueError(f"lr={self.lr}: the learning rate must be a finite number > 0")

@@ -139,12 +139,15 @@ def _plot_accuracy_vs_paths(summary, dataset, sizes, path: Path) -> None:
             ax_time.errorbar(secs, acc, yerr=err, fmt="ks", label="dense")
             continue
         ks = [r["paths_per_input"] for r in rows]
-        ax_paths.errorbar(ks, acc, yerr=err, marker="o", capsize=3, label=walk)
+        kept = [100 * r["density"] for r in rows]  # block rows: k stands for the nnz of k neuron paths
+        ax_paths.errorbar(kept, acc, yerr=err, marker="o", capsize=3, label=walk)
         ax_time.errorbar(secs, acc, yerr=err, marker="o", capsize=3, label=walk)
         for k, s, a in zip(ks, secs, acc):
             ax_time.annotate(str(k), (s, a), textcoords="offset points", xytext=(3, -10), fontsize=7)
     ax_paths.set_xscale("log")
-    ax_paths.set_xlabel("paths per input")
+    ax_paths.set_xticks([5, 10, 20, 50, 100], ["5", "10", "20", "50", "100"])
+    ax_paths.xaxis.set_minor_formatter(plt.NullFormatter())
+    ax_paths.set_xlabel("weights kept (% of dense)")
     ax_time.set_xlabel("training seconds per epoch (median)")
     for ax in (ax_paths, ax_time):
         ax.set_ylabel("test accuracy (%)")
