@@ -17,9 +17,11 @@ from __future__ import annotations
 
 import gzip
 import hashlib
+import math
 import os
 import urllib.error
 import urllib.request
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -51,7 +53,7 @@ def read_idx(path) -> np.ndarray:
             raw = f.read()
         if raw[:2] == b"\x1f\x8b":
             raw = gzip.decompress(raw)
-    except (OSError, EOFError, gzip.BadGzipFile) as err:
+    except (OSError, EOFError, gzip.BadGzipFile, zlib.error) as err:
         raise DatasetError(f"{path}: cannot read as IDX ({err}); delete it and fetch it again") from err
     if len(raw) < 4 or raw[0] != 0 or raw[1] != 0:
         raise DatasetError(
@@ -71,7 +73,7 @@ def read_idx(path) -> np.ndarray:
         raise DatasetError(f"{path}: truncated IDX header ({len(raw)} bytes, need {header})")
     dims = tuple(int.from_bytes(raw[4 + 4 * i : 8 + 4 * i], "big") for i in range(ndim))
     dtype = IDX_DTYPES[code]
-    expected = int(np.prod(dims)) * dtype.itemsize
+    expected = math.prod(dims) * dtype.itemsize  # Python ints: no int64 overflow
     found = len(raw) - header
     if found != expected:
         what = "truncated" if found < expected else "trailing bytes"
@@ -228,7 +230,28 @@ def _load_split(spec: IDXDatasetSpec, files: dict, split: str) -> ArrayDataset:
         raise DatasetError(
             f"{label_file}: labels span [{labels.min()}, {labels.max()}], expected [0, {spec.num_classes})"
         )
-    x = torch.from_numpy(images.reshape(images.shape[0], -1).astype(np.float32) / 255.0)
+    if images.shape[0] == 0:
+        raise DatasetError(f"{image_file}: the {split} split holds no images")
+    flat = images.reshape(images.shape[0], -1)
+    if np.issubdtype(flat.dtype, np.integer):  # 8-bit (or wider) pixels: scale by the uint8 range
+        if flat.min() < 0 or flat.max() > 255:
+            raise DatasetError(
+                f"{image_file}: integer pixels span [{flat.min()}, {flat.max()}], expected [0, 255]"
+            )
+        x = torch.from_numpy(flat.astype(np.float32) / 255.0)
+    else:  # float images are taken as they are, in [0, 1]
+        bad = ~np.isfinite(flat).all(axis=1)
+        if bad.any():
+            raise DatasetError(
+                f"{image_file}: {int(bad.sum())} image(s) hold NaN/Inf "
+                f"(first at index {int(np.flatnonzero(bad)[0])})"
+            )
+        if flat.min() < 0 or flat.max() > 1:
+            raise DatasetError(
+                f"{image_file}: float pixels span [{flat.min():.4g}, {flat.max():.4g}]; expected [0, 1] "
+                "(store 8-bit images as ubyte IDX)"
+            )
+        x = torch.from_numpy(flat.astype(np.float32))
     y = torch.from_numpy(labels.astype(np.int64))
     return ArrayDataset(x, y, spec.num_classes, spec.name)
 

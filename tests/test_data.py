@@ -182,3 +182,38 @@ def test_real_fashion_mnist_if_installed():
     assert train.images.shape == (60000, 784) and test.images.shape == (10000, 784)
     assert train.labels.bincount().tolist() == [6000] * 10
     assert abs(float(train.images.mean()) - 0.2860) < 1e-3
+
+
+def _write_images(folder: Path, images: np.ndarray, code: int) -> None:
+    """A split with these train images (IDX dtype ``code``) and otherwise valid files."""
+    write_split(folder, gz=False)
+    (folder / "train-images-idx3-ubyte").write_bytes(idx_bytes(images, code))
+    labels = np.zeros(images.shape[0], np.uint8)
+    (folder / "train-labels-idx1-ubyte").write_bytes(idx_bytes(labels))
+
+
+def test_float_idx_images_are_not_divided_again_and_bad_ones_are_named(isolated):
+    spec = replace(data.REGISTRY["fashion-mnist"], sha256={})
+    folder = isolated / "d"
+    images = np.random.default_rng(0).random((5, 28, 28)).astype(np.float32)
+    _write_images(folder, images, 0x0D)
+    train_set, _ = load_idx_dataset(spec, folder, download_missing=False)
+    np.testing.assert_allclose(train_set.images.numpy(), images.reshape(5, -1))  # not / 255 again
+    images[2, 3, 4] = np.nan
+    _write_images(folder, images, 0x0D)
+    with pytest.raises(DatasetError, match=r"1 image\(s\) hold NaN/Inf \(first at index 2\)"):
+        load_idx_dataset(spec, folder, download_missing=False)
+    _write_images(folder, np.zeros((0, 28, 28), np.uint8), 0x08)
+    with pytest.raises(DatasetError, match="holds no images"):
+        load_idx_dataset(spec, folder, download_missing=False)
+
+
+def test_header_dimensions_past_int64_and_corrupt_gzip_body(tmp_path):
+    huge = bytes([0, 0, 0x08, 3]) + b"".join((2**31 - 1).to_bytes(4, "big") for _ in range(3)) + b"\x00" * 16
+    (tmp_path / "huge.idx").write_bytes(huge)
+    with pytest.raises(DatasetError, match="holds 16"):
+        read_idx(tmp_path / "huge.idx")
+    body = gzip.compress(idx_bytes(np.zeros((2, 2), np.uint8)))
+    (tmp_path / "bad.idx.gz").write_bytes(body[:12] + bytes(b ^ 0xFF for b in body[12:]))
+    with pytest.raises(DatasetError, match="cannot read as IDX"):
+        read_idx(tmp_path / "bad.idx.gz")
