@@ -6,11 +6,14 @@ import argparse
 import json
 import sys
 import warnings
+from pathlib import Path
 
 from . import __version__
 from .cli_args import add_default_argument, command_line
+from .files import check_output_dir, locked_output_dir
 
 DEFAULT_SIZES = "784,300,300,10"
+MAX_PATHS_PER_WEIGHT = 64  # mcnn sample --paths: at most this many per dense weight
 
 
 def _int_list(text: str) -> list[int]:
@@ -100,6 +103,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--out", required=True, help="directory for checkpoint.pt and metrics.json")
     t.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    t.add_argument(
+        "--overwrite", action="store_true", help="replace the run already in OUT (default: refuse)"
+    )
 
     sp = sub.add_parser("sample", help="compress a trained model by weight-proportional path sampling")
     sp.set_defaults(func=cmd_sample)
@@ -130,6 +136,9 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--no-download", action="store_true")
     sp.add_argument("--no-progress", action="store_true")
     sp.add_argument("--out", required=True, help="directory for checkpoint.pt and metrics.json")
+    sp.add_argument(
+        "--overwrite", action="store_true", help="replace the model already in OUT (default: refuse)"
+    )
 
     ex = sub.add_parser("export", help="export a checkpoint to ONNX")
     ex.set_defaults(func=cmd_export)
@@ -245,6 +254,8 @@ def cmd_train(args) -> int:
         paths_per_input, num_paths = args.paths_per_input, args.num_paths
     if isinstance(paths_per_input, float) and paths_per_input.is_integer():
         paths_per_input = int(paths_per_input)
+    config = _train_config(args, args.seed)  # bad values end here, before anything is read or made
+    check_output_dir(args.out, "checkpoint.pt", resume=args.resume, overwrite=args.overwrite)
     train_set, test_set = _load(args)
     if train_set.images.shape[1] != args.sizes[0]:
         raise ValueError(
@@ -270,11 +281,12 @@ def cmd_train(args) -> int:
         model,
         train_set,
         test_set,
-        _train_config(args, args.seed),
+        config,
         out_dir=args.out,
         resume=args.resume,
         model_config=model_config,
         dataset=args.dataset,
+        overwrite=args.overwrite,
     )
     print(
         f"{args.walk} {args.sizes}: test accuracy {100 * metrics['test_accuracy']:.2f} %, "
@@ -314,24 +326,27 @@ def cmd_bench_paths(args) -> int:
 
 
 def cmd_sample(args) -> int:
-    import os
     import time
 
     from .data import load_dataset
-    from .files import atomic_write_json
     from .quantize import (
         fc_density,
         freeze_all_but_scales,
-        model_config_of,
         paths_for_fraction,
         quantization_stats,
         sample_model,
     )
-    from .train import TrainConfig, evaluate, load_checkpoint, save_checkpoint, train
+    from .train import TrainConfig, evaluate, load_checkpoint, train
 
     if (args.paths is None) == (args.fraction is None):
         raise ValueError("give exactly one of --paths N and --fraction F")
+    check_output_dir(args.out, "checkpoint.pt", overwrite=args.overwrite)
     model, source = load_checkpoint(args.checkpoint)
+    if args.paths is not None and not 1 <= args.paths <= MAX_PATHS_PER_WEIGHT * model.dense_nnz:
+        raise ValueError(
+            f"--paths {args.paths}: expected 1 .. {MAX_PATHS_PER_WEIGHT * model.dense_nnz} "
+            f"({MAX_PATHS_PER_WEIGHT} per dense weight; beyond that every weight's level only grows)"
+        )
     dataset = source.get("dataset") or "fashion-mnist"
     train_set, test_set = load_dataset(dataset, args.data_dir, download_missing=not args.no_download)
     t0 = time.perf_counter()
@@ -373,6 +388,25 @@ def cmd_sample(args) -> int:
         metrics.update(test_accuracy=tuned["test_accuracy"], finetune_seconds=tuned["train_seconds"])
         for p in sampled.parameters():
             p.requires_grad_(True)
+    with locked_output_dir(args.out):
+        ckpt = _write_sampled(args, sampled, source, dataset, metrics)
+    print(
+        f"{args.sampler} {args.method}, {paths} paths: test accuracy {100 * metrics['test_accuracy']:.2f} % "
+        f"(dense {100 * source_accuracy:.2f} %), {100 * metrics['density']:.1f} % of weights, "
+        f"ternary neurons {100 * metrics['ternary_fraction']:.0f} %, "
+        f"{metrics['bits_per_weight']:.2f} bits/weight -> {ckpt.parent}/metrics.json"
+    )
+    return 0
+
+
+def _write_sampled(args, sampled, source, dataset, metrics) -> Path:
+    """OUT/checkpoint.pt and OUT/metrics.json of a sampled model (the checkpoint first)."""
+    import os
+
+    from .files import atomic_write_json
+    from .quantize import model_config_of
+    from .train import save_checkpoint
+
     ckpt = save_checkpoint(
         os.path.join(args.out, "checkpoint.pt"),
         sampled,
@@ -382,13 +416,7 @@ def cmd_sample(args) -> int:
     )
     metrics["size_bytes"] = os.path.getsize(ckpt)
     atomic_write_json(metrics, os.path.join(args.out, "metrics.json"))
-    print(
-        f"{args.sampler} {args.method}, {paths} paths: test accuracy {100 * metrics['test_accuracy']:.2f} % "
-        f"(dense {100 * source_accuracy:.2f} %), {100 * metrics['density']:.1f} % of weights, "
-        f"ternary neurons {100 * metrics['ternary_fraction']:.0f} %, "
-        f"{metrics['bits_per_weight']:.2f} bits/weight -> {args.out}/metrics.json"
-    )
-    return 0
+    return Path(ckpt)
 
 
 def cmd_bench_sampling(args) -> int:

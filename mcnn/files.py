@@ -8,11 +8,66 @@ Files get the usual permissions (0666 less the umask), not mkstemp's 0600.
 from __future__ import annotations
 
 import csv
+import fcntl
 import json
 import os
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
+
+LOCK_NAME = ".mcnn.lock"
+
+
+class OutputDirError(ValueError):
+    """An output directory that cannot be used as asked (exists, is a file, is busy)."""
+
+
+def check_output_dir(path, product: str, *, resume: bool = False, overwrite: bool = False) -> Path:
+    """Validate ``path`` as an output directory before any work starts; create it.
+
+    Refuses a path that is a file or lies under one, a directory that cannot be
+    created, and one that already holds ``product`` from an earlier run unless the
+    caller resumes it or asked to overwrite it.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise OutputDirError(f"--out {path}: is a file, not a directory; choose a directory")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise OutputDirError(
+            f"--out {path}: cannot create the directory ({err.strerror}); choose another"
+        ) from None
+    if (path / product).exists() and not (resume or overwrite):
+        raise OutputDirError(
+            f"--out {path} already holds {product} from an earlier run; pass --resume to continue "
+            "it, --overwrite to replace it, or choose another --out"
+        )
+    return path
+
+
+@contextmanager
+def locked_output_dir(path):
+    """Hold an exclusive lock on an output directory while a run writes into it.
+
+    A second run on the same directory fails at once with a clear error instead of
+    both exiting 0 with one result lost. The lock (``flock`` on ``.mcnn.lock``) is
+    released when the block ends, however it ends, and by the OS if the process dies.
+    """
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    with open(path / LOCK_NAME, "w") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise OutputDirError(
+                f"--out {path} is in use by another mcnn run (lock {path / LOCK_NAME}); "
+                "wait for it to finish or choose another --out"
+            ) from None
+        try:
+            yield path
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
 
 
 def cache_dir() -> Path:

@@ -22,7 +22,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from .data import ArrayDataset
-from .files import atomic_save, atomic_write_json
+from .files import atomic_save, atomic_write_json, check_output_dir, locked_output_dir
 from .layers import SparseLinear
 from .models import build_model
 from .qmc import SALT_EPOCH_SHUFFLE, derive_seed
@@ -253,12 +253,23 @@ def train(
     resume: bool = False,
     model_config: dict | None = None,
     dataset: str | None = None,
+    overwrite: bool = False,
 ) -> dict:
     """Train ``model``; with ``out_dir`` write checkpoint.pt and metrics.json after every epoch.
 
     ``resume=True`` continues from ``out_dir/checkpoint.pt`` (which must belong to the
-    same model config). Returns the metrics dict (also written as metrics.json).
+    same model config and training settings); a directory that already holds a
+    checkpoint is refused unless ``resume`` or ``overwrite``, and is locked while the
+    run writes into it. Returns the metrics dict (also written as metrics.json).
     """
+    if out_dir is None:
+        return _train(model, train_set, test_set, config, None, resume, model_config, dataset)
+    check_output_dir(out_dir, "checkpoint.pt", resume=resume, overwrite=overwrite)
+    with locked_output_dir(out_dir):
+        return _train(model, train_set, test_set, config, out_dir, resume, model_config, dataset)
+
+
+def _train(model, train_set, test_set, config, out_dir, resume, model_config, dataset) -> dict:
     check_finite(train_set, "training")
     check_finite(test_set, "test")
     optimizer = make_optimizer(model, config)

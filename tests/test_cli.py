@@ -1,5 +1,7 @@
 import json
 
+import pytest
+
 from mcnn.cli import main
 
 
@@ -105,3 +107,53 @@ def test_train_with_zero_epochs_is_bad_input(tmp_path, capsys):
     )
     assert code == 2 and "epochs=0" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()
+
+
+def test_an_earlier_run_is_never_replaced_silently(tmp_path, capsys):
+    out = tmp_path / "run"
+    args = [
+        "train",
+        "--dataset",
+        "digits",
+        "--sizes",
+        "64,32,10",
+        "--epochs",
+        "1",
+        "--no-progress",
+        "--out",
+        str(out),
+    ]
+    assert main(args) == 0
+    before = (out / "checkpoint.pt").read_bytes()
+    assert main(args) == 2  # neither --resume nor --overwrite
+    assert "already holds checkpoint.pt" in capsys.readouterr().err
+    assert (out / "checkpoint.pt").read_bytes() == before
+    assert main([*args, "--overwrite", "--seed", "1"]) == 0
+    assert (out / "checkpoint.pt").read_bytes() != before
+    (tmp_path / "file").write_text("x")
+    assert main([*args[:-1], str(tmp_path / "file")]) == 2
+    assert "is a file" in capsys.readouterr().err
+
+
+def test_a_second_run_on_a_locked_directory_stops_at_once(tmp_path, capsys):
+    from mcnn.files import OutputDirError, locked_output_dir
+
+    out = tmp_path / "busy"
+    with locked_output_dir(out):
+        with pytest.raises(OutputDirError, match="in use by another mcnn run"):
+            with locked_output_dir(out):
+                pass
+        args = ["train", "--dataset", "digits", "--sizes", "64,32,10", "--epochs", "1", "--out", str(out)]
+        assert main([*args, "--no-progress"]) == 2
+        assert "in use by another mcnn run" in capsys.readouterr().err
+    with locked_output_dir(out):  # released when the first run ends
+        pass
+
+
+def test_bench_paths_with_no_seeds_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "bench"
+    assert (
+        main(["bench", "paths", "--dataset", "digits", "--seeds", "0", "--no-progress", "--out", str(out)])
+        == 2
+    )
+    assert "at least one seed" in capsys.readouterr().err and not out.exists()

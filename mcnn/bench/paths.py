@@ -39,6 +39,11 @@ def accuracy_vs_paths(
     command: str = "",
 ) -> dict:
     """Train every (walk, paths per input, seed) and write accuracy_vs_paths.{json,csv,png}."""
+    if seeds < 1 or not walks or not paths_per_input:
+        raise ValueError(
+            f"seeds={seeds}, walks={list(walks)}, paths_per_input={list(paths_per_input)}: need at least "
+            "one seed, one walk and one paths-per-input value (nothing was run or written)"
+        )
     config = config or TrainConfig()
     mean, std = float(train_set.images.mean()), float(train_set.images.std())
     jobs = [
