@@ -153,6 +153,20 @@ def test_sample_cli_checkpoint_round_trip(trained, tmp_path):
     # a sampled model trains like any other (here: its scales and biases)
     train(loaded, train_set, test_set, TrainConfig(epochs=1))
     assert main(["sample", "--checkpoint", str(src / "checkpoint.pt"), "--out", str(out)]) == 2
+    # an existing result is not replaced silently; a path count that would run for hours is refused
+    again = ["sample", "--checkpoint", str(src / "checkpoint.pt"), "--paths", "100", "--out", str(out)]
+    assert main([*again, "--no-progress"]) == 2
+    assert main([*again, "--no-progress", "--overwrite"]) == 0
+    huge = [
+        "sample",
+        "--checkpoint",
+        str(src / "checkpoint.pt"),
+        "--paths",
+        str(2**63 - 1),
+        "--out",
+        str(out),
+    ]
+    assert main([*huge, "--overwrite", "--no-progress"]) == 2
 
 
 def test_lenet5_classifier_is_sampled_conv_kept():
