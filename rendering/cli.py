@@ -269,11 +269,12 @@ def cmd_denoise(args) -> int:
     if out.suffix.lower() != ".exr":
         raise ValueError(f"--out {out}: expected a .exr file name")
     denoiser = OnnxDenoiser(args.model, threads=args.threads)
-    color, albedo, normal = (read_exr(p) for p in (args.input, args.albedo, args.normal))
+    color, alpha = read_exr(args.input, with_alpha=True)  # RGBA keeps its alpha through
+    albedo, normal = (read_exr(p) for p in (args.albedo, args.normal))
     t0 = time.perf_counter()
     image = denoiser(color, albedo, normal)
     seconds = time.perf_counter() - t0
-    write_exr(out, image)
+    write_exr(out, image, alpha)
     write_png(out.with_suffix(".png"), image)
     print(f"denoised {color.shape[1]}x{color.shape[0]} in {seconds:.3f} s -> {out} (+ .png)")
     return 0

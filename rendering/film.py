@@ -25,18 +25,41 @@ def _array(image) -> np.ndarray:
     return a
 
 
-def write_exr(path, image) -> Path:
+def write_exr(path, image, alpha=None) -> Path:
+    """Linear float32 RGB (or RGBA with ``alpha`` (H, W)) as a ZIP-compressed EXR, atomically.
+
+    Refuses non-finite pixels (NaN, or values past float32's range such as 1e39), so
+    no file ever holds a pixel a viewer or a denoiser cannot use.
+    """
     import OpenEXR
 
-    rgb = np.ascontiguousarray(_array(image), dtype=np.float32)
+    rgb = _array(image)
+    bad = ~np.isfinite(rgb.astype(np.float32)).all(axis=-1)
+    if bad.any():
+        row, col = (int(i) for i in np.argwhere(bad)[0])
+        raise ValueError(
+            f"{path}: {int(bad.sum())} pixel(s) are not finite in float32 (first at row {row}, "
+            f"column {col}); EXR files hold float32: check the scene's emission (at most 3.4e38) "
+            "or the input"
+        )
+    pixels = np.ascontiguousarray(rgb, dtype=np.float32)
+    if alpha is not None:
+        pixels = np.ascontiguousarray(np.concatenate([pixels, np.asarray(alpha, np.float32)[..., None]], -1))
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     path = Path(path)
-    with atomic_open(path, "wb") as f, OpenEXR.File(header, {"RGB": rgb}) as exr:
+    with (
+        atomic_open(path, "wb") as f,
+        OpenEXR.File(header, {"RGBA" if alpha is not None else "RGB": pixels}) as exr,
+    ):
         exr.write(f)  # OpenEXR writes to any seekable binary stream
     return path
 
 
-def read_exr(path) -> np.ndarray:
+def read_exr(path, with_alpha: bool = False):
+    """(H, W, 3) float32 RGB of an RGB or RGBA EXR; with ``with_alpha``, (rgb, alpha or None).
+
+    A single-channel (Y) or otherwise non-RGB file is a clear error naming its channels.
+    """
     import OpenEXR
 
     path = Path(path)
@@ -44,12 +67,23 @@ def read_exr(path) -> np.ndarray:
         raise FileNotFoundError(f"{path}: no such EXR file")
     try:
         with OpenEXR.File(str(path)) as exr:
-            channels = exr.channels()
-            if "RGB" in channels:
-                return np.asarray(channels["RGB"].pixels, dtype=np.float32)
-            return np.stack([np.asarray(channels[c].pixels, np.float32) for c in "RGB"], axis=-1)
+            channels = {k: np.asarray(v.pixels, dtype=np.float32) for k, v in exr.channels().items()}
     except Exception as err:  # OpenEXR raises RuntimeError / KeyError for bad files
-        raise ValueError(f"{path}: not a readable RGB EXR file ({err})") from err
+        raise ValueError(f"{path}: not a readable EXR file ({err})") from err
+    alpha = None
+    if "RGBA" in channels:
+        rgb, alpha = channels["RGBA"][..., :3], channels["RGBA"][..., 3]
+    elif "RGB" in channels:
+        rgb = channels["RGB"]
+    elif all(c in channels for c in "RGB"):
+        rgb, alpha = np.stack([channels[c] for c in "RGB"], axis=-1), channels.get("A")
+    else:
+        raise ValueError(
+            f"{path}: an EXR with channels {', '.join(sorted(channels))}, not RGB; "
+            "a single-channel (Y) image has no colour to denoise: convert it to RGB"
+        )
+    rgb = np.ascontiguousarray(rgb)
+    return (rgb, alpha) if with_alpha else rgb
 
 
 def srgb(linear: np.ndarray, exposure: float = 1.0) -> np.ndarray:

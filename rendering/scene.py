@@ -54,6 +54,9 @@ def _matrix(value, what: str) -> torch.Tensor:
     return m
 
 
+FLOAT32_MAX = 3.4028234663852886e38
+
+
 @dataclass(frozen=True)
 class Material:
     """Lambertian reflectance rho in [0, 1]^3 and emitted radiance Le >= 0 (front side)."""
@@ -67,8 +70,11 @@ class Material:
         le = _vec3(self.emission, f"material {self.name!r} emission")
         if any(not 0.0 <= r <= 1.0 for r in rho):
             raise SceneError(f"material {self.name!r}: reflectance {rho} must lie in [0, 1]")
-        if any(e < 0 for e in le):
-            raise SceneError(f"material {self.name!r}: emission {le} must be >= 0")
+        if any(not 0 <= e <= FLOAT32_MAX for e in le):
+            raise SceneError(
+                f"material {self.name!r}: emission {le} must lie in [0, {FLOAT32_MAX:.4g}] "
+                "(images are float32)"
+            )
         object.__setattr__(self, "reflectance", rho)
         object.__setattr__(self, "emission", le)
 

@@ -232,6 +232,14 @@ def test_shipped_model_and_denoise_cli(tmp_path, capsys):
         ]
     )
     assert rc == 2 and "sizes differ" in capsys.readouterr().err
+    # an RGBA render (the common layout) is denoised and keeps its alpha
+    alpha = np.full((20, 30), 0.5, np.float32)
+    write_exr(tmp_path / "rgba.exr", color, alpha)
+    args = ["denoise", "--in", str(tmp_path / "rgba.exr"), "--albedo", str(tmp_path / "albedo.exr")]
+    assert main([*args, "--normal", str(tmp_path / "normal.exr"), "--out", str(tmp_path / "c3.exr")]) == 0
+    rgb, kept = read_exr(tmp_path / "c3.exr", with_alpha=True)
+    np.testing.assert_array_equal(rgb, out)
+    np.testing.assert_array_equal(kept, alpha)
 
 
 def test_train_denoiser_and_bench_denoise_cli(tmp_path, monkeypatch):

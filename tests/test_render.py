@@ -328,3 +328,33 @@ def test_scaled_scenes_are_valid_and_render_the_same_image(scale):
     flat["shapes"][0]["to_world"][1] = [0.0, 0.0, 0.0, -scale]  # a rectangle squashed to a line
     with pytest.raises(SceneError, match="singular"):
         scene_from_dict(flat)
+
+
+def test_no_exr_ever_holds_a_non_finite_pixel(tmp_path):
+    image = np.ones((3, 4, 3), np.float64)
+    image[1, 2, 0] = 1e39  # past float32's range
+    with pytest.raises(
+        ValueError, match=r"1 pixel\(s\) are not finite in float32 \(first at row 1, column 2\)"
+    ):
+        write_exr(tmp_path / "bad.exr", image)
+    assert not (tmp_path / "bad.exr").exists()
+    d = json.loads(json.dumps(CORNELL_BOX))
+    d["materials"]["light"]["emission"] = [1e39, 1, 1]
+    with pytest.raises(SceneError, match="emission .* must lie in"):
+        scene_from_dict(d)
+
+
+def test_rgba_exr_keeps_alpha_and_y_only_is_a_clear_error(tmp_path):
+    import OpenEXR
+
+    rgb = np.random.default_rng(0).random((5, 6, 3)).astype(np.float32)
+    alpha = np.linspace(0, 1, 30, dtype=np.float32).reshape(5, 6)
+    write_exr(tmp_path / "a.exr", rgb, alpha)
+    np.testing.assert_array_equal(read_exr(tmp_path / "a.exr"), rgb)
+    got_rgb, got_alpha = read_exr(tmp_path / "a.exr", with_alpha=True)
+    np.testing.assert_array_equal(got_alpha, alpha)
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    with OpenEXR.File(header, {"Y": alpha}) as f:
+        f.write(str(tmp_path / "y.exr"))
+    with pytest.raises(ValueError, match="channels Y, not RGB"):
+        read_exr(tmp_path / "y.exr")
