@@ -34,7 +34,8 @@ def write_exr(path, image, alpha=None) -> Path:
     import OpenEXR
 
     rgb = _array(image)
-    bad = ~np.isfinite(rgb.astype(np.float32)).all(axis=-1)
+    with np.errstate(over="ignore"):  # values past float32's range become inf: reported below
+        bad = ~np.isfinite(rgb.astype(np.float32)).all(axis=-1)
     if bad.any():
         row, col = (int(i) for i in np.argwhere(bad)[0])
         raise ValueError(

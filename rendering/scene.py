@@ -226,29 +226,81 @@ class Scene:
         return max(max(abs(x) for p in pts for x in p), 1e-6)
 
 
+SHAPE_KEYS = {
+    "rectangle": {"to_world", "material"},
+    "cube": {"to_world", "material"},
+    "sphere": {"center", "radius", "material"},
+}
+SCENE_KEYS = {"name", "materials", "shapes", "camera"}
+MATERIAL_KEYS = {"reflectance", "emission"}
+CAMERA_KEYS = {"origin", "target", "up", "vfov_degrees"}
+
+
+def _keys(d, what: str, allowed: set, required: set = frozenset()) -> dict:
+    """``d`` as a dict whose keys are all known and hold every required one."""
+    if not isinstance(d, dict):
+        raise SceneError(f"{what}: expected an object ({{...}}), got {type(d).__name__}")
+    unknown, missing = set(d) - allowed, set(required) - set(d)
+    if unknown:
+        raise SceneError(
+            f"{what}: unknown key(s) {', '.join(sorted(map(str, unknown)))}; "
+            f"expected {', '.join(sorted(allowed))}"
+        )
+    if missing:
+        raise SceneError(f"{what}: missing key(s) {', '.join(sorted(missing))}")
+    return d
+
+
+def _number(value, what: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise SceneError(f"{what}: expected a number, got {value!r}")
+    return float(value)
+
+
 def scene_from_dict(d: dict) -> Scene:
-    """A Scene from its JSON form: {"materials": {name: {...}}, "shapes": [...], "camera": {...}}."""
-    if not isinstance(d, dict) or "materials" not in d or "shapes" not in d:
-        raise SceneError("a scene needs 'materials' and 'shapes'")
-    materials = {name: Material(name, **m) for name, m in d["materials"].items()}
+    """A Scene from its JSON form: {"materials": {name: {...}}, "shapes": [...], "camera": {...}}.
+
+    Unknown and missing keys and values of the wrong type are SceneErrors naming where
+    they are (a typo must not silently fall back to a default)."""
+    _keys(d, "scene", SCENE_KEYS, {"materials", "shapes"})
+    mats = _keys(
+        d["materials"], "materials", set(d["materials"]) if isinstance(d["materials"], dict) else set()
+    )
+    materials = {
+        name: Material(name, **_keys(m, f"material {name!r}", MATERIAL_KEYS, {"reflectance"}))
+        for name, m in mats.items()
+    }
+    if not isinstance(d["shapes"], list):
+        raise SceneError(f"shapes: expected a list, got {type(d['shapes']).__name__}")
     quads, spheres = [], []
     for i, s in enumerate(d["shapes"]):
-        kind, what = s.get("type"), f"shape {i} ({s.get('type')!r})"
+        kind = s.get("type") if isinstance(s, dict) else None
+        what = f"shape {i} ({kind!r})"
+        if kind not in SHAPE_KEYS:
+            raise SceneError(f"{what}: expected type rectangle, cube or sphere")
+        _keys(s, what, SHAPE_KEYS[kind] | {"type"}, SHAPE_KEYS[kind])
+        if s["material"] not in materials:
+            raise SceneError(
+                f"{what}: the scene does not define material {s['material']!r} "
+                f"(known: {', '.join(materials)})"
+            )
         if kind == "rectangle":
             quads.append(Quad.from_to_world(s["to_world"], s["material"], what))
         elif kind == "cube":
             quads.extend(box_faces(s["to_world"], s["material"], what))
-        elif kind == "sphere":
-            spheres.append(Sphere(s["center"], float(s["radius"]), s["material"]))
         else:
-            raise SceneError(f"{what}: expected type rectangle, cube or sphere")
-    camera = Camera(**d.get("camera", {}))
-    return Scene(materials, quads, spheres, camera, d.get("name", "scene"))
+            spheres.append(Sphere(s["center"], _number(s["radius"], f"{what} radius"), s["material"]))
+    camera = Camera(**_keys(d.get("camera", {}), "camera", CAMERA_KEYS))
+    return Scene(materials, quads, spheres, camera, str(d.get("name", "scene")))
 
 
 def load_scene(path) -> Scene:
     path = Path(path)
+    if not path.is_file():
+        raise SceneError(f"--scene {path}: not a file (a built-in name or a .json scene file)")
     try:
         return scene_from_dict(json.loads(path.read_text()))
     except json.JSONDecodeError as err:
         raise SceneError(f"{path}: not valid JSON ({err})") from err
+    except UnicodeDecodeError as err:
+        raise SceneError(f"{path}: not a text (JSON) file ({err.reason})") from err

@@ -210,6 +210,13 @@ def test_sobol_sampler_stratifies_each_pixel():
         ({"type": "sphere", "center": [0, 0, 0], "radius": -1, "material": "w"}, "radius"),
         ({"type": "cone", "material": "w"}, "expected type rectangle, cube or sphere"),
         ({"type": "sphere", "center": [0, 0, 0], "radius": 1, "material": "missing"}, "does not define"),
+        (
+            {"type": "sphere", "center": [0, 0, 0], "radius": "big", "material": "w"},
+            "radius: expected a number",
+        ),
+        ({"type": "sphere", "centre": [0, 0, 0], "radius": 1, "material": "w"}, "unknown key.s. centre"),
+        ({"type": "rectangle", "material": "w"}, "missing key.s. to_world"),
+        ("a string", "expected type rectangle"),
     ],
 )
 def test_bad_scenes(shape, match):
@@ -218,7 +225,7 @@ def test_bad_scenes(shape, match):
 
 
 def test_bad_materials():
-    with pytest.raises(SceneError, match="emission .* must be >= 0"):
+    with pytest.raises(SceneError, match=r"emission .* must lie in \[0, "):
         scene_from_dict(
             {"materials": {"l": {"reflectance": [0.5] * 3, "emission": [-1, 0, 0]}}, "shapes": []}
         )
@@ -358,3 +365,21 @@ def test_rgba_exr_keeps_alpha_and_y_only_is_a_clear_error(tmp_path):
         f.write(str(tmp_path / "y.exr"))
     with pytest.raises(ValueError, match="channels Y, not RGB"):
         read_exr(tmp_path / "y.exr")
+
+
+def test_scene_files_with_typos_or_that_are_not_files(tmp_path):
+    d = json.loads(json.dumps(CORNELL_BOX))
+    d["camera"]["fov"] = 40  # a typo must not fall back to the default silently
+    with pytest.raises(SceneError, match="camera: unknown key.s. fov"):
+        scene_from_dict(d)
+    d = json.loads(json.dumps(CORNELL_BOX))
+    d["materials"]["white"]["reflectence"] = [1, 1, 1]
+    with pytest.raises(SceneError, match="unknown key.s. reflectence"):
+        scene_from_dict(d)
+    from rendering.scene import load_scene
+
+    with pytest.raises(SceneError, match="not a file"):
+        load_scene(tmp_path)
+    (tmp_path / "bin.json").write_bytes(b"\xff\xfe\x00")
+    with pytest.raises(SceneError, match="not a text"):
+        load_scene(tmp_path / "bin.json")
