@@ -263,6 +263,11 @@ def cmd_train(args) -> int:
             f"have {train_set.images.shape[1]} pixels; use --sizes "
             f"{train_set.images.shape[1]},...,{train_set.num_classes}"
         )
+    if args.sizes[-1] < train_set.num_classes:
+        raise ValueError(
+            f"--sizes ends with {args.sizes[-1]} outputs but {args.dataset} has {train_set.num_classes} "
+            f"classes; use --sizes ...,{train_set.num_classes}"
+        )
     model_config = {
         "sizes": args.sizes,
         "walk": args.walk,

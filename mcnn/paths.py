@@ -29,6 +29,7 @@ Guarantees (checked by the tests):
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -80,7 +81,7 @@ def resolve_num_paths(widths, num_paths=None, paths_per_input=None) -> int:
             f"paths_per_input={paths_per_input!r} (P = paths_per_input * widths[0])"
         )
     if paths_per_input is not None:
-        if paths_per_input <= 0:
+        if not math.isfinite(paths_per_input) or paths_per_input <= 0:
             raise ValueError(
                 f"paths_per_input={paths_per_input!r}: need a positive number of paths per input"
             )

@@ -122,6 +122,11 @@ def read_checkpoint(path) -> dict:
         raise ValueError(f"{path}: not a readable checkpoint ({err})") from err
     if not isinstance(checkpoint, dict) or checkpoint.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path}: not an mcnn checkpoint (expected format {CHECKPOINT_FORMAT})")
+    missing = [k for k in ("model_config", "model_state") if k not in checkpoint]
+    if missing:
+        raise ValueError(
+            f"{path}: an mcnn checkpoint without {', '.join(missing)}; it cannot rebuild a model"
+        )
     return checkpoint
 
 

@@ -157,3 +157,25 @@ def test_bench_paths_with_no_seeds_writes_nothing(tmp_path, capsys):
         == 2
     )
     assert "at least one seed" in capsys.readouterr().err and not out.exists()
+
+
+@pytest.mark.parametrize(
+    "extra,match",
+    [
+        (["--sizes", "64,32,5"], "has 10 classes"),
+        (["--paths-per-input", "inf"], "paths_per_input=inf"),
+        (["--paths-per-input", "nan"], "paths_per_input=nan"),
+    ],
+)
+def test_train_bad_values_end_in_exit_2(tmp_path, capsys, extra, match):
+    args = ["train", "--dataset", "digits", "--sizes", "64,32,10", "--epochs", "1", "--no-progress"]
+    assert main([*args, *extra, "--out", str(tmp_path / "r")]) == 2
+    assert match in capsys.readouterr().err
+
+
+def test_a_checkpoint_missing_keys_is_a_clear_error(tmp_path, capsys):
+    import torch
+
+    torch.save({"format": "mcnn-checkpoint-v1"}, tmp_path / "c.pt")
+    assert main(["export", "--checkpoint", str(tmp_path / "c.pt"), "--out", str(tmp_path / "m.onnx")]) == 2
+    assert "without model_config, model_state" in capsys.readouterr().err
