@@ -13,7 +13,6 @@ from .cli_args import add_default_argument, command_line
 from .files import check_output_dir, locked_output_dir
 
 DEFAULT_SIZES = "784,300,300,10"
-MAX_PATHS_PER_WEIGHT = 64  # mcnn sample --paths: at most this many per dense weight
 
 
 def _int_list(text: str) -> list[int]:
@@ -347,6 +346,8 @@ def cmd_sample(args) -> int:
         raise ValueError("give exactly one of --paths N and --fraction F")
     check_output_dir(args.out, "checkpoint.pt", overwrite=args.overwrite)
     model, source = load_checkpoint(args.checkpoint)
+    from .quantize import MAX_PATHS_PER_WEIGHT
+
     if args.paths is not None and not 1 <= args.paths <= MAX_PATHS_PER_WEIGHT * model.dense_nnz:
         raise ValueError(
             f"--paths {args.paths}: expected 1 .. {MAX_PATHS_PER_WEIGHT * model.dense_nnz} "

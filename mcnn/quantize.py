@@ -220,6 +220,9 @@ def fc_density(model: nn.Module) -> float:
     return stack.nnz / stack.dense_nnz
 
 
+MAX_PATHS_PER_WEIGHT = 64  # bound of the fraction search and of mcnn sample --paths
+
+
 def paths_for_fraction(
     model: nn.Module,
     fraction: float,
@@ -244,11 +247,19 @@ def paths_for_fraction(
         sampled = sample_network(weights, paths, method, sampler, seed)
         return sum(s.nnz for s in sampled) / dense
 
+    # the search ends: at most MAX_PATHS_PER_WEIGHT paths per dense weight (the cost of
+    # one evaluation is ~ paths), since a tiny weight in a row of large ones needs about
+    # ||w_j||_1 / |w_ji| samples to be kept at all
+    cap = MAX_PATHS_PER_WEIGHT * dense
     lo, hi = 1, max(weights[-1].shape[0], 16)
-    while density(hi) < fraction:
-        lo, hi = hi, hi * 2
-        if hi > 1 << 34:
-            raise ValueError(f"fraction={fraction}: not reached with 2^34 paths")
+    while (reached := density(hi)) < fraction:
+        if hi >= cap:
+            raise ValueError(
+                f"fraction={fraction}: {cap} paths ({MAX_PATHS_PER_WEIGHT} per dense weight) keep only "
+                f"{reached:.4f} of the weights (their magnitudes span too many orders); ask for at most "
+                f"that share, or give --paths"
+            )
+        lo, hi = hi, min(hi * 2, cap)
     while hi - lo > max(1, int(tolerance * hi)):
         mid = (lo + hi) // 2
         lo, hi = (mid, hi) if density(mid) < fraction else (lo, mid)

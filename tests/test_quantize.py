@@ -208,3 +208,18 @@ def test_sampling_benchmark_writes_outputs(tmp_path):
     assert all(0 < r["seconds"] < 60 for r in result["rows"])  # measured, per method
     assert (tmp_path / "sampling.png").read_bytes()[:4] == b"\x89PNG"
     assert (tmp_path / "sampling.csv").read_text().startswith("architecture,method")
+
+
+def test_fraction_search_ends_with_a_clear_error_when_the_share_is_out_of_reach():
+    """Keeping every weight of a row holding 1e-9 next to ones needs ~1e9 samples: the
+    search stops at its bound (64 paths per weight) within seconds instead of hours."""
+    import time
+
+    model = PathMLP((30, 20, 10), walk="dense")
+    with torch.no_grad():
+        model.layers[0].weight.fill_(1.0)
+        model.layers[0].weight[3, 4] = 1e-9
+    t0 = time.perf_counter()
+    with pytest.raises(ValueError, match=r"fraction=1.0: .* paths \(64 per dense weight\) keep only 0.99"):
+        paths_for_fraction(model, 1.0)
+    assert time.perf_counter() - t0 < 30
