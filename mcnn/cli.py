@@ -9,7 +9,7 @@ import warnings
 from pathlib import Path
 
 from . import __version__
-from .cli_args import add_default_argument, command_line
+from .cli_args import add_default_argument, command_line, nonnegative_int, seed_arg
 from .files import check_output_dir, locked_output_dir
 
 DEFAULT_SIZES = "784,300,300,10"
@@ -99,7 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_default_argument(t, "--kernel", PathMLP, choices=KERNELS)
     add_default_argument(t, "--init", PathMLP, choices=INITS)
-    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--seed", type=seed_arg, default=0)
     t.add_argument("--out", required=True, help="directory for checkpoint.pt and metrics.json")
     t.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     t.add_argument(
@@ -123,10 +123,10 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("walk", "per-neuron"),
         help="backward walks from the outputs, or N samples at every neuron",
     )
-    sp.add_argument("--seed", type=int, default=0)
+    sp.add_argument("--seed", type=seed_arg, default=0)
     sp.add_argument(
         "--finetune-epochs",
-        type=int,
+        type=nonnegative_int,
         default=0,
         help="scale-only fine-tune epochs after sampling (default 0: none)",
     )
@@ -180,7 +180,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--method", default="walk", choices=("walk", "per-neuron"))
     s.add_argument("--epochs", type=int, default=10, help="dense training epochs per architecture")
     s.add_argument("--finetune-epochs", type=int, default=1)
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=seed_arg, default=0)
     s.add_argument("--out", default="benchmarks")
     s.add_argument("--no-progress", action="store_true")
 
@@ -189,7 +189,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_data_args(i)
     i.add_argument("--epochs", type=int, default=10)
     i.add_argument("--batches", type=_int_list, default=[1, 64, 256])
-    i.add_argument("--seed", type=int, default=0)
+    i.add_argument("--seed", type=seed_arg, default=0)
     i.add_argument("--out", default="benchmarks")
     i.add_argument("--no-progress", action="store_true")
 

@@ -58,6 +58,28 @@ def int_tuple(text: str) -> tuple[int, ...]:
     return values
 
 
+def seed_arg(text: str) -> int:
+    """A seed: an integer in [0, 2^63) (torch generators hold 64-bit seeds)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer seed") from None
+    if not 0 <= value < 2**63:
+        raise argparse.ArgumentTypeError(f"{text}: a seed must lie in [0, 2^63)")
+    return value
+
+
+def nonnegative_int(text: str) -> int:
+    """An integer >= 0."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer >= 0") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text}: expected an integer >= 0")
+    return value
+
+
 def command_line(prog: str, argv) -> str:
     """The command as a user would type it again (shell-quoted)."""
     return " ".join([prog] + [shlex.quote(a) for a in argv])

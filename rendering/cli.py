@@ -8,7 +8,7 @@ import sys
 import time
 from pathlib import Path
 
-from mcnn.cli_args import add_default_argument, command_line, int_tuple
+from mcnn.cli_args import add_default_argument, command_line, int_tuple, seed_arg
 from mcnn.files import atomic_open, atomic_write_json
 
 
@@ -42,7 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
         "one more (its max_depth 8 is our --max-depth 7)",
     )
     add_default_argument(r, "--rr-depth", RenderSettings, help="bounces before Russian roulette")
-    add_default_argument(r, "--seed", RenderSettings)
+    add_default_argument(r, "--seed", RenderSettings, type=seed_arg)
     add_default_argument(r, "--wavefront", RenderSettings, help="camera paths traced at once")
     r.add_argument("--aovs", action="store_true", help="also write OUT.albedo.exr and OUT.normal.exr")
     r.add_argument(
@@ -126,7 +126,7 @@ def _data_arguments(p) -> None:
     add_default_argument(p, "--size", DataSpec, help="view width and height")
     add_default_argument(p, "--input-spp", DataSpec, type=int_tuple, help="spp of the noisy renders")
     add_default_argument(p, "--clean-spp", DataSpec, help="spp of the clean targets")
-    add_default_argument(p, "--seed", DataSpec)
+    add_default_argument(p, "--seed", DataSpec, type=seed_arg)
 
 
 def _data_spec(args, name="train", views=None, clean_spp=None):

@@ -129,7 +129,7 @@ class QGuide:
     def for_scene(cls, scene, cell_size: float | None = None, **kw) -> QGuide:
         """The guide ``mcnn-render render --guiding q-learning`` uses: cells of
         ``cell_size`` (default: the scene's extent / 8), other options as given."""
-        return cls(cell_size or scene.extent() / 8, **kw)
+        return cls(scene.extent() / 8 if cell_size is None else cell_size, **kw)
 
     # -- cells -----------------------------------------------------------------
     def _keys(self, p: torch.Tensor, ns: torch.Tensor) -> torch.Tensor:

@@ -179,3 +179,20 @@ def test_a_checkpoint_missing_keys_is_a_clear_error(tmp_path, capsys):
     torch.save({"format": "mcnn-checkpoint-v1"}, tmp_path / "c.pt")
     assert main(["export", "--checkpoint", str(tmp_path / "c.pt"), "--out", str(tmp_path / "m.onnx")]) == 2
     assert "without model_config, model_state" in capsys.readouterr().err
+
+
+def test_out_of_range_arguments_are_refused_by_the_parser(tmp_path, capsys):
+    from rendering.cli import main as render_main
+
+    base = ["train", "--dataset", "digits", "--sizes", "64,32,10", "--out", str(tmp_path / "r")]
+    with pytest.raises(SystemExit) as err:
+        main([*base, "--seed", str(2**70)])
+    assert err.value.code == 2 and "a seed must lie in [0, 2^63)" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as err:
+        main(["sample", "--checkpoint", "x.pt", "--paths", "5", "--finetune-epochs", "-1", "--out", "o"])
+    assert err.value.code == 2 and "expected an integer >= 0" in capsys.readouterr().err
+    # --guide-cell-size 0 is an error, not the default
+    out = tmp_path / "g.exr"
+    args = ["render", "--width", "4", "--height", "4", "--spp", "1", "--guiding", "q-learning"]
+    assert render_main([*args, "--guide-cell-size", "0", "--no-progress", "--out", str(out)]) == 2
+    assert "cell_size=0" in capsys.readouterr().err
