@@ -196,3 +196,42 @@ def test_out_of_range_arguments_are_refused_by_the_parser(tmp_path, capsys):
     args = ["render", "--width", "4", "--height", "4", "--spp", "1", "--guiding", "q-learning"]
     assert render_main([*args, "--guide-cell-size", "0", "--no-progress", "--out", str(out)]) == 2
     assert "cell_size=0" in capsys.readouterr().err
+
+
+MCNN_BAD = [
+    (["train", "--dataset", "digits", "--sizes", "64,0,10", "--out", "{tmp}/t"], "width"),
+    (["sample", "--checkpoint", "{tmp}/none.pt", "--paths", "9", "--out", "{tmp}/s"], "does not exist"),
+    (["export", "--checkpoint", "{tmp}/none.pt", "--out", "{tmp}/m.onnx"], "does not exist"),
+    (["bench", "paths", "--dataset", "digits", "--seeds", "0", "--out", "{tmp}/b"], "at least one seed"),
+    (["bench", "sampling", "--dataset", "digits", "--architectures", "bogus", "--out", "{tmp}/b"], "bogus"),
+    (["bench", "inference", "--dataset", "digits", "--out", "{tmp}/b"], "need 784"),
+    (["bench", "scaling", "--widths", "0", "--accuracy-max-width", "0", "--out", "{tmp}/b"], "widths >= 16"),
+    (["bench", "kernels", "--densities", "2", "--out", "{tmp}/b"], "(0, 1]"),
+]
+RENDER_BAD = [
+    (["render", "--out", "{tmp}/r.png"], "expected a .exr"),
+    (
+        ["denoise", "--in", "{tmp}/n.exr", "--albedo", "a", "--normal", "n", "--out", "{tmp}/o.exr"],
+        "no such EXR",
+    ),
+    (["train-denoiser", "--input-spp", "0", "--out", "{tmp}/td"], "positive integers"),
+    (["bench", "convergence", "--scenes", "bogus", "--out", "{tmp}/b"], "scene 'bogus'"),
+    (["bench", "guiding", "--spp", "0", "--out", "{tmp}/b"], "sample counts >= 1"),
+    (["bench", "denoise", "--input-spp", "0", "--out", "{tmp}/b"], "positive integers"),
+]
+
+
+@pytest.mark.parametrize(
+    "tool,argv,match", [("mcnn", *c) for c in MCNN_BAD] + [("mcnn-render", *c) for c in RENDER_BAD]
+)
+def test_every_command_answers_bad_input_with_exit_2_and_a_message(tool, argv, match, tmp_path, capsys):
+    """The README's promise, command by command: exit 2, a message naming the value, nothing written."""
+    from rendering.cli import main as render_main
+
+    run = main if tool == "mcnn" else render_main
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    code = run(argv)
+    err = capsys.readouterr().err
+    assert code == 2 and match in err, err
+    assert "Traceback" not in err
+    assert not (tmp_path / "b").exists()

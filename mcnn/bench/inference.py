@@ -71,7 +71,13 @@ def inference_benchmark(
     progress: bool = True,
     command: str = "",
 ) -> dict:
-    """Train/sample the three networks, time every engine, write inference.{json,png}."""
+    """Train/sample the networks, time every engine, write inference.{json,png}."""
+    if not batches or min(batches) < 1:
+        raise ValueError(f"batches={list(batches)}: expected batch sizes >= 1")
+    if train_set.images.shape[1] != 784:
+        raise ValueError(
+            f"{dataset}: images have {train_set.images.shape[1]} pixels; the 784/300/300/10 nets need 784"
+        )
     nets = _networks(train_set, test_set, epochs, seed, progress)
     x_test = test_set.images.numpy()
     labels = test_set.labels.numpy()

@@ -34,6 +34,10 @@ def kernel_crossover(
     command: str = "",
 ) -> dict:
     """Time one training step of PathLinear per kernel; write kernels.{json,csv,png}."""
+    if not densities or any(not 0 < d <= 1 for d in densities):
+        raise ValueError(f"densities={list(densities)}: expected shares of the weights in (0, 1]")
+    if batch < 1 or not inference_batches or min(inference_batches) < 1:
+        raise ValueError(f"batch={batch}, inference_batches={list(inference_batches)}: need batch sizes >= 1")
     rows = []
     jobs = [(shape, d) for shape in shapes for d in densities]
     for (n_in, n_out), density in tqdm(jobs, desc="bench kernels", disable=not progress):

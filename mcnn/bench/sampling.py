@@ -27,6 +27,7 @@ from ..quantize import (
     sample_model,
     ternarize_twn,
 )
+from ..sampling import SAMPLERS
 from ..train import TrainConfig, evaluate, train
 from .common import machine_info, pyplot
 
@@ -88,6 +89,17 @@ def sampling_benchmark(
     command: str = "",
 ) -> dict:
     """Train each architecture densely, compress it every way, write sampling.{json,csv,png}."""
+    unknown = [a for a in architectures if a not in ARCHITECTURES]
+    if unknown or not architectures:
+        raise ValueError(f"architectures={list(architectures)}: expected some of {', '.join(ARCHITECTURES)}")
+    if not fractions or any(not 0 < f <= 1 for f in fractions):
+        raise ValueError(f"fractions={list(fractions)}: expected shares of the weights in (0, 1]")
+    if not samplers or any(s not in SAMPLERS for s in samplers):
+        raise ValueError(f"samplers={list(samplers)}: expected some of {', '.join(SAMPLERS)}")
+    if train_set.images.shape[1] != 784:
+        raise ValueError(
+            f"{dataset}: images have {train_set.images.shape[1]} pixels; these architectures need 784"
+        )
     mean, std = float(train_set.images.mean()), float(train_set.images.std())
     rows, dense = [], {}
     for arch in architectures:

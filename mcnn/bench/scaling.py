@@ -136,6 +136,13 @@ def scaling_benchmark(
     command: str = "",
 ) -> dict:
     """Measure dense, path and block nets at every width; write scaling.{json,png}."""
+    if not widths or min(widths) < 16:
+        raise ValueError(f"widths={list(widths)}: expected hidden widths >= 16")
+    if paths_per_neuron < 1 or block < 1 or block_paths_per_block < 1 or repeats < 1:
+        raise ValueError(
+            f"paths_per_neuron={paths_per_neuron}, block={block}, block_paths_per_block="
+            f"{block_paths_per_block}, repeats={repeats}: each must be >= 1"
+        )
     rows = []
     mean = float(train_set.images.mean()) if train_set is not None else 0.0
     std = float(train_set.images.std()) if train_set is not None else 1.0

@@ -12,7 +12,7 @@ from mcnn.files import atomic_save_figure, atomic_write_json
 from ..film import rel_mse, rmse
 from ..integrator import RenderSettings, render
 from ..scenes import builtin_scene
-from .reference import reference_image
+from .reference import check_benchmark_args, reference_image
 
 
 def convergence_benchmark(
@@ -24,6 +24,7 @@ def convergence_benchmark(
     progress: bool = True,
     command: str = "",
 ) -> dict:
+    check_benchmark_args(scenes, size, spps, reference_spp)
     rows = []
     for scene in scenes:
         ref = reference_image(scene, size, reference_spp, progress)

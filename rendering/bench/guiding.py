@@ -14,7 +14,7 @@ from ..film import rel_mse, rmse, srgb
 from ..guiding import QGuide
 from ..integrator import RenderSettings, render
 from ..scenes import builtin_scene
-from .reference import reference_image
+from .reference import check_benchmark_args, reference_image
 
 
 def _interp_rmse_at(seconds: float, curve: list[dict]) -> float:
@@ -45,6 +45,7 @@ def guiding_benchmark(
     run's time (log-log interpolation). Writes guiding.{json,csv,png} and
     guiding_images.png (unguided | guided | reference at equal paths).
     """
+    check_benchmark_args(scenes, size, spps, reference_spp)
     guide_options = dict(guide_options or {})
     rows, images, refs = [], {}, {}
     for scene_name in scenes:

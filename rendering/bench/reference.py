@@ -25,3 +25,14 @@ def reference_image(scene: str, size: int, spp: int, progress: bool) -> np.ndarr
     )
     write_exr(path, result.image)
     return read_exr(path)
+
+
+def check_benchmark_args(scenes, size: int, spps, reference_spp: int) -> None:
+    """Refuse unknown scenes and non-positive sizes before any (long) reference render."""
+    for scene in scenes:
+        builtin_scene(scene)  # raises SceneError naming the known scenes
+    if not scenes or size < 1 or reference_spp < 1 or not spps or min(spps) < 1:
+        raise ValueError(
+            f"scenes={list(scenes)}, size={size}, spp={list(spps)}, reference_spp={reference_spp}: "
+            "need at least one scene and sizes and sample counts >= 1"
+        )
