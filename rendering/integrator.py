@@ -84,11 +84,14 @@ def sample_cosine_hemisphere(u: torch.Tensor, n: torch.Tensor) -> tuple[torch.Te
     return w, z / math.pi
 
 
-def camera_rays(scene, settings: RenderSettings, pixel: torch.Tensor, u: torch.Tensor):
-    """(origins, unit directions) through jittered points of the given pixels."""
+def camera_rays(scene, settings: RenderSettings, pixel: torch.Tensor, u: torch.Tensor, offset=None):
+    """(origins, unit directions) through jittered points of the given pixels; origins in
+    the packed scene's frame (``offset``: the packed ``origin_offset``, subtracted)."""
     cam = scene.camera
     origin = torch.tensor(cam.origin, dtype=torch.float64)
     forward = torch.tensor(cam.target, dtype=torch.float64) - origin
+    if offset is not None:
+        origin = origin - offset
     forward = forward / torch.linalg.norm(forward)
     right = torch.linalg.cross(forward, torch.tensor(cam.up, dtype=torch.float64))
     right = right / torch.linalg.norm(right)
@@ -136,7 +139,7 @@ def trace(
     eps = 1e-4 * packed["scale"]
     rho_of, le_of = packed["reflectance"].double(), packed["emission"].double()
     has_lights = packed["emitters"].numel() > 0
-    o, d = camera_rays(scene, settings, pixel, sampler.get(pixel, sample, 0, 2))
+    o, d = camera_rays(scene, settings, pixel, sampler.get(pixel, sample, 0, 2), packed.get("origin_offset"))
     beta = torch.ones(n, 3, dtype=torch.float64)  # path throughput
     L = torch.zeros(n, 3, dtype=torch.float64)  # radiance estimate
     pdf_bsdf = torch.ones(n, dtype=torch.float64)  # solid-angle pdf of the last sampled direction

@@ -193,18 +193,29 @@ class Scene:
             raise SceneError(f"scene {self.name!r} has no shapes")
 
     def pack(self, dtype=torch.float32) -> dict:
-        """Tensors for the integrator: quads (Q, ...), spheres (S, ...), per-shape materials."""
+        """Tensors for the integrator: quads (Q, ...), spheres (S, ...), per-shape materials.
+
+        Positions are given relative to ``center()`` (``origin_offset``, subtracted in
+        float64): radiance does not change under translation, and a scene far from the
+        origin keeps the precision of one at it.
+        ``scale`` is half the box's largest side, the length ray offsets follow.
+        """
         names = list(self.materials)
         mat = {n: i for i, n in enumerate(names)}
-        t = lambda rows, width: torch.tensor(rows, dtype=dtype).reshape(-1, width)  # noqa: E731
+        center = self.center()
+        t = lambda rows, width: torch.tensor(rows, dtype=torch.float64).reshape(-1, width).to(dtype)  # noqa: E731
+
+        def shifted(points):
+            return (torch.tensor(points, dtype=torch.float64).reshape(-1, 3) - center).to(dtype)
+
         return {
-            "quad_p0": t([q.p0 for q in self.quads], 3),
+            "quad_p0": shifted([q.p0 for q in self.quads]),
             "quad_u": t([q.u for q in self.quads], 3),
             "quad_v": t([q.v for q in self.quads], 3),
             "quad_n": t([q.normal for q in self.quads], 3),
             "quad_area": t([q.area for q in self.quads], 1).flatten(),
             "quad_material": torch.tensor([mat[q.material] for q in self.quads], dtype=torch.int64),
-            "sphere_center": t([s.center for s in self.spheres], 3),
+            "sphere_center": shifted([s.center for s in self.spheres]),
             "sphere_radius": t([s.radius for s in self.spheres], 1).flatten(),
             "sphere_material": torch.tensor([mat[s.material] for s in self.spheres], dtype=torch.int64),
             "reflectance": t([self.materials[n].reflectance for n in names], 3),
@@ -213,17 +224,34 @@ class Scene:
                 [i for i, q in enumerate(self.quads) if self.materials[q.material].emits], dtype=torch.int64
             ),
             "scale": self.extent(),
+            "origin_offset": center,
         }
 
+    def bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(lo, hi) float64 corners of the axis-aligned box around all shapes."""
+        pts = []
+        for q in self.quads:
+            p0, u, v = (torch.tensor(x, dtype=torch.float64) for x in (q.p0, q.u, q.v))
+            pts += [p0, p0 + u, p0 + v, p0 + u + v]
+        for sp in self.spheres:
+            c = torch.tensor(sp.center, dtype=torch.float64)
+            pts += [c - sp.radius, c + sp.radius]
+        stacked = torch.stack(pts)
+        return stacked.min(0).values, stacked.max(0).values
+
+    def center(self) -> torch.Tensor:
+        """The frame origin of ``pack``: the bounding box's centre when the scene lies away
+        from the world origin (farther than its own size), else the world origin itself
+        (so scenes around the origin, the built-in ones, are traced as given)."""
+        lo, hi = self.bounds()
+        center = (lo + hi) / 2
+        return center if float(center.abs().max()) > self.extent() else torch.zeros(3, dtype=torch.float64)
+
     def extent(self) -> float:
-        """Largest coordinate magnitude of the geometry (for ray offsets)."""
-        pts = [
-            c
-            for q in self.quads
-            for c in (q.p0, tuple(a + b for a, b in zip(q.p0, q.u)), tuple(a + b for a, b in zip(q.p0, q.v)))
-        ]
-        pts += [tuple(c + s.radius for c in s.center) for s in self.spheres]
-        return max(max(abs(x) for p in pts for x in p), 1e-6)
+        """Half the largest side of the scene's bounding box: its size, for ray offsets and
+        guide cells (translation-invariant; 1 for the Cornell box)."""
+        lo, hi = self.bounds()
+        return max(float((hi - lo).max()) / 2, 1e-30)
 
 
 SHAPE_KEYS = {

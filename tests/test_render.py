@@ -324,7 +324,7 @@ def _scaled_cornell_box(scale: float) -> dict:
     return d
 
 
-@pytest.mark.parametrize("scale", [1e-4, 1e3])
+@pytest.mark.parametrize("scale", [1e-6, 1e-4, 1e3, 1e6])
 def test_scaled_scenes_are_valid_and_render_the_same_image(scale):
     """Degeneracy tests are relative to each matrix's scale; radiance does not change with scale."""
     settings = RenderSettings(width=6, height=6, spp=64, seed=2)
@@ -383,3 +383,22 @@ def test_scene_files_with_typos_or_that_are_not_files(tmp_path):
     (tmp_path / "bin.json").write_bytes(b"\xff\xfe\x00")
     with pytest.raises(SceneError, match="not a text"):
         load_scene(tmp_path / "bin.json")
+
+
+@pytest.mark.parametrize("shift", [1e3, 1e6])
+def test_translated_scenes_render_the_same_image(shift):
+    """Ray offsets follow the scene's size, in a frame centred on the scene: the Cornell box
+    moved by (shift, shift, shift) renders the image of the box at the origin (it rendered
+    black at 1e6 and 5.6 % too bright at 1e3 when offsets followed the largest coordinate)."""
+    d = json.loads(json.dumps(CORNELL_BOX))
+    for shape in d["shapes"]:
+        for r in range(3):
+            shape["to_world"][r][3] += shift
+    for key in ("origin", "target"):
+        d["camera"][key] = [c + shift for c in d["camera"][key]]
+    settings = RenderSettings(width=6, height=6, spp=64, seed=2)
+    plain = render(scene_from_dict(CORNELL_BOX), settings).image
+    moved = render(scene_from_dict(d), settings).image
+    assert float(moved.mean()) > 0
+    assert abs(float(moved.mean() / plain.mean()) - 1) < 0.01
+    assert rel_mse(moved, plain) < 1e-3
