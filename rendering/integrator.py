@@ -198,7 +198,9 @@ def trace(
         if settings.strategy != "bsdf" and has_lights:
             y, ny, lmat, p_area = _sample_emitters(packed, u)
             to = y - origin
-            dist = torch.linalg.norm(to, dim=1).clamp(min=1e-12)
+            dist = torch.linalg.norm(to, dim=1).clamp(
+                min=1e-30 * packed["scale"]
+            )  # a length: relative to the scene
             wl = to / dist[:, None]
             cos_x = (wl * ns).sum(1)
             cos_y = -(wl * ny).sum(1)

@@ -113,7 +113,7 @@ class Quad:
 
     @property
     def area(self) -> float:
-        u, v = torch.tensor(self.u), torch.tensor(self.v)
+        u, v = torch.tensor(self.u, dtype=torch.float64), torch.tensor(self.v, dtype=torch.float64)
         return float(torch.linalg.norm(torch.linalg.cross(u, v)))
 
 
@@ -163,8 +163,10 @@ class Camera:
             object.__setattr__(self, name, _vec3(getattr(self, name), f"camera {name}"))
         if not 0 < self.vfov_degrees < 180:
             raise SceneError(f"camera vfov_degrees={self.vfov_degrees}: expected (0, 180)")
-        forward = torch.tensor(self.target) - torch.tensor(self.origin)
-        up = torch.tensor(self.up)
+        forward = torch.tensor(self.target, dtype=torch.float64) - torch.tensor(
+            self.origin, dtype=torch.float64
+        )
+        up = torch.tensor(self.up, dtype=torch.float64)
         if not torch.linalg.norm(forward) > 0 or torch.linalg.norm(
             torch.linalg.cross(forward, up)
         ) <= 1e-9 * torch.linalg.norm(forward) * torch.linalg.norm(up):

@@ -324,7 +324,7 @@ def _scaled_cornell_box(scale: float) -> dict:
     return d
 
 
-@pytest.mark.parametrize("scale", [1e-6, 1e-4, 1e3, 1e6])
+@pytest.mark.parametrize("scale", [1e-20, 1e-6, 1e-4, 1e3, 1e6, 1e20])
 def test_scaled_scenes_are_valid_and_render_the_same_image(scale):
     """Degeneracy tests are relative to each matrix's scale; radiance does not change with scale."""
     settings = RenderSettings(width=6, height=6, spp=64, seed=2)
