@@ -127,6 +127,12 @@ def intersect(
 def occluded(
     packed: dict, origins: torch.Tensor, directions: torch.Tensor, distance: torch.Tensor, epsilon: float
 ) -> torch.Tensor:
-    """(N,) bool: something lies on the segment (epsilon, distance - epsilon) of each ray."""
-    hit = intersect(packed, origins, directions, epsilon, distance - epsilon)
+    """(N,) bool: something lies on the segment (0, distance - epsilon) of each ray.
+
+    The origins are already offset off their surface, so the segment starts at 0: a
+    face meeting the surface at an inside edge, closer than epsilon, still blocks
+    (starting at epsilon let light leak through such edges). It ends epsilon short of
+    the light point, which must not occlude itself.
+    """
+    hit = intersect(packed, origins, directions, torch.zeros_like(distance), distance - epsilon)
     return hit.found

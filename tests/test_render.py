@@ -402,3 +402,19 @@ def test_translated_scenes_render_the_same_image(shift):
     assert float(moved.mean()) > 0
     assert abs(float(moved.mean() / plain.mean()) - 1) < 0.01
     assert rel_mse(moved, plain) < 1e-3
+
+
+def test_no_light_leaks_into_a_closed_box_through_its_edges():
+    """Camera inside a closed white box, the only light outside it: every pixel is exactly 0
+    (shadow rays that started epsilon out skipped a face meeting the surface at an edge)."""
+    d = json.loads(json.dumps(FURNACE))
+    d["materials"] = {
+        "white": {"reflectance": [0.8, 0.8, 0.8]},
+        "light": {"reflectance": [0, 0, 0], "emission": [10, 10, 10]},
+    }
+    for shape in d["shapes"]:
+        shape["material"] = "white"
+    light = [[0.5, 0, 0, 0], [0, 0, -0.5, 1.5], [0, 0.5, 0, 0]]  # above the box, facing down onto it
+    d["shapes"].append({"type": "rectangle", "to_world": light, "material": "light"})
+    image = render(scene_from_dict(d), RenderSettings(width=32, height=32, spp=16, seed=0)).image
+    assert float(image.max()) == 0.0
