@@ -235,3 +235,10 @@ def test_every_command_answers_bad_input_with_exit_2_and_a_message(tool, argv, m
     assert code == 2 and match in err, err
     assert "Traceback" not in err
     assert not (tmp_path / "b").exists()
+
+
+def test_out_under_a_file_is_a_clear_error(tmp_path, capsys):
+    (tmp_path / "file").write_text("x")
+    args = ["train", "--dataset", "digits", "--sizes", "64,32,10", "--epochs", "1", "--no-progress"]
+    assert main([*args, "--out", str(tmp_path / "file" / "run")]) == 2
+    assert "cannot create the directory" in capsys.readouterr().err

@@ -418,3 +418,26 @@ def test_no_light_leaks_into_a_closed_box_through_its_edges():
     d["shapes"].append({"type": "rectangle", "to_world": light, "material": "light"})
     image = render(scene_from_dict(d), RenderSettings(width=32, height=32, spp=16, seed=0)).image
     assert float(image.max()) == 0.0
+
+
+def test_a_rotated_scene_renders_the_same_image():
+    """The Cornell box and its camera turned 90 degrees about y: the same picture."""
+    rot = [[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]]
+
+    def turn(v):
+        return [sum(rot[i][k] * v[k] for k in range(3)) for i in range(3)]
+
+    d = json.loads(json.dumps(CORNELL_BOX))
+    for shape in d["shapes"]:
+        m = shape["to_world"]
+        linear = [[sum(rot[i][k] * m[k][j] for k in range(3)) for j in range(3)] for i in range(3)]
+        shift = turn([m[0][3], m[1][3], m[2][3]])
+        shape["to_world"] = [linear[i] + [shift[i]] for i in range(3)]
+    for key in ("origin", "target", "up"):
+        d["camera"][key] = turn(d["camera"].get(key, [0, 1, 0]))
+    # sampled directions depend on each normal's frame, so the two images differ by noise:
+    # two seeds of the unrotated box differ by relMSE 7e-4 at these settings (measured)
+    settings = RenderSettings(width=6, height=6, spp=1024, seed=2)
+    plain = render(scene_from_dict(CORNELL_BOX), settings).image
+    turned = render(scene_from_dict(d), settings).image
+    assert rel_mse(turned, plain) < 3e-3

@@ -198,3 +198,19 @@ def test_a_checkpoint_is_written_only_with_finite_weights(digits, tmp_path):
             model, train_set, test_set, TrainConfig(epochs=2), out_dir=tmp_path, resume=True, model_config=cfg
         )
     assert (tmp_path / "checkpoint.pt").read_bytes() == before
+
+
+def test_resume_with_another_optimizer_is_refused_not_a_key_error(digits, tmp_path):
+    train_set, test_set = digits
+    cfg = config_for()
+    train(build_model(cfg), train_set, test_set, TrainConfig(epochs=1), out_dir=tmp_path, model_config=cfg)
+    with pytest.raises(ValueError, match="optimizer 'adam' -> 'sgd' differ"):
+        train(
+            build_model(cfg),
+            train_set,
+            test_set,
+            TrainConfig(epochs=2, optimizer="sgd"),
+            out_dir=tmp_path,
+            resume=True,
+            model_config=cfg,
+        )

@@ -1,0 +1,161 @@
+"""Random corruptions of every file mcnn reads end in a clear error or a correct result.
+
+Each test takes a valid file, corrupts it (flipped bytes, truncation, inserted bytes),
+and loads it: the loader must either succeed with a well-formed result or raise the
+error type it documents, never another exception (a traceback), a hang or NaN. Kept to
+a few dozen examples each so the suite stays short.
+"""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from mcnn.data import DatasetError, read_idx
+from mcnn.export import OnnxClassifier, export_onnx
+from mcnn.layers import PathMLP
+from mcnn.train import read_checkpoint, save_checkpoint
+from rendering.film import read_exr, write_exr
+from rendering.scene import SceneError, scene_from_dict
+from rendering.scenes import CORNELL_BOX
+
+FUZZ = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+
+
+@st.composite
+def corruption(draw):
+    """A function bytes -> bytes: flip some bytes, truncate, or insert junk."""
+    kind = draw(st.sampled_from(["flip", "truncate", "insert"]))
+    position = draw(st.floats(0, 1))
+    junk = draw(st.binary(min_size=1, max_size=16))
+
+    def apply(data: bytes) -> bytes:
+        i = int(position * (len(data) - 1))
+        if kind == "flip":
+            return data[:i] + bytes(b ^ 0xFF for b in data[i : i + len(junk)]) + data[i + len(junk) :]
+        if kind == "truncate":
+            return data[:i]
+        return data[:i] + junk + data[i:]
+
+    return apply
+
+
+def _idx_bytes() -> bytes:
+    images = np.arange(2 * 4 * 4, dtype=np.uint8).reshape(2, 4, 4)
+    return (
+        bytes([0, 0, 0x08, 3]) + b"".join(int(d).to_bytes(4, "big") for d in images.shape) + images.tobytes()
+    )
+
+
+@FUZZ
+@given(corrupt=corruption())
+def test_corrupt_idx_files(tmp_path, corrupt):
+    path = tmp_path / "f.idx"
+    path.write_bytes(corrupt(_idx_bytes()))
+    try:
+        array = read_idx(path)
+    except DatasetError:
+        return
+    assert array.ndim >= 1 and array.size == int(np.prod(array.shape))
+
+
+@pytest.fixture(scope="module")
+def checkpoint_bytes(tmp_path_factory):
+    path = tmp_path_factory.mktemp("ck") / "checkpoint.pt"
+    cfg = {"sizes": [8, 6, 3], "walk": "sobol", "num_paths": 8, "seed": 0}
+    save_checkpoint(path, PathMLP(**cfg), cfg, dataset="toy")
+    return path.read_bytes()
+
+
+@FUZZ
+@given(corrupt=corruption())
+def test_corrupt_checkpoints(tmp_path, checkpoint_bytes, corrupt):
+    path = tmp_path / "checkpoint.pt"
+    path.write_bytes(corrupt(checkpoint_bytes))
+    try:
+        checkpoint = read_checkpoint(path)
+    except ValueError:
+        return
+    assert "model_state" in checkpoint and "model_config" in checkpoint
+
+
+@pytest.fixture(scope="module")
+def onnx_bytes(tmp_path_factory):
+    path = tmp_path_factory.mktemp("onnx") / "m.onnx"
+    export_onnx(PathMLP((8, 6, 3), walk="dense"), path, "fp32")
+    return path.read_bytes()
+
+
+@FUZZ
+@given(corrupt=corruption())
+def test_corrupt_onnx_files(tmp_path, onnx_bytes, corrupt):
+    path = tmp_path / "m.onnx"
+    path.write_bytes(corrupt(onnx_bytes))
+    try:
+        session = OnnxClassifier(path)
+        logits = session(np.full((2, session.in_features), 0.5, np.float32))
+    except ValueError:
+        return
+    assert logits.shape[0] == 2
+
+
+@FUZZ
+@given(
+    path=st.lists(
+        st.sampled_from(["materials", "shapes", "camera", 0, 1, "white", "to_world", "radius", "origin"]),
+        min_size=1,
+        max_size=3,
+    ),
+    value=st.one_of(
+        st.none(),
+        st.booleans(),
+        st.integers(-5, 5),
+        st.floats(allow_nan=True),
+        st.text(max_size=3),
+        st.lists(st.floats(allow_nan=True), max_size=4),
+        st.dictionaries(st.text(max_size=3), st.integers(), max_size=2),
+    ),
+)
+def test_corrupt_scene_json(path, value):
+    """Replace one value somewhere in the Cornell box's JSON: a SceneError or a valid scene."""
+    d = json.loads(json.dumps(CORNELL_BOX))
+    node = d
+    for key in path[:-1]:
+        try:
+            node = node[key]
+        except (KeyError, IndexError, TypeError):
+            return
+    try:
+        node[path[-1]] = value
+    except (TypeError, IndexError):
+        return
+    try:
+        scene = scene_from_dict(d)
+    except SceneError:
+        return
+    packed = scene.pack(torch.float64)
+    assert all(
+        torch.isfinite(t).all() for t in packed.values() if torch.is_tensor(t) and t.is_floating_point()
+    )
+
+
+@pytest.fixture(scope="module")
+def exr_bytes(tmp_path_factory):
+    path = tmp_path_factory.mktemp("exr") / "a.exr"
+    write_exr(path, np.random.default_rng(0).random((6, 5, 3)).astype(np.float32))
+    return path.read_bytes()
+
+
+@FUZZ
+@given(corrupt=corruption())
+def test_corrupt_exr_files(tmp_path, exr_bytes, corrupt):
+    path = tmp_path / "a.exr"
+    path.write_bytes(corrupt(exr_bytes))
+    try:
+        image = read_exr(path)
+    except ValueError:
+        return
+    assert image.ndim == 3 and image.shape[-1] == 3
