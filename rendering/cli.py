@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 from mcnn.cli_args import add_default_argument, command_line, int_tuple, seed_arg
-from mcnn.files import atomic_open, atomic_write_json
+from mcnn.files import atomic_open, atomic_write_json, locked_output_dir
 
 
 def _scene(name: str):
@@ -298,19 +298,22 @@ def cmd_train_denoiser(args) -> int:
         kernel=args.kernel,
         widths=tuple(args.widths),
     )
-    views = load_views(spec, progress=not args.no_progress)
     out = Path(args.out)
-    model, history = train_denoiser(views, config, out, progress=not args.no_progress)
-    export_denoiser(model, out / "model.onnx", {"target": args.target, "steps": args.steps})
-    report = {
-        "data": {**spec.__dict__, "folder": str(spec.folder())},
-        "data_cost": generation_cost(views, spec),
-        "train": config.__dict__,
-        "seconds": history["seconds"],
-        "final_loss": sum(history["losses"][-100:]) / len(history["losses"][-100:]),
-        **model.stats(),
-    }
-    atomic_write_json(report, out / "train.json")
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: is a file, not a directory; choose a directory")
+    with locked_output_dir(out):  # a second run on the same --out stops at once, before any work
+        views = load_views(spec, progress=not args.no_progress)
+        model, history = train_denoiser(views, config, out, progress=not args.no_progress)
+        export_denoiser(model, out / "model.onnx", {"target": args.target, "steps": args.steps})
+        report = {
+            "data": {**spec.__dict__, "folder": str(spec.folder())},
+            "data_cost": generation_cost(views, spec),
+            "train": config.__dict__,
+            "seconds": history["seconds"],
+            "final_loss": sum(history["losses"][-100:]) / len(history["losses"][-100:]),
+            **model.stats(),
+        }
+        atomic_write_json(report, out / "train.json")
     print(
         f"trained in {history['seconds']:.0f} s, final loss {report['final_loss']:.4f} -> "
         f"{out}/checkpoint.pt, {out}/model.onnx"

@@ -242,3 +242,15 @@ def test_out_under_a_file_is_a_clear_error(tmp_path, capsys):
     args = ["train", "--dataset", "digits", "--sizes", "64,32,10", "--epochs", "1", "--no-progress"]
     assert main([*args, "--out", str(tmp_path / "file" / "run")]) == 2
     assert "cannot create the directory" in capsys.readouterr().err
+
+
+def test_train_denoiser_on_a_busy_out_stops_before_any_work(tmp_path, capsys):
+    from mcnn.files import locked_output_dir
+    from rendering.cli import main as render_main
+
+    with locked_output_dir(tmp_path / "d"):
+        assert (
+            render_main(["train-denoiser", "--views", "1", "--out", str(tmp_path / "d"), "--no-progress"])
+            == 2
+        )
+    assert "in use by another mcnn run" in capsys.readouterr().err
