@@ -546,7 +546,7 @@ def main(argv=None) -> int:
     warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta state")
     try:
         return args.func(args)
-    except (ValueError, FileNotFoundError, RuntimeError) as err:  # bad input; programming errors propagate
+    except (ValueError, OSError, RuntimeError) as err:  # bad input, a full disk; programming errors propagate
         print(f"mcnn {args.command}: error: {err}", file=sys.stderr)
         return 2
 

@@ -175,6 +175,21 @@ def _guide_options(args) -> dict:
     }
 
 
+def _check_writable_parent(out: Path) -> None:
+    """The folder of an output file exists (made if needed) and takes a file, before any work."""
+    if out.is_dir():
+        raise ValueError(f"--out {out}: is a directory; give a .exr file name")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        probe = out.parent / f".{out.name}.probe"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as err:
+        raise ValueError(
+            f"--out {out}: cannot write into {out.parent} ({err.strerror}); choose another"
+        ) from None
+
+
 def cmd_render(args) -> int:
     from .film import write_exr, write_png
     from .integrator import RenderSettings, render, train_guide
@@ -193,6 +208,7 @@ def cmd_render(args) -> int:
     out = Path(args.out)
     if out.suffix.lower() != ".exr":
         raise ValueError(f"--out {out}: expected a .exr file name")
+    _check_writable_parent(out)  # before the render, not after it
     scene = _scene(args.scene)
     guide, training = None, None
     if args.guide_training_spp < 0:
@@ -268,6 +284,7 @@ def cmd_denoise(args) -> int:
     out = Path(args.out)
     if out.suffix.lower() != ".exr":
         raise ValueError(f"--out {out}: expected a .exr file name")
+    _check_writable_parent(out)
     denoiser = OnnxDenoiser(args.model, threads=args.threads)
     color, alpha = read_exr(args.input, with_alpha=True)  # RGBA keeps its alpha through
     albedo, normal = (read_exr(p) for p in (args.albedo, args.normal))
@@ -345,7 +362,7 @@ def main(argv=None) -> int:
     args.command_line = command_line("mcnn-render", argv)
     try:
         return args.func(args)
-    except (ValueError, FileNotFoundError, RuntimeError) as err:  # bad input; programming errors propagate
+    except (ValueError, OSError, RuntimeError) as err:  # bad input, a full disk; programming errors propagate
         print(f"mcnn-render {args.command}: error: {err}", file=sys.stderr)
         return 2
 

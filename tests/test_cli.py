@@ -254,3 +254,55 @@ def test_train_denoiser_on_a_busy_out_stops_before_any_work(tmp_path, capsys):
             == 2
         )
     assert "in use by another mcnn run" in capsys.readouterr().err
+
+
+def test_render_out_that_cannot_be_written_fails_before_the_render(tmp_path, capsys):
+    from rendering.cli import main as render_main
+
+    (tmp_path / "file").write_text("x")
+    assert render_main(["render", "--spp", "100000", "--out", str(tmp_path / "file" / "r.exr")]) == 2
+    assert "cannot write into" in capsys.readouterr().err
+    (tmp_path / "dir.exr").mkdir()
+    assert render_main(["render", "--out", str(tmp_path / "dir.exr")]) == 2
+    assert "is a directory" in capsys.readouterr().err
+
+
+def test_a_full_disk_is_an_exit_2_message_and_the_last_checkpoint_stays(tmp_path, capsys, monkeypatch):
+    import errno
+
+    import mcnn.train
+
+    out = tmp_path / "run"
+    args = [
+        "train",
+        "--dataset",
+        "digits",
+        "--sizes",
+        "64,32,10",
+        "--epochs",
+        "1",
+        "--no-progress",
+        "--out",
+        str(out),
+    ]
+    assert main(args) == 0
+    before = (out / "checkpoint.pt").read_bytes()
+
+    def full(*a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(mcnn.train, "atomic_save", full)
+    resume = [
+        "train",
+        "--dataset",
+        "digits",
+        "--sizes",
+        "64,32,10",
+        "--epochs",
+        "2",
+        "--resume",
+        "--no-progress",
+    ]
+    assert main([*resume, "--out", str(out)]) == 2
+    assert "No space left on device" in capsys.readouterr().err
+    assert (out / "checkpoint.pt").read_bytes() == before
