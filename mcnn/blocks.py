@@ -213,12 +213,7 @@ class BlockPathLinear(SparseLinear):
     def _weights_for_call(self) -> torch.Tensor:
         if self._records_gradients():
             return self.padded_weight()
-        key = tuple((id(p), p._version) for p in self._parameters.values() if p is not None)
-        cached = self.__dict__.get("_padded_cache")
-        if cached is None or cached[0] != key:
-            with torch.no_grad():
-                self._padded_cache = cached = (key, self.padded_weight())
-        return cached[1]
+        return self._cached("_padded_cache", self.padded_weight)
 
     def forward_feature_major(self, xt: torch.Tensor) -> torch.Tensor:
         """(nb_in B, batch) feature-major input -> (nb_out B, batch); rows past the true

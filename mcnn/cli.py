@@ -9,22 +9,15 @@ import warnings
 from pathlib import Path
 
 from . import __version__
-from .cli_args import add_default_argument, command_line, nonnegative_int, seed_arg
+from .cli_args import add_default_argument, command_line, int_tuple, nonnegative_int, seed_arg
 from .files import check_output_dir, locked_output_dir
 
 DEFAULT_SIZES = "784,300,300,10"
 
 
 def _int_list(text: str) -> list[int]:
-    try:
-        values = [int(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"{text!r}: expected comma-separated integers, e.g. 784,300,10"
-        ) from None
-    if not values:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected at least one integer")
-    return values
+    """Comma-separated integers as a list (checkpoint configs hold lists)."""
+    return list(int_tuple(text))
 
 
 def _float_list(text: str) -> list[float]:

@@ -130,14 +130,20 @@ class SparseLinear(nn.Module):
     def density(self) -> float:
         return self.nnz / (self.in_features * self.out_features)
 
-    def _inference_weight(self) -> torch.Tensor:
-        """dense_weight(), cached while no gradient is recorded and the parameters are unchanged."""
+    def _cached(self, name: str, build) -> torch.Tensor:
+        """``build()``, kept under ``name`` while the layer's own parameters are unchanged
+        (for forward passes that record no gradient)."""
         key = tuple((id(p), p._version) for p in self._parameters.values() if p is not None)
-        cached = self.__dict__.get("_dense_cache")
+        cached = self.__dict__.get(name)
         if cached is None or cached[0] != key:
             with torch.no_grad():
-                self._dense_cache = cached = (key, self.dense_weight())
+                cached = (key, build())
+            self.__dict__[name] = cached
         return cached[1]
+
+    def _inference_weight(self) -> torch.Tensor:
+        """dense_weight(), cached while no gradient is recorded and the parameters are unchanged."""
+        return self._cached("_dense_cache", self.dense_weight)
 
     def _records_gradients(self) -> bool:
         """Whether this call builds a graph (own parameters only: cheap on every call)."""
