@@ -26,8 +26,6 @@ format of ``mcnn.export`` (Gather + MatMul in ONNX Runtime).
 
 from __future__ import annotations
 
-import math
-
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -283,19 +281,3 @@ def block_path_layers(
         BlockPathLinear(a, b, block, e, kernel=kernel, generator=generator)
         for a, b, e in zip(sizes[:-1], sizes[1:], edges_from_paths(paths))
     ]
-
-
-def block_paths_for(sizes, block: int, paths_per_input: float | None, num_paths: int | None) -> int:
-    """P block paths: ``num_paths`` as given, or k n_0 / B for ``paths_per_input`` k."""
-    if (num_paths is None) == (paths_per_input is None):
-        raise ValueError(
-            f"give exactly one of num_paths={num_paths!r} and paths_per_input={paths_per_input!r} "
-            "(block paths: P = paths_per_input * sizes[0] / block)"
-        )
-    if num_paths is not None:
-        return num_paths
-    if not (
-        isinstance(paths_per_input, (int, float)) and math.isfinite(paths_per_input) and paths_per_input > 0
-    ):
-        raise ValueError(f"paths_per_input={paths_per_input!r}: need a finite number > 0")
-    return max(1, round(paths_per_input * sizes[0] / block))

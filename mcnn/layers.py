@@ -32,7 +32,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .paths import generate_paths
+from .paths import generate_paths, resolve_num_paths
 from .topology import EdgeSet, edges_from_paths
 
 # Crossover densities measured by `mcnn bench kernels` (one training step, batch 128,
@@ -441,12 +441,14 @@ class PathMLP(MLP):
         sizes = tuple(int(s) for s in sizes)
         generator = torch.Generator().manual_seed(seed)
         if block is not None and walk != "dense":
-            from .blocks import block_path_layers, block_paths_for, block_widths
+            from .blocks import block_path_layers, block_widths
 
             if init != "uniform":
                 raise ValueError(f"init={init!r}: block path layers support init='uniform' only")
             widths = block_widths(sizes, block)
-            count = block_paths_for(sizes, block, paths_per_input, num_paths)
+            # block paths: P = k n_0 / B for k paths per input
+            per_block = None if paths_per_input is None else paths_per_input / block
+            count = resolve_num_paths(sizes, num_paths, per_block)
             paths = generate_paths(widths, count, walk=walk, seed=seed)
             layer_kernel = "auto" if kernel in ("auto", "csr") else kernel
             layers = block_path_layers(sizes, block, paths, layer_kernel, generator)

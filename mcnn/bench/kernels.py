@@ -15,7 +15,7 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
-from ..blocks import BlockPathLinear
+from ..blocks import BlockPathLinear, num_blocks
 from ..files import atomic_save_figure, atomic_write_csv, atomic_write_json
 from ..layers import PathLinear, inference_kernel
 from ..topology import EdgeSet
@@ -102,7 +102,7 @@ def kernel_crossover(
 
 def _random_block_layer(n_in: int, n_out: int, block: int, nnz: int, g) -> BlockPathLinear:
     """A BlockPathLinear over random distinct blocks holding about ``nnz`` weights."""
-    nb_in, nb_out = -(-n_in // block), -(-n_out // block)
+    nb_in, nb_out = num_blocks(n_in, block), num_blocks(n_out, block)
     count = min(max(1, round(nnz / block**2)), nb_in * nb_out)
     flat = torch.randperm(nb_in * nb_out, generator=g)[:count]
     edges = EdgeSet.from_pairs(flat // nb_in, flat % nb_in, nb_in, nb_out)
