@@ -30,7 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .layers import LARGE_LAYER_WEIGHTS, SparseLinear, uniform_init_
+from .layers import LARGE_LAYER_WEIGHTS, SparseLinear, exporting, uniform_init_
 from .topology import EdgeSet
 
 BLOCK_KERNELS = ("auto", "block", "dense")
@@ -96,6 +96,7 @@ class BlockPathLinear(SparseLinear):
     """
 
     feature_major = True  # MLP may chain forward_feature_major across these layers
+    _edge_tensors = ("block_rows", "block_cols", "multiplicity", "weight")
 
     def __init__(
         self,
@@ -148,6 +149,28 @@ class BlockPathLinear(SparseLinear):
         self.register_buffer("slot", slot, persistent=False)  # (E,)
         self.register_buffer("table", table.flatten(), persistent=False)  # (nb_out F,)
         self.fan_width = width
+
+    def _check_saved_pattern(self, state_dict: dict, prefix: str) -> None:
+        rows, cols = state_dict.get(prefix + "block_rows"), state_dict.get(prefix + "block_cols")
+        weight = state_dict.get(prefix + "weight")
+        if rows is None or cols is None or weight is None:
+            return  # torch reports the missing keys
+        if weight.ndim != 3 or tuple(weight.shape[1:]) != (self.block, self.block):
+            raise ValueError(
+                f"the saved weight {tuple(weight.shape)} holds {tuple(weight.shape[1:])} blocks, this layer "
+                f"has block={self.block}: build it with the saved block size"
+            )
+        if not rows.shape == cols.shape == weight.shape[:1]:
+            raise ValueError("block_rows, block_cols and weight disagree on the number of block edges")
+        rows, cols = rows.long(), cols.long()
+        for name, ids, limit, width in (("rows", rows, self.nb_out, "out"), ("cols", cols, self.nb_in, "in")):
+            if ids.numel() and (int(ids.min()) < 0 or int(ids.max()) >= limit):
+                raise ValueError(
+                    f"the saved block_{name} reach block {int(ids.max())}, this layer has {limit} "
+                    f"{width} blocks of {self.block}: build it with the saved widths"
+                )
+        if rows.numel() > 1 and bool(((rows * self.nb_in + cols).diff() <= 0).any()):
+            raise ValueError("the saved block edges are not sorted and unique (CSR order of blocks)")
 
     # -- the SparseLinear interface -------------------------------------------------
     def _valid(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -236,21 +259,24 @@ class BlockPathLinear(SparseLinear):
 
     def call_kernel(self, batch: int) -> str:
         """The kernel of this call: ``auto`` takes the cached dense W for forward passes
-        without gradients of small layers at batch <= 16 (where per-call costs dominate)."""
+        without gradients of small layers at batch <= 16 (where per-call costs dominate);
+        an exported graph always takes the block form (Gather + batched MatMul)."""
+        if exporting():
+            return "block"
         if self.auto and not self._records_gradients():
             small = self.in_features * self.out_features < LARGE_LAYER_WEIGHTS
             return "dense" if small and batch <= 16 else "block"
         return self.kernel
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if x.shape[-1] != self.in_features:
+        if not exporting() and x.shape[-1] != self.in_features:
             raise ValueError(
                 f"input has {x.shape[-1]} features in its last dimension (shape {tuple(x.shape)}), "
                 f"BlockPathLinear expects {self.in_features}"
             )
         lead = x.shape[:-1]
         x2 = x.reshape(-1, self.in_features)
-        if self.call_kernel(x2.shape[0]) == "dense" or x2.shape[0] == 0:
+        if self.call_kernel(x2.shape[0]) == "dense" or (not exporting() and x2.shape[0] == 0):
             W = self._inference_weight() if not self._records_gradients() else self.dense_weight()
             y = F.linear(x2, W, self.bias)
         else:

@@ -90,7 +90,7 @@ def _bias(layer: nn.Module, g: GraphBuilder, h: str) -> str:
 
 def int8_weights(layer: nn.Module) -> tuple[np.ndarray, np.ndarray, bool]:
     """(levels (out, in) int8, per-neuron scale (out,) float32, exact?) of a layer."""
-    if isinstance(layer, QuantizedLinear):
+    if isinstance(layer, QuantizedLinear) and layer.input_scale is None:
         levels = torch.zeros(layer.out_features, layer.in_features, dtype=torch.int64)
         levels[layer.rows, layer.cols.long()] = layer.levels.long()
         if layer.nnz == 0 or int(layer.levels.abs().max()) <= 127:

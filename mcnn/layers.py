@@ -79,11 +79,21 @@ class _CSRLinearFunction(torch.autograd.Function):
         return grad_x, grad_values, None, None, None, None, None, None, None
 
 
+def exporting() -> bool:
+    """Whether the call is being traced for export (``torch.onnx.export``, either exporter,
+    ``torch.export`` or ``torch.jit.trace``): layers then compute with standard ops only."""
+    return torch.onnx.is_in_onnx_export() or torch.compiler.is_exporting() or torch.jit.is_tracing()
+
+
 def auto_kernel(edges: EdgeSet) -> str:
-    """The faster kernel for this pattern, by the measured crossover densities."""
-    large = edges.in_features * edges.out_features >= LARGE_LAYER_WEIGHTS
+    """The faster training kernel for this pattern, by the measured crossover densities."""
+    return training_kernel(edges.in_features, edges.out_features, edges.density)
+
+
+def training_kernel(in_features: int, out_features: int, density: float) -> str:
+    large = in_features * out_features >= LARGE_LAYER_WEIGHTS
     crossover = LARGE_LAYER_CROSSOVER if large else SMALL_LAYER_CROSSOVER
-    return "csr" if edges.density < crossover else "dense"
+    return "csr" if density < crossover else "dense"
 
 
 def inference_kernel(in_features: int, out_features: int, density: float, batch: int) -> str:
@@ -151,6 +161,37 @@ class SparseLinear(nn.Module):
             p.requires_grad for p in self._parameters.values() if p is not None
         )
 
+    # -- the stored pattern is part of the state ------------------------------------------
+    # Tensors with one entry per stored edge (first dimension); they take the saved
+    # shape when a state_dict with another pattern is loaded.
+    _edge_tensors: tuple[str, ...] = ()
+
+    def _check_saved_pattern(self, state_dict: dict, prefix: str) -> None:
+        """Raise ValueError (naming the key and the fix) if the saved pattern cannot fit."""
+        raise NotImplementedError
+
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing, unexpected, errors):
+        """Adopt the saved edges: a layer of the same shapes loads any pattern (another seed,
+        another number of paths) by first resizing its per-edge tensors to the saved ones;
+        integer buffers also take the saved dtype, so stored levels are never truncated."""
+        try:
+            self._check_saved_pattern(state_dict, prefix)
+        except ValueError as err:
+            errors.append(f"{prefix or 'layer '}: {err}")
+            return
+        for name in self._edge_tensors:
+            saved, own = state_dict.get(prefix + name), getattr(self, name)
+            if saved is None or own is None:
+                continue
+            if saved.shape == own.shape and (own.is_floating_point() or saved.dtype == own.dtype):
+                continue
+            fresh = torch.empty(saved.shape, dtype=own.dtype if own.is_floating_point() else saved.dtype)
+            if name in self._parameters:
+                self._parameters[name] = nn.Parameter(fresh, requires_grad=own.requires_grad)
+            else:
+                self._buffers[name] = fresh
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing, unexpected, errors)
+
 
 def _crow(rows: torch.Tensor, num_rows: int) -> torch.Tensor:
     """CSR row pointer of sorted row ids."""
@@ -190,6 +231,30 @@ class EdgeLinear(SparseLinear):
         self.register_load_state_dict_post_hook(lambda module, _: module._rebuild_pattern())
         self.bias = None
 
+    _edge_tensors = ("cols",)
+
+    def _check_saved_pattern(self, state_dict: dict, prefix: str) -> None:
+        crow, cols = state_dict.get(prefix + "crow"), state_dict.get(prefix + "cols")
+        if crow is None or cols is None:
+            return  # torch reports the missing keys
+        if crow.ndim != 1 or crow.numel() != self.out_features + 1:
+            raise ValueError(
+                f"the saved pattern has {crow.numel() - 1} output rows (crow {tuple(crow.shape)}), this "
+                f"{type(self).__name__} has out_features={self.out_features}: build it with the saved widths"
+            )
+        crow, cols = crow.long(), cols.long()
+        counts = crow[1:] - crow[:-1]
+        if int(crow[0]) != 0 or bool((counts < 0).any()) or int(crow[-1]) != cols.numel():
+            raise ValueError(f"crow is not a CSR row pointer of {cols.numel()} saved columns")
+        if cols.numel() and (int(cols.min()) < 0 or int(cols.max()) >= self.in_features):
+            raise ValueError(
+                f"the saved pattern has columns up to {int(cols.max())}, this {type(self).__name__} has "
+                f"in_features={self.in_features}: build it with the saved widths"
+            )
+        rows = torch.repeat_interleave(torch.arange(self.out_features), counts)
+        if cols.numel() > 1 and bool(((rows * self.in_features + cols).diff() <= 0).any()):
+            raise ValueError("the saved columns are not sorted and unique within each row (CSR order)")
+
     def _rebuild_pattern(self) -> None:
         """Row ids and the CSR of W^T (as a permutation of the edges) from crow/cols."""
         counts = self.crow[1:].long() - self.crow[:-1].long()
@@ -202,6 +267,8 @@ class EdgeLinear(SparseLinear):
         )
         self.register_buffer("col_t", rows[perm_t].int(), persistent=False)
         self._density = rows.numel() / (self.in_features * self.out_features)
+        if self.auto:  # a loaded pattern may have another density
+            self.kernel = training_kernel(self.in_features, self.out_features, self._density)
 
     def edge_values(self) -> torch.Tensor:
         """(nnz,) the weights W[rows[e], cols[e]]."""
@@ -229,7 +296,18 @@ class EdgeLinear(SparseLinear):
         W = values.new_zeros(self.out_features, self.in_features)
         return W.index_put((self.rows, self.cols), values)
 
+    def _export_weight(self) -> torch.Tensor:
+        """W as an exported graph computes it: the nnz values scattered (ScatterElements) at
+        flat indices into a broadcast zero, so the file holds the values and their indices,
+        never the dense matrix (ORT folds the scatter into one constant at session start)."""
+        flat = self.rows * self.in_features + self.cols.long()
+        values = self.edge_values()
+        zero = values.new_zeros(1).expand(self.out_features * self.in_features)
+        return zero.scatter(0, flat, values).view(self.out_features, self.in_features)
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if exporting():
+            return F.linear(x, self._export_weight(), self.bias)
         if x.shape[-1] != self.in_features:
             raise ValueError(
                 f"input has {x.shape[-1]} features in its last dimension (shape {tuple(x.shape)}), "
@@ -305,6 +383,8 @@ class PathLinear(EdgeLinear):
         self.weight = nn.Parameter(torch.empty(self.nnz, dtype=dtype))  # (nnz,)
         self.bias = nn.Parameter(torch.empty(out_features, dtype=dtype)) if bias else None
         self.reset_parameters(generator)
+
+    _edge_tensors = ("cols", "multiplicity", "weight")
 
     def edge_values(self) -> torch.Tensor:
         return self.weight

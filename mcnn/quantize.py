@@ -34,11 +34,16 @@ def _level_dtype(max_level: int) -> torch.dtype:
 
 
 class QuantizedLinear(EdgeLinear):
-    """y = x W^T + b with W[rows[e], cols[e]] = levels[e] * scale[rows[e]].
+    """y = x W^T + b with W[rows[e], cols[e]] = levels[e] * scale[rows[e]] (* input_scale[cols[e]]).
 
     ``levels`` is an integer buffer (int8 when every |level| <= 127), ``scale`` a
     learnable (out,) parameter, so a scale-only fine-tune changes nothing else.
+    ``input_scale`` (in,), optional, is a fixed per-input factor: sampling with
+    data-aware importance |w_ji| r_i estimates W diag(r), so W = L diag(s) ... diag(1/r)
+    keeps integer levels with one scale per neuron and one per input.
     """
+
+    _edge_tensors = ("cols", "levels")
 
     def __init__(
         self,
@@ -49,6 +54,7 @@ class QuantizedLinear(EdgeLinear):
         scale: torch.Tensor,
         bias: torch.Tensor | None,
         kernel: str = "auto",
+        input_scale: torch.Tensor | None = None,
     ):
         super().__init__(in_features, out_features, edges, kernel)
         levels = torch.as_tensor(levels).flatten()
@@ -58,20 +64,41 @@ class QuantizedLinear(EdgeLinear):
         self.register_buffer("levels", levels.to(_level_dtype(max_level)))
         self.scale = nn.Parameter(torch.as_tensor(scale, dtype=torch.float32).clone())  # (out,)
         self.bias = nn.Parameter(bias.detach().float().clone()) if bias is not None else None
+        if input_scale is not None:
+            input_scale = torch.as_tensor(input_scale, dtype=torch.float32).flatten().clone()
+            if input_scale.shape != (in_features,) or not bool(torch.isfinite(input_scale).all()):
+                raise ValueError(
+                    f"input_scale: expected {in_features} finite values, got {tuple(input_scale.shape)}"
+                )
+        self.register_buffer("input_scale", input_scale)
 
     def edge_values(self) -> torch.Tensor:
-        return self.levels.to(self.scale.dtype) * self.scale[self.rows]
+        values = self.levels.to(self.scale.dtype) * self.scale[self.rows]
+        return values if self.input_scale is None else values * self.input_scale[self.cols.long()]
+
+    def _check_saved_pattern(self, state_dict: dict, prefix: str) -> None:
+        super()._check_saved_pattern(state_dict, prefix)
+        saved = state_dict.get(prefix + "input_scale")  # optional: adopt its presence too
+        self.input_scale = None if saved is None else torch.empty(self.in_features)
 
     def edge_multiplicity(self) -> torch.Tensor:
         return self.levels.long().abs()
 
     @classmethod
-    def from_sampled(cls, sampled: SampledLayer, bias: torch.Tensor | None, kernel: str = "auto"):
+    def from_sampled(
+        cls,
+        sampled: SampledLayer,
+        bias: torch.Tensor | None,
+        kernel: str = "auto",
+        input_scale: torch.Tensor | None = None,
+    ):
         levels = sampled.levels  # (out, in) signed counts
         rows, cols = torch.nonzero(levels, as_tuple=True)
         edges = EdgeSet(levels.shape[1], levels.shape[0], rows, cols, levels[rows, cols].abs())
         scale = sampled.scale.clamp(max=torch.finfo(torch.float32).max)
-        return cls(levels.shape[1], levels.shape[0], edges, levels[rows, cols], scale, bias, kernel)
+        return cls(
+            levels.shape[1], levels.shape[0], edges, levels[rows, cols], scale, bias, kernel, input_scale
+        )
 
     @classmethod
     def shell(
@@ -232,9 +259,21 @@ def paths_for_fraction(
     tolerance: float = 0.002,
 ) -> int:
     """Smallest number of paths whose sampled model keeps at least ``fraction`` of the FC weights."""
+    return paths_for_weights(dense_weights(model)[0], fraction, method, sampler, seed, tolerance)
+
+
+def paths_for_weights(
+    weights: list[torch.Tensor],
+    fraction: float,
+    method: str = "walk",
+    sampler: str = "sobol",
+    seed: int = 0,
+    tolerance: float = 0.002,
+) -> int:
+    """Smallest number of paths whose sampling of the chain ``weights`` keeps at least
+    ``fraction`` of its weights (doubling, then bisection to ``tolerance`` of the count)."""
     if not 0 < fraction <= 1:
         raise ValueError(f"fraction={fraction}: expected a share of the weights in (0, 1]")
-    weights, _ = dense_weights(model)
     dense = sum(w.numel() for w in weights)
     nonzero = sum(int((w != 0).sum()) for w in weights)
     if fraction > nonzero / dense:
@@ -257,7 +296,7 @@ def paths_for_fraction(
             raise ValueError(
                 f"fraction={fraction}: {cap} paths ({MAX_PATHS_PER_WEIGHT} per dense weight) keep only "
                 f"{reached:.4f} of the weights (their magnitudes span too many orders); ask for at most "
-                f"that share, or give --paths"
+                f"that share, or give the number of paths"
             )
         lo, hi = hi, min(hi * 2, cap)
     while hi - lo > max(1, int(tolerance * hi)):

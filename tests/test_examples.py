@@ -53,6 +53,14 @@ def test_pathlinear_in_your_cnn():
     assert "nn.Linear classifier" in out and "PathLinear classifier" in out
 
 
+def test_sparsify_your_model(tmp_path):
+    out = run_example("sparsify_your_model.py", "--out", str(tmp_path))
+    assert "sparsified:" in out and "compressed:" in out
+    errors = [float(line.rsplit("=", 1)[1]) for line in out.splitlines() if "max |ORT - torch|" in line]
+    assert len(errors) == 2 and max(errors) < 1e-4
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["compressed.onnx", "sparsified.onnx"]
+
+
 def test_render_guide_denoise(tmp_path):
     out = run_example("render_guide_denoise.py", "--out", str(tmp_path))
     assert (tmp_path / "reference.exr").is_file()
@@ -67,6 +75,7 @@ TESTED = {
     "export_onnx.py",
     "pathlinear_in_your_cnn.py",
     "render_guide_denoise.py",
+    "sparsify_your_model.py",
 }
 
 

@@ -1,0 +1,222 @@
+"""mcnn on any nn.Module: sparsify, compress, torch.onnx.export, state_dict with the pattern."""
+
+import copy
+import importlib.util
+import io
+import warnings
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+import torch
+import torch.nn.functional as F
+from sklearn.datasets import load_digits
+from torch import nn
+
+import mcnn
+from mcnn.blocks import BlockPathLinear
+from mcnn.convert import linear_chains
+from mcnn.quantize import QuantizedLinear
+
+
+class UserCNN(nn.Module):
+    """A model written without mcnn: a conv block, then two linear layers."""
+
+    def __init__(self):
+        super().__init__()
+        self.conv = nn.Conv2d(1, 8, 3, padding=1)
+        self.fc1 = nn.Linear(8 * 4 * 4, 64)
+        self.fc2 = nn.Linear(64, 10)
+
+    def forward(self, x):  # (B, 64) 8x8 digits in [0, 1]
+        h = F.max_pool2d(torch.relu(self.conv(x.view(-1, 1, 8, 8))), 2).flatten(1)
+        return self.fc2(torch.relu(self.fc1(h)))
+
+
+@pytest.fixture(scope="module")
+def digits():
+    data = load_digits()
+    x = torch.tensor(data.data / 16.0, dtype=torch.float32)
+    return x, torch.tensor(data.target)
+
+
+def train(model, x, y, epochs=3, batch=32):
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-2)
+    generator = torch.Generator().manual_seed(0)
+    losses = []
+    for _ in range(epochs):
+        order = torch.randperm(len(x), generator=generator)
+        for i in range(0, len(x), batch):
+            idx = order[i : i + batch]
+            loss = F.cross_entropy(model(x[idx]), y[idx])
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            losses.append(float(loss.detach()))
+    return losses
+
+
+def export_and_run(model, x, path, dynamo):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # TorchScript's deprecation, the exporter's own warnings
+        kwargs = (
+            dict(dynamic_shapes=({0: torch.export.Dim("batch")},), verbose=False, external_data=False)
+            if dynamo
+            else dict(dynamic_axes={"x": {0: "batch"}})
+        )
+        torch.onnx.export(model, (x[:4],), path, input_names=["x"], dynamo=dynamo, **kwargs)
+    session = ort.InferenceSession(path)
+    return session.run(None, {"x": x.numpy()})[0]
+
+
+def test_sparsify_train_compress_export_user_cnn(digits, tmp_path):
+    x, y = digits
+    torch.manual_seed(0)
+    user = UserCNN()
+    before = copy.deepcopy(user.state_dict())
+    model = mcnn.sparsify(user, paths_per_input=2, seed=3)
+    assert all(torch.equal(before[k], v) for k, v in user.state_dict().items())  # input untouched
+    assert isinstance(model.conv, nn.Conv2d)
+    assert isinstance(model.fc1, mcnn.PathLinear) and isinstance(model.fc2, mcnn.PathLinear)
+    # one walk through 128 -> 64 -> 10: every neuron of the chain is on a path
+    assert bool((model.fc1.fan_in() > 0).all()) and bool((model.fc2.fan_in() > 0).all())
+    assert set(model.fc1.cols.tolist()) == set(range(128))
+    assert set(model.fc2.cols.tolist()) == set(range(64))
+    assert model.fc1.nnz < 128 * 64 / 3
+    losses = train(model, x, y)
+    assert np.mean(losses[-5:]) < 0.5 * np.mean(losses[:5])
+    model.eval()
+    with torch.no_grad():
+        trained = float((model(x).argmax(1) == y).float().mean())
+    compressed = mcnn.compress(model, paths=4000, calibration=x[:500])
+    assert isinstance(compressed.fc1, QuantizedLinear) and compressed.fc1.input_scale is not None
+    assert isinstance(compressed.conv, nn.Conv2d)
+    with torch.no_grad():
+        kept = float((compressed(x).argmax(1) == y).float().mean())
+    assert trained > 0.7 and kept > trained - 0.1
+    dynamo = [False] + ([True] if importlib.util.find_spec("onnxscript") else [])
+    for net, name in ((model, "sparse"), (compressed, "compressed")):
+        with torch.no_grad():
+            expected = net(x).numpy()
+        for d in dynamo:
+            got = export_and_run(net, x, tmp_path / f"{name}-{d}.onnx", d)
+            np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-4)
+
+
+def test_exported_path_layer_stores_the_values_not_the_dense_matrix(tmp_path):
+    model = mcnn.PathMLP([784, 300, 10], paths_per_input=3, seed=0, kernel="csr")
+    x = torch.rand(7, 784)
+    got = export_and_run(model, x, tmp_path / "m.onnx", dynamo=False)
+    np.testing.assert_allclose(got, model(x).detach().numpy(), rtol=1e-5, atol=1e-5)
+    nnz = sum(layer.nnz for layer in model.layers)
+    assert (tmp_path / "m.onnx").stat().st_size < 16 * nnz + 20_000  # values + indices; dense is 942 kB
+
+
+def test_block_and_quantized_layers_export(tmp_path):
+    block = mcnn.PathMLP([64, 64, 10], paths_per_input=4, seed=0, block=8)
+    sampled = mcnn.compress(mcnn.PathMLP([64, 32, 10], walk="dense", seed=1), fraction=0.4)
+    x = torch.rand(33, 64)
+    for i, model in enumerate((block, sampled)):
+        got = export_and_run(model, x, tmp_path / f"{i}.onnx", dynamo=False)
+        np.testing.assert_allclose(got, model(x).detach().numpy(), rtol=1e-5, atol=1e-5)
+
+
+def test_chains_follow_widths_and_names():
+    model = nn.Sequential(nn.Linear(10, 20), nn.ReLU(), nn.Linear(20, 5), nn.Linear(7, 3))
+    chains = linear_chains(model)
+    assert [[name for name, _ in chain] for chain in chains] == [["0", "2"], ["3"]]
+    sparse = mcnn.sparsify(model, num_paths=40, layers=["2", "3"])
+    assert isinstance(sparse[0], nn.Linear) and isinstance(sparse[2], mcnn.PathLinear)
+    assert isinstance(sparse[3], mcnn.PathLinear) and bool((sparse[3].fan_in() > 0).all())
+    with pytest.raises(ValueError, match=r"layers \['fc'\].*its linear layers are: 0, 2, 3"):
+        mcnn.sparsify(model, num_paths=40, layers=["fc"])
+    with pytest.raises(ValueError, match="no Linear layer"):
+        mcnn.sparsify(nn.Sequential(nn.ReLU()), num_paths=4)
+    with pytest.raises(ValueError, match="exactly one of num_paths"):
+        mcnn.sparsify(model, num_paths=40, paths_per_input=2)
+    with pytest.raises(ValueError, match="exactly one of fraction"):
+        mcnn.compress(model)
+
+
+def test_sparsify_blocks_keeps_bias_and_dtype():
+    model = nn.Sequential(nn.Linear(30, 17, bias=False), nn.ReLU(), nn.Linear(17, 4)).double()
+    sparse = mcnn.sparsify(model, paths_per_input=2, block=4, seed=0)
+    assert isinstance(sparse[0], BlockPathLinear) and sparse[0].bias is None and sparse[2].bias is not None
+    assert sparse[0].weight.dtype == torch.float64
+    y = sparse(torch.rand(5, 30, dtype=torch.float64))
+    assert y.shape == (5, 4) and y.dtype == torch.float64
+    assert torch.equal(
+        mcnn.sparsify(model, paths_per_input=2, block=4, seed=0)[0].weight, sparse[0].weight
+    )  # same seed, same layers
+
+
+def test_compress_rejects_calibration_that_skips_layers():
+    model = nn.Sequential(nn.Linear(8, 8), nn.ReLU(), nn.Linear(8, 2))
+    model.forward = lambda x: model[0](x)  # the last layer never runs
+    with pytest.raises(ValueError, match="were not called"):
+        mcnn.compress(model, paths=64, calibration=torch.rand(4, 8))
+
+
+def _round_trip(state):
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    buffer.seek(0)
+    return torch.load(buffer, weights_only=True)
+
+
+@pytest.mark.parametrize("block", [None, 4])
+def test_state_dict_adopts_the_saved_pattern(block):
+    saved = mcnn.PathMLP([20, 16, 5], paths_per_input=3, seed=0, block=block)
+    other = mcnn.PathMLP([20, 16, 5], paths_per_input=5, seed=9, block=block)
+    assert other.layers[0].nnz != saved.layers[0].nnz or block is not None
+    other.load_state_dict(_round_trip(saved.state_dict()))
+    x = torch.rand(9, 20)
+    assert torch.equal(other(x), saved(x))
+    for a, b in zip(saved.layers, other.layers):
+        assert a.nnz == b.nnz and torch.equal(a.dense_weight(), b.dense_weight())
+    # it trains like the saved model: gradients flow through the adopted pattern
+    other(x).sum().backward()
+    assert other.layers[0].weight.grad.shape == other.layers[0].weight.shape
+
+
+def test_quantized_state_dict_adopts_levels_and_their_dtype():
+    dense = mcnn.PathMLP([12, 8, 3], walk="dense", seed=0)
+    with torch.no_grad():
+        dense.layers[0].weight[0, 0] = 1e3  # needs levels beyond int8
+    big = mcnn.compress(dense, paths=50_000, sampler="stratified")
+    assert big.layers[0].levels.dtype != torch.int8
+    small = mcnn.compress(
+        mcnn.PathMLP([12, 8, 3], walk="dense", seed=4), paths=16, calibration=torch.rand(3, 12)
+    )
+    small.load_state_dict(_round_trip(big.state_dict()))
+    assert small.layers[0].levels.dtype == big.layers[0].levels.dtype
+    assert torch.equal(small.layers[0].levels, big.layers[0].levels)
+    assert small.layers[0].input_scale is None  # adopted absence too
+    x = torch.rand(4, 12)
+    assert torch.equal(small(x), big(x))
+
+
+def test_state_dict_that_cannot_fit_says_why():
+    saved = mcnn.PathMLP([20, 16, 5], paths_per_input=3, seed=0)
+    with pytest.raises(RuntimeError, match="out_features=12: build it with the saved widths"):
+        mcnn.PathMLP([20, 12, 5], paths_per_input=3).load_state_dict(saved.state_dict())
+    with pytest.raises(RuntimeError, match="in_features=10"):
+        mcnn.PathMLP([10, 16, 5], paths_per_input=3).load_state_dict(saved.state_dict())
+    state = saved.state_dict()
+    state["layers.0.cols"] = state["layers.0.cols"].flip(0)
+    with pytest.raises(RuntimeError, match="not sorted and unique"):
+        mcnn.PathMLP([20, 16, 5], paths_per_input=3).load_state_dict(state)
+    blocks = mcnn.PathMLP([20, 16, 5], paths_per_input=3, block=4)
+    with pytest.raises(RuntimeError, match="block=2: build it with the saved block size"):
+        mcnn.PathMLP([20, 16, 5], paths_per_input=3, block=2).load_state_dict(blocks.state_dict())
+
+
+def test_torch_compile_matches_eager():
+    model = mcnn.PathMLP([64, 32, 10], paths_per_input=2, seed=0, kernel="csr")
+    compiled = torch.compile(model)
+    x = torch.rand(16, 64)
+    y_eager, y_compiled = model(x), compiled(x)
+    torch.testing.assert_close(y_compiled, y_eager)
+    (g_eager,) = torch.autograd.grad(y_eager.square().sum(), model.layers[0].weight)
+    (g_compiled,) = torch.autograd.grad(y_compiled.square().sum(), model.layers[0].weight)
+    torch.testing.assert_close(g_compiled, g_eager)
