@@ -4,12 +4,21 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import warnings
 from pathlib import Path
 
 from . import __version__
-from .cli_args import add_default_argument, command_line, int_tuple, nonnegative_int, seed_arg
+from .cli_args import (
+    add_default_argument,
+    add_distributed_arguments,
+    command_line,
+    int_tuple,
+    nonnegative_int,
+    run_ranks,
+    seed_arg,
+)
 from .files import check_output_dir, locked_output_dir
 
 DEFAULT_SIZES = "784,300,300,10"
@@ -98,6 +107,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument(
         "--overwrite", action="store_true", help="replace the run already in OUT (default: refuse)"
     )
+    add_distributed_arguments(t)
 
     sp = sub.add_parser("sample", help="compress a trained model by weight-proportional path sampling")
     sp.set_defaults(func=cmd_sample)
@@ -235,6 +245,7 @@ def _train_config(args, seed: int):
 
 
 def cmd_train(args) -> int:
+    from .distributed import process_group
     from .models import build_model
     from .train import train
 
@@ -274,17 +285,21 @@ def cmd_train(args) -> int:
     if args.block is not None:
         model_config["block"] = args.block
     model = build_model(model_config)
-    metrics = train(
-        model,
-        train_set,
-        test_set,
-        config,
-        out_dir=args.out,
-        resume=args.resume,
-        model_config=model_config,
-        dataset=args.dataset,
-        overwrite=args.overwrite,
-    )
+    with process_group(args.timeout, args.threads) as world:
+        metrics = train(
+            model,
+            train_set,
+            test_set,
+            config,
+            out_dir=args.out,
+            resume=args.resume,
+            model_config=model_config,
+            dataset=args.dataset,
+            overwrite=args.overwrite,
+            world=world,
+        )
+    if not world.is_main:
+        return 0
     print(
         f"{args.walk} {args.sizes}: test accuracy {100 * metrics['test_accuracy']:.2f} %, "
         f"nnz {metrics['nnz']} ({100 * metrics['density']:.1f} % of dense), "
@@ -538,9 +553,13 @@ def main(argv=None) -> int:
     args.command_line = command_line("mcnn", argv)
     warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta state")
     try:
+        if getattr(args, "nproc", None) is not None and (status := run_ranks(args, argv, main)) is not None:
+            return status
         return args.func(args)
     except (ValueError, OSError, RuntimeError) as err:  # bad input, a full disk; programming errors propagate
-        print(f"mcnn {args.command}: error: {err}", file=sys.stderr)
+        rank = os.environ.get("RANK")
+        where = f" (rank {rank})" if rank is not None and os.environ.get("WORLD_SIZE", "1") != "1" else ""
+        print(f"mcnn {args.command}: error{where}: {err}", file=sys.stderr)
         return 2
 
 

@@ -80,6 +80,60 @@ def nonnegative_int(text: str) -> int:
     return value
 
 
+def positive_int(text: str) -> int:
+    """An integer >= 1."""
+    value = nonnegative_int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text}: expected an integer >= 1")
+    return value
+
+
+def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
+    """--nproc, --timeout and --threads of a command that runs across processes."""
+    from mcnn.distributed import DEFAULT_TIMEOUT
+
+    p.add_argument(
+        "--nproc",
+        type=positive_int,
+        default=1,
+        help="local processes (ranks, gloo on 127.0.0.1); under torchrun leave it out, torchrun "
+        "starts the ranks (default 1)",
+    )
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=DEFAULT_TIMEOUT,
+        help=f"seconds a rank waits for the others before the run stops (default {DEFAULT_TIMEOUT:g})",
+    )
+    p.add_argument(
+        "--threads",
+        type=positive_int,
+        default=None,
+        help="torch threads per rank (default: the cores shared evenly by the ranks)",
+    )
+
+
+def run_ranks(args, argv, main) -> int | None:
+    """Start ``args.nproc`` ranks that each run ``main(argv)`` when this process is not one
+    already; returns the exit status then, or None to go on in this process."""
+    import os
+
+    from mcnn.distributed import spawn
+
+    inside = os.environ.get("WORLD_SIZE")
+    if inside is not None:
+        if args.nproc not in (1, int(inside)):
+            raise ValueError(
+                f"--nproc {args.nproc} inside a world of {inside} ranks (torchrun already started "
+                "them): leave --nproc out under torchrun"
+            )
+        return None
+    if args.nproc == 1:
+        return None
+    spawn(args.nproc, main, argv)
+    return 0
+
+
 def command_line(prog: str, argv) -> str:
     """The command as a user would type it again (shell-quoted)."""
     return " ".join([prog] + [shlex.quote(a) for a in argv])

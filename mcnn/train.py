@@ -6,6 +6,13 @@ the checkpoint of epoch k reaches the same final weights as an uninterrupted run
 A non-finite loss stops training with NonFiniteLossError; the checkpoint of the
 last completed epoch stays untouched (checkpoints are written to a temp file in the
 same directory, then renamed over the old one).
+
+Across processes (``mcnn.distributed``): every rank builds the same model from the
+seed (checked by a hash before training), takes its shard of each global batch, and
+DistributedDataParallel averages the gradients with loss = (size / B) * (sum of the
+shard's losses), so every step equals one process's step on the same B examples.
+Rank 0 alone writes checkpoints and metrics; a checkpoint resumes with any number of
+ranks.
 """
 
 from __future__ import annotations
@@ -22,6 +29,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from .data import ArrayDataset
+from .distributed import World, check_same, current_world
 from .files import atomic_save, atomic_write_json, check_output_dir, locked_output_dir
 from .layers import SparseLinear
 from .models import build_model
@@ -183,18 +191,24 @@ def check_finite(dataset: ArrayDataset, what: str) -> None:
 
 
 @torch.no_grad()
-def evaluate(model: nn.Module, dataset: ArrayDataset, batch_size: int = 1000) -> dict:
-    """Mean cross-entropy and accuracy of ``model`` on ``dataset``."""
+def evaluate(
+    model: nn.Module, dataset: ArrayDataset, batch_size: int = 1000, world: World | None = None
+) -> dict:
+    """Mean cross-entropy and accuracy of ``model`` on ``dataset`` (each rank of ``world``
+    evaluates a contiguous shard; the sums are all-reduced)."""
+    world = world or World()
     model.eval()
-    loss, correct = 0.0, 0
-    for start in range(0, len(dataset), batch_size):
-        x = dataset.images[start : start + batch_size]
-        y = dataset.labels[start : start + batch_size]
-        logits = model(x)
-        loss += float(F.cross_entropy(logits, y, reduction="sum"))
-        correct += int((logits.argmax(dim=1) == y).sum())
+    sums = torch.zeros(2, dtype=torch.float64)  # loss, correct
+    mine = world.shard(torch.arange(len(dataset)))
+    for start in range(0, mine.numel(), batch_size):
+        idx = mine[start : start + batch_size]
+        logits = model(dataset.images[idx])
+        y = dataset.labels[idx]
+        sums[0] += float(F.cross_entropy(logits, y, reduction="sum"))
+        sums[1] += int((logits.argmax(dim=1) == y).sum())
+    world.all_reduce(sums)
     n = max(len(dataset), 1)
-    return {"loss": loss / n, "accuracy": correct / n}
+    return {"loss": float(sums[0]) / n, "accuracy": int(sums[1]) / n}
 
 
 def model_summary(model: nn.Module) -> dict:
@@ -224,7 +238,8 @@ def model_summary(model: nn.Module) -> dict:
     }
 
 
-def _train_epoch(model, optimizer, scheduler, dataset, config, epoch, progress):
+def _train_epoch(model, optimizer, scheduler, dataset, config, epoch, progress, world: World):
+    """One pass; returns (mean training loss, examples this rank processed)."""
     model.train()
     order = torch.randperm(
         len(dataset),
@@ -232,9 +247,16 @@ def _train_epoch(model, optimizer, scheduler, dataset, config, epoch, progress):
     )
     batches = range(0, len(dataset), config.batch_size)
     total, seen = 0.0, 0
-    for b, start in enumerate(tqdm(batches, desc=f"epoch {epoch + 1}", leave=False, disable=not progress)):
-        idx = order[start : start + config.batch_size]
-        loss = F.cross_entropy(model(dataset.images[idx]), dataset.labels[idx])
+    show = progress and world.is_main
+    for b, start in enumerate(tqdm(batches, desc=f"epoch {epoch + 1}", leave=False, disable=not show)):
+        batch = order[start : start + config.batch_size]
+        idx = world.shard(batch)
+        if world.active:  # DDP averages over ranks: this makes it the mean over the global batch
+            shard_sum = F.cross_entropy(model(dataset.images[idx]), dataset.labels[idx], reduction="sum")
+            loss = shard_sum * (world.size / batch.numel())
+        else:
+            loss = F.cross_entropy(model(dataset.images[idx]), dataset.labels[idx])
+            shard_sum = loss * idx.numel()
         if not torch.isfinite(loss):
             raise NonFiniteLossError(
                 f"loss became {float(loss.detach())} at epoch {epoch + 1}, batch {b}; "
@@ -244,9 +266,10 @@ def _train_epoch(model, optimizer, scheduler, dataset, config, epoch, progress):
         loss.backward()
         optimizer.step()
         scheduler.step()
-        total += float(loss.detach()) * idx.numel()
+        total += float(shard_sum.detach())
         seen += idx.numel()
-    return total / max(seen, 1)
+    sums = world.all_reduce(torch.tensor([total, seen], dtype=torch.float64))
+    return float(sums[0]) / max(float(sums[1]), 1.0), seen
 
 
 def train(
@@ -259,6 +282,7 @@ def train(
     model_config: dict | None = None,
     dataset: str | None = None,
     overwrite: bool = False,
+    world: World | None = None,
 ) -> dict:
     """Train ``model``; with ``out_dir`` write checkpoint.pt and metrics.json after every epoch.
 
@@ -266,15 +290,43 @@ def train(
     same model config and training settings); a directory that already holds a
     checkpoint is refused unless ``resume`` or ``overwrite``, and is locked while the
     run writes into it. Returns the metrics dict (also written as metrics.json).
+    ``world`` (default: the initialised process group, if any) trains data-parallel.
     """
+    world = world or current_world()
     if out_dir is None:
-        return _train(model, train_set, test_set, config, None, resume, model_config, dataset)
+        return _train(model, train_set, test_set, config, None, resume, model_config, dataset, world)
     check_output_dir(out_dir, "checkpoint.pt", resume=resume, overwrite=overwrite)
+    if not world.is_main:  # rank 0 holds the lock and writes
+        return _train(model, train_set, test_set, config, out_dir, resume, model_config, dataset, world)
     with locked_output_dir(out_dir):
-        return _train(model, train_set, test_set, config, out_dir, resume, model_config, dataset)
+        return _train(model, train_set, test_set, config, out_dir, resume, model_config, dataset, world)
 
 
-def _train(model, train_set, test_set, config, out_dir, resume, model_config, dataset) -> dict:
+def _data_parallel(model: nn.Module, world: World):
+    """(the module that trains, the comm-bytes counter): DDP over gloo when distributed.
+
+    Buffers (the path pattern) are not broadcast at every step: they never change, and
+    they are checked equal on every rank once, before DDP copies rank 0's weights."""
+    counter = {"bytes": 0, "steps": 0}
+    if not world.active:
+        return model, counter
+    from torch.distributed.algorithms.ddp_comm_hooks import default_hooks
+    from torch.nn.parallel import DistributedDataParallel
+
+    check_same(world, list(model.state_dict().values()), "the model (its path pattern and initial weights)")
+    ddp = DistributedDataParallel(model, forward_sync_buffers=False)
+
+    def counting_allreduce(state, bucket):
+        counter["bytes"] += bucket.buffer().numel() * bucket.buffer().element_size()
+        if bucket.is_last():
+            counter["steps"] += 1
+        return default_hooks.allreduce_hook(None, bucket)
+
+    ddp.register_comm_hook(None, counting_allreduce)
+    return ddp, counter
+
+
+def _train(model, train_set, test_set, config, out_dir, resume, model_config, dataset, world) -> dict:
     check_finite(train_set, "training")
     check_finite(test_set, "test")
     optimizer = make_optimizer(model, config)
@@ -297,12 +349,16 @@ def _train(model, train_set, test_set, config, out_dir, resume, model_config, da
         scheduler.load_state_dict(checkpoint["scheduler_state"])
         history, start_epoch = checkpoint["history"], checkpoint["epoch"]
     summary = model_summary(model)
+    net, comm = _data_parallel(model, world)
     metrics = {}
     for epoch in range(start_epoch, config.epochs):
         t0 = time.perf_counter()
-        train_loss = _train_epoch(model, optimizer, scheduler, train_set, config, epoch, config.progress)
+        train_loss, examples = _train_epoch(
+            net, optimizer, scheduler, train_set, config, epoch, config.progress, world
+        )
         seconds = time.perf_counter() - t0
-        result = evaluate(model, test_set, config.eval_batch_size)
+        rates = world.all_gather_floats(examples / seconds)
+        result = evaluate(model, test_set, config.eval_batch_size, world)
         history.append(
             {
                 "epoch": epoch + 1,
@@ -310,11 +366,14 @@ def _train(model, train_set, test_set, config, out_dir, resume, model_config, da
                 "test_loss": result["loss"],
                 "test_accuracy": result["accuracy"],
                 "seconds": seconds,
+                "world_size": world.size,
+                "rank_examples_per_second": rates,
+                "allreduce_bytes_per_step": comm["bytes"] / max(comm["steps"], 1),
             }
         )
         metrics = _metrics(history, summary, config, model_config, dataset)
         check_finite_weights(model, epoch + 1)
-        if out_dir is not None:
+        if out_dir is not None and world.is_main:
             save_checkpoint(
                 ckpt_path,
                 model,
@@ -328,7 +387,7 @@ def _train(model, train_set, test_set, config, out_dir, resume, model_config, da
             )
             atomic_write_json(metrics, out_dir / "metrics.json")
     if not metrics:
-        result = evaluate(model, test_set, config.eval_batch_size)
+        result = evaluate(model, test_set, config.eval_batch_size, world)
         metrics = _metrics(history, summary, config, model_config, dataset, result)
     return metrics
 
@@ -350,6 +409,9 @@ def _metrics(history, summary, config, model_config, dataset, final=None) -> dic
         "sizes": list(model_config.get("sizes", [])),
         "dataset": dataset,
         "train_config": dataclasses.asdict(config),
+        "world_size": last.get("world_size", 1),
+        "rank_examples_per_second": last.get("rank_examples_per_second"),
+        "allreduce_bytes_per_step": last.get("allreduce_bytes_per_step", 0),
         "layers": summary["layers"],
         "history": history,
     }

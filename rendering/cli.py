@@ -4,11 +4,20 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+import tempfile
 import time
 from pathlib import Path
 
-from mcnn.cli_args import add_default_argument, command_line, int_tuple, seed_arg
+from mcnn.cli_args import (
+    add_default_argument,
+    add_distributed_arguments,
+    command_line,
+    int_tuple,
+    run_ranks,
+    seed_arg,
+)
 from mcnn.files import atomic_open, atomic_write_json, locked_output_dir
 
 
@@ -61,6 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     r.add_argument("--no-progress", action="store_true")
     r.add_argument("--out", required=True, help="the .exr file; the .png and .json go beside it")
+    add_distributed_arguments(r)
     d = sub.add_parser("denoise", help="denoise an EXR render with its albedo and normal AOVs (ONNX Runtime)")
     d.set_defaults(func=cmd_denoise)
     d.add_argument("--model", default=None, help="denoiser .onnx (default: the model shipped with mcnn)")
@@ -181,9 +191,8 @@ def _check_writable_parent(out: Path) -> None:
         raise ValueError(f"--out {out}: is a directory; give a .exr file name")
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
-        probe = out.parent / f".{out.name}.probe"
-        probe.write_bytes(b"")
-        probe.unlink()
+        with tempfile.NamedTemporaryFile(dir=out.parent, prefix=f".{out.name}.", suffix=".probe"):
+            pass  # a unique name: ranks of one run probe the same folder at once
     except OSError as err:
         raise ValueError(
             f"--out {out}: cannot write into {out.parent} ({err.strerror}); choose another"
@@ -191,6 +200,13 @@ def _check_writable_parent(out: Path) -> None:
 
 
 def cmd_render(args) -> int:
+    from mcnn.distributed import process_group
+
+    with process_group(args.timeout, args.threads) as world:
+        return _render(args, world)
+
+
+def _render(args, world) -> int:
     from .film import write_exr, write_png
     from .integrator import RenderSettings, render, train_guide
 
@@ -218,10 +234,14 @@ def cmd_render(args) -> int:
 
         guide = QGuide.for_scene(scene, **_guide_options(args))
         if args.guide_training_spp:
-            training = train_guide(scene, settings, guide, args.guide_training_spp, not args.no_progress)
+            training = train_guide(
+                scene, settings, guide, args.guide_training_spp, not args.no_progress, world=world
+            )
     elif args.guide_training_spp:
         raise ValueError("--guide-training-spp needs --guiding q-learning")
-    result = render(scene, settings, progress=not args.no_progress, guide=guide)
+    result = render(scene, settings, progress=not args.no_progress, guide=guide, world=world)
+    if not world.is_main:  # rank 0 writes the image
+        return 0
     if training is not None:
         result.stats["guiding"]["training"] = training
     write_exr(out, result.image)
@@ -361,9 +381,13 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     args.command_line = command_line("mcnn-render", argv)
     try:
+        if getattr(args, "nproc", None) is not None and (status := run_ranks(args, argv, main)) is not None:
+            return status
         return args.func(args)
     except (ValueError, OSError, RuntimeError) as err:  # bad input, a full disk; programming errors propagate
-        print(f"mcnn-render {args.command}: error: {err}", file=sys.stderr)
+        rank = os.environ.get("RANK")
+        where = f" (rank {rank})" if rank is not None and os.environ.get("WORLD_SIZE", "1") != "1" else ""
+        print(f"mcnn-render {args.command}: error{where}: {err}", file=sys.stderr)
         return 2
 
 

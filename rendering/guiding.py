@@ -258,6 +258,45 @@ class QGuide:
         v[hit] += count[hit]
         self._refresh()
 
+    # -- across ranks --------------------------------------------------------------
+    def snapshot(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(sorted keys, Q, visits) in key order: the state a round of learning starts from."""
+        return self.keys.clone(), self.Q[self.slots].clone(), self.visits[self.slots].clone()
+
+    def merge(self, world, base: tuple[torch.Tensor, torch.Tensor, torch.Tensor]) -> None:
+        """Combine what every rank learnt since ``base`` (its ``snapshot``, the same on
+        every rank) into one guide, identical on every rank.
+
+        Cells: the union of the ranks' cells, in key order. Running means (alpha =
+        1 / (1 + visits)): Q v (the sum of targets) and v are additive, so
+        S = S_base + sum_r (S_r - S_base), v likewise, and Q = S / v: exactly the running
+        mean of every rank's targets. Constant alpha: Q = Q_base + sum_r (Q_r - Q_base).
+        """
+        base_keys, base_q, base_v = base
+        keys, q, v = self.snapshot()
+        pos = torch.searchsorted(keys, base_keys)  # cells are never removed: base keys are a subset
+        q_base, v_base = torch.zeros_like(q), torch.zeros_like(v)
+        q_base[pos], v_base[pos] = base_q, base_v
+        additive = self.constant_alpha is None
+        delta_v = v - v_base
+        delta = (q * v - q_base * v_base) if additive else (q - q_base)
+        every_keys = _all_gather_rows(world, keys[:, None])
+        every_delta = _all_gather_rows(world, torch.cat([delta, delta_v], 1))
+        union = torch.unique(torch.cat([base_keys, *[k[:, 0] for k in every_keys]]))
+        S = torch.zeros(union.numel(), self.n, dtype=torch.float64)
+        V = torch.zeros_like(S)
+        at = torch.searchsorted(union, base_keys)
+        S[at] = base_q * base_v if additive else base_q
+        V[at] = base_v
+        for k, d in zip(every_keys, every_delta):  # rank order: the same sums on every rank
+            at = torch.searchsorted(union, k[:, 0])
+            S.index_add_(0, at, d[:, : self.n])
+            V.index_add_(0, at, d[:, self.n :])
+        self.keys, self.slots = union, torch.arange(union.numel())
+        self.Q = torch.where(V > 0, S / V.clamp(min=1e-300), 0.0) if additive else S
+        self.visits = V
+        self._refresh()
+
     def stats(self) -> dict:
         return {
             "cells": int(self.Q.shape[0]),
@@ -273,3 +312,17 @@ class QGuide:
             "beta": self.beta,
             "visits": int(self.visits.sum()),
         }
+
+
+def _all_gather_rows(world, rows: torch.Tensor) -> list[torch.Tensor]:
+    """Every rank's (m_r, k) tensor (m_r may differ between ranks), in rank order."""
+    import torch.distributed as dist
+
+    counts = [torch.zeros(1, dtype=torch.int64) for _ in range(world.size)]
+    dist.all_gather(counts, torch.tensor([rows.shape[0]], dtype=torch.int64))
+    most = max(int(c) for c in counts)
+    padded = torch.zeros(most, rows.shape[1], dtype=rows.dtype)
+    padded[: rows.shape[0]] = rows
+    out = [torch.zeros_like(padded) for _ in range(world.size)]
+    dist.all_gather(out, padded)
+    return [o[: int(c)] for o, c in zip(out, counts)]

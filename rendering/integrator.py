@@ -29,6 +29,8 @@ from dataclasses import dataclass
 import torch
 from tqdm.auto import tqdm
 
+from mcnn.distributed import World, current_world
+
 # hashed draws (Russian roulette, points inside guide patches) stay out of the QMC dimensions
 from mcnn.qmc import SALT_GUIDE_PATCH, SALT_GUIDE_TRAINING, SALT_ROULETTE, derive_seed, uniform_from_hash
 
@@ -281,15 +283,23 @@ class RenderResult:
     stats: dict
 
 
-def render(scene, settings: RenderSettings, progress: bool = False, guide=None) -> RenderResult:
+def render(
+    scene, settings: RenderSettings, progress: bool = False, guide=None, world: World | None = None
+) -> RenderResult:
     """Progressive render: ``spp`` passes over all pixels, each traced in wavefront chunks.
 
     Sums are float64; every chunk is checked for NaN/Inf before it reaches the film.
+    Across ranks (``world``, default the initialised process group): rank r traces the
+    passes (sample indices) r, r + size, ... in rounds of the same length on every
+    rank; the film sums and counters are all-reduced at the end, so the image equals
+    one process's up to the order of the float64 sums. A learning guide is merged
+    after every round (``QGuide.merge``), so every rank samples from the same guide.
     Stats: ``samples_per_second`` (camera paths), ``rays_per_second`` (camera and
     bounce rays, shadow rays not counted), ``zero_contribution_fraction`` (paths whose
     radiance is 0 in every channel), ``mean_path_length`` (surface hits after the
     first, per camera path).
     """
+    world = world or current_world()
     packed = prepare(scene)
     sampler = make_sampler(settings.sampler, settings.seed)
     pixels = settings.width * settings.height
@@ -300,13 +310,18 @@ def render(scene, settings: RenderSettings, progress: bool = False, guide=None) 
     t0 = time.perf_counter()
     # a wavefront holds whole passes when the image is small, else a slice of one pass
     per_chunk = max(1, settings.wavefront // pixels)
-    with tqdm(total=settings.spp, desc="passes", disable=not progress) as bar:
-        for first in range(0, settings.spp, per_chunk):
-            passes = min(per_chunk, settings.spp - first)
-            for start in range(0, pixels, settings.wavefront):
+    mine = torch.arange(world.rank, settings.spp, world.size)  # this rank's sample indices
+    rounds = math.ceil(math.ceil(settings.spp / world.size) / per_chunk)  # the same on every rank
+    merging = guide is not None and guide.learning and world.active
+    with tqdm(total=settings.spp, desc="passes", disable=not (progress and world.is_main)) as bar:
+        for first in range(0, rounds * per_chunk, per_chunk):
+            ids = mine[first : first + per_chunk]
+            passes = ids.numel()
+            base = guide.snapshot() if merging else None
+            for start in range(0, pixels if passes else 0, settings.wavefront):
                 stop = min(start + settings.wavefront, pixels)
                 pixel = torch.arange(start, stop).repeat(passes)
-                sample = torch.arange(first, first + passes).repeat_interleave(stop - start)
+                sample = ids.repeat_interleave(stop - start)
                 out = trace(scene, packed, settings, pixel, sample, sampler, guide)
                 finite = torch.isfinite(out["L"]).all(1)
                 if not finite.all():
@@ -320,7 +335,13 @@ def render(scene, settings: RenderSettings, progress: bool = False, guide=None) 
                 normal.index_add_(0, pixel, out["normal"])
                 zero += int((out["L"].max(dim=1).values <= 0).sum())
                 segments += int(out["length"].sum())
-            bar.update(passes)
+            if merging:
+                guide.merge(world, base)
+            bar.update(min(passes * world.size, settings.spp - bar.n))
+    if world.active:
+        for film in (total, albedo, normal):
+            world.all_reduce(film)
+        zero, segments = (int(v) for v in world.all_reduce(torch.tensor([zero, segments], dtype=torch.int64)))
     seconds = time.perf_counter() - t0
     paths = pixels * settings.spp
     rays = paths + segments  # camera rays plus one ray per bounce (shadow rays not counted)
@@ -339,6 +360,7 @@ def render(scene, settings: RenderSettings, progress: bool = False, guide=None) 
         "strategy": settings.strategy,
         "sampler": settings.sampler,
         "seed": settings.seed,
+        "world_size": world.size,
         "guiding": None if guide is None else {"method": "q-learning", **guide.stats()},
     }
     return RenderResult(
@@ -349,7 +371,9 @@ def render(scene, settings: RenderSettings, progress: bool = False, guide=None) 
     )
 
 
-def train_guide(scene, settings: RenderSettings, guide, spp: int, progress: bool = False) -> dict:
+def train_guide(
+    scene, settings: RenderSettings, guide, spp: int, progress: bool = False, world: World | None = None
+) -> dict:
     """Trace ``spp`` passes only to train ``guide``, then freeze it; returns their stats.
 
     The passes use their own seed (derived from ``settings.seed``), so the image
@@ -358,6 +382,6 @@ def train_guide(scene, settings: RenderSettings, guide, spp: int, progress: bool
     if spp < 1:
         raise ValueError(f"guide training spp={spp}: must be >= 1")
     training = dataclasses.replace(settings, spp=spp, seed=derive_seed(settings.seed, SALT_GUIDE_TRAINING))
-    stats = render(scene, training, progress=progress, guide=guide).stats
+    stats = render(scene, training, progress=progress, guide=guide, world=world).stats
     guide.learning = False
     return {"spp": stats["spp"], "seconds": stats["seconds"]}
