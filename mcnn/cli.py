@@ -196,6 +196,20 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--out", default="benchmarks")
     i.add_argument("--no-progress", action="store_true")
 
+    pr = bench.add_parser("processes", help="training and rendering throughput against process count")
+    pr.set_defaults(func=cmd_bench_processes)
+    pr.add_argument("--nproc", type=int, default=2, help="processes of the multi-process runs (default 2)")
+    pr.add_argument("--repeats", type=int, default=2, help="runs of every configuration; the fastest is kept")
+    pr.add_argument(
+        "--train-args", default=None, help="arguments of mcnn train (default: Fashion-MNIST, 2 epochs)"
+    )
+    pr.add_argument(
+        "--render-args",
+        default=None,
+        help="arguments of mcnn-render render (default: Cornell box 128x128, 32 spp)",
+    )
+    pr.add_argument("--out", default="benchmarks")
+
     sc = bench.add_parser("scaling", help="dense vs path nets over hidden widths")
     sc.set_defaults(func=cmd_bench_scaling)
     _add_data_args(sc)
@@ -505,6 +519,24 @@ def cmd_bench_inference(args) -> int:
     return 0
 
 
+def cmd_bench_processes(args) -> int:
+    import shlex
+
+    from .bench.processes import processes_benchmark
+
+    result = processes_benchmark(
+        nproc=args.nproc,
+        train_args=shlex.split(args.train_args) if args.train_args else None,
+        render_args=shlex.split(args.render_args) if args.render_args else None,
+        repeats=args.repeats,
+        out_dir=args.out,
+        command=args.command_line,
+    )
+    print(json.dumps(result["summary"], indent=1))
+    print(f"wrote {args.out}/processes.{{json,csv,png}}")
+    return 0
+
+
 def cmd_bench_scaling(args) -> int:
     from .bench.scaling import scaling_benchmark
 
@@ -553,7 +585,7 @@ def main(argv=None) -> int:
     args.command_line = command_line("mcnn", argv)
     warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta state")
     try:
-        if getattr(args, "nproc", None) is not None and (status := run_ranks(args, argv, main)) is not None:
+        if getattr(args, "distributed", False) and (status := run_ranks(args, argv, main)) is not None:
             return status
         return args.func(args)
     except (ValueError, OSError, RuntimeError) as err:  # bad input, a full disk; programming errors propagate

@@ -92,6 +92,7 @@ def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
     """--nproc, --timeout and --threads of a command that runs across processes."""
     from mcnn.distributed import DEFAULT_TIMEOUT
 
+    p.set_defaults(distributed=True)  # main() starts the ranks (run_ranks) before the command runs
     p.add_argument(
         "--nproc",
         type=positive_int,

@@ -105,6 +105,8 @@ def process_group(timeout: float = DEFAULT_TIMEOUT, threads: int | None = None):
     on this machine, LOCAL_WORLD_SIZE of them).
     """
     size = _env_int("WORLD_SIZE", 1)
+    if threads is not None:
+        torch.set_num_threads(int(threads))
     if size <= 1 or (dist.is_initialized()):
         yield current_world()
         return

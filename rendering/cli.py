@@ -381,7 +381,7 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     args.command_line = command_line("mcnn-render", argv)
     try:
-        if getattr(args, "nproc", None) is not None and (status := run_ranks(args, argv, main)) is not None:
+        if getattr(args, "distributed", False) and (status := run_ranks(args, argv, main)) is not None:
             return status
         return args.func(args)
     except (ValueError, OSError, RuntimeError) as err:  # bad input, a full disk; programming errors propagate
