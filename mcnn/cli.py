@@ -180,6 +180,18 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--architectures", type=_str_list, default=["mlp-784-300-300-10", "lenet-300-100", "lenet5"]
     )
+    s.add_argument(
+        "--calibrated-samplers",
+        type=_str_list,
+        default=["stratified", "sobol"],
+        help="samplers also run with calibration (|w| x input RMS importance); '' for none",
+    )
+    s.add_argument(
+        "--seeds",
+        type=_int_list,
+        default=[0, 1, 2],
+        help="sampling seeds of the stochastic methods (default 0,1,2)",
+    )
     s.add_argument("--method", default="walk", choices=("walk", "per-neuron"))
     s.add_argument("--epochs", type=int, default=10, help="dense training epochs per architecture")
     s.add_argument("--finetune-epochs", type=int, default=1)
@@ -458,10 +470,12 @@ def cmd_bench_sampling(args) -> int:
         architectures=args.architectures,
         fractions=args.fractions,
         samplers=args.samplers,
+        calibrated_samplers=args.calibrated_samplers,
         method=args.method,
         epochs=args.epochs,
         finetune_epochs=args.finetune_epochs,
         seed=args.seed,
+        seeds=args.seeds,
         out_dir=args.out,
         progress=not args.no_progress,
         command=args.command_line,

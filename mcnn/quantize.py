@@ -16,12 +16,14 @@
 from __future__ import annotations
 
 import copy
+import math
 
 import torch
 from torch import nn
 from torch.nn.utils import prune
 
 from .layers import MLP, EdgeLinear, PathLinear, SparseLinear
+from .layers import layer_nnz as layer_nnz_of
 from .sampling import DEFAULT_CHUNK, SampledLayer, sample_network
 from .topology import EdgeSet
 
@@ -319,6 +321,68 @@ def magnitude_prune(model: nn.Module, layer_nnz: list[int]) -> nn.Module:
         prune.remove(linear, "weight")
         layers.append(PathLinear.from_dense(linear.weight.detach(), linear.bias))
     return _with_fc_layers(model, layers)
+
+
+def prune_int8(model: nn.Module, layer_nnz: list[int]) -> nn.Module:
+    """Magnitude pruning to ``layer_nnz``, then int8 levels with one symmetric scale per
+    neuron (s_j = max |w_j| / 127, level = round(w / s_j)): what a user of torch's pruning
+    and quantization tools would ship. Returned as QuantizedLinear layers, so the same
+    scale-only fine-tune applies."""
+    pruned = magnitude_prune(model, layer_nnz)
+    layers = []
+    for layer, b in zip(fc_layers(pruned), dense_weights(model)[1]):
+        w = layer.weight.detach().double()
+        peak = torch.zeros(layer.out_features, dtype=torch.float64).scatter_reduce_(
+            0, layer.rows, w.abs(), reduce="amax"
+        )
+        scale = torch.where(peak > 0, peak / 127.0, torch.ones_like(peak))
+        levels = torch.round(w / scale[layer.rows]).long().clamp(-127, 127)
+        layers.append(
+            QuantizedLinear(layer.in_features, layer.out_features, layer.edge_set(), levels, scale, b)
+        )
+    return _with_fc_layers(model, layers)
+
+
+def activation_prune(model: nn.Module, layer_nnz: list[int], input_rms: list[torch.Tensor]) -> nn.Module:
+    """Activation-aware pruning (Sun et al. 2023, "Wanda"): keep the weights of largest
+    |w_ji| ||x_i|| in every output row (the same count per row, ``layer_nnz[l]`` in all),
+    values unchanged; ``input_rms[l]`` (in,) is the RMS of layer l's inputs over a
+    calibration batch (``mcnn.convert.input_rms``)."""
+    weights, biases = dense_weights(model)
+    layers = []
+    for w, b, keep, r in zip(weights, biases, layer_nnz, input_rms):
+        out, n_in = w.shape
+        per_row = torch.full((out,), keep // out, dtype=torch.int64) + (torch.arange(out) < keep % out).long()
+        order = torch.argsort((w.abs().double() * r.double()[None, :]), dim=1, descending=True)
+        mask = torch.arange(n_in)[None, :] < per_row[:, None]  # the top per_row[j] of row j
+        kept = torch.zeros_like(w, dtype=torch.bool).scatter_(1, order, mask)
+        layers.append(PathLinear.from_dense(torch.where(kept, w, torch.zeros_like(w)), b))
+    return _with_fc_layers(model, layers)
+
+
+def packed_bytes(model: nn.Module) -> int:
+    """Bytes of the fully connected layers stored packed, the unit compression is paid in.
+
+    Per layer: a CSR pattern (ceil(log2 in) bits per nonzero column index and a 32-bit
+    row pointer per row; none for a dense layer), the values (32 bits each for float
+    weights; for integer levels ceil(log2(2 max |m_j| + 1)) bits each, row j's width, plus
+    a 32-bit scale per row and per input where there is one), and 32-bit biases.
+    """
+    total_bits = 0
+    for layer in fc_layers(model):
+        n_in, n_out = layer.in_features, layer.out_features
+        bias_bits = 0 if layer.bias is None else 32 * n_out
+        if isinstance(layer, QuantizedLinear):
+            value_bits = float(layer.value_bits()[layer.rows].sum()) + 32 * n_out
+            value_bits += 0 if layer.input_scale is None else 32 * n_in
+        else:
+            value_bits = 32 * layer_nnz_of(layer)
+        dense = layer_nnz_of(layer) == n_in * n_out and not isinstance(layer, QuantizedLinear)
+        index_bits = (
+            0 if dense else layer_nnz_of(layer) * max(1, math.ceil(math.log2(n_in))) + 32 * (n_out + 1)
+        )
+        total_bits += value_bits + index_bits + bias_bits
+    return int(math.ceil(total_bits / 8))
 
 
 def ternarize_twn(

@@ -53,6 +53,13 @@ def build_parser() -> argparse.ArgumentParser:
     add_default_argument(r, "--rr-depth", RenderSettings, help="bounces before Russian roulette")
     add_default_argument(r, "--seed", RenderSettings, type=seed_arg)
     add_default_argument(r, "--wavefront", RenderSettings, help="camera paths traced at once")
+    add_default_argument(
+        r,
+        "--core",
+        RenderSettings,
+        choices=("auto", "numba", "torch"),
+        help="tracer core: numba (compiled, unguided), torch (the reference; guides), auto",
+    )
     r.add_argument("--aovs", action="store_true", help="also write OUT.albedo.exr and OUT.normal.exr")
     r.add_argument(
         "--guiding",
@@ -106,6 +113,14 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--size", type=int, default=64, help="image width and height")
     c.add_argument("--spp", default="1,4,16,64,256")
     c.add_argument("--reference-spp", type=int, default=4096)
+    c.add_argument(
+        "--no-peer", action="store_true", help="skip Mitsuba, BVH, guiding-overhead and memory rows"
+    )
+    c.add_argument("--peer-size", type=int, default=256)
+    c.add_argument("--peer-spp", default="4,16,64")
+    c.add_argument("--peer-reference-spp", type=int, default=2048)
+    c.add_argument("--memory-size", type=int, default=1024, help="image side of the memory check (0: skip)")
+    c.add_argument("--memory-spp", type=int, default=256)
     c.add_argument("--out", default="benchmarks")
     c.add_argument("--no-progress", action="store_true")
     g = b.add_parser("guiding", help="Q-guided vs BSDF+NEE (MIS): equal-spp and equal-time RMSE")
@@ -220,6 +235,7 @@ def _render(args, world) -> int:
         sampler=args.sampler,
         seed=args.seed,
         wavefront=args.wavefront,
+        core=args.core,
     )
     out = Path(args.out)
     if out.suffix.lower() != ".exr":
@@ -272,8 +288,16 @@ def cmd_bench_convergence(args) -> int:
         out_dir=args.out,
         progress=not args.no_progress,
         command=args.command_line,
+        peer=not args.no_peer,
+        peer_size=args.peer_size,
+        peer_spps=[int(s) for s in args.peer_spp.split(",") if s],
+        peer_reference_spp=args.peer_reference_spp,
+        memory_size=args.memory_size,
+        memory_spp=args.memory_spp,
     )
-    print(json.dumps(result["summary"], indent=1))
+    print(json.dumps({k: result.get(k) for k in ("summary", "bvh", "guiding_overhead", "memory")}, indent=1))
+    if "peer" in result:
+        print(json.dumps(result["peer"]["summary"], indent=1))
     print(f"wrote {args.out}/render_convergence.{{json,png}}")
     return 0
 

@@ -38,6 +38,27 @@ from .geometry import add_quad_frames, intersect, occluded
 from .sampler import make_sampler
 
 STRATEGIES = ("mis", "nee", "bsdf")
+CORES = ("auto", "numba", "torch")
+
+
+def numba_available() -> bool:
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def resolve_core(settings, guide) -> str:
+    """The core a render runs on: numba for unguided tracing when numba is installed (and
+    the guide is None: guides run on the torch core), else torch."""
+    if settings.core == "torch" or (settings.core == "auto" and (guide is not None or not numba_available())):
+        return "torch"
+    if guide is not None:
+        raise ValueError("core='numba' traces unguided paths only; guided tracing runs on core='torch'")
+    if not numba_available():
+        raise ValueError("core='numba' needs numba (pip install numba); or use core='torch'")
+    return "numba"
 
 
 @dataclass
@@ -51,6 +72,7 @@ class RenderSettings:
     sampler: str = "sobol"  # "sobol" or "independent"
     seed: int = 0
     wavefront: int = 1 << 17  # camera paths traced together (bounds memory)
+    core: str = "auto"  # "numba" (compiled, rendering.kernel), "torch" (trace), "auto": numba unguided
 
     def __post_init__(self):
         for name in ("width", "height", "spp", "wavefront"):
@@ -60,6 +82,8 @@ class RenderSettings:
             raise ValueError(f"max_depth={self.max_depth}, rr_depth={self.rr_depth}: must be >= 0")
         if self.strategy not in STRATEGIES:
             raise ValueError(f"strategy={self.strategy!r}: expected one of {', '.join(STRATEGIES)}")
+        if self.core not in CORES:
+            raise ValueError(f"core={self.core!r}: expected one of {', '.join(CORES)}")
 
 
 def orthonormal_basis(n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -301,6 +325,15 @@ def render(
     """
     world = world or current_world()
     packed = prepare(scene)
+    core = resolve_core(settings, guide)
+    compiled = None
+    if core == "numba":
+        import numba
+
+        from .kernel import compiled_scene
+
+        compiled = compiled_scene(scene, packed)
+        numba.set_num_threads(min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))
     sampler = make_sampler(settings.sampler, settings.seed)
     pixels = settings.width * settings.height
     total = torch.zeros(pixels, 3, dtype=torch.float64)
@@ -318,7 +351,13 @@ def render(
             ids = mine[first : first + per_chunk]
             passes = ids.numel()
             base = guide.snapshot() if merging else None
-            for start in range(0, pixels if passes else 0, settings.wavefront):
+            for start in range(0, pixels if passes and core == "numba" else 0, settings.wavefront):
+                stop = min(start + settings.wavefront, pixels)
+                zero_, segments_ = _trace_compiled(
+                    compiled, settings, start, stop, ids, (total, albedo, normal)
+                )
+                zero, segments = zero + zero_, segments + segments_
+            for start in range(0, pixels if passes and core == "torch" else 0, settings.wavefront):
                 stop = min(start + settings.wavefront, pixels)
                 pixel = torch.arange(start, stop).repeat(passes)
                 sample = ids.repeat_interleave(stop - start)
@@ -361,6 +400,8 @@ def render(
         "sampler": settings.sampler,
         "seed": settings.seed,
         "world_size": world.size,
+        "core": core,
+        "compile_seconds": _compile_seconds() if core == "numba" else None,
         "guiding": None if guide is None else {"method": "q-learning", **guide.stats()},
     }
     return RenderResult(
@@ -369,6 +410,28 @@ def render(
         normal.reshape(shape),
         stats,
     )
+
+
+def _trace_compiled(compiled, settings, start, stop, ids, films) -> tuple[int, int]:
+    """Pixels [start, stop) x samples ``ids`` on the compiled core, added into ``films``."""
+    from .kernel import trace_pixels
+
+    out = trace_pixels(compiled, settings, torch.arange(start, stop).numpy(), ids.numpy())
+    finite = torch.isfinite(torch.from_numpy(out["L"])).all(1)
+    if not finite.all():
+        bad = start + int(torch.nonzero(~finite)[0])
+        raise RuntimeError(
+            f"non-finite radiance at pixel {bad} (row {bad // settings.width}, column {bad % settings.width})"
+        )
+    for film, key in zip(films, ("L", "albedo", "normal")):
+        film[start:stop] += torch.from_numpy(out[key])
+    return int(out["zero"].sum()), int(out["segments"].sum())
+
+
+def _compile_seconds():
+    from .kernel import compile_seconds
+
+    return compile_seconds()
 
 
 def train_guide(

@@ -13,6 +13,10 @@
   light reaches what the camera sees only through that slit.
 * ``furnace``: a closed cube of albedo 0.5 whose every face also emits Le = 1; the
   radiance is Le / (1 - rho) = 2 everywhere (the analytic test).
+* ``boxes``: the Cornell box's room and light with its two boxes replaced by a 10 x 10
+  grid of white boxes on the floor (half-width 0.07, heights 0.05-0.32 by a fixed
+  pattern): 606 quads, the scene that shows the BVH (time per sample against the
+  Cornell box's 18 quads).
 """
 
 from __future__ import annotations
@@ -104,6 +108,25 @@ def _occluded() -> dict:
     return d
 
 
+def _boxes() -> dict:
+    d = copy.deepcopy(CORNELL_BOX)
+    d["name"] = "boxes"
+    d["shapes"] = [s for s in d["shapes"] if s["type"] != "cube"]
+    half = 0.07
+    for i in range(10):
+        for j in range(10):
+            height = 0.05 + 0.03 * ((3 * i + 7 * j) % 10)
+            x, z = -0.81 + 0.18 * i, -0.81 + 0.18 * j
+            d["shapes"].append(
+                {
+                    "type": "cube",
+                    "material": "white",
+                    "to_world": [[half, 0, 0, x], [0, height / 2, 0, -1 + height / 2], [0, 0, half, z]],
+                }
+            )
+    return d
+
+
 FURNACE = {
     "name": "furnace",
     "materials": {"glow": {"reflectance": [0.5, 0.5, 0.5], "emission": [1.0, 1.0, 1.0]}},
@@ -119,7 +142,12 @@ FURNACE = {
     "camera": {"origin": [0, 0, 0.5], "target": [0, 0, -1], "up": [0, 1, 0], "vfov_degrees": 60.0},
 }
 
-BUILTIN = {"cornell-box": lambda: CORNELL_BOX, "occluded": _occluded, "furnace": lambda: FURNACE}
+BUILTIN = {
+    "cornell-box": lambda: CORNELL_BOX,
+    "occluded": _occluded,
+    "furnace": lambda: FURNACE,
+    "boxes": _boxes,
+}
 
 
 def builtin_scene(name: str) -> Scene:

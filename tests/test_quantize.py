@@ -197,14 +197,38 @@ def test_sampling_benchmark_writes_outputs(tmp_path):
         architectures=("lenet-300-100", "lenet5"),
         fractions=(0.3,),
         samplers=("stratified", "sobol"),
+        calibrated_samplers=("stratified",),
+        seeds=(0, 1),
         epochs=1,
         out_dir=tmp_path,
         progress=False,
     )
     methods = {(r["architecture"], r["method"], r["finetuned"]) for r in result["rows"]}
     assert ("lenet5", "sampling-sobol", True) in methods
-    assert ("lenet-300-100", "magnitude-prune", False) in methods
+    assert ("lenet5", "sampling-stratified-calibrated", False) in methods
+    for baseline in ("magnitude-prune", "magnitude-prune-int8", "activation-prune", "twn"):
+        assert ("lenet-300-100", baseline, False) in methods
     assert ("lenet-300-100", "twn-delta-0.7", False) in methods
+    rows = result["rows"]
+    assert {r["seed"] for r in rows if r["method"] == "sampling-sobol"} == {0, 1}
+    # equal nnz: every baseline keeps the nnz of the first sampled variant at seed 0
+    first = next(
+        r for r in rows if r["architecture"] == "lenet-300-100" and r["method"] == "sampling-stratified"
+    )
+    for r in rows:
+        if r["architecture"] == "lenet-300-100" and r["method"] in (
+            "magnitude-prune",
+            "twn",
+            "activation-prune",
+        ):
+            assert r["nnz"] == first["nnz"]
+    # equal bytes: pruning + int8 fits in the sampled model's bytes, so keeps fewer weights
+    equal = next(
+        r for r in rows if r["architecture"] == "lenet-300-100" and r["method"].endswith("equal-bytes")
+    )
+    assert equal["bytes"] <= first["bytes"] and equal["nnz"] < first["nnz"]
+    summary = result["summary"]["lenet-300-100"]["0.3"]
+    assert summary["best_sampling"].startswith("sampling-") and "twn_accuracy" in summary
     assert all(0 < r["seconds"] < 60 for r in result["rows"])  # measured, per method
     assert (tmp_path / "sampling.png").read_bytes()[:4] == b"\x89PNG"
     assert (tmp_path / "sampling.csv").read_text().startswith("architecture,method")

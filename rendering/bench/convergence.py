@@ -23,7 +23,16 @@ def convergence_benchmark(
     out_dir="benchmarks",
     progress: bool = True,
     command: str = "",
+    peer: bool = True,
+    peer_size: int = 256,
+    peer_spps=(4, 16, 64),
+    peer_reference_spp: int = 2048,
+    memory_size: int = 1024,
+    memory_spp: int = 256,
 ) -> dict:
+    """RMSE against spp and time per sampler and strategy; with ``peer``, the tracer
+    against Mitsuba 3 (when installed), its BVH, guiding overhead and peak memory
+    (``rendering.bench.tracer``)."""
     check_benchmark_args(scenes, size, spps, reference_spp)
     rows = []
     for scene in scenes:
@@ -84,9 +93,45 @@ def convergence_benchmark(
     }
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    if peer:
+        from . import tracer
+
+        peer_rows, peer_summary = tracer.peer_comparison(
+            peer_size, peer_spps, peer_reference_spp, progress=progress
+        )
+        result["peer"] = {"rows": peer_rows, "summary": peer_summary}
+        result["bvh"] = tracer.bvh_scaling(peer_size)
+        result["guiding_overhead"] = tracer.guiding_overhead()
+        if memory_size:
+            result["memory"] = tracer.peak_memory(memory_size, memory_spp)
+        _plot_peer(peer_rows, out_dir / "render_peer.png")
     atomic_write_json(result, out_dir / "render_convergence.json")
     _plot(rows, scenes, out_dir / "render_convergence.png")
     return result
+
+
+def _plot_peer(rows, path: Path) -> None:
+    plt = pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for name in dict.fromkeys(r["renderer"] for r in rows):
+        mine = sorted((r for r in rows if r["renderer"] == name), key=lambda r: r["spp"])
+        axes[0].plot([r["seconds"] for r in mine], [r["rmse"] for r in mine], marker="o", label=name)
+        axes[1].plot(
+            [r["spp"] for r in mine], [r["samples_per_second"] / 1e6 for r in mine], marker="o", label=name
+        )
+    axes[0].set_xscale("log")
+    axes[0].set_yscale("log")
+    axes[0].set_xlabel("seconds")
+    axes[0].set_ylabel("RMSE vs reference")
+    axes[1].set_xscale("log")
+    axes[1].set_xlabel("samples per pixel")
+    axes[1].set_ylabel("M samples / s")
+    for ax in axes:
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=7)
+    fig.suptitle("Cornell box 256x256, Mitsuba max_depth 8 (ours 7): mcnn against Mitsuba 3 LLVM")
+    atomic_save_figure(fig, path)
+    plt.close(fig)
 
 
 def _plot(rows, scenes, path: Path) -> None:

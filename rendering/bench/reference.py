@@ -13,14 +13,19 @@ from ..integrator import RenderSettings, render
 from ..scenes import builtin_scene
 
 
-def reference_image(scene: str, size: int, spp: int, progress: bool) -> np.ndarray:
-    """MIS, independent sampler, seed 12345, cached in $XDG_CACHE_HOME/mcnn/render."""
-    path = Path(cache_dir()) / "render" / f"{scene}-{size}x{size}-{spp}spp-reference.exr"
+def reference_image(
+    scene: str, size: int, spp: int, progress: bool, max_depth: int | None = None
+) -> np.ndarray:
+    """MIS, independent sampler, seed 12345, cached in $XDG_CACHE_HOME/mcnn/render
+    (``max_depth``: RenderSettings' default unless given)."""
+    depth = "" if max_depth is None else f"-depth{max_depth}"
+    path = Path(cache_dir()) / "render" / f"{scene}-{size}x{size}-{spp}spp{depth}-reference.exr"
     if path.is_file():
         return read_exr(path)
+    extra = {} if max_depth is None else {"max_depth": max_depth}
     result = render(
         builtin_scene(scene),
-        RenderSettings(width=size, height=size, spp=spp, sampler="independent", seed=12345),
+        RenderSettings(width=size, height=size, spp=spp, sampler="independent", seed=12345, **extra),
         progress=progress,
     )
     write_exr(path, result.image)

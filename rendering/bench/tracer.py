@@ -1,0 +1,144 @@
+"""The tracer against its peer and against itself, for ``mcnn-render bench convergence``.
+
+* Peer: the Cornell box at ``size`` x ``size`` and Mitsuba's ``max_depth`` 8 (our
+  ``max_depth`` 7): samples/s and RMSE against one reference (ours, high spp, the same
+  depth) for our compiled core, our torch core and Mitsuba 3 LLVM (independent and
+  low-discrepancy samplers) when installed, in the same run. Every timed render is
+  preceded by an untimed one of the same spp (JIT compilation and kernel caches warm
+  in both renderers); our first-call compile time is reported separately.
+  Equal-time RMSE: each renderer's RMSE at the time our core takes for the largest
+  spp, interpolated on its log-log RMSE-time line.
+* BVH: time per sample of the ``boxes`` scene (606 quads) against the Cornell box's
+  (18 quads).
+* Guiding: time per sample of a learning Q-guide (torch core) against unguided tracing
+  on the torch core and on the compiled one.
+* Memory: peak resident memory of ``mcnn-render render`` at 1024 x 1024, 256 spp (a
+  child process, its ru_maxrss).
+"""
+
+from __future__ import annotations
+
+import math
+import resource
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from mcnn.bench.common import loglog_slope
+
+from ..film import rmse
+from ..guiding import QGuide
+from ..integrator import RenderSettings, render
+from ..kernel import compile_seconds
+from ..scenes import builtin_scene
+from . import mitsuba_peer
+from .reference import reference_image
+
+
+def _ours(core: str, size: int, spp: int, max_depth: int, seed: int, scene: str = "cornell-box"):
+    settings = RenderSettings(width=size, height=size, spp=spp, max_depth=max_depth, seed=seed, core=core)
+    render(builtin_scene(scene), RenderSettings(**{**settings.__dict__, "spp": 1}))  # warm
+    result = render(builtin_scene(scene), settings)
+    return result.image.float().numpy(), result.stats["seconds"]
+
+
+def _equal_time_rmse(points: list[tuple[float, float]], seconds: float) -> float | None:
+    """RMSE at ``seconds`` on the log-log line through (seconds, rmse) points."""
+    pts = [(math.log(t), math.log(e)) for t, e in points if t > 0 and e > 0]
+    if len(pts) < 2:
+        return None
+    slope, intercept = np.polyfit([p[0] for p in pts], [p[1] for p in pts], 1)
+    return float(math.exp(intercept + slope * math.log(seconds)))
+
+
+def peer_comparison(
+    size=256, spps=(4, 16, 64), reference_spp=2048, max_depth=7, torch_max_spp=16, progress=False
+):
+    ref = reference_image("cornell-box", size, reference_spp, progress, max_depth=max_depth)
+    renderers = {"mcnn-numba": None, "mcnn-torch": None}
+    if mitsuba_peer.available():
+        renderers.update({"mitsuba-llvm-independent": "independent", "mitsuba-llvm-ldsampler": "ldsampler"})
+    rows = []
+    for name, mitsuba_sampler in renderers.items():
+        for spp in spps:
+            if name == "mcnn-torch" and spp > torch_max_spp:
+                continue
+            if mitsuba_sampler is None:
+                image, seconds = _ours(name.split("-")[1], size, spp, max_depth, seed=1)
+            else:
+                mitsuba_peer.render_cornell_box(size, spp, max_depth, seed=0, sampler=mitsuba_sampler)  # warm
+                image, seconds = mitsuba_peer.render_cornell_box(size, spp, max_depth, 1, mitsuba_sampler)
+            rows.append(
+                {
+                    "renderer": name,
+                    "spp": spp,
+                    "seconds": seconds,
+                    "samples_per_second": size * size * spp / seconds,
+                    "rmse": rmse(image, ref),
+                }
+            )
+    ours_time = max(r["seconds"] for r in rows if r["renderer"] == "mcnn-numba")
+    summary = {"size": size, "max_depth_ours": max_depth, "mitsuba_max_depth": max_depth + 1}
+    summary["mitsuba_version"] = mitsuba_peer.version()
+    summary["compile_seconds"] = compile_seconds()
+    for name in renderers:
+        mine = [r for r in rows if r["renderer"] == name]
+        top = max(mine, key=lambda r: r["spp"])
+        summary[name] = {
+            "samples_per_second_at_max_spp": top["samples_per_second"],
+            "max_spp": top["spp"],
+            "rmse_at_equal_time": _equal_time_rmse([(r["seconds"], r["rmse"]) for r in mine], ours_time),
+            "rmse_slope_vs_spp": loglog_slope([r["spp"] for r in mine], [r["rmse"] for r in mine]),
+        }
+    summary["equal_time_seconds"] = ours_time
+    return rows, summary
+
+
+def bvh_scaling(size=256, spp=16, max_depth=7) -> dict:
+    out = {}
+    for scene in ("cornell-box", "boxes"):
+        _, seconds = _ours("numba", size, spp, max_depth, seed=1, scene=scene)
+        out[scene] = {
+            "quads": len(builtin_scene(scene).quads),
+            "us_per_sample": 1e6 * seconds / (size * size * spp),
+        }
+    out["ratio"] = out["boxes"]["us_per_sample"] / out["cornell-box"]["us_per_sample"]
+    return out
+
+
+def guiding_overhead(size=64, spp=16) -> dict:
+    scene = builtin_scene("cornell-box")
+    out = {}
+    for name, core, guided in (
+        ("unguided-numba", "numba", False),
+        ("unguided-torch", "torch", False),
+        ("q-learning-torch", "torch", True),
+    ):  # noqa: E501
+        settings = RenderSettings(width=size, height=size, spp=spp, core=core)
+        guide = QGuide.for_scene(scene) if guided else None
+        result = render(scene, settings, guide=guide)
+        out[name] = {"us_per_sample": 1e6 * result.stats["seconds"] / (size * size * spp)}
+    out["guided_over_unguided_torch"] = (
+        out["q-learning-torch"]["us_per_sample"] / out["unguided-torch"]["us_per_sample"]
+    )
+    out["guided_over_unguided_numba"] = (
+        out["q-learning-torch"]["us_per_sample"] / out["unguided-numba"]["us_per_sample"]
+    )
+    return out
+
+
+def peak_memory(size=1024, spp=256) -> dict:
+    """Peak RSS (MB) of a child ``mcnn-render render`` at size x size, spp."""
+    with tempfile.TemporaryDirectory() as tmp:
+        before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+        subprocess.run(
+            [sys.executable, "-m", "rendering.cli", "render", "--width", str(size), "--height", str(size)]
+            + ["--spp", str(spp), "--no-progress", "--out", str(Path(tmp) / "big.exr")],
+            check=True,
+            capture_output=True,
+        )
+        peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return {"size": size, "spp": spp, "peak_rss_mb": max(peak, before) / 1024}

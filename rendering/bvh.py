@@ -1,0 +1,96 @@
+"""A bounding volume hierarchy over a packed scene's quads and spheres, built once per scene.
+
+Binary tree of axis-aligned boxes, built top-down: a node's primitives are split at the
+median of their box centres along the axis where those centres spread most, until a
+leaf holds at most ``LEAF_SIZE`` primitives (Wald, Boulos & Shirley 2007 use the same
+top-down scheme with SAH; median splits cost a little traversal for a much simpler
+build). Flattened depth-first, so an inner node's first child is the next node and only
+the second child's index is stored; a ray visits the nearer child first and skips a
+node whose box it enters beyond the nearest hit found so far, so time per ray grows
+about logarithmically with the number of shapes.
+
+Primitive ids: 0..Q-1 are quads, Q..Q+S-1 spheres (the packed order, as in
+``rendering.geometry``). Boxes are padded by 1e-9 of the scene's extent so that a quad
+lying in an axis plane still has a box that a ray can enter.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+LEAF_SIZE = 4
+
+
+@dataclass
+class BVH:
+    lo: np.ndarray  # (M, 3) float64 node box corners
+    hi: np.ndarray  # (M, 3)
+    second: np.ndarray  # (M,) int64: index of the second child (inner nodes), -1 for leaves
+    start: np.ndarray  # (M,) int64: first entry of the leaf's primitives in ``order``
+    count: np.ndarray  # (M,) int64: primitives of a leaf (0 for inner nodes)
+    order: np.ndarray  # (Q + S,) int64 primitive ids, leaf by leaf
+
+    @property
+    def num_nodes(self) -> int:
+        return int(self.lo.shape[0])
+
+    def depth(self) -> int:
+        """Longest root-to-leaf path (in nodes)."""
+
+        def walk(node: int) -> int:
+            if self.second[node] < 0:
+                return 1
+            return 1 + max(walk(node + 1), walk(int(self.second[node])))
+
+        return walk(0) if self.num_nodes else 0
+
+
+def primitive_boxes(packed: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) (Q + S, 3) float64 boxes of the quads (their 4 corners) and spheres."""
+    p0 = packed["quad_p0"].double().numpy()
+    u, v = packed["quad_u"].double().numpy(), packed["quad_v"].double().numpy()
+    corners = np.stack([p0, p0 + u, p0 + v, p0 + u + v], axis=1)  # (Q, 4, 3)
+    c = packed["sphere_center"].double().numpy()
+    r = packed["sphere_radius"].double().numpy()[:, None]
+    lo = np.concatenate([corners.min(axis=1), c - r]) if len(corners) else c - r
+    hi = np.concatenate([corners.max(axis=1), c + r]) if len(corners) else c + r
+    return lo.reshape(-1, 3), hi.reshape(-1, 3)
+
+
+def build_bvh(packed: dict) -> BVH:
+    """The BVH of a packed scene (``Scene.pack``)."""
+    lo, hi = primitive_boxes(packed)
+    pad = 1e-9 * float(packed["scale"])
+    lo, hi = lo - pad, hi + pad
+    centre = (lo + hi) / 2
+    nodes: list[list] = []  # [lo, hi, second, start, count]
+    order: list[int] = []
+
+    def build(ids: np.ndarray) -> int:
+        index = len(nodes)
+        nodes.append([lo[ids].min(axis=0), hi[ids].max(axis=0), -1, 0, 0])
+        if len(ids) <= LEAF_SIZE:
+            nodes[index][3], nodes[index][4] = len(order), len(ids)
+            order.extend(int(i) for i in ids)
+            return index
+        spread = centre[ids].max(axis=0) - centre[ids].min(axis=0)
+        axis = int(np.argmax(spread))
+        ranked = ids[np.argsort(centre[ids, axis], kind="stable")]
+        half = len(ranked) // 2
+        build(ranked[:half])  # the first child is the next node
+        nodes[index][2] = build(ranked[half:])
+        return index
+
+    n = lo.shape[0]
+    if n:
+        build(np.arange(n))
+    return BVH(
+        lo=np.array([x[0] for x in nodes], dtype=np.float64).reshape(-1, 3),
+        hi=np.array([x[1] for x in nodes], dtype=np.float64).reshape(-1, 3),
+        second=np.array([x[2] for x in nodes], dtype=np.int64),
+        start=np.array([x[3] for x in nodes], dtype=np.int64),
+        count=np.array([x[4] for x in nodes], dtype=np.int64),
+        order=np.array(order, dtype=np.int64),
+    )

@@ -1,0 +1,110 @@
+"""The compiled tracer core (numba) against the torch reference: samples, BVH hits, images."""
+
+import copy
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from mcnn.qmc import SALT_ROULETTE, uniform_from_hash
+from rendering.bvh import build_bvh, primitive_boxes
+from rendering.geometry import intersect
+from rendering.integrator import RenderSettings, prepare, render
+from rendering.kernel import GOLDEN, INV_2_32, TABLES, _combine, _dimension_set, compiled_scene, nearest_hits
+from rendering.sampler import IndependentSampler, SobolSampler
+from rendering.scene import scene_from_dict
+from rendering.scenes import CORNELL_BOX, builtin_scene
+
+
+def sphere_scene() -> dict:
+    """The Cornell box with a sphere in it, moved far from the origin (a packed offset)."""
+    d = copy.deepcopy(CORNELL_BOX)
+    d["shapes"].append({"type": "sphere", "center": [-0.4, -0.6, 0.3], "radius": 0.35, "material": "white"})
+    return d
+
+
+@pytest.mark.parametrize("sampler_code, sampler", [(0, SobolSampler), (1, IndependentSampler)])
+def test_compiled_samples_are_the_torch_samplers_bit_for_bit(sampler_code, sampler):
+    g = torch.Generator().manual_seed(1)
+    pixel, sample = (
+        torch.randint(0, 1 << 20, (200,), generator=g),
+        torch.randint(0, 1 << 16, (200,), generator=g),
+    )
+    u = np.empty(4)
+    for seed in (0, 987654321, 2**62 + 7):
+        for dim_set in (0, 1, 6):
+            expected = sampler(seed).get(pixel, sample, dim_set, 4).numpy()
+            got = np.empty_like(expected)
+            for i in range(200):
+                _dimension_set(u, sampler_code, seed, int(pixel[i]), int(sample[i]), dim_set, 4, TABLES)
+                got[i] = u
+            assert np.array_equal(got, expected)
+        # Russian roulette's hashed number: uniform_from_hash(seed, pixel, sample, SALT, depth)
+        h = GOLDEN
+        for key in (seed, int(pixel[0]), int(sample[0]), SALT_ROULETTE, 3):
+            h = _combine(h, key)
+        assert h * INV_2_32 == float(uniform_from_hash(seed, pixel[0], sample[0], SALT_ROULETTE, 3))
+
+
+def test_bvh_holds_every_primitive_once_inside_its_leaf_boxes():
+    packed = prepare(builtin_scene("boxes"))
+    bvh = build_bvh(packed)
+    lo, hi = primitive_boxes(packed)
+    assert sorted(bvh.order.tolist()) == list(range(606))
+    assert bvh.depth() <= math.ceil(math.log2(606 / 4)) + 2  # median splits: a balanced tree
+    for node in np.nonzero(bvh.second < 0)[0]:
+        ids = bvh.order[bvh.start[node] : bvh.start[node] + bvh.count[node]]
+        assert (lo[ids] >= bvh.lo[node]).all() and (hi[ids] <= bvh.hi[node]).all()
+
+
+@pytest.mark.parametrize("name", ["boxes", "sphere"])
+def test_bvh_nearest_hits_match_brute_force(name):
+    scene = builtin_scene("boxes") if name == "boxes" else scene_from_dict(sphere_scene())
+    packed = prepare(scene)
+    compiled = compiled_scene(scene, packed)
+    g = torch.Generator().manual_seed(0)
+    o = (torch.rand(20000, 3, generator=g, dtype=torch.float64) * 1.9 - 0.95) * torch.tensor([1.0, 1.0, 1.0])
+    d = torch.randn(20000, 3, generator=g, dtype=torch.float64)
+    d = d / d.norm(dim=1, keepdim=True)
+    reference = intersect(packed, o, d, 0.0)
+    t, prim = nearest_hits(compiled, o.numpy(), d.numpy())
+    found = reference.found.numpy()
+    assert np.array_equal(np.isfinite(t), found)
+    np.testing.assert_allclose(t[found], reference.t.numpy()[found], rtol=1e-4, atol=1e-6)  # float32 there
+    assert (prim[found] == reference.shape.numpy()[found]).mean() > 0.999  # ties only at shared edges
+    # shadow rays: some hit before t_max exactly when the nearest hit lies before it
+    t_max = np.full(20000, 0.5)
+    _, blocker = nearest_hits(compiled, o.numpy(), d.numpy(), t_max=t_max, any_hit=True)
+    assert np.array_equal(blocker >= 0, t < 0.5)
+
+
+@pytest.mark.parametrize("strategy", ["mis", "nee", "bsdf"])
+@pytest.mark.parametrize("sampler", ["sobol", "independent"])
+def test_compiled_core_renders_the_torch_image(strategy, sampler):
+    scene = scene_from_dict(sphere_scene())
+    settings = RenderSettings(
+        width=20, height=14, spp=6, max_depth=5, strategy=strategy, sampler=sampler, seed=3
+    )
+    fast = render(scene, settings)
+    slow = render(scene, RenderSettings(**{**settings.__dict__, "core": "torch"}))
+    assert fast.stats["core"] == "numba" and slow.stats["core"] == "torch"
+    # the same paths (same samples and estimator); quads are tested in float64 there, float32 here
+    torch.testing.assert_close(fast.image, slow.image, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(fast.albedo, slow.albedo)
+    torch.testing.assert_close(fast.normal, slow.normal)
+    for key in ("zero_contribution_fraction", "mean_path_length"):
+        assert fast.stats[key] == pytest.approx(slow.stats[key], abs=2e-3)
+
+
+def test_guides_run_on_the_torch_core():
+    from rendering.guiding import QGuide
+
+    scene = builtin_scene("cornell-box")
+    guide = QGuide.for_scene(scene)
+    result = render(scene, RenderSettings(width=8, height=8, spp=2), guide=guide)
+    assert result.stats["core"] == "torch"
+    with pytest.raises(ValueError, match="unguided paths only"):
+        render(scene, RenderSettings(width=8, height=8, spp=2, core="numba"), guide=guide)
+    with pytest.raises(ValueError, match="core='gpu'"):
+        RenderSettings(core="gpu")
