@@ -39,6 +39,7 @@ from .sampler import make_sampler
 
 STRATEGIES = ("mis", "nee", "bsdf")
 CORES = ("auto", "numba", "torch")
+COMPILED_PATHS_PER_CALL = 1 << 22
 
 
 def numba_available() -> bool:
@@ -343,6 +344,8 @@ def render(
     t0 = time.perf_counter()
     # a wavefront holds whole passes when the image is small, else a slice of one pass
     per_chunk = max(1, settings.wavefront // pixels)
+    if core == "numba":  # its memory is per pixel, not per path: rounds of ~4 M paths (progress, merging)
+        per_chunk = max(per_chunk, COMPILED_PATHS_PER_CALL // pixels)
     mine = torch.arange(world.rank, settings.spp, world.size)  # this rank's sample indices
     rounds = math.ceil(math.ceil(settings.spp / world.size) / per_chunk)  # the same on every rank
     merging = guide is not None and guide.learning and world.active

@@ -36,7 +36,7 @@ _compile_seconds = None
 
 
 # -- counter-based numbers, as mcnn.qmc (int64 arithmetic, low 32 bits kept) -------------
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _hash32(x):
     x = x & MASK32
     x = x ^ (x >> 16)
@@ -46,12 +46,12 @@ def _hash32(x):
     return x ^ (x >> 16)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _combine(h, k):
     return _hash32(h ^ (k + GOLDEN + (h << 6) + (h >> 2)))
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _reverse32(x):
     x = x & MASK32
     x = ((x >> 1) & 0x55555555) | ((x & 0x55555555) << 1)
@@ -61,7 +61,7 @@ def _reverse32(x):
     return ((x >> 16) | (x << 16)) & MASK32
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _owen(x, seed):
     x = (_reverse32(x) + (seed & MASK32)) & MASK32
     x = x ^ ((x * 0x6C50B47C) & MASK32)
@@ -71,25 +71,38 @@ def _owen(x, seed):
     return _reverse32(x)
 
 
-@njit(cache=True)
-def _dimension_set(u, sampler, seed, pixel, sample, dim_set, count, tables):
-    """u[:count] <- the sampler's values of (pixel, sample, dim_set), as rendering.sampler."""
+@njit(cache=True, error_model="numpy", inline="always")
+def _sobol(tables, k, index, stream):
+    x = (
+        tables[k, 0, index & 255]
+        ^ tables[k, 1, (index >> 8) & 255]
+        ^ tables[k, 2, (index >> 16) & 255]
+        ^ tables[k, 3, index >> 24]
+    )
+    return (_owen((x << 2) & MASK32, _combine(_combine(GOLDEN, stream), k + 1)) + 0.5) * INV_2_32
+
+
+@njit(cache=True, error_model="numpy")
+def _dimension_set(sampler, seed, pixel, sample, dim_set, count, tables):
+    """The first ``count`` (2 or 4) values of (pixel, sample, dim_set), as rendering.sampler
+    (a 4-tuple; unused entries 0). Sobol': the sample index shuffled by an Owen scramble
+    of (seed, pixel, dim_set) (padding), then each dimension's point Owen-scrambled."""
     if sampler == 1:  # independent: uniform_from_hash(seed, pixel, sample, dim_set, k)
         base = _combine(_combine(_combine(_combine(GOLDEN, seed), pixel), sample), dim_set)
-        for k in range(count):
-            u[k] = _combine(base, k) * INV_2_32
-        return
+        u0, u1 = _combine(base, 0) * INV_2_32, _combine(base, 1) * INV_2_32
+        if count == 2:
+            return u0, u1, 0.0, 0.0
+        return u0, u1, _combine(base, 2) * INV_2_32, _combine(base, 3) * INV_2_32
     stream = _combine(_combine(_combine(GOLDEN, seed), pixel), dim_set)
     index = _owen(sample, stream) & ((1 << 30) - 1)
-    for k in range(count):
-        t = tables[k]
-        x = t[0, index & 255] ^ t[1, (index >> 8) & 255] ^ t[2, (index >> 16) & 255] ^ t[3, index >> 24]
-        x = (x << 2) & MASK32
-        u[k] = (_owen(x, _combine(_combine(GOLDEN, stream), k + 1)) + 0.5) * INV_2_32
+    u0, u1 = _sobol(tables, 0, index, stream), _sobol(tables, 1, index, stream)
+    if count == 2:
+        return u0, u1, 0.0, 0.0
+    return u0, u1, _sobol(tables, 2, index, stream), _sobol(tables, 3, index, stream)
 
 
 # -- geometry --------------------------------------------------------------------------------
-@njit(cache=True)
+@njit(cache=True, error_model="numpy", inline="always")
 def _slab(lo, hi, o, inv, t0, t1):
     """(t0, t1) narrowed to the slab [lo, hi] along one axis."""
     near, far = (lo - o) * inv, (hi - o) * inv
@@ -102,47 +115,54 @@ def _slab(lo, hi, o, inv, t0, t1):
     return max(t0, near), min(t1, far)
 
 
-@njit(cache=True)
-def _box_entry(lo, hi, node, o, ix, iy, iz, t_max):
-    """Entry distance of the ray into the node's box, or inf (slab test)."""
-    t0, t1 = _slab(lo[node, 0], hi[node, 0], o[0], ix, 0.0, t_max)
-    t0, t1 = _slab(lo[node, 1], hi[node, 1], o[1], iy, t0, t1)
-    t0, t1 = _slab(lo[node, 2], hi[node, 2], o[2], iz, t0, t1)
+@njit(cache=True, error_model="numpy", inline="always")
+def _box_entry(lo, hi, node, ox, oy, oz, ix, iy, iz, t_max):
+    """Entry distance of the ray into the node's box, or inf (slab test). Rays are passed
+    as scalars throughout: small arrays passed between compiled functions cost ~40 ns a
+    call here (measured), 10x a quad test."""
+    t0, t1 = _slab(lo[node, 0], hi[node, 0], ox, ix, 0.0, t_max)
+    t0, t1 = _slab(lo[node, 1], hi[node, 1], oy, iy, t0, t1)
+    t0, t1 = _slab(lo[node, 2], hi[node, 2], oz, iz, t0, t1)
     return t0 if t0 <= t1 else np.inf
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy", inline="always")
 def _inverse(x):
     if x != 0.0:
         return 1.0 / x
     return np.inf if math.copysign(1.0, x) > 0 else -np.inf
 
 
-@njit(cache=True)
-def _prim_t(prim, o, d, t_min, t_max, quads, n_quads, spheres):
-    """Hit distance of primitive ``prim`` in (t_min, t_max), else inf."""
-    if prim < n_quads:  # quads[q] = p0 (3), n (3), u* (3), v* (3)
-        q = quads[prim]
-        dn = d[0] * q[3] + d[1] * q[4] + d[2] * q[5]
-        if dn == 0.0:
-            return np.inf
-        t = ((q[0] - o[0]) * q[3] + (q[1] - o[1]) * q[4] + (q[2] - o[2]) * q[5]) / dn
-        if not (t > t_min and t < t_max):
-            return np.inf
-        px, py, pz = o[0] + t * d[0] - q[0], o[1] + t * d[1] - q[1], o[2] + t * d[2] - q[2]
-        a = px * q[6] + py * q[7] + pz * q[8]
-        b = px * q[9] + py * q[10] + pz * q[11]
-        if a < 0.0 or a > 1.0 or b < 0.0 or b > 1.0:
-            return np.inf
-        return t
-    s = spheres[prim - n_quads]  # center (3), radius
-    ox, oy, oz = o[0] - s[0], o[1] - s[1], o[2] - s[2]
-    b = ox * d[0] + oy * d[1] + oz * d[2]
-    c = ox * ox + oy * oy + oz * oz - s[3] * s[3]
+@njit(cache=True, error_model="numpy", inline="always")
+def _quad_t(quads, q, ox, oy, oz, dx, dy, dz, t_min, t_max):
+    """Hit distance of quad q in (t_min, t_max), else inf; quads[q] = p0, n, u*, v* (3 each)."""
+    dn = dx * quads[q, 3] + dy * quads[q, 4] + dz * quads[q, 5]
+    if dn == 0.0:
+        return np.inf
+    px, py, pz = quads[q, 0] - ox, quads[q, 1] - oy, quads[q, 2] - oz
+    t = (px * quads[q, 3] + py * quads[q, 4] + pz * quads[q, 5]) / dn
+    if not (t > t_min and t < t_max):
+        return np.inf
+    px, py, pz = t * dx - px, t * dy - py, t * dz - pz  # hit point - p0
+    a = px * quads[q, 6] + py * quads[q, 7] + pz * quads[q, 8]
+    if a < 0.0 or a > 1.0:
+        return np.inf
+    b = px * quads[q, 9] + py * quads[q, 10] + pz * quads[q, 11]
+    if b < 0.0 or b > 1.0:
+        return np.inf
+    return t
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _sphere_t(spheres, k, ox, oy, oz, dx, dy, dz, t_min, t_max):
+    """Nearest hit distance of sphere k in (t_min, t_max), else inf; spheres[k] = centre, radius."""
+    cx, cy, cz = ox - spheres[k, 0], oy - spheres[k, 1], oz - spheres[k, 2]
+    b = cx * dx + cy * dy + cz * dz
+    c = cx * cx + cy * cy + cz * cz - spheres[k, 3] * spheres[k, 3]
     disc = b * b - c
     if disc < 0:
         return np.inf
-    qq = -(b + math.copysign(math.sqrt(disc), b))
+    qq = -(b + math.copysign(math.sqrt(disc), b))  # cancellation-free roots
     r0 = c / qq if qq != 0 else -b
     lo_t, hi_t = min(r0, qq), max(r0, qq)
     if lo_t > t_min and lo_t < t_max:
@@ -152,33 +172,51 @@ def _prim_t(prim, o, d, t_min, t_max, quads, n_quads, spheres):
     return np.inf
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy", inline="always")
 def _intersect(
-    o, d, t_min, t_max, any_hit, bvh_lo, bvh_hi, second, start, count, order, quads, n_quads, spheres, stack
-):
+    ox, oy, oz, dx, dy, dz, t_min, t_max, any_hit, bvh_lo, bvh_hi, second, start, count, order,
+    quads, n_quads, spheres, stack,
+):  # fmt: skip
     """(t, primitive) of the nearest hit in (t_min, t_max), or (inf, -1); ``any_hit``: stop at
     the first hit (shadow rays)."""
-    ix, iy, iz = _inverse(d[0]), _inverse(d[1]), _inverse(d[2])
     best, prim_best = t_max, -1
+    if second.shape[0] == 1:  # a flat scene (bvh.FLAT_SCENE): every primitive, in two plain loops
+        for q in range(n_quads):
+            t = _quad_t(quads, q, ox, oy, oz, dx, dy, dz, t_min, best)
+            if t < best:
+                best, prim_best = t, q
+                if any_hit:
+                    return best, prim_best
+        for k in range(spheres.shape[0]):
+            t = _sphere_t(spheres, k, ox, oy, oz, dx, dy, dz, t_min, best)
+            if t < best:
+                best, prim_best = t, n_quads + k
+                if any_hit:
+                    return best, prim_best
+        return (best, prim_best) if prim_best >= 0 else (np.inf, -1)
+    ix, iy, iz = _inverse(dx), _inverse(dy), _inverse(dz)
     stack[0] = 0
     top = 1
     while top > 0:
         top -= 1
         node = stack[top]
-        if _box_entry(bvh_lo, bvh_hi, node, o, ix, iy, iz, best) == np.inf:
+        if _box_entry(bvh_lo, bvh_hi, node, ox, oy, oz, ix, iy, iz, best) == np.inf:
             continue
         if second[node] < 0:
             for e in range(start[node], start[node] + count[node]):
                 prim = order[e]
-                t = _prim_t(prim, o, d, t_min, best, quads, n_quads, spheres)
+                if prim < n_quads:
+                    t = _quad_t(quads, prim, ox, oy, oz, dx, dy, dz, t_min, best)
+                else:
+                    t = _sphere_t(spheres, prim - n_quads, ox, oy, oz, dx, dy, dz, t_min, best)
                 if t < best:
                     best, prim_best = t, prim
                     if any_hit:
                         return best, prim_best
             continue
         a, b = node + 1, second[node]
-        ta = _box_entry(bvh_lo, bvh_hi, a, o, ix, iy, iz, best)
-        tb = _box_entry(bvh_lo, bvh_hi, b, o, ix, iy, iz, best)
+        ta = _box_entry(bvh_lo, bvh_hi, a, ox, oy, oz, ix, iy, iz, best)
+        tb = _box_entry(bvh_lo, bvh_hi, b, ox, oy, oz, ix, iy, iz, best)
         if ta > tb:  # visit the nearer child first: push it last
             a, b, ta, tb = b, a, tb, ta
         if tb != np.inf:
@@ -192,17 +230,17 @@ def _intersect(
     return best, prim_best
 
 
-@njit(cache=True)
-def _basis(n):
-    """Tangents (t, b) with (t, b, n) orthonormal (Duff et al., JCGT 2017)."""
-    sign = 1.0 if n[2] >= 0 else -1.0
-    a = -1.0 / (sign + n[2])
-    b = n[0] * n[1] * a
-    return 1.0 + sign * n[0] * n[0] * a, sign * b, -sign * n[0], b, sign + n[1] * n[1] * a, -n[1]
+@njit(cache=True, error_model="numpy")
+def _basis(nx, ny, nz):
+    """Tangents (t, b) with (t, b, n) orthonormal (Duff et al., JCGT 2017), as 6 scalars."""
+    sign = 1.0 if nz >= 0 else -1.0
+    a = -1.0 / (sign + nz)
+    b = nx * ny * a
+    return 1.0 + sign * nx * nx * a, sign * b, -sign * nx, b, sign + ny * ny * a, -ny
 
 
 # -- the path -------------------------------------------------------------------------------
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, error_model="numpy")
 def render_pixels(
     pixels, samples, width, height, camera, quads, n_quads, spheres, quad_normal, prim_material,
     reflectance, emission, emitters, emitter_cdf, quad_p0, quad_u, quad_v, emitter_area,
@@ -213,63 +251,43 @@ def render_pixels(
     """Trace every sample of ``samples`` at every pixel of ``pixels``; add each path's
     radiance, first-hit albedo and normal into row i of the outputs (pixel pixels[i])."""
     has_lights = emitters.shape[0] > 0
+    n_emitters = emitters.shape[0]
     for i in prange(pixels.shape[0]):
         pixel = pixels[i]
         col, row = pixel % width, pixel // width
-        u = np.empty(4)
         stack = np.empty(128, dtype=np.int64)
-        o, d, p, origin = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
-        ns, wl = np.empty(3), np.empty(3)
         for sample in samples:
-            _dimension_set(u, sampler, seed, pixel, sample, 0, 2, tables)
-            x = (2 * (col + u[0]) / width - 1) * camera[12] * camera[13]
-            y = (1 - 2 * (row + u[1]) / height) * camera[12]
-            norm = 0.0
-            for a in range(3):
-                o[a] = camera[a]
-                d[a] = camera[3 + a] + x * camera[6 + a] + y * camera[9 + a]
-                norm += d[a] * d[a]
-            norm = math.sqrt(norm)
-            for a in range(3):
-                d[a] /= norm
+            c0, c1, _, _ = _dimension_set(sampler, seed, pixel, sample, 0, 2, tables)
+            x = (2 * (col + c0) / width - 1) * camera[12] * camera[13]
+            y = (1 - 2 * (row + c1) / height) * camera[12]
+            ox, oy, oz = camera[0], camera[1], camera[2]
+            dx = camera[3] + x * camera[6] + y * camera[9]
+            dy = camera[4] + x * camera[7] + y * camera[10]
+            dz = camera[5] + x * camera[8] + y * camera[11]
+            norm = math.sqrt(dx * dx + dy * dy + dz * dz)
+            dx, dy, dz = dx / norm, dy / norm, dz / norm
             b0, b1, b2 = 1.0, 1.0, 1.0
             L0, L1, L2 = 0.0, 0.0, 0.0
             pdf_bsdf = 1.0
             for depth in range(max_depth + 1):
                 t, prim = _intersect(
-                    o,
-                    d,
-                    0.0,
-                    np.inf,
-                    False,
-                    bvh_lo,
-                    bvh_hi,
-                    second,
-                    start,
-                    count,
-                    order,
-                    quads,
-                    n_quads,
-                    spheres,
-                    stack,
-                )
+                    ox, oy, oz, dx, dy, dz, 0.0, np.inf, False, bvh_lo, bvh_hi, second, start, count, order,
+                    quads, n_quads, spheres, stack,
+                )  # fmt: skip
                 if prim < 0:
                     break
                 if depth > 0:
                     out_segments[i] += 1
-                for a in range(3):
-                    p[a] = o[a] + t * d[a]
+                px, py, pz = ox + t * dx, oy + t * dy, oz + t * dz
                 if prim < n_quads:
-                    for a in range(3):
-                        ns[a] = quad_normal[prim, a]
+                    nx, ny, nz = quad_normal[prim, 0], quad_normal[prim, 1], quad_normal[prim, 2]
                 else:
-                    sp = spheres[prim - n_quads]
-                    for a in range(3):
-                        ns[a] = (p[a] - sp[a]) / sp[3]
-                cos_in = -(d[0] * ns[0] + d[1] * ns[1] + d[2] * ns[2])
-                if cos_in <= 0:
-                    for a in range(3):
-                        ns[a] = -ns[a]
+                    k = prim - n_quads
+                    r = spheres[k, 3]
+                    nx, ny, nz = (px - spheres[k, 0]) / r, (py - spheres[k, 1]) / r, (pz - spheres[k, 2]) / r
+                cos_in = -(dx * nx + dy * ny + dz * nz)
+                if cos_in <= 0:  # the shading normal on the ray's side
+                    nx, ny, nz = -nx, -ny, -nz
                 mat = prim_material[prim]
                 r0, r1, r2 = reflectance[mat, 0], reflectance[mat, 1], reflectance[mat, 2]
                 if cos_in > 0:
@@ -287,35 +305,32 @@ def render_pixels(
                     out_albedo[i, 0] += r0
                     out_albedo[i, 1] += r1
                     out_albedo[i, 2] += r2
-                    for a in range(3):
-                        out_normal[i, a] += ns[a]
+                    out_normal[i, 0] += nx
+                    out_normal[i, 1] += ny
+                    out_normal[i, 2] += nz
                 if depth == max_depth:
                     break
-                _dimension_set(u, sampler, seed, pixel, sample, depth + 1, 4, tables)
-                for a in range(3):
-                    origin[a] = p[a] + eps * ns[a]
+                u0, u1, u2, u3 = _dimension_set(sampler, seed, pixel, sample, depth + 1, 4, tables)
+                qx, qy, qz = px + eps * nx, py + eps * ny, pz + eps * nz  # the origin off the surface
                 # -- next-event estimation: a point on the emitters, chosen by area
                 if strategy != 2 and has_lights:
-                    pick = np.searchsorted(emitter_cdf, u[2], side="right")
-                    pick = min(pick, emitters.shape[0] - 1)
+                    pick = 0  # the emitter whose interval of the area CDF holds u2 (searchsorted, right)
+                    while pick < n_emitters - 1 and emitter_cdf[pick] <= u2:
+                        pick += 1
                     lo = emitter_cdf[pick - 1] if pick > 0 else 0.0
-                    v = min(max((u[2] - lo) / (emitter_cdf[pick] - lo), 0.0), 1.0)
+                    v = min(max((u2 - lo) / (emitter_cdf[pick] - lo), 0.0), 1.0)
                     q = emitters[pick]
-                    dist = 0.0
-                    for a in range(3):
-                        wl[a] = quad_p0[q, a] + v * quad_u[q, a] + u[3] * quad_v[q, a] - origin[a]
-                        dist += wl[a] * wl[a]
-                    dist = max(math.sqrt(dist), 1e-30 * scale)
-                    for a in range(3):
-                        wl[a] /= dist
-                    cos_x = wl[0] * ns[0] + wl[1] * ns[1] + wl[2] * ns[2]
-                    cos_y = -(
-                        wl[0] * quad_normal[q, 0] + wl[1] * quad_normal[q, 1] + wl[2] * quad_normal[q, 2]
-                    )
+                    wx = quad_p0[q, 0] + v * quad_u[q, 0] + u3 * quad_v[q, 0] - qx
+                    wy = quad_p0[q, 1] + v * quad_u[q, 1] + u3 * quad_v[q, 1] - qy
+                    wz = quad_p0[q, 2] + v * quad_u[q, 2] + u3 * quad_v[q, 2] - qz
+                    dist = max(math.sqrt(wx * wx + wy * wy + wz * wz), 1e-30 * scale)
+                    wx, wy, wz = wx / dist, wy / dist, wz / dist
+                    cos_x = wx * nx + wy * ny + wz * nz
+                    cos_y = -(wx * quad_normal[q, 0] + wy * quad_normal[q, 1] + wz * quad_normal[q, 2])
                     if cos_x > 0 and cos_y > 0:
                         _, blocker = _intersect(
-                            origin, wl, 0.0, dist - eps, True, bvh_lo, bvh_hi, second, start, count, order,
-                            quads, n_quads, spheres, stack,
+                            qx, qy, qz, wx, wy, wz, 0.0, dist - eps, True, bvh_lo, bvh_hi, second, start,
+                            count, order, quads, n_quads, spheres, stack,
                         )  # fmt: skip
                         if blocker < 0:
                             p_area = 1.0 / emitter_area
@@ -328,16 +343,17 @@ def render_pixels(
                             L0 += b0 * r0 * emission[lm, 0] * g
                             L1 += b1 * r1 * emission[lm, 1] * g
                             L2 += b2 * r2 * emission[lm, 2] * g
-                # -- the next direction: cosine-weighted about ns
-                rr, phi = math.sqrt(u[0]), 2 * math.pi * u[1]
-                z = math.sqrt(max(1 - u[0], 0.0))
-                t0, t1, t2, s0, s1, s2 = _basis(ns)
+                # -- the next direction: cosine-weighted about n
+                rr, phi = math.sqrt(u0), 2 * math.pi * u1
+                z = math.sqrt(max(1 - u0, 0.0))
+                t0, t1, t2, s0, s1, s2 = _basis(nx, ny, nz)
                 cx, cy = rr * math.cos(phi), rr * math.sin(phi)
-                d[0] = cx * t0 + cy * s0 + z * ns[0]
-                d[1] = cx * t1 + cy * s1 + z * ns[1]
-                d[2] = cx * t2 + cy * s2 + z * ns[2]
-                for a in range(3):
-                    o[a] = origin[a]
+                dx, dy, dz = (
+                    cx * t0 + cy * s0 + z * nx,
+                    cx * t1 + cy * s1 + z * ny,
+                    cx * t2 + cy * s2 + z * nz,
+                )
+                ox, oy, oz = qx, qy, qz
                 pdf = z / math.pi
                 b0, b1, b2 = b0 * r0, b1 * r1, b2 * r2
                 if pdf <= 0:
@@ -362,7 +378,7 @@ def render_pixels(
                 out_zero[i] += 1
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, error_model="numpy")
 def _hits(
     origins,
     directions,
@@ -382,9 +398,10 @@ def _hits(
 ):  # noqa: E501
     for i in prange(origins.shape[0]):
         stack = np.empty(128, dtype=np.int64)
+        o, d = origins[i], directions[i]
         out_t[i], out_prim[i] = _intersect(
-            origins[i], directions[i], 0.0, t_max[i], any_hit, bvh_lo, bvh_hi, second, start, count, order,
-            quads, n_quads, spheres, stack,
+            o[0], o[1], o[2], d[0], d[1], d[2], 0.0, t_max[i], any_hit, bvh_lo, bvh_hi, second, start, count,
+            order, quads, n_quads, spheres, stack,
         )  # fmt: skip
 
 

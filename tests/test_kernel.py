@@ -31,15 +31,18 @@ def test_compiled_samples_are_the_torch_samplers_bit_for_bit(sampler_code, sampl
         torch.randint(0, 1 << 20, (200,), generator=g),
         torch.randint(0, 1 << 16, (200,), generator=g),
     )
-    u = np.empty(4)
     for seed in (0, 987654321, 2**62 + 7):
         for dim_set in (0, 1, 6):
             expected = sampler(seed).get(pixel, sample, dim_set, 4).numpy()
-            got = np.empty_like(expected)
-            for i in range(200):
-                _dimension_set(u, sampler_code, seed, int(pixel[i]), int(sample[i]), dim_set, 4, TABLES)
-                got[i] = u
+            got = np.array(
+                [
+                    _dimension_set(sampler_code, seed, int(p), int(s), dim_set, 4, TABLES)
+                    for p, s in zip(pixel, sample)
+                ]
+            )
             assert np.array_equal(got, expected)
+            two = _dimension_set(sampler_code, seed, int(pixel[0]), int(sample[0]), dim_set, 2, TABLES)
+            assert two[:2] == tuple(expected[0, :2])
         # Russian roulette's hashed number: uniform_from_hash(seed, pixel, sample, SALT, depth)
         h = GOLDEN
         for key in (seed, int(pixel[0]), int(sample[0]), SALT_ROULETTE, 3):
@@ -52,7 +55,7 @@ def test_bvh_holds_every_primitive_once_inside_its_leaf_boxes():
     bvh = build_bvh(packed)
     lo, hi = primitive_boxes(packed)
     assert sorted(bvh.order.tolist()) == list(range(606))
-    assert bvh.depth() <= math.ceil(math.log2(606 / 4)) + 2  # median splits: a balanced tree
+    assert bvh.depth() <= 2 * math.ceil(math.log2(606))  # SAH trees are not balanced, but not lists
     for node in np.nonzero(bvh.second < 0)[0]:
         ids = bvh.order[bvh.start[node] : bvh.start[node] + bvh.count[node]]
         assert (lo[ids] >= bvh.lo[node]).all() and (hi[ids] <= bvh.hi[node]).all()
@@ -72,7 +75,8 @@ def test_bvh_nearest_hits_match_brute_force(name):
     found = reference.found.numpy()
     assert np.array_equal(np.isfinite(t), found)
     np.testing.assert_allclose(t[found], reference.t.numpy()[found], rtol=1e-4, atol=1e-6)  # float32 there
-    assert (prim[found] == reference.shape.numpy()[found]).mean() > 0.999  # ties only at shared edges
+    # ties (same t, asserted above): shared edges, and box bottoms that lie on the floor
+    assert (prim[found] == reference.shape.numpy()[found]).mean() > 0.99
     # shadow rays: some hit before t_max exactly when the nearest hit lies before it
     t_max = np.full(20000, 0.5)
     _, blocker = nearest_hits(compiled, o.numpy(), d.numpy(), t_max=t_max, any_hit=True)
