@@ -76,6 +76,14 @@ def build_parser() -> argparse.ArgumentParser:
         "(default 0: fully online, the guide learns from the rendered passes)",
     )
     r.add_argument("--no-progress", action="store_true")
+    r.add_argument(
+        "--time-budget",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help="trace passes until this many seconds are spent (guide training included) instead of "
+        "--spp; the JSON records passes, spp and seconds",
+    )
     r.add_argument("--out", required=True, help="the .exr file; the .png and .json go beside it")
     add_distributed_arguments(r)
     d = sub.add_parser("denoise", help="denoise an EXR render with its albedo and normal AOVs (ONNX Runtime)")
@@ -255,9 +263,22 @@ def _render(args, world) -> int:
             )
     elif args.guide_training_spp:
         raise ValueError("--guide-training-spp needs --guiding q-learning")
-    result = render(scene, settings, progress=not args.no_progress, guide=guide, world=world)
+    budget = args.time_budget
+    if budget is not None:
+        if not (budget > 0 and budget < float("inf")):
+            raise ValueError(f"--time-budget {budget}: expected a positive number of seconds")
+        budget -= training["seconds"] if training else 0.0
+        if budget <= 0:
+            raise ValueError(
+                f"--time-budget {args.time_budget}: the guide's training alone took "
+                f"{training['seconds']:.2f} s; give a larger budget or fewer --guide-training-spp"
+            )
+    result = render(
+        scene, settings, progress=not args.no_progress, guide=guide, world=world, time_budget=budget
+    )
     if not world.is_main:  # rank 0 writes the image
         return 0
+    result.stats["total_seconds"] = result.stats["seconds"] + (training["seconds"] if training else 0.0)
     if training is not None:
         result.stats["guiding"]["training"] = training
     write_exr(out, result.image)

@@ -309,9 +309,16 @@ class RenderResult:
 
 
 def render(
-    scene, settings: RenderSettings, progress: bool = False, guide=None, world: World | None = None
+    scene,
+    settings: RenderSettings,
+    progress: bool = False,
+    guide=None,
+    world: World | None = None,
+    time_budget: float | None = None,
 ) -> RenderResult:
-    """Progressive render: ``spp`` passes over all pixels, each traced in wavefront chunks.
+    """Progressive render: ``spp`` passes over all pixels, each traced in wavefront chunks;
+    with ``time_budget`` (seconds), passes until the budget is spent instead (rounds of
+    one pass per rank; ``settings.spp`` is then ignored and ``stats["spp"]`` says how many).
 
     Sums are float64; every chunk is checked for NaN/Inf before it reaches the film.
     Across ranks (``world``, default the initialised process group): rank r traces the
@@ -346,52 +353,40 @@ def render(
     per_chunk = max(1, settings.wavefront // pixels)
     if core == "numba":  # its memory is per pixel, not per path: rounds of ~4 M paths (progress, merging)
         per_chunk = max(per_chunk, COMPILED_PATHS_PER_CALL // pixels)
-    mine = torch.arange(world.rank, settings.spp, world.size)  # this rank's sample indices
-    rounds = math.ceil(math.ceil(settings.spp / world.size) / per_chunk)  # the same on every rank
     merging = guide is not None and guide.learning and world.active
-    with tqdm(total=settings.spp, desc="passes", disable=not (progress and world.is_main)) as bar:
-        for first in range(0, rounds * per_chunk, per_chunk):
-            ids = mine[first : first + per_chunk]
-            passes = ids.numel()
+    films = (total, albedo, normal)
+    passes_done = 0
+    total_passes = None if time_budget is not None else settings.spp
+    with tqdm(total=total_passes, desc="passes", disable=not (progress and world.is_main)) as bar:
+        for ids, round_passes in _rounds(settings.spp, per_chunk, world, time_budget, t0):
             base = guide.snapshot() if merging else None
-            for start in range(0, pixels if passes and core == "numba" else 0, settings.wavefront):
+            for start in range(0, pixels if ids.numel() else 0, settings.wavefront):
                 stop = min(start + settings.wavefront, pixels)
-                zero_, segments_ = _trace_compiled(
-                    compiled, settings, start, stop, ids, (total, albedo, normal)
-                )
-                zero, segments = zero + zero_, segments + segments_
-            for start in range(0, pixels if passes and core == "torch" else 0, settings.wavefront):
-                stop = min(start + settings.wavefront, pixels)
-                pixel = torch.arange(start, stop).repeat(passes)
-                sample = ids.repeat_interleave(stop - start)
-                out = trace(scene, packed, settings, pixel, sample, sampler, guide)
-                finite = torch.isfinite(out["L"]).all(1)
-                if not finite.all():
-                    bad = int(pixel[~finite][0])
-                    raise RuntimeError(
-                        f"non-finite radiance at pixel {bad} (row {bad // settings.width}, "
-                        f"column {bad % settings.width}), sample {int(sample[~finite][0])}"
-                    )
-                total.index_add_(0, pixel, out["L"])
-                albedo.index_add_(0, pixel, out["albedo"])
-                normal.index_add_(0, pixel, out["normal"])
-                zero += int((out["L"].max(dim=1).values <= 0).sum())
-                segments += int(out["length"].sum())
+                if core == "numba":
+                    counts = _trace_compiled(compiled, settings, start, stop, ids, films)
+                else:
+                    counts = _trace_torch(scene, packed, settings, start, stop, ids, sampler, guide, films)
+                zero, segments = zero + counts[0], segments + counts[1]
             if merging:
                 guide.merge(world, base)
-            bar.update(min(passes * world.size, settings.spp - bar.n))
+            passes_done += round_passes
+            bar.update(round_passes)
     if world.active:
         for film in (total, albedo, normal):
             world.all_reduce(film)
         zero, segments = (int(v) for v in world.all_reduce(torch.tensor([zero, segments], dtype=torch.int64)))
     seconds = time.perf_counter() - t0
-    paths = pixels * settings.spp
+    if passes_done == 0:
+        raise ValueError(f"time_budget={time_budget}: no pass fits; give at least the time of one pass")
+    paths = pixels * passes_done
     rays = paths + segments  # camera rays plus one ray per bounce (shadow rays not counted)
     shape = (settings.height, settings.width, 3)
     normal = normal / torch.linalg.norm(normal, dim=1, keepdim=True).clamp(min=1e-12)
     stats = {
         "seconds": seconds,
-        "spp": settings.spp,
+        "spp": passes_done,
+        "passes": passes_done,
+        "time_budget": time_budget,
         "width": settings.width,
         "height": settings.height,
         "samples_per_second": paths / seconds,
@@ -408,11 +403,51 @@ def render(
         "guiding": None if guide is None else {"method": "q-learning", **guide.stats()},
     }
     return RenderResult(
-        (total / settings.spp).reshape(shape),
-        (albedo / settings.spp).reshape(shape),
+        (total / passes_done).reshape(shape),
+        (albedo / passes_done).reshape(shape),
         normal.reshape(shape),
         stats,
     )
+
+
+def _rounds(spp: int, per_chunk: int, world: World, time_budget: float | None, t0: float):
+    """(this rank's sample indices, passes of all ranks) per round, the same number of
+    rounds on every rank: rank r takes the passes r, r + size, ... Within a time budget,
+    rounds of one pass per rank run until any rank has spent the budget (one all-reduce
+    per round, so every rank stops after the same round)."""
+    if time_budget is None:
+        mine = torch.arange(world.rank, spp, world.size)
+        for first in range(0, math.ceil(math.ceil(spp / world.size) / per_chunk) * per_chunk, per_chunk):
+            ids = mine[first : first + per_chunk]
+            # passes j * size + r of every rank r for j in [first, first + per_chunk), below spp
+            yield ids, min(spp, (first + per_chunk) * world.size) - min(spp, first * world.size)
+        return
+    if not (math.isfinite(time_budget) and time_budget > 0):
+        raise ValueError(f"time_budget={time_budget}: expected a positive number of seconds")
+    k = 0
+    while True:
+        spent = torch.tensor([time.perf_counter() - t0 >= time_budget], dtype=torch.int64)
+        if int(world.all_reduce(spent)) > 0:
+            return
+        yield torch.tensor([k * world.size + world.rank]), world.size
+        k += 1
+
+
+def _trace_torch(scene, packed, settings, start, stop, ids, sampler, guide, films) -> tuple[int, int]:
+    """Pixels [start, stop) x samples ``ids`` on the torch core (one wavefront), into ``films``."""
+    pixel = torch.arange(start, stop).repeat(ids.numel())
+    sample = ids.repeat_interleave(stop - start)
+    out = trace(scene, packed, settings, pixel, sample, sampler, guide)
+    finite = torch.isfinite(out["L"]).all(1)
+    if not finite.all():
+        bad = int(pixel[~finite][0])
+        raise RuntimeError(
+            f"non-finite radiance at pixel {bad} (row {bad // settings.width}, "
+            f"column {bad % settings.width}), sample {int(sample[~finite][0])}"
+        )
+    for film, key in zip(films, ("L", "albedo", "normal")):
+        film.index_add_(0, pixel, out[key])
+    return int((out["L"].max(dim=1).values <= 0).sum()), int(out["length"].sum())
 
 
 def _trace_compiled(compiled, settings, start, stop, ids, films) -> tuple[int, int]:

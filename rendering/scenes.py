@@ -13,6 +13,14 @@
   light reaches what the camera sees only through that slit.
 * ``furnace``: a closed cube of albedo 0.5 whose every face also emits Le = 1; the
   radiance is Le / (1 - rho) = 2 everywhere (the analytic test).
+* ``uplight``: the Cornell box with its light turned to face the ceiling, 0.05 below
+  it, over an opaque white plate (0.6 x 0.52, 0.01 thick) just under the light: every
+  visible surface is lit indirectly, from the bright patch of ceiling (Mueller et al.
+  2017's "indirect diffuse illumination" Cornell box).
+* ``door``: Veach's "door ajar" idea: the Cornell box without its light, whose right
+  wall (x = 1) has a door 0.3 wide and 1.4 high, opened onto a closed side room
+  (x in [1, 2]) that holds the light on its ceiling near its far wall; light reaches
+  the main room only through the door.
 * ``boxes``: the Cornell box's room and light with its two boxes replaced by a 10 x 10
   grid of white boxes on the floor (half-width 0.07, heights 0.05-0.32 by a fixed
   pattern): 606 quads, the scene that shows the BVH (time per sample against the
@@ -108,6 +116,60 @@ def _occluded() -> dict:
     return d
 
 
+def _panel(center, half_u, half_v, material):
+    """A rectangle centred at ``center`` with half-edges ``half_u``, ``half_v``; its normal
+    (and, for an emitter, the side it emits to) is half_u x half_v."""
+    n = [
+        half_u[1] * half_v[2] - half_u[2] * half_v[1],
+        half_u[2] * half_v[0] - half_u[0] * half_v[2],
+        half_u[0] * half_v[1] - half_u[1] * half_v[0],
+    ]
+    length = sum(c * c for c in n) ** 0.5
+    n = [c / length for c in n]
+    to_world = [[half_u[i], half_v[i], n[i], center[i]] for i in range(3)]
+    return _rect(to_world, material)
+
+
+def _uplight() -> dict:
+    d = copy.deepcopy(CORNELL_BOX)
+    d["name"] = "uplight"
+    d["shapes"] = [s for s in d["shapes"] if s.get("material") != "light"]
+    d["shapes"] += [
+        _panel([0, 0.95, 0.01], [0.23, 0, 0], [0, 0, -0.19], "light"),  # facing +y: the ceiling
+        {
+            "type": "cube",
+            "material": "white",
+            "to_world": [[0.3, 0, 0, 0], [0, 0.005, 0, 0.94], [0, 0, 0.26, 0.01]],
+        },
+    ]
+    return d
+
+
+def _door() -> dict:
+    d = copy.deepcopy(CORNELL_BOX)
+    d["name"] = "door"
+    d["materials"]["light"]["emission"] = [4 * c for c in LIGHT_RADIANCE]
+    # floor, ceiling and back wall (the first three shapes) and the two boxes stay; the side
+    # walls and the light are rebuilt
+    d["shapes"] = d["shapes"][:3] + [s for s in d["shapes"] if s["type"] == "cube"]
+    door_z, door_top = 0.15, 0.4  # the door: z in [-0.15, 0.15], y in [-1, 0.4]
+    d["shapes"] += [
+        _panel([-1, 0, 0], [0, 0, 1], [0, 1, 0], "red"),  # left wall
+        # right wall (x = 1) around the door
+        _panel([1, 0, (-1 - door_z) / 2], [0, 0, (1 - door_z) / 2], [0, 1, 0], "green"),
+        _panel([1, 0, (1 + door_z) / 2], [0, 0, (1 - door_z) / 2], [0, 1, 0], "green"),
+        _panel([1, (1 + door_top) / 2, 0], [0, 0, door_z], [0, (1 - door_top) / 2, 0], "green"),
+        # the side room x in [1, 2]: floor, ceiling, back, front, far wall
+        _panel([1.5, -1, 0], [0.5, 0, 0], [0, 0, 1], "white"),
+        _panel([1.5, 1, 0], [0.5, 0, 0], [0, 0, 1], "white"),
+        _panel([1.5, 0, -1], [0.5, 0, 0], [0, 1, 0], "white"),
+        _panel([1.5, 0, 1], [0.5, 0, 0], [0, 1, 0], "white"),
+        _panel([2, 0, 0], [0, 0, 1], [0, 1, 0], "white"),
+        _panel([1.7, 0.99, 0], [0.2, 0, 0], [0, 0, 0.2], "light"),  # facing -y, near the far wall
+    ]
+    return d
+
+
 def _boxes() -> dict:
     d = copy.deepcopy(CORNELL_BOX)
     d["name"] = "boxes"
@@ -147,6 +209,8 @@ BUILTIN = {
     "occluded": _occluded,
     "furnace": lambda: FURNACE,
     "boxes": _boxes,
+    "uplight": _uplight,
+    "door": _door,
 }
 
 

@@ -441,3 +441,45 @@ def test_a_rotated_scene_renders_the_same_image():
     plain = render(scene_from_dict(CORNELL_BOX), settings).image
     turned = render(scene_from_dict(d), settings).image
     assert rel_mse(turned, plain) < 3e-3
+
+
+def test_guiding_scenes_are_lit_only_indirectly():
+    """uplight: the light faces the ceiling over a plate; door: the light is in the side room,
+    on its ceiling, so the camera never sees it (no pixel is as bright as the emitter)."""
+    from rendering.scenes import builtin_scene
+
+    for name, normal in (("uplight", (0.0, 1.0, 0.0)), ("door", (0.0, -1.0, 0.0))):
+        scene = builtin_scene(name)
+        lights = [q for q in scene.quads if scene.materials[q.material].emits]
+        assert len(lights) == 1 and lights[0].normal == normal
+        lit = render(scene, RenderSettings(width=16, height=16, spp=16, max_depth=4))
+        assert float(lit.image.mean()) > 0 and bool(torch.isfinite(lit.image).all())
+        emitted = max(scene.materials[lights[0].material].emission)
+        assert float(lit.image.max()) < emitted
+
+
+def test_time_budget_traces_passes_until_it_is_spent(tmp_path):
+    from rendering.cli import main
+
+    out = tmp_path / "budget.exr"
+    assert (
+        main(
+            [
+                "render",
+                "--width",
+                "16",
+                "--height",
+                "16",
+                "--time-budget",
+                "0.3",
+                "--no-progress",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    stats = json.loads(out.with_suffix(".json").read_text())
+    assert stats["passes"] == stats["spp"] >= 1 and stats["time_budget"] == 0.3
+    assert 0.3 <= stats["seconds"] < 3.0
+    assert main(["render", "--time-budget", "-1", "--out", str(tmp_path / "x.exr")]) == 2
