@@ -338,10 +338,11 @@ def render(
     if core == "numba":
         import numba
 
-        from .kernel import compiled_scene
+        from .kernel import compiled_scene, warm_up
 
         compiled = compiled_scene(scene, packed)
         numba.set_num_threads(min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))
+        warm_up(compiled, settings)  # the JIT's first call is reported apart (stats["compile_seconds"])
     sampler = make_sampler(settings.sampler, settings.seed)
     pixels = settings.width * settings.height
     total = torch.zeros(pixels, 3, dtype=torch.float64)

@@ -9,8 +9,10 @@ formulas (tested against the torch sampler). Rays are traced through a BVH
 (``rendering.bvh``) in float64. Pixels run in parallel (``prange``); each thread adds
 into its own pixels' sums, so the image does not depend on the number of threads.
 
-numba compiles the kernel on its first call (about 10-20 s) and caches the machine
-code beside this file (``cache=True``); ``compile_seconds`` reports the first call.
+numba compiles the kernel on its first call (7-15 s measured) and caches the machine
+code beside this file (``cache=True``; later processes load it in 0.3-0.6 s);
+``warm_up`` makes that call before a render's clock starts and ``compile_seconds``
+reports it.
 """
 
 from __future__ import annotations
@@ -502,6 +504,13 @@ def trace_pixels(compiled: dict, settings, pixels: np.ndarray, samples: np.ndarr
     if _compile_seconds is None:
         _compile_seconds = time.perf_counter() - t0
     return out
+
+
+def warm_up(compiled: dict, settings) -> None:
+    """Compile (or load from numba's cache) ``render_pixels`` once per process, outside any
+    timed render: one path of one pixel into throwaway sums."""
+    if _compile_seconds is None:
+        trace_pixels(compiled, settings, np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64))
 
 
 def compile_seconds() -> float | None:
