@@ -94,6 +94,13 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--normal", required=True, help="normal AOV .exr")
     d.add_argument("--out", required=True, help="denoised .exr; a .png preview goes beside it")
     d.add_argument("--threads", type=int, default=None, help="ONNX Runtime intra-op threads")
+    d.add_argument(
+        "--tile",
+        type=int,
+        default=512,
+        help="denoise in tiles of this many pixels a side (bounded memory: 2048x2048 peaks at 1.3 GB "
+        "with 512); 0: the whole image at once (default 512)",
+    )
     t = sub.add_parser("train-denoiser", help="render training pairs and train a denoiser")
     t.set_defaults(func=cmd_train_denoiser)
     t.add_argument(
@@ -354,7 +361,9 @@ def cmd_denoise(args) -> int:
     color, alpha = read_exr(args.input, with_alpha=True)  # RGBA keeps its alpha through
     albedo, normal = (read_exr(p) for p in (args.albedo, args.normal))
     t0 = time.perf_counter()
-    image = denoiser(color, albedo, normal)
+    if args.tile < 0:
+        raise ValueError(f"--tile {args.tile}: expected a tile side in pixels, or 0 for the whole image")
+    image = denoiser(color, albedo, normal, tile=args.tile or None)
     seconds = time.perf_counter() - t0
     write_exr(out, image, alpha)
     write_png(out.with_suffix(".png"), image)

@@ -288,3 +288,18 @@ def test_train_denoiser_and_bench_denoise_cli(tmp_path, monkeypatch):
     result = json.loads((tmp_path / "bench" / "denoise.json").read_text())
     assert set(result["summary"]["n2n_gain_over_input_db"]) == {"2", "4"}
     assert (tmp_path / "bench" / "denoise.png").is_file()
+
+
+def test_tiled_denoising_equals_the_whole_image():
+    """Tiles read a HALO-pixel margin (>= the receptive field) from stride-aligned origins,
+    so tiling changes nothing: the shipped model on a 200 x 276 image in 64-pixel tiles."""
+    rng = np.random.default_rng(0)
+    color = (rng.random((200, 276, 3)) * 3).astype(np.float32)
+    albedo = rng.random((200, 276, 3)).astype(np.float32)
+    normal = rng.normal(size=(200, 276, 3)).astype(np.float32)
+    normal /= np.linalg.norm(normal, axis=2, keepdims=True)
+    denoiser = OnnxDenoiser()
+    whole = denoiser(color, albedo, normal, tile=None)
+    np.testing.assert_allclose(denoiser(color, albedo, normal, tile=64), whole, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="multiple of the model's stride"):
+        denoiser(color, albedo, normal, tile=60)

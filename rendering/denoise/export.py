@@ -147,6 +147,10 @@ def export_denoiser(model: Denoiser, path, metadata: dict | None = None) -> Path
     return save_model(build_denoiser_onnx(model, metadata), path)
 
 
+DEFAULT_TILE = 512  # pixels per tile side of OnnxDenoiser (a multiple of any stride up to 512)
+HALO = 64  # margin read around each tile: >= the model's receptive-field radius (measured, see tests)
+
+
 class OnnxDenoiser:
     """ONNX Runtime session over an exported denoiser; (H, W, 3) arrays in and out."""
 
@@ -156,13 +160,36 @@ class OnnxDenoiser:
         self.session, self.metadata = open_session(path, "denoiser", hint, threads)
         self.stride = int(self.metadata["stride"])
 
-    def __call__(self, color, albedo, normal) -> np.ndarray:
-        arrays = check_images(color, albedo, normal)
+    def __call__(self, color, albedo, normal, tile: int | None = DEFAULT_TILE) -> np.ndarray:
+        """The denoised (H, W, 3) image. Images larger than ``tile`` x ``tile`` are denoised
+        in tiles of that size, each read with a margin of ``HALO`` pixels on every side
+        and cropped back, so memory stays that of one tile for any image size; tile
+        origins are multiples of the stride, so the pooling grid is the whole image's
+        (tiled and whole-image outputs agree to float rounding, tested). ``tile=None``:
+        the whole image at once."""
+        arrays = [sanitize(a, name) for name, a in zip(INPUTS, check_images(color, albedo, normal))]
+        h, w = arrays[0].shape[:2]
+        if tile is None or (h <= tile and w <= tile):
+            return self._run(arrays)
+        if tile < self.stride or tile % self.stride:
+            raise ValueError(f"tile={tile}: expected a positive multiple of the model's stride {self.stride}")
+        halo = -(-HALO // self.stride) * self.stride
+        out = np.empty((h, w, 3), dtype=np.float32)
+        for y0 in range(0, h, tile):
+            for x0 in range(0, w, tile):
+                ya, xa = max(y0 - halo, 0), max(x0 - halo, 0)  # multiples of the stride
+                yb, xb = min(y0 + tile + halo, h), min(x0 + tile + halo, w)
+                part = self._run([a[ya:yb, xa:xb] for a in arrays])
+                y1, x1 = min(y0 + tile, h), min(x0 + tile, w)
+                out[y0:y1, x0:x1] = part[y0 - ya : y1 - ya, x0 - xa : x1 - xa]
+        return out
+
+    def _run(self, arrays) -> np.ndarray:
+        """One session call on sanitized (h, w, 3) arrays, padded to the stride and cropped."""
         h, w = arrays[0].shape[:2]
         ph, pw = (-h) % self.stride, (-w) % self.stride
         feeds = {}
         for name, a in zip(INPUTS, arrays):
-            a = sanitize(a, name)
             if ph or pw:
                 mode = "reflect" if ph < h and pw < w else "edge"
                 a = np.pad(a, ((0, ph), (0, pw), (0, 0)), mode=mode)
