@@ -31,6 +31,14 @@ class Hit:
         return self.shape >= 0
 
 
+def quad_duals(packed: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    """(Q, 3) float64 dual vectors u* = (v x n) / (u . (v x n)), v* = (n x u) / (v . (n x u)):
+    (p - p0) . u* and (p - p0) . v* are a point's coordinates (a, b) on its quad."""
+    u, v, n = packed["quad_u"].double(), packed["quad_v"].double(), packed["quad_n"].double()
+    vn, nu = torch.linalg.cross(v, n), torch.linalg.cross(n, u)
+    return vn / (u * vn).sum(-1, keepdim=True), nu / (v * nu).sum(-1, keepdim=True)
+
+
 def add_quad_frames(packed: dict) -> dict:
     """Add the projections every quad test needs to a packed scene (once, before tracing).
 
@@ -38,11 +46,8 @@ def add_quad_frames(packed: dict) -> dict:
     u* = (v x n) / (u . (v x n)), v* = (n x u) / (v . (n x u)); ``quad_frame_p0``
     (3Q,) holds p0 . n, p0 . u*, p0 . v*. Both float32, as the test runs.
     """
-    u, v, n = packed["quad_u"].double(), packed["quad_v"].double(), packed["quad_n"].double()
-    vn, nu = torch.linalg.cross(v, n), torch.linalg.cross(n, u)
-    ustar = vn / (u * vn).sum(-1, keepdim=True)
-    vstar = nu / (v * nu).sum(-1, keepdim=True)
-    frame = torch.cat([n, ustar, vstar])  # (3Q, 3)
+    ustar, vstar = quad_duals(packed)
+    frame = torch.cat([packed["quad_n"].double(), ustar, vstar])  # (3Q, 3)
     packed["quad_frame"] = frame.float()
     packed["quad_frame_p0"] = (frame * packed["quad_p0"].double().repeat(3, 1)).sum(-1).float()
     return packed

@@ -114,16 +114,7 @@ def sample_cosine_hemisphere(u: torch.Tensor, n: torch.Tensor) -> tuple[torch.Te
 def camera_rays(scene, settings: RenderSettings, pixel: torch.Tensor, u: torch.Tensor, offset=None):
     """(origins, unit directions) through jittered points of the given pixels; origins in
     the packed scene's frame (``offset``: the packed ``origin_offset``, subtracted)."""
-    cam = scene.camera
-    origin = torch.tensor(cam.origin, dtype=torch.float64)
-    forward = torch.tensor(cam.target, dtype=torch.float64) - origin
-    if offset is not None:
-        origin = origin - offset
-    forward = forward / torch.linalg.norm(forward)
-    right = torch.linalg.cross(forward, torch.tensor(cam.up, dtype=torch.float64))
-    right = right / torch.linalg.norm(right)
-    up = torch.linalg.cross(right, forward)
-    half = math.tan(math.radians(cam.vfov_degrees) / 2)
+    origin, forward, right, up, half = scene.camera.frame(offset)
     aspect = settings.width / settings.height
     col, row = pixel % settings.width, pixel // settings.width
     x = (2 * (col.double() + u[:, 0]) / settings.width - 1) * half * aspect

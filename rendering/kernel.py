@@ -26,6 +26,7 @@ from numba import njit, prange
 from mcnn.qmc import SALT_ROULETTE
 
 from .bvh import build_bvh
+from .geometry import quad_duals
 from .sampler import _TABLES
 
 MASK32 = 0xFFFFFFFF
@@ -429,9 +430,7 @@ def compiled_scene(scene, packed: dict) -> dict:
     p0 = packed["quad_p0"].double()
     n = packed["quad_n"].double()
     u, v = packed["quad_u"].double(), packed["quad_v"].double()
-    vn, nu = torch.linalg.cross(v, n), torch.linalg.cross(n, u)
-    ustar = vn / (u * vn).sum(-1, keepdim=True)
-    vstar = nu / (v * nu).sum(-1, keepdim=True)
+    ustar, vstar = quad_duals(packed)
     quads = torch.cat([p0, n, ustar, vstar], dim=1).numpy().reshape(-1, 12)
     spheres = (
         torch.cat([packed["sphere_center"].double(), packed["sphere_radius"].double()[:, None]], dim=1)
@@ -442,17 +441,7 @@ def compiled_scene(scene, packed: dict) -> dict:
     area = packed["quad_area"].double()[em]
     cdf = (torch.cumsum(area, 0) / area.sum()).numpy() if em.numel() else np.zeros(0)
     bvh = build_bvh(packed)
-    cam = scene.camera
-    origin = torch.tensor(cam.origin, dtype=torch.float64)
-    forward = torch.tensor(cam.target, dtype=torch.float64) - origin
-    offset = packed.get("origin_offset")
-    if offset is not None:
-        origin = origin - offset
-    forward = forward / torch.linalg.norm(forward)
-    right = torch.linalg.cross(forward, torch.tensor(cam.up, dtype=torch.float64))
-    right = right / torch.linalg.norm(right)
-    up = torch.linalg.cross(right, forward)
-    half = math.tan(math.radians(cam.vfov_degrees) / 2)
+    origin, forward, right, up, half = scene.camera.frame(packed.get("origin_offset"))
     return {
         "camera_frame": torch.cat([origin, forward, right, up, torch.tensor([half])]).numpy(),
         "quads": np.ascontiguousarray(quads),

@@ -172,6 +172,19 @@ class Camera:
         ) <= 1e-9 * torch.linalg.norm(forward) * torch.linalg.norm(up):
             raise SceneError("camera: target must differ from origin and up must not be parallel to the view")
 
+    def frame(self, offset=None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, float]:
+        """(origin, forward, right, up, tan(vfov / 2)): float64 unit axes of the view, the
+        origin in the packed frame (``offset``: the packed ``origin_offset``, subtracted)."""
+        origin = torch.tensor(self.origin, dtype=torch.float64)
+        forward = torch.tensor(self.target, dtype=torch.float64) - origin
+        if offset is not None:
+            origin = origin - offset
+        forward = forward / torch.linalg.norm(forward)
+        right = torch.linalg.cross(forward, torch.tensor(self.up, dtype=torch.float64))
+        right = right / torch.linalg.norm(right)
+        up = torch.linalg.cross(right, forward)
+        return origin, forward, right, up, math.tan(math.radians(self.vfov_degrees) / 2)
+
 
 @dataclass
 class Scene:
