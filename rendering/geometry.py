@@ -31,6 +31,15 @@ class Hit:
         return self.shape >= 0
 
 
+def prepare(scene) -> dict:
+    """What tracing a scene needs, built once: ``Scene.pack`` (float64), the quad frames
+    of the intersection test (``add_quad_frames``) and the total emitting area."""
+    packed = add_quad_frames(scene.pack(torch.float64))
+    em = packed["emitters"]
+    packed["emitter_area"] = float(packed["quad_area"][em].sum()) if em.numel() else 0.0
+    return packed
+
+
 def quad_duals(packed: dict) -> tuple[torch.Tensor, torch.Tensor]:
     """(Q, 3) float64 dual vectors u* = (v x n) / (u . (v x n)), v* = (n x u) / (v . (n x u)):
     (p - p0) . u* and (p - p0) . v* are a point's coordinates (a, b) on its quad."""
@@ -96,8 +105,7 @@ def intersect(
 ) -> Hit:
     """Nearest hit of rays o + t d, t in (t_min, t_max); ``directions`` must be unit length.
 
-    ``packed`` is a scene packed by ``rendering.integrator.prepare`` (which adds the
-    quad frames).
+    ``packed`` is a scene packed by ``prepare`` (which adds the quad frames).
     """
     o, d = origins.double(), directions.double()
     t_min = torch.as_tensor(t_min, dtype=torch.float64).reshape(-1, 1)

@@ -34,7 +34,15 @@ from mcnn.distributed import World, current_world
 # hashed draws (Russian roulette, points inside guide patches) stay out of the QMC dimensions
 from mcnn.qmc import SALT_GUIDE_PATCH, SALT_GUIDE_TRAINING, SALT_ROULETTE, derive_seed, uniform_from_hash
 
-from .geometry import add_quad_frames, intersect, occluded
+from .directions import (
+    cosine_local,
+    emitter_pdf,
+    orthonormal_basis,
+    sample_cosine_hemisphere,
+    sample_emitters,
+    to_world,
+)
+from .geometry import intersect, occluded, prepare
 from .sampler import make_sampler
 
 STRATEGIES = ("mis", "nee", "bsdf")
@@ -87,30 +95,6 @@ class RenderSettings:
             raise ValueError(f"core={self.core!r}: expected one of {', '.join(CORES)}")
 
 
-def orthonormal_basis(n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(N, 3) tangents t, b with (t, b, n) orthonormal (Duff et al., JCGT 2017)."""
-    sign = torch.where(n[:, 2] >= 0, 1.0, -1.0).to(n.dtype)
-    a = -1.0 / (sign + n[:, 2])
-    b = n[:, 0] * n[:, 1] * a
-    t = torch.stack([1.0 + sign * n[:, 0] ** 2 * a, sign * b, -sign * n[:, 0]], dim=1)
-    bt = torch.stack([b, sign + n[:, 1] ** 2 * a, -n[:, 1]], dim=1)
-    return t, bt
-
-
-def cosine_hemisphere_pdf(w: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
-    """Solid-angle pdf max(0, w . n) / pi of cosine-weighted directions (N, 3) about normals n."""
-    return (w * n).sum(dim=1).clamp(min=0) / math.pi
-
-
-def sample_cosine_hemisphere(u: torch.Tensor, n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Directions around unit normals n with pdf cos(theta) / pi; returns (w (N, 3), pdf (N,))."""
-    r, phi = torch.sqrt(u[:, 0]), 2 * math.pi * u[:, 1]
-    z = torch.sqrt(torch.clamp(1 - u[:, 0], min=0))
-    t, b = orthonormal_basis(n)
-    w = (r * torch.cos(phi))[:, None] * t + (r * torch.sin(phi))[:, None] * b + z[:, None] * n
-    return w, z / math.pi
-
-
 def camera_rays(scene, settings: RenderSettings, pixel: torch.Tensor, u: torch.Tensor, offset=None):
     """(origins, unit directions) through jittered points of the given pixels; origins in
     the packed scene's frame (``offset``: the packed ``origin_offset``, subtracted)."""
@@ -121,24 +105,6 @@ def camera_rays(scene, settings: RenderSettings, pixel: torch.Tensor, u: torch.T
     y = (1 - 2 * (row.double() + u[:, 1]) / settings.height) * half
     d = forward[None] + x[:, None] * right[None] + y[:, None] * up[None]
     return origin.expand_as(d).clone(), d / torch.linalg.norm(d, dim=1, keepdim=True)
-
-
-def _sample_emitters(packed, u: torch.Tensor):
-    """Points on the emitters with p_area = 1 / (total area): (y, n_y, Le index, p_area)."""
-    em = packed["emitters"]
-    area = packed["quad_area"].double()[em]
-    total = float(area.sum())
-    cdf = torch.cumsum(area, 0) / total
-    pick = torch.searchsorted(cdf, u[:, 2].contiguous(), right=True).clamp(max=len(em) - 1)
-    lo = torch.where(pick > 0, cdf[(pick - 1).clamp(min=0)], torch.zeros_like(u[:, 2]))
-    v = ((u[:, 2] - lo) / (cdf[pick] - lo)).clamp(0, 1)  # reuse u2 inside the chosen interval
-    q = em[pick]
-    y = (
-        packed["quad_p0"].double()[q]
-        + v[:, None] * packed["quad_u"].double()[q]
-        + u[:, 3:4] * packed["quad_v"].double()[q]
-    )
-    return y, packed["quad_n"].double()[q], packed["quad_material"][q], 1.0 / total
 
 
 def trace(
@@ -196,7 +162,7 @@ def trace(
         elif settings.strategy == "nee":
             w = torch.zeros_like(t)
         else:
-            p_light = (t * t) / (cos_in.abs().clamp(min=1e-12) * float(packed["emitter_area"]))
+            p_light = emitter_pdf(packed, t, cos_in)
             w = pdf_bsdf[idx] ** 2 / (pdf_bsdf[idx] ** 2 + p_light**2)
         L[idx] += beta[idx] * le * w[:, None]
         if depth == 0:
@@ -214,7 +180,7 @@ def trace(
         direct = torch.zeros(idx.numel(), dtype=torch.float64)  # (rho / pi) E_direct, mean of RGB
         # -- next-event estimation
         if settings.strategy != "bsdf" and has_lights:
-            y, ny, lmat, p_area = _sample_emitters(packed, u)
+            y, ny, lmat, p_area = sample_emitters(packed, u[:, 2], u[:, 3])
             to = y - origin
             dist = torch.linalg.norm(to, dim=1).clamp(
                 min=1e-30 * packed["scale"]
@@ -235,7 +201,7 @@ def trace(
                 if guide is not None:
                     direct[k] = reflected.mean(1)
                 if settings.strategy == "mis":
-                    p_light = p_area * dist[k] ** 2 / cos_y[k]
+                    p_light = emitter_pdf(packed, dist[k], cos_y[k])
                     p_b = cos_x[k] / math.pi
                     if guide is not None:
                         local = torch.stack([(wl[k] * tan[k]).sum(1), (wl[k] * bit[k]).sum(1), cos_x[k]], 1)
@@ -273,22 +239,10 @@ def _sample_guided(guide, cell, ns, u, pixel, sample, seed, depth):
     u0_cos = ((u[:, 0] - guide.beta) / max(1 - guide.beta, 1e-12)).clamp(0, 1 - 1e-12)
     u_inside = uniform_from_hash(seed, pixel, sample, SALT_GUIDE_PATCH, depth)
     local_g = guide.sample_local(cell, torch.stack([u0_guide, u[:, 1], u_inside], 1))
-    r, phi = torch.sqrt(u0_cos), 2 * math.pi * u[:, 1]  # cosine-weighted, in the local frame
-    local_c = torch.stack([r * torch.cos(phi), r * torch.sin(phi), torch.sqrt((1 - u0_cos).clamp(min=0))], 1)
-    local = torch.where(use_guide[:, None], local_g, local_c)
+    local = torch.where(use_guide[:, None], local_g, cosine_local(u0_cos, u[:, 1]))
     patch = guide.patch_of(local)
     pdf = guide.beta * guide.pdf_of_patch(cell, patch) + (1 - guide.beta) * local[:, 2] / math.pi
-    tan, bit = orthonormal_basis(ns)
-    w = local[:, :1] * tan + local[:, 1:2] * bit + local[:, 2:3] * ns
-    return w, pdf, patch
-
-
-def prepare(scene) -> dict:
-    """The scene's tensors for tracing: Scene.pack plus intersection frames and emitter area."""
-    packed = add_quad_frames(scene.pack(torch.float64))
-    em = packed["emitters"]
-    packed["emitter_area"] = float(packed["quad_area"][em].sum()) if em.numel() else 0.0
-    return packed
+    return to_world(local, ns), pdf, patch
 
 
 @dataclass

@@ -9,8 +9,8 @@ import torch
 
 from mcnn.qmc import SALT_ROULETTE, uniform_from_hash
 from rendering.bvh import build_bvh, primitive_boxes
-from rendering.geometry import intersect
-from rendering.integrator import RenderSettings, prepare, render
+from rendering.geometry import intersect, prepare
+from rendering.integrator import RenderSettings, render
 from rendering.kernel import GOLDEN, INV_2_32, TABLES, _combine, _dimension_set, compiled_scene, nearest_hits
 from rendering.sampler import IndependentSampler, SobolSampler
 from rendering.scene import scene_from_dict

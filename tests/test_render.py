@@ -6,9 +6,10 @@ import pytest
 import torch
 from scipy import stats
 
+from rendering.directions import cosine_hemisphere_pdf, sample_cosine_hemisphere
 from rendering.film import read_exr, rel_mse, write_exr, write_png
 from rendering.geometry import intersect
-from rendering.integrator import RenderSettings, cosine_hemisphere_pdf, render, sample_cosine_hemisphere
+from rendering.integrator import RenderSettings, render
 from rendering.sampler import IndependentSampler, SobolSampler
 from rendering.scene import SceneError, scene_from_dict
 from rendering.scenes import CORNELL_BOX, FURNACE, builtin_scene
@@ -134,7 +135,7 @@ def test_occluded_scene_mostly_zero_contribution():
 
 
 def _packed(scene):
-    from rendering.integrator import prepare
+    from rendering.geometry import prepare
 
     return prepare(scene)
 
