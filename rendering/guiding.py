@@ -143,7 +143,10 @@ class QGuide:
     def cells(self, p: torch.Tensor, ns: torch.Tensor) -> torch.Tensor:
         """(N,) slot of each point's cell; while learning, cells not seen before are
         allocated, else they are -1 (sampled uniformly)."""
-        keys = self._keys(p, ns)
+        return self._slots_of_keys(self._keys(p, ns))
+
+    def _slots_of_keys(self, keys: torch.Tensor) -> torch.Tensor:
+        """(N,) slots of cell keys (allocating unseen cells while learning, else -1)."""
         m = self.keys.numel()
         if m:
             pos = torch.searchsorted(self.keys, keys).clamp(max=m - 1)
@@ -257,6 +260,32 @@ class QGuide:
             q[hit] = (1 - self.constant_alpha) * q[hit] + self.constant_alpha * total[hit] / count[hit]
         v[hit] += count[hit]
         self._refresh()
+
+    # -- the compiled core ----------------------------------------------------------
+    def tables(self) -> dict:
+        """The numpy tables ``rendering.kernel`` samples from: views, valid until the next
+        ``update`` (the kernel reads them and never writes; the records of a call are
+        applied after it returns)."""
+        return {
+            "keys": self.keys.numpy(),
+            "slots": self.slots.numpy(),
+            "cdf": self.cdf_flat.numpy(),
+            "P": self.P.reshape(-1).numpy(),
+            "irradiance": self.irradiance.numpy(),
+            "rows": self.rows,
+            "cols": self.cols,
+            "cell_size": self.cell_size,
+            "beta": self.beta,
+            "learning": self.learning,
+        }
+
+    def update_keys(self, keys: torch.Tensor, patch: torch.Tensor, target: torch.Tensor) -> None:
+        """``update`` from cell keys (the kernel's records): cells not held yet are
+        allocated first, as ``cells`` does while learning."""
+        if not self.learning or keys.numel() == 0:
+            return
+        slot = self._slots_of_keys(keys)
+        self.update(slot, patch, target)
 
     # -- across ranks --------------------------------------------------------------
     def snapshot(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

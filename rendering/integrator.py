@@ -48,6 +48,7 @@ from .sampler import make_sampler
 STRATEGIES = ("mis", "nee", "bsdf")
 CORES = ("auto", "numba", "torch")
 COMPILED_PATHS_PER_CALL = 1 << 22
+LEARNING_PATHS_PER_CALL, LEARNING_PASSES_PER_CALL = 1 << 15, 8
 
 
 def numba_available() -> bool:
@@ -59,12 +60,9 @@ def numba_available() -> bool:
 
 
 def resolve_core(settings, guide) -> str:
-    """The core a render runs on: numba for unguided tracing when numba is installed (and
-    the guide is None: guides run on the torch core), else torch."""
-    if settings.core == "torch" or (settings.core == "auto" and (guide is not None or not numba_available())):
+    """The core a render runs on: numba when it is installed (``auto``), else torch."""
+    if settings.core == "torch" or (settings.core == "auto" and not numba_available()):
         return "torch"
-    if guide is not None:
-        raise ValueError("core='numba' traces unguided paths only; guided tracing runs on core='torch'")
     if not numba_available():
         raise ValueError("core='numba' needs numba (pip install numba); or use core='torch'")
     return "numba"
@@ -297,8 +295,14 @@ def render(
     t0 = time.perf_counter()
     # a wavefront holds whole passes when the image is small, else a slice of one pass
     per_chunk = max(1, settings.wavefront // pixels)
-    if core == "numba":  # its memory is per pixel, not per path: rounds of ~4 M paths (progress, merging)
-        per_chunk = max(per_chunk, COMPILED_PATHS_PER_CALL // pixels)
+    if core == "numba":  # memory per pixel, not per path: rounds of ~4 M paths (progress, merging),
+        # or of <= 2^15 paths and 8 passes while a guide learns: its records are applied after
+        # every call, and Q-learning bootstraps (targets read the Q that earlier calls left)
+        learning = guide is not None and guide.learning
+        if learning:
+            per_chunk = min(LEARNING_PASSES_PER_CALL, max(1, LEARNING_PATHS_PER_CALL // pixels))
+        else:
+            per_chunk = max(per_chunk, COMPILED_PATHS_PER_CALL // pixels)
     merging = guide is not None and guide.learning and world.active
     films = (total, albedo, normal)
     passes_done = 0
@@ -309,7 +313,7 @@ def render(
             for start in range(0, pixels if ids.numel() else 0, settings.wavefront):
                 stop = min(start + settings.wavefront, pixels)
                 if core == "numba":
-                    counts = _trace_compiled(compiled, settings, start, stop, ids, films)
+                    counts = _trace_compiled(compiled, settings, start, stop, ids, films, guide)
                 else:
                     counts = _trace_torch(scene, packed, settings, start, stop, ids, sampler, guide, films)
                 zero, segments = zero + counts[0], segments + counts[1]
@@ -396,11 +400,15 @@ def _trace_torch(scene, packed, settings, start, stop, ids, sampler, guide, film
     return int((out["L"].max(dim=1).values <= 0).sum()), int(out["length"].sum())
 
 
-def _trace_compiled(compiled, settings, start, stop, ids, films) -> tuple[int, int]:
-    """Pixels [start, stop) x samples ``ids`` on the compiled core, added into ``films``."""
+def _trace_compiled(compiled, settings, start, stop, ids, films, guide=None) -> tuple[int, int]:
+    """Pixels [start, stop) x samples ``ids`` on the compiled core, added into ``films``; a
+    learning guide is updated from the call's records afterwards."""
     from .kernel import trace_pixels
 
-    out = trace_pixels(compiled, settings, torch.arange(start, stop).numpy(), ids.numpy())
+    tables = None if guide is None else guide.tables()
+    out = trace_pixels(compiled, settings, torch.arange(start, stop).numpy(), ids.numpy(), tables)
+    if "records" in out:
+        guide.update_keys(*(torch.from_numpy(a) for a in out["records"]))
     finite = torch.isfinite(torch.from_numpy(out["L"])).all(1)
     if not finite.all():
         bad = start + int(torch.nonzero(~finite)[0])

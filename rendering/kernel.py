@@ -23,8 +23,9 @@ import time
 import numpy as np
 from numba import njit, prange
 
-from mcnn.qmc import SALT_ROULETTE
+from mcnn.qmc import SALT_GUIDE_PATCH, SALT_ROULETTE
 
+from . import guide_kernel as gk
 from .bvh import build_bvh
 from .geometry import quad_duals
 from .sampler import _TABLES
@@ -250,16 +251,27 @@ def render_pixels(
     bvh_lo, bvh_hi, second, start, count, order,
     max_depth, rr_depth, strategy, sampler, seed, eps, scale, tables, salt_roulette,
     out_L, out_albedo, out_normal, out_zero, out_segments,
+    guided, learning, g_keys, g_slots, g_cdf, g_P, g_irradiance, g_rows, g_cols, g_cell_size, g_beta,
+    salt_patch, rec_key, rec_patch, rec_target,
 ):  # fmt: skip
     """Trace every sample of ``samples`` at every pixel of ``pixels``; add each path's
-    radiance, first-hit albedo and normal into row i of the outputs (pixel pixels[i])."""
+    radiance, first-hit albedo and normal into row i of the outputs (pixel pixels[i]).
+
+    ``guided``: directions from beta p_guide + (1 - beta) cos / pi with the Q-guide's
+    tables (``QGuide.tables``), that pdf in the estimator and both MIS weights, as
+    ``integrator.trace``; ``learning``: segment j of path i * len(samples) + s records
+    (x's cell key, patch, target) in rec_*[path, j] (key -1: no record)."""
     has_lights = emitters.shape[0] > 0
     n_emitters = emitters.shape[0]
+    n_cells, g_n = g_irradiance.shape[0], g_rows * g_cols
     for i in prange(pixels.shape[0]):
         pixel = pixels[i]
         col, row = pixel % width, pixel // width
         stack = np.empty(128, dtype=np.int64)
-        for sample in samples:
+        for si in range(samples.shape[0]):
+            sample = samples[si]
+            path = i * samples.shape[0] + si
+            pending_key, pending_patch = -1, 0  # the guide entry the last segment updates
             c0, c1, _, _ = _dimension_set(sampler, seed, pixel, sample, 0, 2, tables)
             x = (2 * (col + c0) / width - 1) * camera[12] * camera[13]
             y = (1 - 2 * (row + c1) / height) * camera[12]
@@ -278,6 +290,9 @@ def render_pixels(
                     quads, n_quads, spheres, stack,
                 )  # fmt: skip
                 if prim < 0:
+                    if learning and depth > 0:  # a segment that leaves the scene: target 0
+                        rec_key[path, depth - 1], rec_patch[path, depth - 1] = pending_key, pending_patch
+                        rec_target[path, depth - 1] = 0.0
                     break
                 if depth > 0:
                     out_segments[i] += 1
@@ -293,6 +308,7 @@ def render_pixels(
                     nx, ny, nz = -nx, -ny, -nz
                 mat = prim_material[prim]
                 r0, r1, r2 = reflectance[mat, 0], reflectance[mat, 1], reflectance[mat, 2]
+                key, cell, target = -1, -1, 0.0
                 if cos_in > 0:
                     if depth == 0 or strategy == 2:
                         w = 1.0
@@ -311,7 +327,15 @@ def render_pixels(
                     out_normal[i, 0] += nx
                     out_normal[i, 1] += ny
                     out_normal[i, 2] += nz
-                if depth == max_depth:
+                if guided:
+                    key = gk.cell_key(px, py, pz, nx, ny, nz, g_cell_size)
+                    cell = gk.cell_slot(g_keys, g_slots, key)
+                    # Q learns what NEE does not find: reflected light, or all of it for "bsdf"
+                    irradiance = g_irradiance[cell] if cell >= 0 else 0.0
+                    target = (r0 + r1 + r2) / 3 / math.pi * irradiance
+                    if strategy == 2 and cos_in > 0:
+                        target += (emission[mat, 0] + emission[mat, 1] + emission[mat, 2]) / 3
+                if depth == max_depth:  # y's NEE is not traced: no target for the last segment
                     break
                 u0, u1, u2, u3 = _dimension_set(sampler, seed, pixel, sample, depth + 1, 4, tables)
                 qx, qy, qz = px + eps * nx, py + eps * ny, pz + eps * nz  # the origin off the surface
@@ -338,27 +362,62 @@ def render_pixels(
                         if blocker < 0:
                             p_area = 1.0 / emitter_area
                             g = cos_x * cos_y / (dist * dist) / p_area / math.pi
-                            if strategy == 0:
-                                p_light = p_area * dist * dist / cos_y
-                                p_b = cos_x / math.pi
-                                g *= p_light * p_light / (p_light * p_light + p_b * p_b)
                             lm = prim_material[q]
+                            if guided:  # (rho / pi) E_direct, mean of RGB, into y's target
+                                le_mean = (
+                                    r0 * emission[lm, 0] + r1 * emission[lm, 1] + r2 * emission[lm, 2]
+                                ) / 3
+                                target += le_mean * g
+                            if strategy == 0:
+                                p_light = dist * dist / (max(abs(cos_y), 1e-12) * emitter_area)
+                                p_b = cos_x / math.pi
+                                if guided:
+                                    t0, t1, t2, s0, s1, s2 = _basis(nx, ny, nz)
+                                    lx = wx * t0 + wy * t1 + wz * t2
+                                    ly = wx * s0 + wy * s1 + wz * s2
+                                    patch = gk.patch_of(lx, ly, cos_x, g_rows, g_cols)
+                                    p_g = gk.patch_pdf(g_P, n_cells, g_n, cell, patch)
+                                    p_b = g_beta * p_g + (1 - g_beta) * p_b
+                                g *= p_light * p_light / (p_light * p_light + p_b * p_b)
                             L0 += b0 * r0 * emission[lm, 0] * g
                             L1 += b1 * r1 * emission[lm, 1] * g
                             L2 += b2 * r2 * emission[lm, 2] * g
-                # -- the next direction: cosine-weighted about n
-                rr, phi = math.sqrt(u0), 2 * math.pi * u1
-                z = math.sqrt(max(1 - u0, 0.0))
+                if learning and depth > 0:  # the segment that arrived here, now that its target is known
+                    rec_key[path, depth - 1], rec_patch[path, depth - 1] = pending_key, pending_patch
+                    rec_target[path, depth - 1] = target
+                # -- the next direction: cosine-weighted about n, or the guide mixture
                 t0, t1, t2, s0, s1, s2 = _basis(nx, ny, nz)
-                cx, cy = rr * math.cos(phi), rr * math.sin(phi)
+                if not guided:
+                    rr, phi = math.sqrt(u0), 2 * math.pi * u1
+                    z = math.sqrt(max(1 - u0, 0.0))
+                    cx, cy = rr * math.cos(phi), rr * math.sin(phi)
+                    pdf = z / math.pi
+                    b0, b1, b2 = b0 * r0, b1 * r1, b2 * r2
+                else:  # integrator._sample_guided
+                    if u0 < g_beta:
+                        h = _combine(
+                            _combine(_combine(_combine(_combine(GOLDEN, seed), pixel), sample), salt_patch),
+                            depth,
+                        )
+                        u0g = min(u0 / g_beta, 1 - 1e-12)
+                        cx, cy, z = gk.sample_patch_direction(
+                            g_cdf, n_cells, g_n, g_rows, g_cols, cell, u0g, u1, h * INV_2_32
+                        )
+                    else:
+                        u0c = min(max((u0 - g_beta) / max(1 - g_beta, 1e-12), 0.0), 1 - 1e-12)
+                        rr, phi = math.sqrt(u0c), 2 * math.pi * u1
+                        cx, cy, z = rr * math.cos(phi), rr * math.sin(phi), math.sqrt(max(1 - u0c, 0.0))
+                    patch = gk.patch_of(cx, cy, z, g_rows, g_cols)
+                    pdf = g_beta * gk.patch_pdf(g_P, n_cells, g_n, cell, patch) + (1 - g_beta) * z / math.pi
+                    weight = z / math.pi / max(pdf, 1e-300)
+                    b0, b1, b2 = b0 * r0 * weight, b1 * r1 * weight, b2 * r2 * weight
+                    pending_key, pending_patch = key, patch
                 dx, dy, dz = (
                     cx * t0 + cy * s0 + z * nx,
                     cx * t1 + cy * s1 + z * ny,
                     cx * t2 + cy * s2 + z * nz,
                 )
                 ox, oy, oz = qx, qy, qz
-                pdf = z / math.pi
-                b0, b1, b2 = b0 * r0, b1 * r1, b2 * r2
                 if pdf <= 0:
                     break
                 if depth + 1 >= rr_depth:
@@ -464,17 +523,41 @@ def compiled_scene(scene, packed: dict) -> dict:
     }
 
 
-def trace_pixels(compiled: dict, settings, pixels: np.ndarray, samples: np.ndarray) -> dict:
+NO_GUIDE = {
+    "keys": np.zeros(0, dtype=np.int64),
+    "slots": np.zeros(0, dtype=np.int64),
+    "cdf": np.zeros(0),
+    "P": np.zeros(0),
+    "irradiance": np.zeros(0),
+    "rows": 1,
+    "cols": 1,
+    "cell_size": 1.0,
+    "beta": 0.0,
+    "learning": False,
+}
+
+
+def trace_pixels(
+    compiled: dict, settings, pixels: np.ndarray, samples: np.ndarray, guide: dict | None = None
+) -> dict:
     """Sums over ``samples`` of every path at each of ``pixels``: L, albedo, normal (P, 3)
-    float64, zero-contribution paths and segments (P,) int64."""
+    float64, zero-contribution paths and segments (P,) int64. ``guide``: the tables of a
+    QGuide (``QGuide.tables()``); while it learns, ``records`` holds (keys, patches,
+    targets) of every traced segment for ``QGuide.update_keys``."""
     global _compile_seconds
     n = pixels.shape[0]
+    g = NO_GUIDE if guide is None else guide
+    learning = bool(g["learning"])
+    shape = (n * samples.shape[0], settings.max_depth) if learning else (0, 0)
     out = {
         "L": np.zeros((n, 3)),
         "albedo": np.zeros((n, 3)),
         "normal": np.zeros((n, 3)),
         "zero": np.zeros(n, dtype=np.int64),
         "segments": np.zeros(n, dtype=np.int64),
+        "rec_key": np.full(shape, -1, dtype=np.int64),
+        "rec_patch": np.zeros(shape, dtype=np.int64),
+        "rec_target": np.zeros(shape),
     }
     c, bvh = compiled, compiled["bvh"]
     camera = np.concatenate([c["camera_frame"], [settings.width / settings.height]])
@@ -489,9 +572,15 @@ def trace_pixels(compiled: dict, settings, pixels: np.ndarray, samples: np.ndarr
         SAMPLER_CODES[settings.sampler], int(settings.seed), 1e-4 * c["scale"], c["scale"], TABLES,
         SALT_ROULETTE,
         out["L"], out["albedo"], out["normal"], out["zero"], out["segments"],
+        guide is not None, learning, g["keys"], g["slots"], g["cdf"], g["P"], g["irradiance"],
+        int(g["rows"]), int(g["cols"]), float(g["cell_size"]), float(g["beta"]), SALT_GUIDE_PATCH,
+        out["rec_key"], out["rec_patch"], out["rec_target"],
     )  # fmt: skip
     if _compile_seconds is None:
         _compile_seconds = time.perf_counter() - t0
+    if learning:
+        keep = out["rec_key"] >= 0
+        out["records"] = (out["rec_key"][keep], out["rec_patch"][keep], out["rec_target"][keep])
     return out
 
 

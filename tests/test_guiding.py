@@ -130,24 +130,28 @@ def test_bad_guide_parameters(kw, match):
         QGuide(**kw)
 
 
-def test_guide_q_converges_in_the_furnace():
+@pytest.mark.parametrize("core, bound, low", [("torch", 0.15, 0.9), ("numba", 0.2, 0.85)])
+def test_guide_q_converges_in_the_furnace(core, bound, low):
     """Every face emits Le = 1 with albedo 0.5: incident radiance 2, of which NEE finds
     the direct Le = 1, so the reflected part Q learns is 1 everywhere. The running mean
-    approaches it from below (its early targets bootstrap from a Q still near 0)."""
+    approaches it from below (its early targets bootstrap from a Q still near 0). The
+    torch core updates Q after every bounce of a wavefront, the compiled core after
+    every 8 passes, so its bootstrapped targets lag more (hence its bounds: measured
+    0.17 mean error and a mean of 0.88 at 256 spp, against 0.13 and 0.95)."""
     errors, means = [], []
     for spp in (32, 256):
         guide = QGuide(cell_size=1.0, rows=4, cols=8)
         img = render(
             builtin_scene("furnace"),
-            RenderSettings(width=8, height=8, spp=spp, max_depth=40, rr_depth=100, wavefront=1024),
+            RenderSettings(width=8, height=8, spp=spp, max_depth=40, rr_depth=100, wavefront=1024, core=core),
             guide=guide,
         ).image
         assert abs(float(img.mean()) - 2.0) < 0.03
         seen = guide.visits > 50
         errors.append(float((guide.Q[seen] - 1.0).abs().mean()))
         means.append(float((guide.Q * guide.visits).sum() / guide.visits.sum()))
-    assert errors[1] < errors[0] and errors[1] < 0.15, errors
-    assert means[0] < means[1] and 0.9 < means[1] < 1.05, means
+    assert errors[1] < errors[0] and errors[1] < bound, errors
+    assert means[0] < means[1] and low < means[1] < 1.05, means
 
 
 @pytest.mark.parametrize("strategy", ["mis", "bsdf"])

@@ -10,7 +10,7 @@ import torch
 from mcnn.qmc import SALT_ROULETTE, uniform_from_hash
 from rendering.bvh import build_bvh, primitive_boxes
 from rendering.geometry import intersect, prepare
-from rendering.integrator import RenderSettings, render
+from rendering.integrator import RenderSettings, render, train_guide
 from rendering.kernel import GOLDEN, INV_2_32, TABLES, _combine, _dimension_set, compiled_scene, nearest_hits
 from rendering.sampler import IndependentSampler, SobolSampler
 from rendering.scene import scene_from_dict
@@ -101,14 +101,39 @@ def test_compiled_core_renders_the_torch_image(strategy, sampler):
         assert fast.stats[key] == pytest.approx(slow.stats[key], abs=2e-3)
 
 
-def test_guides_run_on_the_torch_core():
+@pytest.mark.parametrize("strategy", ["mis", "nee", "bsdf"])
+def test_a_frozen_guide_gives_the_same_image_on_both_cores(strategy):
+    """The kernel's guide lookups (cells, patch maps, sampling, pdf in both MIS weights)
+    are QGuide's: with the same frozen guide both cores trace the same paths."""
+    import copy
+
     from rendering.guiding import QGuide
 
     scene = builtin_scene("cornell-box")
     guide = QGuide.for_scene(scene)
-    result = render(scene, RenderSettings(width=8, height=8, spp=2), guide=guide)
-    assert result.stats["core"] == "torch"
-    with pytest.raises(ValueError, match="unguided paths only"):
-        render(scene, RenderSettings(width=8, height=8, spp=2, core="numba"), guide=guide)
+    settings = RenderSettings(width=24, height=16, spp=8, strategy=strategy, core="torch")
+    train_guide(scene, settings, guide, 16)
+    slow = render(scene, settings, guide=copy.deepcopy(guide))
+    fast = render(scene, RenderSettings(**{**settings.__dict__, "core": "numba"}), guide=copy.deepcopy(guide))
+    assert fast.stats["core"] == "numba" and slow.stats["core"] == "torch"
+    torch.testing.assert_close(fast.image, slow.image, atol=1e-5, rtol=1e-5)
+    assert fast.stats["zero_contribution_fraction"] == pytest.approx(
+        slow.stats["zero_contribution_fraction"], abs=2e-3
+    )
+
+
+def test_a_guide_learns_on_the_compiled_core():
+    from rendering.guiding import QGuide
+
+    scene = builtin_scene("cornell-box")
+    learnt = {}
+    for core in ("numba", "torch"):
+        guide = QGuide.for_scene(scene)
+        train_guide(scene, RenderSettings(width=32, height=32, core=core), guide, 8)
+        learnt[core] = guide.stats()
+    # the compiled core applies its records after each call, the torch core after each bounce,
+    # so the paths (and the cells they reach) differ a little, not the amount learnt
+    assert learnt["numba"]["cells"] == pytest.approx(learnt["torch"]["cells"], rel=0.05)
+    assert learnt["numba"]["visits"] == pytest.approx(learnt["torch"]["visits"], rel=0.05)
     with pytest.raises(ValueError, match="core='gpu'"):
         RenderSettings(core="gpu")

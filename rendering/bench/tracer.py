@@ -10,8 +10,8 @@
   spp, interpolated on its log-log RMSE-time line.
 * BVH: time per sample of the ``boxes`` scene (606 quads) against the Cornell box's
   (18 quads).
-* Guiding: time per sample of a learning Q-guide (torch core) against unguided tracing
-  on the torch core and on the compiled one.
+* Guiding: time per sample of a learning and of a frozen Q-guide against unguided
+  tracing, on each core.
 * Memory: peak resident memory of ``mcnn-render render`` at 1024 x 1024, 256 spp (a
   child process, its ru_maxrss).
 """
@@ -31,7 +31,7 @@ from mcnn.bench.common import loglog_slope
 
 from ..film import rmse
 from ..guiding import QGuide
-from ..integrator import RenderSettings, render
+from ..integrator import RenderSettings, render, train_guide
 from ..kernel import compile_seconds
 from ..scenes import builtin_scene
 from . import mitsuba_peer
@@ -110,23 +110,25 @@ def bvh_scaling(size=256, spp=16, max_depth=7) -> dict:
 
 
 def guiding_overhead(size=64, spp=16) -> dict:
+    """Time per sample of a learning Q-guide, and of a frozen one (trained on 16 spp first),
+    against unguided tracing, on each core."""
     scene = builtin_scene("cornell-box")
     out = {}
-    for name, core, guided in (
-        ("unguided-numba", "numba", False),
-        ("unguided-torch", "torch", False),
-        ("q-learning-torch", "torch", True),
-    ):  # noqa: E501
+    for core in ("numba", "torch"):
         settings = RenderSettings(width=size, height=size, spp=spp, core=core)
-        guide = QGuide.for_scene(scene) if guided else None
-        result = render(scene, settings, guide=guide)
-        out[name] = {"us_per_sample": 1e6 * result.stats["seconds"] / (size * size * spp)}
-    out["guided_over_unguided_torch"] = (
-        out["q-learning-torch"]["us_per_sample"] / out["unguided-torch"]["us_per_sample"]
-    )
-    out["guided_over_unguided_numba"] = (
-        out["q-learning-torch"]["us_per_sample"] / out["unguided-numba"]["us_per_sample"]
-    )
+        for name, guide in (
+            ("unguided", None),
+            ("q-learning", QGuide.for_scene(scene)),
+            ("frozen", "frozen"),
+        ):
+            if guide == "frozen":
+                guide = QGuide.for_scene(scene)
+                train_guide(scene, settings, guide, 16)
+            result = render(scene, settings, guide=guide)
+            out[f"{name}-{core}"] = {"us_per_sample": 1e6 * result.stats["seconds"] / (size * size * spp)}
+        for name in ("q-learning", "frozen"):
+            ratio = out[f"{name}-{core}"]["us_per_sample"] / out[f"unguided-{core}"]["us_per_sample"]
+            out[f"{name}_over_unguided_{core}"] = ratio
     return out
 
 

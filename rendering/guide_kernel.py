@@ -1,0 +1,106 @@
+"""The Q-guide's lookups for the compiled core: ``rendering.guiding.QGuide``'s cell keys,
+patch maps, sampling and pdf, on scalars, from the tables ``QGuide.tables()`` exports.
+
+Each function is the numba twin of the QGuide method named in its docstring (same
+formulas, float64; tested against them). The guide's state is not changed here: while
+a guide learns, the kernel records (cell key, patch, target) per traced segment and
+``QGuide.update_keys`` applies the records after the call, so within one call the
+kernel samples from a fixed guide (the estimate stays unbiased given that guide).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+JIT = {"cache": True, "error_model": "numpy"}
+PI = math.pi
+
+
+@njit(**JIT)
+def cell_key(px, py, pz, nx, ny, nz, cell_size):
+    """QGuide._keys: grid coordinates (20 bits each, offset by 2^19) and the dominant axis
+    and sign of the normal (the first of equal components, as torch.argmax)."""
+    i = min(max(math.floor(px / cell_size) + (1 << 19), 0), (1 << 20) - 1)
+    j = min(max(math.floor(py / cell_size) + (1 << 19), 0), (1 << 20) - 1)
+    k = min(max(math.floor(pz / cell_size) + (1 << 19), 0), (1 << 20) - 1)
+    ax, ay, az = abs(nx), abs(ny), abs(nz)
+    if ax >= ay and ax >= az:
+        axis, component = 0, nx
+    elif ay >= az:
+        axis, component = 1, ny
+    else:
+        axis, component = 2, nz
+    side = 1 if component > 0 else 0
+    return (i << 43) | (j << 23) | (k << 3) | (axis * 2 + side)
+
+
+@njit(**JIT)
+def cell_slot(keys, slots, key):
+    """QGuide.cells in frozen mode: the slot of ``key``'s cell, or -1 if the guide has none."""
+    m = keys.shape[0]
+    if m == 0:
+        return -1
+    pos = min(np.searchsorted(keys, key), m - 1)
+    return slots[pos] if keys[pos] == key else -1
+
+
+@njit(**JIT)
+def square_to_hemisphere(u, v):
+    """guiding.square_to_hemisphere: concentric square-to-disk map, then z = 1 - r^2."""
+    a, b = 2 * u - 1, 2 * v - 1
+    if abs(a) > abs(b):
+        r, phi = a, (PI / 4) * (b / a)
+    else:
+        r, phi = b, PI / 2 - (PI / 4) * (a / (b if b != 0 else 1.0))
+    r2 = r * r
+    s = math.sqrt(max(2 - r2, 0.0))
+    return r * s * math.cos(phi), r * s * math.sin(phi), 1 - r2
+
+
+@njit(**JIT)
+def _sign(x):
+    return 1.0 if x > 0 else (-1.0 if x < 0 else 0.0)
+
+
+@njit(**JIT)
+def patch_of(x, y, z, rows, cols):
+    """QGuide.patch_of: the patch (row * cols + col) of a local direction, through
+    guiding.hemisphere_to_square."""
+    r = math.sqrt(min(max(1 - z, 0.0), 1.0))
+    planar = max(math.sqrt(x * x + y * y), 1e-300)
+    dx, dy = r * x / planar, r * y / planar
+    if abs(dx) >= abs(dy):
+        a = _sign(dx) * r
+        b = a * (4 / PI) * math.atan(dy / (dx if dx != 0 else 1.0))
+    else:
+        a = _sign(dy) * r * (4 / PI) * math.atan(dx / (dy if dy != 0 else 1.0))
+        b = _sign(dy) * r
+    su, sv = min(max((a + 1) / 2, 0.0), 1.0), min(max((b + 1) / 2, 0.0), 1.0)
+    col = min(max(int(su * cols), 0), cols - 1)
+    row = min(max(int(sv * rows), 0), rows - 1)
+    return row * cols + col
+
+
+@njit(**JIT)
+def patch_pdf(P, n_cells, n, cell, patch):
+    """QGuide.pdf_of_patch: solid-angle pdf n P_k / (2 pi); uniform 1 / (2 pi) in a cell the
+    guide does not hold (cell -1) or when it holds none."""
+    if n_cells == 0:
+        return 1 / (2 * PI)
+    p = P[cell * n + patch] if cell >= 0 else 1.0 / n
+    return p * n / (2 * PI)
+
+
+@njit(**JIT)
+def sample_patch_direction(cdf, n_cells, n, rows, cols, cell, u0, u1, u2):
+    """QGuide.sample_local: patch k from the flat cumulative table (cell c on (c, c + 1]), or
+    uniform in an unknown cell, then the point (u1, u2) inside it; a local direction."""
+    k = min(int(math.floor(u0 * n)), n - 1)
+    if n_cells > 0 and cell >= 0:
+        flat = np.searchsorted(cdf, cell + u0, side="right")
+        k = min(max(flat - cell * n, 0), n - 1)
+    row, col = k // cols, k % cols
+    return square_to_hemisphere((col + u1) / cols, (row + u2) / rows)
