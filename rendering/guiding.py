@@ -43,7 +43,9 @@ costs a weight of 1 / (1 - beta) per bounce).
 
 Status (``mcnn-render bench guiding``, README): unbiased and tested, but on the
 built-in scenes at 64x64 it is not better than unguided MIS path tracing (occluded,
-256 spp: RMSE 1.21x unguided; cornell-box: 1.02x at equal spp, 1.15x at equal time).
+256 spp: RMSE 1.23x unguided; cornell-box: 1.00x at equal spp, 1.38x at equal time on
+the compiled core). ``tables`` / ``update_keys`` serve the compiled core
+(``rendering.guide_kernel``), ``snapshot`` / ``merge`` runs across processes.
 """
 
 from __future__ import annotations
