@@ -104,3 +104,27 @@ def sample_patch_direction(cdf, n_cells, n, rows, cols, cell, u0, u1, u2):
         k = min(max(flat - cell * n, 0), n - 1)
     row, col = k // cols, k % cols
     return square_to_hemisphere((col + u1) / cols, (row + u2) / rows)
+
+
+@njit(**JIT)
+def direction_pdf(P, n_cells, rows, cols, cell, x, y, z):
+    """QGuide.pdf of a local direction with z > 0."""
+    return patch_pdf(P, n_cells, rows * cols, cell, patch_of(x, y, z, rows, cols))
+
+
+@njit(**JIT)
+def mixture_direction(cdf, P, n_cells, rows, cols, beta, cell, u0, u1, u_inside):
+    """integrator._sample_guided: a local direction from beta p_guide + (1 - beta) cos / pi
+    (u0 < beta picks the guide, rescaled; else cosine sampling), its patch and the mixed
+    pdf: (x, y, z, patch, pdf)."""
+    n = rows * cols
+    if u0 < beta:
+        x, y, z = sample_patch_direction(
+            cdf, n_cells, n, rows, cols, cell, min(u0 / beta, 1 - 1e-12), u1, u_inside
+        )
+    else:
+        u0c = min(max((u0 - beta) / max(1 - beta, 1e-12), 0.0), 1 - 1e-12)
+        r, phi = math.sqrt(u0c), 2 * PI * u1
+        x, y, z = r * math.cos(phi), r * math.sin(phi), math.sqrt(max(1 - u0c, 0.0))
+    patch = patch_of(x, y, z, rows, cols)
+    return x, y, z, patch, beta * patch_pdf(P, n_cells, n, cell, patch) + (1 - beta) * z / PI

@@ -9,8 +9,10 @@ formulas (tested against the torch sampler). Rays are traced through a BVH
 (``rendering.bvh``) in float64. Pixels run in parallel (``prange``); each thread adds
 into its own pixels' sums, so the image does not depend on the number of threads.
 
-numba compiles the kernel on its first call (7-15 s measured) and caches the machine
-code beside this file (``cache=True``; later processes load it in 0.3-0.6 s);
+numba compiles the kernel on its first call (69-99 s measured on 2 cores: the ray
+intersection is inlined twice into the parallel loop, which costs compile time and
+buys ~20 % of tracing speed) and caches the machine code beside this file
+(``cache=True``; later processes load it in 0.3-0.6 s);
 ``warm_up`` makes that call before a render's clock starts and ``compile_seconds``
 reports it.
 """
@@ -263,7 +265,7 @@ def render_pixels(
     (x's cell key, patch, target) in rec_*[path, j] (key -1: no record)."""
     has_lights = emitters.shape[0] > 0
     n_emitters = emitters.shape[0]
-    n_cells, g_n = g_irradiance.shape[0], g_rows * g_cols
+    n_cells = g_irradiance.shape[0]
     for i in prange(pixels.shape[0]):
         pixel = pixels[i]
         col, row = pixel % width, pixel // width
@@ -373,10 +375,10 @@ def render_pixels(
                                 p_b = cos_x / math.pi
                                 if guided:
                                     t0, t1, t2, s0, s1, s2 = _basis(nx, ny, nz)
-                                    lx = wx * t0 + wy * t1 + wz * t2
-                                    ly = wx * s0 + wy * s1 + wz * s2
-                                    patch = gk.patch_of(lx, ly, cos_x, g_rows, g_cols)
-                                    p_g = gk.patch_pdf(g_P, n_cells, g_n, cell, patch)
+                                    p_g = gk.direction_pdf(
+                                        g_P, n_cells, g_rows, g_cols, cell, wx * t0 + wy * t1 + wz * t2,
+                                        wx * s0 + wy * s1 + wz * s2, cos_x,
+                                    )  # fmt: skip
                                     p_b = g_beta * p_g + (1 - g_beta) * p_b
                                 g *= p_light * p_light / (p_light * p_light + p_b * p_b)
                             L0 += b0 * r0 * emission[lm, 0] * g
@@ -394,21 +396,12 @@ def render_pixels(
                     pdf = z / math.pi
                     b0, b1, b2 = b0 * r0, b1 * r1, b2 * r2
                 else:  # integrator._sample_guided
-                    if u0 < g_beta:
-                        h = _combine(
-                            _combine(_combine(_combine(_combine(GOLDEN, seed), pixel), sample), salt_patch),
-                            depth,
-                        )
-                        u0g = min(u0 / g_beta, 1 - 1e-12)
-                        cx, cy, z = gk.sample_patch_direction(
-                            g_cdf, n_cells, g_n, g_rows, g_cols, cell, u0g, u1, h * INV_2_32
-                        )
-                    else:
-                        u0c = min(max((u0 - g_beta) / max(1 - g_beta, 1e-12), 0.0), 1 - 1e-12)
-                        rr, phi = math.sqrt(u0c), 2 * math.pi * u1
-                        cx, cy, z = rr * math.cos(phi), rr * math.sin(phi), math.sqrt(max(1 - u0c, 0.0))
-                    patch = gk.patch_of(cx, cy, z, g_rows, g_cols)
-                    pdf = g_beta * gk.patch_pdf(g_P, n_cells, g_n, cell, patch) + (1 - g_beta) * z / math.pi
+                    h = _combine(
+                        _combine(_combine(_combine(_combine(GOLDEN, seed), pixel), sample), salt_patch), depth
+                    )
+                    cx, cy, z, patch, pdf = gk.mixture_direction(
+                        g_cdf, g_P, n_cells, g_rows, g_cols, g_beta, cell, u0, u1, h * INV_2_32
+                    )
                     weight = z / math.pi / max(pdf, 1e-300)
                     b0, b1, b2 = b0 * r0 * weight, b1 * r1 * weight, b2 * r2 * weight
                     pending_key, pending_patch = key, patch
