@@ -236,6 +236,22 @@ def cmd_render(args) -> int:
         return _render(args, world)
 
 
+def _say_if_compiling(settings, world) -> None:
+    """One line on stderr before a first run compiles the tracer kernel (a minute or two)."""
+    from .integrator import resolve_core
+
+    if world.is_main and resolve_core(settings, None) == "numba":
+        from .kernel import will_compile
+
+        if will_compile():
+            print(
+                "mcnn-render: compiling the tracer kernel (numba, once per installation: about 1-2 "
+                "minutes on 2 cores; later runs load it from the cache)",
+                file=sys.stderr,
+                flush=True,
+            )
+
+
 def _render(args, world) -> int:
     from .film import write_exr, write_png
     from .integrator import RenderSettings, render, train_guide
@@ -257,6 +273,7 @@ def _render(args, world) -> int:
         raise ValueError(f"--out {out}: expected a .exr file name")
     _check_writable_parent(out)  # before the render, not after it
     scene = _scene(args.scene)
+    _say_if_compiling(settings, world)
     guide, training = None, None
     if args.guide_training_spp < 0:
         raise ValueError(f"--guide-training-spp {args.guide_training_spp}: must be >= 0")

@@ -584,6 +584,18 @@ def warm_up(compiled: dict, settings) -> None:
         trace_pixels(compiled, settings, np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64))
 
 
+def will_compile() -> bool:
+    """Whether this process's first call will compile the kernel (numba's cache beside this
+    file holds no machine code for the current source). Best effort through numba's cache
+    internals: False when they cannot tell."""
+    if _compile_seconds is not None:
+        return False
+    try:
+        return not render_pixels._cache._cache_file._load_index()
+    except Exception:  # numba's private cache API changed: say nothing rather than fail
+        return False
+
+
 def compile_seconds() -> float | None:
     """Seconds of this process's first ``render_pixels`` call (compile or cache load included)."""
     return _compile_seconds
