@@ -1,9 +1,9 @@
 """The tracer's compiled core: one camera path per (pixel, sample), in numba (LLVM).
 
-The same estimator as ``rendering.integrator.trace`` (which stays the reference, and
-the core of guided tracing): emission weighted by the power heuristic, next-event
-estimation with a shadow ray, cosine-weighted BSDF sampling, Russian roulette, and the
-same sample values: the Owen-scrambled Sobol' points with per-bounce padding and the
+The same estimator as ``rendering.integrator.trace`` (which stays the reference):
+emission weighted by the power heuristic, next-event estimation with a shadow ray,
+cosine-weighted BSDF sampling or the Q-guide mixture (``rendering.guide_kernel``),
+Russian roulette, and the same sample values: the Owen-scrambled Sobol' points with per-bounce padding and the
 hashed roulette numbers are recomputed here bit for bit from ``mcnn.qmc``'s integer
 formulas (tested against the torch sampler). Rays are traced through a BVH
 (``rendering.bvh``) in float64. Pixels run in parallel (``prange``); each thread adds
@@ -13,8 +13,8 @@ numba compiles the kernel on its first call (69-99 s measured on 2 cores: the ra
 intersection is inlined twice into the parallel loop, which costs compile time and
 buys ~20 % of tracing speed) and caches the machine code beside this file
 (``cache=True``; later processes load it in 0.3-0.6 s);
-``warm_up`` makes that call before a render's clock starts and ``compile_seconds``
-reports it.
+``warm_up`` makes that call before a render's clock starts, ``compile_seconds``
+reports it and ``will_compile`` tells beforehand whether it will compile.
 """
 
 from __future__ import annotations
