@@ -39,9 +39,9 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from .blocks import BlockPathLinear
+from .blocks import BlockPathLinear, block_widths
 from .layers import PathLinear, SparseLinear
-from .paths import generate_paths
+from .paths import generate_paths, resolve_num_paths
 from .qmc import derive_seed
 from .quantize import QuantizedLinear, paths_for_weights
 from .sampling import sample_network
@@ -106,9 +106,6 @@ def sparsify(
     chain). Chain c draws its walk with seed ``derive_seed(seed, c)``; layers keep their
     bias (or its absence) and their dtype.
     """
-    from .blocks import block_widths
-    from .paths import resolve_num_paths
-
     sparse = copy.deepcopy(model)
     for c, chain in enumerate(linear_chains(sparse, layers)):
         widths = _widths(chain)

@@ -11,8 +11,9 @@ from mcnn.qmc import SALT_ROULETTE, uniform_from_hash
 from rendering.bvh import build_bvh, primitive_boxes
 from rendering.geometry import intersect, prepare
 from rendering.integrator import RenderSettings, render, train_guide
-from rendering.kernel import GOLDEN, INV_2_32, TABLES, _combine, _dimension_set, compiled_scene, nearest_hits
+from rendering.kernel import compiled_scene, nearest_hits
 from rendering.sampler import IndependentSampler, SobolSampler
+from rendering.sampler_kernel import GOLDEN, INV_2_32, TABLES, _combine, _dimension_set
 from rendering.scene import scene_from_dict
 from rendering.scenes import CORNELL_BOX, builtin_scene
 

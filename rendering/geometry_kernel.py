@@ -1,0 +1,151 @@
+"""Ray queries for the compiled core: quad and sphere hits and the BVH walk, in numba.
+
+``_intersect`` is ``rendering.geometry.intersect`` for one ray through the BVH of
+``rendering.bvh`` (float64; the torch core tests quads in float32). Rays are passed as
+scalars throughout: small arrays passed between compiled functions cost about 40 ns a
+call here (measured), 10x a quad test.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _slab(lo, hi, o, inv, t0, t1):
+    """(t0, t1) narrowed to the slab [lo, hi] along one axis."""
+    near, far = (lo - o) * inv, (hi - o) * inv
+    if near > far:
+        near, far = far, near
+    if near != near:  # 0 * inf: the ray lies in the slab's plane
+        near = -np.inf
+    if far != far:
+        far = np.inf
+    return max(t0, near), min(t1, far)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _box_entry(lo, hi, node, ox, oy, oz, ix, iy, iz, t_max):
+    """Entry distance of the ray into the node's box, or inf (slab test). Rays are passed
+    as scalars throughout: small arrays passed between compiled functions cost ~40 ns a
+    call here (measured), 10x a quad test."""
+    t0, t1 = _slab(lo[node, 0], hi[node, 0], ox, ix, 0.0, t_max)
+    t0, t1 = _slab(lo[node, 1], hi[node, 1], oy, iy, t0, t1)
+    t0, t1 = _slab(lo[node, 2], hi[node, 2], oz, iz, t0, t1)
+    return t0 if t0 <= t1 else np.inf
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _inverse(x):
+    if x != 0.0:
+        return 1.0 / x
+    return np.inf if math.copysign(1.0, x) > 0 else -np.inf
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _quad_t(quads, q, ox, oy, oz, dx, dy, dz, t_min, t_max):
+    """Hit distance of quad q in (t_min, t_max), else inf; quads[q] = p0, n, u*, v* (3 each)."""
+    dn = dx * quads[q, 3] + dy * quads[q, 4] + dz * quads[q, 5]
+    if dn == 0.0:
+        return np.inf
+    px, py, pz = quads[q, 0] - ox, quads[q, 1] - oy, quads[q, 2] - oz
+    t = (px * quads[q, 3] + py * quads[q, 4] + pz * quads[q, 5]) / dn
+    if not (t > t_min and t < t_max):
+        return np.inf
+    px, py, pz = t * dx - px, t * dy - py, t * dz - pz  # hit point - p0
+    a = px * quads[q, 6] + py * quads[q, 7] + pz * quads[q, 8]
+    if a < 0.0 or a > 1.0:
+        return np.inf
+    b = px * quads[q, 9] + py * quads[q, 10] + pz * quads[q, 11]
+    if b < 0.0 or b > 1.0:
+        return np.inf
+    return t
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _sphere_t(spheres, k, ox, oy, oz, dx, dy, dz, t_min, t_max):
+    """Nearest hit distance of sphere k in (t_min, t_max), else inf; spheres[k] = centre, radius."""
+    cx, cy, cz = ox - spheres[k, 0], oy - spheres[k, 1], oz - spheres[k, 2]
+    b = cx * dx + cy * dy + cz * dz
+    c = cx * cx + cy * cy + cz * cz - spheres[k, 3] * spheres[k, 3]
+    disc = b * b - c
+    if disc < 0:
+        return np.inf
+    qq = -(b + math.copysign(math.sqrt(disc), b))  # cancellation-free roots
+    r0 = c / qq if qq != 0 else -b
+    lo_t, hi_t = min(r0, qq), max(r0, qq)
+    if lo_t > t_min and lo_t < t_max:
+        return lo_t
+    if hi_t > t_min and hi_t < t_max:
+        return hi_t
+    return np.inf
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _intersect(
+    ox, oy, oz, dx, dy, dz, t_min, t_max, any_hit, bvh_lo, bvh_hi, second, start, count, order,
+    quads, n_quads, spheres, stack,
+):  # fmt: skip
+    """(t, primitive) of the nearest hit in (t_min, t_max), or (inf, -1); ``any_hit``: stop at
+    the first hit (shadow rays)."""
+    best, prim_best = t_max, -1
+    if second.shape[0] == 1:  # a flat scene (bvh.FLAT_SCENE): every primitive, in two plain loops
+        for q in range(n_quads):
+            t = _quad_t(quads, q, ox, oy, oz, dx, dy, dz, t_min, best)
+            if t < best:
+                best, prim_best = t, q
+                if any_hit:
+                    return best, prim_best
+        for k in range(spheres.shape[0]):
+            t = _sphere_t(spheres, k, ox, oy, oz, dx, dy, dz, t_min, best)
+            if t < best:
+                best, prim_best = t, n_quads + k
+                if any_hit:
+                    return best, prim_best
+        return (best, prim_best) if prim_best >= 0 else (np.inf, -1)
+    ix, iy, iz = _inverse(dx), _inverse(dy), _inverse(dz)
+    stack[0] = 0
+    top = 1
+    while top > 0:
+        top -= 1
+        node = stack[top]
+        if _box_entry(bvh_lo, bvh_hi, node, ox, oy, oz, ix, iy, iz, best) == np.inf:
+            continue
+        if second[node] < 0:
+            for e in range(start[node], start[node] + count[node]):
+                prim = order[e]
+                if prim < n_quads:
+                    t = _quad_t(quads, prim, ox, oy, oz, dx, dy, dz, t_min, best)
+                else:
+                    t = _sphere_t(spheres, prim - n_quads, ox, oy, oz, dx, dy, dz, t_min, best)
+                if t < best:
+                    best, prim_best = t, prim
+                    if any_hit:
+                        return best, prim_best
+            continue
+        a, b = node + 1, second[node]
+        ta = _box_entry(bvh_lo, bvh_hi, a, ox, oy, oz, ix, iy, iz, best)
+        tb = _box_entry(bvh_lo, bvh_hi, b, ox, oy, oz, ix, iy, iz, best)
+        if ta > tb:  # visit the nearer child first: push it last
+            a, b, ta, tb = b, a, tb, ta
+        if tb != np.inf:
+            stack[top] = b
+            top += 1
+        if ta != np.inf:
+            stack[top] = a
+            top += 1
+    if prim_best < 0:
+        return np.inf, -1
+    return best, prim_best
+
+
+@njit(cache=True, error_model="numpy")
+def _basis(nx, ny, nz):
+    """Tangents (t, b) with (t, b, n) orthonormal (Duff et al., JCGT 2017), as 6 scalars."""
+    sign = 1.0 if nz >= 0 else -1.0
+    a = -1.0 / (sign + nz)
+    b = nx * ny * a
+    return 1.0 + sign * nx * nx * a, sign * b, -sign * nx, b, sign + ny * ny * a, -ny

@@ -1,0 +1,84 @@
+"""The sampler's numbers for the compiled core: ``mcnn.qmc``'s counter-based hashes and
+Owen scrambling and ``rendering.sampler``'s padded Sobol' dimension sets, in numba.
+
+Every function is the scalar twin of the torch formula it names, in the same int64
+arithmetic (the low 32 bits kept), so the compiled core draws the torch core's sample
+values bit for bit (tested in tests/test_kernel.py).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from .sampler import _TABLES
+
+MASK32 = 0xFFFFFFFF
+INV_2_32 = 1.0 / 4294967296.0
+GOLDEN = 0x9E3779B9
+TABLES = np.ascontiguousarray(_TABLES.numpy())  # (4 dims, 4 bytes, 256) Sobol' byte tables
+
+
+@njit(cache=True, error_model="numpy")
+def _hash32(x):
+    x = x & MASK32
+    x = x ^ (x >> 16)
+    x = (x * 0x7FEB352D) & MASK32
+    x = x ^ (x >> 15)
+    x = (x * 0x846CA68B) & MASK32
+    return x ^ (x >> 16)
+
+
+@njit(cache=True, error_model="numpy")
+def _combine(h, k):
+    return _hash32(h ^ (k + GOLDEN + (h << 6) + (h >> 2)))
+
+
+@njit(cache=True, error_model="numpy")
+def _reverse32(x):
+    x = x & MASK32
+    x = ((x >> 1) & 0x55555555) | ((x & 0x55555555) << 1)
+    x = ((x >> 2) & 0x33333333) | ((x & 0x33333333) << 2)
+    x = ((x >> 4) & 0x0F0F0F0F) | ((x & 0x0F0F0F0F) << 4)
+    x = ((x >> 8) & 0x00FF00FF) | ((x & 0x00FF00FF) << 8)
+    return ((x >> 16) | (x << 16)) & MASK32
+
+
+@njit(cache=True, error_model="numpy")
+def _owen(x, seed):
+    x = (_reverse32(x) + (seed & MASK32)) & MASK32
+    x = x ^ ((x * 0x6C50B47C) & MASK32)
+    x = x ^ ((x * 0xB82F1E52) & MASK32)
+    x = x ^ ((x * 0xC7AFE638) & MASK32)
+    x = x ^ ((x * 0x8D22F6E6) & MASK32)
+    return _reverse32(x)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _sobol(tables, k, index, stream):
+    x = (
+        tables[k, 0, index & 255]
+        ^ tables[k, 1, (index >> 8) & 255]
+        ^ tables[k, 2, (index >> 16) & 255]
+        ^ tables[k, 3, index >> 24]
+    )
+    return (_owen((x << 2) & MASK32, _combine(_combine(GOLDEN, stream), k + 1)) + 0.5) * INV_2_32
+
+
+@njit(cache=True, error_model="numpy")
+def _dimension_set(sampler, seed, pixel, sample, dim_set, count, tables):
+    """The first ``count`` (2 or 4) values of (pixel, sample, dim_set), as rendering.sampler
+    (a 4-tuple; unused entries 0). Sobol': the sample index shuffled by an Owen scramble
+    of (seed, pixel, dim_set) (padding), then each dimension's point Owen-scrambled."""
+    if sampler == 1:  # independent: uniform_from_hash(seed, pixel, sample, dim_set, k)
+        base = _combine(_combine(_combine(_combine(GOLDEN, seed), pixel), sample), dim_set)
+        u0, u1 = _combine(base, 0) * INV_2_32, _combine(base, 1) * INV_2_32
+        if count == 2:
+            return u0, u1, 0.0, 0.0
+        return u0, u1, _combine(base, 2) * INV_2_32, _combine(base, 3) * INV_2_32
+    stream = _combine(_combine(_combine(GOLDEN, seed), pixel), dim_set)
+    index = _owen(sample, stream) & ((1 << 30) - 1)
+    u0, u1 = _sobol(tables, 0, index, stream), _sobol(tables, 1, index, stream)
+    if count == 2:
+        return u0, u1, 0.0, 0.0
+    return u0, u1, _sobol(tables, 2, index, stream), _sobol(tables, 3, index, stream)
