@@ -20,6 +20,8 @@ from mcnn.cli_args import (
 )
 from mcnn.files import atomic_open, atomic_write_json, locked_output_dir
 
+from .guide import GUIDES, make_guide
+
 
 def _scene(name: str):
     from .scene import load_scene
@@ -64,16 +66,19 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument(
         "--guiding",
         default="none",
-        choices=("none", "q-learning"),
-        help="path guiding (q-learning: Dahm & Keller's guide, see rendering/guiding.py)",
+        choices=("none", *GUIDES),
+        help="path guiding, trained in iterations of 1, 2, 4, ... passes, the last (at least half "
+        "the passes or time) frozen: q-learning (Dahm & Keller, rendering/guiding.py) or sd-tree "
+        "(Mueller et al.'s practical path guiding, rendering/sdtree.py; compiled core only)",
     )
     _guide_arguments(r)
     r.add_argument(
         "--guide-training-spp",
         type=int,
         default=0,
-        help="passes traced first only to train the guide, then frozen for the render "
-        "(default 0: fully online, the guide learns from the rendered passes)",
+        help="passes traced first only to train the guide (their own seed, iterations of 1, 2, "
+        "4, ... passes), then frozen for all the render's passes (default 0: the render's own "
+        "iterations train it)",
     )
     r.add_argument("--no-progress", action="store_true")
     r.add_argument(
@@ -138,12 +143,13 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--memory-spp", type=int, default=256)
     c.add_argument("--out", default="benchmarks")
     c.add_argument("--no-progress", action="store_true")
-    g = b.add_parser("guiding", help="Q-guided vs BSDF+NEE (MIS): equal-spp and equal-time RMSE")
+    g = b.add_parser("guiding", help="each guide vs BSDF+NEE (MIS): equal-spp and equal-time RMSE")
     g.set_defaults(func=cmd_bench_guiding)
-    g.add_argument("--scenes", default="occluded,cornell-box")
+    g.add_argument("--scenes", default="cornell-box,uplight,door,occluded")
+    g.add_argument("--methods", default=",".join(GUIDES), help="guides to compare with unguided tracing")
     g.add_argument("--size", type=int, default=64, help="image width and height")
-    g.add_argument("--spp", default="16,32,64,128,256,512,1024")
-    g.add_argument("--reference-spp", type=int, default=16384)
+    g.add_argument("--spp", default="16,64,256,1024,4096")
+    g.add_argument("--reference-spp", type=int, default=65536)
     g.add_argument("--out", default="benchmarks")
     g.add_argument("--no-progress", action="store_true")
     _guide_arguments(g)
@@ -190,9 +196,21 @@ def _guide_arguments(p) -> None:
         "--guide-cell-size",
         type=float,
         default=None,
-        help="hash-grid cell size (default: the scene extent / 8)",
+        help="q-learning: hash-grid cell size (default: the scene extent / 8)",
     )
     from .guiding import QGuide
+    from .sdtree import SDTreeGuide
+
+    add_default_argument(
+        p,
+        "--guide-spatial-threshold",
+        SDTreeGuide,
+        "spatial_threshold",
+        help="sd-tree: a leaf is halved above this many x sqrt(passes) records",
+    )
+    add_default_argument(
+        p, "--guide-rho", SDTreeGuide, "rho", help="sd-tree: energy share above which a quadrant splits"
+    )
 
     add_default_argument(p, "--guide-beta", QGuide, "beta", help="share of directions the guide draws")
     add_default_argument(p, "--guide-rows", QGuide, "rows", help="patch rows of each hemisphere")
@@ -212,6 +230,8 @@ def _guide_options(args) -> dict:
         "rows": args.guide_rows,
         "cols": args.guide_cols,
         "constant_alpha": args.guide_alpha,
+        "spatial_threshold": args.guide_spatial_threshold,
+        "rho": args.guide_rho,
     }
 
 
@@ -277,16 +297,14 @@ def _render(args, world) -> int:
     guide, training = None, None
     if args.guide_training_spp < 0:
         raise ValueError(f"--guide-training-spp {args.guide_training_spp}: must be >= 0")
-    if args.guiding == "q-learning":
-        from .guiding import QGuide
-
-        guide = QGuide.for_scene(scene, **_guide_options(args))
+    if args.guiding != "none":
+        guide = make_guide(args.guiding, scene, _guide_options(args))
         if args.guide_training_spp:
             training = train_guide(
                 scene, settings, guide, args.guide_training_spp, not args.no_progress, world=world
             )
     elif args.guide_training_spp:
-        raise ValueError("--guide-training-spp needs --guiding q-learning")
+        raise ValueError("--guide-training-spp needs --guiding q-learning or sd-tree")
     budget = args.time_budget
     if budget is not None:
         if not (budget > 0 and budget < float("inf")):
@@ -360,6 +378,7 @@ def cmd_bench_guiding(args) -> int:
         progress=not args.no_progress,
         guide_options=options,
         command=args.command_line,
+        methods=[m for m in args.methods.split(",") if m],
     )
     print(json.dumps(result["summary"], indent=1))
     print(f"wrote {args.out}/guiding.{{json,csv,png}} and {args.out}/guiding_images.png")

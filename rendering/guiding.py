@@ -93,6 +93,9 @@ class QGuide:
     Q from the paths traced (set False to render with a trained, frozen guide).
     """
 
+    kind = 1  # the compiled core's code for this guide (rendering.kernel)
+    method = "q-learning"
+
     def __init__(
         self,
         cell_size: float,
@@ -269,6 +272,7 @@ class QGuide:
         ``update`` (the kernel reads them and never writes; the records of a call are
         applied after it returns)."""
         return {
+            "kind": self.kind,
             "keys": self.keys.numpy(),
             "slots": self.slots.numpy(),
             "cdf": self.cdf_flat.numpy(),
@@ -288,6 +292,15 @@ class QGuide:
             return
         slot = self._slots_of_keys(keys)
         self.update(slot, patch, target)
+
+    def record(self, out: dict) -> None:
+        """The guide interface's record (``rendering.sdtree``): apply a kernel call's
+        records (``update_keys``)."""
+        self.update_keys(*(torch.from_numpy(a) for a in out["records"]))
+
+    def build(self, passes: int) -> None:
+        """The guide interface's build after a training iteration: nothing to do, Q learns
+        online (the next iteration samples from the Q its records left)."""
 
     # -- across ranks --------------------------------------------------------------
     def snapshot(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -330,6 +343,7 @@ class QGuide:
 
     def stats(self) -> dict:
         return {
+            "method": self.method,
             "cells": int(self.Q.shape[0]),
             "patches_per_cell": self.n,
             "bytes": int(

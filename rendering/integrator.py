@@ -49,6 +49,7 @@ STRATEGIES = ("mis", "nee", "bsdf")
 CORES = ("auto", "numba", "torch")
 COMPILED_PATHS_PER_CALL = 1 << 22
 LEARNING_PATHS_PER_CALL, LEARNING_PASSES_PER_CALL = 1 << 15, 8
+RECORDING_PATHS_PER_CALL = 1 << 18
 
 
 def numba_available() -> bool:
@@ -61,7 +62,14 @@ def numba_available() -> bool:
 
 def resolve_core(settings, guide) -> str:
     """The core a render runs on: numba when it is installed (``auto``), else torch."""
+    sd_tree = guide is not None and getattr(guide, "kind", 1) == 2
     if settings.core == "torch" or (settings.core == "auto" and not numba_available()):
+        if sd_tree:
+            raise ValueError(
+                f"the SD-tree guide runs on the compiled core only (core={settings.core!r}"
+                f"{', numba is not installed' if not numba_available() else ''}): pip install numba, "
+                "use core='numba' or 'auto', or guide with q-learning"
+            )
         return "torch"
     if not numba_available():
         raise ValueError("core='numba' needs numba (pip install numba); or use core='torch'")
@@ -258,21 +266,32 @@ def render(
     guide=None,
     world: World | None = None,
     time_budget: float | None = None,
+    train_only: bool = False,
 ) -> RenderResult:
     """Progressive render: ``spp`` passes over all pixels, each traced in wavefront chunks;
     with ``time_budget`` (seconds), passes until the budget is spent instead (rounds of
     one pass per rank; ``settings.spp`` is then ignored and ``stats["spp"]`` says how many).
+
+    A learning ``guide`` (``QGuide`` or ``SDTreeGuide``: tables / record / build) is
+    trained in iterations (Mueller et al. 2017): iteration k traces 1, 1, 2, 4, ... passes sampling
+    from the guide as it stands, records into it, and ends with ``guide.build``; the last
+    iteration, frozen, gets the rest, at least half the passes (or of the time budget:
+    training stops when the next iteration would end after half the budget). The image
+    combines the iterations' images weighted by the inverse of their variance (the mean
+    over pixels of the per-pixel sample variance over passes, of the mean-of-RGB
+    radiance), ``_combine``; without a learning guide it is the plain mean of all passes.
+    ``train_only``: every iteration trains and builds, none is frozen (``train_guide``).
 
     Sums are float64; every chunk is checked for NaN/Inf before it reaches the film.
     Across ranks (``world``, default the initialised process group): rank r traces the
     passes (sample indices) r, r + size, ... in rounds of the same length on every
     rank; the film sums and counters are all-reduced at the end, so the image equals
     one process's up to the order of the float64 sums. A learning guide is merged
-    after every round (``QGuide.merge``), so every rank samples from the same guide.
+    after every round (``merge``), so every rank samples from the same guide.
     Stats: ``samples_per_second`` (camera paths), ``rays_per_second`` (camera and
     bounce rays, shadow rays not counted), ``zero_contribution_fraction`` (paths whose
     radiance is 0 in every channel), ``mean_path_length`` (surface hits after the
-    first, per camera path).
+    first, per camera path), ``iterations`` (passes, seconds and weight of each).
     """
     world = world or current_world()
     packed = prepare(scene)
@@ -288,54 +307,59 @@ def render(
         warm_up(compiled, settings)  # the JIT's first call is reported apart (stats["compile_seconds"])
     sampler = make_sampler(settings.sampler, settings.seed)
     pixels = settings.width * settings.height
-    total = torch.zeros(pixels, 3, dtype=torch.float64)
     albedo = torch.zeros(pixels, 3, dtype=torch.float64)
     normal = torch.zeros(pixels, 3, dtype=torch.float64)
-    zero = segments = rays = 0
     t0 = time.perf_counter()
-    # a wavefront holds whole passes when the image is small, else a slice of one pass
-    per_chunk = max(1, settings.wavefront // pixels)
-    if core == "numba":  # memory per pixel, not per path: rounds of ~4 M paths (progress, merging),
-        # or of <= 2^15 paths and 8 passes while a guide learns: its records are applied after
-        # every call, and Q-learning bootstraps (targets read the Q that earlier calls left)
-        learning = guide is not None and guide.learning
-        if learning:
-            per_chunk = min(LEARNING_PASSES_PER_CALL, max(1, LEARNING_PATHS_PER_CALL // pixels))
-        else:
-            per_chunk = max(per_chunk, COMPILED_PATHS_PER_CALL // pixels)
-    merging = guide is not None and guide.learning and world.active
-    films = (total, albedo, normal)
-    passes_done = 0
-    total_passes = None if time_budget is not None else settings.spp
-    with tqdm(total=total_passes, desc="passes", disable=not (progress and world.is_main)) as bar:
-        for ids, round_passes in _rounds(settings.spp, per_chunk, world, time_budget, t0):
-            base = guide.snapshot() if merging else None
-            for start in range(0, pixels if ids.numel() else 0, settings.wavefront):
-                stop = min(start + settings.wavefront, pixels)
-                if core == "numba":
-                    counts = _trace_compiled(compiled, settings, start, stop, ids, films, guide)
-                else:
-                    counts = _trace_torch(scene, packed, settings, start, stop, ids, sampler, guide, films)
-                zero, segments = zero + counts[0], segments + counts[1]
-            if merging:
-                guide.merge(world, base)
-            passes_done += round_passes
-            bar.update(round_passes)
+    trains = guide is not None and guide.learning
+    iterations, counts, done, k = [], [0, 0], 0, 0
+    try:
+        with tqdm(
+            total=None if time_budget is not None else settings.spp,
+            desc="passes",
+            disable=not (progress and world.is_main),
+        ) as bar:
+            while True:
+                passes, final = _next_iteration(
+                    k, done, settings.spp, time_budget, t0, iterations, trains, world
+                )
+                if train_only:  # 1, 1, 2, 4, ... passes up to spp, every one learning
+                    passes, final = min(1 << max(k - 1, 0), settings.spp - done), False
+                if guide is not None and trains:
+                    guide.learning = not final
+                film = _trace_passes(
+                    scene, packed, compiled, sampler, settings, guide, world, done, passes,
+                    time_budget if final else None, t0, (albedo, normal), counts, bar,
+                )  # fmt: skip
+                iterations.append(
+                    {**film, "seconds": time.perf_counter() - t0 - sum(i["seconds"] for i in iterations)}
+                )
+                done += film["passes"]
+                if final:
+                    break
+                guide.build(film["passes"])
+                k += 1
+                if train_only and done >= settings.spp:
+                    break
+    finally:  # the guide learns again (it was frozen for the final iteration)
+        if trains:
+            guide.learning = True
+    zero, segments = counts
     if world.active:
-        for film in (total, albedo, normal):
+        for film in (albedo, normal):
             world.all_reduce(film)
         zero, segments = (int(v) for v in world.all_reduce(torch.tensor([zero, segments], dtype=torch.int64)))
     seconds = time.perf_counter() - t0
-    if passes_done == 0:
+    if done == 0:
         raise ValueError(f"time_budget={time_budget}: no pass fits; give at least the time of one pass")
-    paths = pixels * passes_done
+    image, weights = _combine(iterations)
+    paths = pixels * done
     rays = paths + segments  # camera rays plus one ray per bounce (shadow rays not counted)
     shape = (settings.height, settings.width, 3)
     normal = normal / torch.linalg.norm(normal, dim=1, keepdim=True).clamp(min=1e-12)
     stats = {
         "seconds": seconds,
-        "spp": passes_done,
-        "passes": passes_done,
+        "spp": done,
+        "passes": done,
         "time_budget": time_budget,
         "width": settings.width,
         "height": settings.height,
@@ -350,27 +374,148 @@ def render(
         "world_size": world.size,
         "core": core,
         "compile_seconds": _compile_seconds() if core == "numba" else None,
-        "guiding": None if guide is None else {"method": "q-learning", **guide.stats()},
+        "iterations": [
+            {"passes": it["passes"], "seconds": it["seconds"], "weight": w}
+            for it, w in zip(iterations, weights)
+        ],
+        "guiding": None if guide is None else guide.stats(),
     }
-    return RenderResult(
-        (total / passes_done).reshape(shape),
-        (albedo / passes_done).reshape(shape),
-        normal.reshape(shape),
-        stats,
-    )
+    return RenderResult(image.reshape(shape), (albedo / done).reshape(shape), normal.reshape(shape), stats)
 
 
-def _rounds(spp: int, per_chunk: int, world: World, time_budget: float | None, t0: float):
-    """(this rank's sample indices, passes of all ranks) per round, the same number of
-    rounds on every rank: rank r takes the passes r, r + size, ... Within a time budget,
-    rounds of one pass per rank run until any rank has spent the budget (one all-reduce
-    per round, so every rank stops after the same round)."""
+def _next_iteration(k, done, spp, time_budget, t0, iterations, trains, world) -> tuple[int | None, bool]:
+    """(passes, final) of iteration k: 1, 1, 2, 4, ... passes (the passes done stay a power
+    of two, so every iteration's sample indices are an aligned block of the Sobol'
+    sequence) while the final iteration keeps at least half the spp, or, within a time
+    budget, while the next training iteration (timed by the last one's seconds per pass)
+    ends before half the budget, decided on the slowest rank's clock; the final iteration
+    gets the rest (None: until the budget is spent)."""
+    if not trains:
+        return (None if time_budget is not None else spp), True
+    n = 1 << max(k - 1, 0)  # 1, 1, 2, 4, ...: iteration k >= 1 traces [2^(k-1), 2^k), a Sobol' net
     if time_budget is None:
-        mine = torch.arange(world.rank, spp, world.size)
-        for first in range(0, math.ceil(math.ceil(spp / world.size) / per_chunk) * per_chunk, per_chunk):
-            ids = mine[first : first + per_chunk]
-            # passes j * size + r of every rank r for j in [first, first + per_chunk), below spp
-            yield ids, min(spp, (first + per_chunk) * world.size) - min(spp, first * world.size)
+        return (n, False) if 2 * (done + n) <= spp else (spp - done, True)
+    if not (math.isfinite(time_budget) and time_budget > 0):
+        raise ValueError(f"time_budget={time_budget}: expected a positive number of seconds")
+    elapsed = time.perf_counter() - t0
+    per_pass = iterations[-1]["seconds"] / max(iterations[-1]["passes"], 1) if iterations else 0.0
+    stop = torch.tensor([elapsed + n * per_pass > time_budget / 2], dtype=torch.int64)
+    if int(world.all_reduce(stop)) > 0:
+        return None, True
+    return n, False
+
+
+def _trace_passes(
+    scene,
+    packed,
+    compiled,
+    sampler,
+    settings,
+    guide,
+    world,
+    first,
+    passes,
+    time_budget,
+    t0,
+    aovs,
+    counts,
+    bar,
+) -> dict:
+    """One iteration: the passes (sample indices) [first, first + passes) of every rank, or
+    within ``time_budget`` rounds from ``first`` until it is spent; returns its film sums
+    (L (pixels, 3), L2 (pixels,), all-reduced across ranks) and its number of passes."""
+    pixels = settings.width * settings.height
+    L = torch.zeros(pixels, 3, dtype=torch.float64)
+    L2 = torch.zeros(pixels, dtype=torch.float64)
+    films = (L, L2, *aovs)
+    # a wavefront holds whole passes when the image is small, else a slice of one pass
+    per_chunk = max(1, settings.wavefront // pixels)
+    learning = guide is not None and guide.learning
+    if compiled is not None:  # memory per pixel, not per path: rounds of ~4 M paths (progress, merging),
+        # or of <= 2^15 paths and 8 passes while a Q-guide learns (its records are applied after
+        # every call, and Q-learning bootstraps: targets read the Q earlier calls left), or of
+        # <= 2^18 paths while an SD-tree records (the records' memory)
+        if learning and guide.kind == 1:
+            per_chunk = min(LEARNING_PASSES_PER_CALL, max(1, LEARNING_PATHS_PER_CALL // pixels))
+        elif learning:
+            per_chunk = max(1, RECORDING_PATHS_PER_CALL // pixels)
+        else:
+            per_chunk = max(per_chunk, COMPILED_PATHS_PER_CALL // pixels)
+    merging = learning and world.active
+    done = 0
+    for ids, round_passes in _rounds(first, passes, per_chunk, world, time_budget, t0):
+        base = guide.snapshot() if merging else None
+        for start in range(0, pixels if ids.numel() else 0, settings.wavefront):
+            stop = min(start + settings.wavefront, pixels)
+            if compiled is not None:
+                c = _trace_compiled(compiled, settings, start, stop, ids, films, guide)
+            else:
+                c = _trace_torch(scene, packed, settings, start, stop, ids, sampler, guide, films)
+            counts[0], counts[1] = counts[0] + c[0], counts[1] + c[1]
+        if merging:
+            guide.merge(world, base)
+        done += round_passes
+        bar.update(round_passes)
+    if world.active:
+        world.all_reduce(L)
+        world.all_reduce(L2)
+    return {"L": L, "L2": L2, "passes": done}
+
+
+def _combine(iterations: list[dict]) -> tuple[torch.Tensor, list[float]]:
+    """The image of the iterations, weighted by the inverse of their variance (Mueller,
+    "Practical Path Guiding in Production", 2019): pixel p takes iteration k with weight
+    n_k / v_k, v_k the variance per pass, estimated as the mean over the *other* pixels
+    of the unbiased sample variance over the n_k passes of the mean-of-RGB radiance.
+    Leaving p out keeps p's weights independent of p's own samples: weights from the
+    samples they weight favour iterations that came out dark (measured: 32 % too dark on
+    a 2 x 2 image). Few passes underestimate a heavy-tailed variance (2 passes of a dark
+    image look noiseless), so v_k is raised to the least v_j of the later iterations (the
+    guide does not get worse with training); iterations of one pass get no weight, and a
+    pixel without any weight (or an image of one pixel) takes the plain mean of all
+    passes. Returns (image (pixels, 3), each iteration's weight averaged over pixels)."""
+    n = torch.tensor([float(it["passes"]) for it in iterations], dtype=torch.float64)
+    flat = torch.stack([it["L"] / it["passes"] for it in iterations])  # (K, P, 3) iteration images
+    plain = (flat * n[:, None, None]).sum(0) / n.sum()
+    pixels = flat.shape[1]
+    if len(iterations) < 2 or pixels < 2:
+        return plain, (n / n.sum()).tolist()
+    s2 = torch.stack([_sample_variance(it) for it in iterations])  # (K, P)
+    v = (s2.sum(1, keepdim=True) - s2) / (pixels - 1)  # leave-one-out variance per pass
+    least = torch.full((pixels,), math.inf, dtype=torch.float64)
+    for k in reversed(range(len(iterations))):  # v_k >= min_{j > k} v_j, where v_k is known
+        known = v[k] > 0
+        v[k] = torch.where(known, torch.maximum(v[k], least), v[k])
+        least = torch.where(known, torch.minimum(least, v[k]), least)
+    w = torch.where(v > 0, n[:, None] / v.clamp(min=1e-300), 0.0)  # (K, P)
+    none = w.sum(0) <= 0
+    w[:, none] = n[:, None]
+    w = w / w.sum(0, keepdim=True)
+    return (w[:, :, None] * flat).sum(0), w.mean(1).tolist()
+
+
+def _sample_variance(iteration: dict) -> torch.Tensor:
+    """(P,) unbiased sample variance over an iteration's passes of each pixel's mean-of-RGB
+    radiance (0 with fewer than 2 passes)."""
+    m = iteration["passes"]
+    if m < 2:
+        return torch.zeros_like(iteration["L2"])
+    mean = iteration["L"].mean(1) / m
+    return (iteration["L2"] / m - mean * mean).clamp(min=0) * (m / (m - 1))
+
+
+def _rounds(first: int, passes, per_chunk: int, world: World, time_budget: float | None, t0: float):
+    """(this rank's sample indices, passes of all ranks) per round, the same number of
+    rounds on every rank: rank r takes the passes first + r, first + r + size, ... of
+    [first, first + passes). Within a time budget, rounds of one pass per rank run until
+    any rank has spent the budget (one all-reduce per round, so every rank stops after the
+    same round)."""
+    if time_budget is None:
+        mine = torch.arange(world.rank, passes, world.size)
+        for start in range(0, math.ceil(math.ceil(passes / world.size) / per_chunk) * per_chunk, per_chunk):
+            ids = mine[start : start + per_chunk]
+            # passes j * size + r of every rank r for j in [start, start + per_chunk), below passes
+            yield first + ids, min(passes, (start + per_chunk) * world.size) - min(passes, start * world.size)
         return
     if not (math.isfinite(time_budget) and time_budget > 0):
         raise ValueError(f"time_budget={time_budget}: expected a positive number of seconds")
@@ -379,7 +524,7 @@ def _rounds(spp: int, per_chunk: int, world: World, time_budget: float | None, t
         spent = torch.tensor([time.perf_counter() - t0 >= time_budget], dtype=torch.int64)
         if int(world.all_reduce(spent)) > 0:
             return
-        yield torch.tensor([k * world.size + world.rank]), world.size
+        yield torch.tensor([first + k * world.size + world.rank]), world.size
         k += 1
 
 
@@ -388,6 +533,7 @@ def _trace_torch(scene, packed, settings, start, stop, ids, sampler, guide, film
     pixel = torch.arange(start, stop).repeat(ids.numel())
     sample = ids.repeat_interleave(stop - start)
     out = trace(scene, packed, settings, pixel, sample, sampler, guide)
+    out["L2"] = out["L"].mean(1) ** 2
     finite = torch.isfinite(out["L"]).all(1)
     if not finite.all():
         bad = int(pixel[~finite][0])
@@ -395,7 +541,7 @@ def _trace_torch(scene, packed, settings, start, stop, ids, sampler, guide, film
             f"non-finite radiance at pixel {bad} (row {bad // settings.width}, "
             f"column {bad % settings.width}), sample {int(sample[~finite][0])}"
         )
-    for film, key in zip(films, ("L", "albedo", "normal")):
+    for film, key in zip(films, ("L", "L2", "albedo", "normal")):
         film.index_add_(0, pixel, out[key])
     return int((out["L"].max(dim=1).values <= 0).sum()), int(out["length"].sum())
 
@@ -408,14 +554,14 @@ def _trace_compiled(compiled, settings, start, stop, ids, films, guide=None) -> 
     tables = None if guide is None else guide.tables()
     out = trace_pixels(compiled, settings, torch.arange(start, stop).numpy(), ids.numpy(), tables)
     if "records" in out:
-        guide.update_keys(*(torch.from_numpy(a) for a in out["records"]))
+        guide.record(out)
     finite = torch.isfinite(torch.from_numpy(out["L"])).all(1)
     if not finite.all():
         bad = start + int(torch.nonzero(~finite)[0])
         raise RuntimeError(
             f"non-finite radiance at pixel {bad} (row {bad // settings.width}, column {bad % settings.width})"
         )
-    for film, key in zip(films, ("L", "albedo", "normal")):
+    for film, key in zip(films, ("L", "L2", "albedo", "normal")):
         film[start:stop] += torch.from_numpy(out[key])
     return int(out["zero"].sum()), int(out["segments"].sum())
 
@@ -437,6 +583,7 @@ def train_guide(
     if spp < 1:
         raise ValueError(f"guide training spp={spp}: must be >= 1")
     training = dataclasses.replace(settings, spp=spp, seed=derive_seed(settings.seed, SALT_GUIDE_TRAINING))
-    stats = render(scene, training, progress=progress, guide=guide, world=world).stats
+    guide.learning = True
+    stats = render(scene, training, progress=progress, guide=guide, world=world, train_only=True).stats
     guide.learning = False
     return {"spp": stats["spp"], "seconds": stats["seconds"]}

@@ -30,6 +30,7 @@ from numba import njit, prange
 from mcnn.qmc import SALT_GUIDE_PATCH, SALT_ROULETTE
 
 from . import guide_kernel as gk
+from . import sdtree_kernel as sk
 from .bvh import build_bvh
 from .geometry import quad_duals
 from .geometry_kernel import _basis, _intersect
@@ -47,24 +48,39 @@ def render_pixels(
     reflectance, emission, emitters, emitter_cdf, quad_p0, quad_u, quad_v, emitter_area,
     bvh_lo, bvh_hi, second, start, count, order,
     max_depth, rr_depth, strategy, sampler, seed, eps, scale, tables, salt_roulette,
-    out_L, out_albedo, out_normal, out_zero, out_segments,
-    guided, learning, g_keys, g_slots, g_cdf, g_P, g_irradiance, g_rows, g_cols, g_cell_size, g_beta,
-    salt_patch, rec_key, rec_patch, rec_target,
+    out_L, out_L2, out_albedo, out_normal, out_zero, out_segments,
+    guide_kind, learning, g_keys, g_slots, g_cdf, g_P, g_irradiance, g_rows, g_cols, g_cell_size, g_beta,
+    salt_patch, s_child, s_axis, s_dtree, s_box, d_child, d_energy, d_start, d_beta, sd_product, sd_direct,
+    rec_key, rec_patch, rec_target, rec_sd,
 ):  # fmt: skip
     """Trace every sample of ``samples`` at every pixel of ``pixels``; add each path's
     radiance, first-hit albedo and normal into row i of the outputs (pixel pixels[i]).
 
-    ``guided``: directions from beta p_guide + (1 - beta) cos / pi with the Q-guide's
-    tables (``QGuide.tables``), that pdf in the estimator and both MIS weights, as
-    ``integrator.trace``; ``learning``: segment j of path i * len(samples) + s records
-    (x's cell key, patch, target) in rec_*[path, j] (key -1: no record)."""
+    ``guide_kind`` 1 (Q-guide) or 2 (SD-tree): directions from
+    beta p_guide + (1 - beta) cos / pi with the guide's tables (``QGuide.tables``,
+    ``SDTreeGuide.tables``), that pdf in the estimator and both MIS weights, as
+    ``integrator.trace``; an SD-tree leaf without data has beta = 0 (cosine sampling).
+    ``learning``: segment j of path i * len(samples) + s records in rec_*[path, j]
+    (key -1: no record): the Q-guide's (x's cell key, patch, target), the SD-tree's
+    (x's tree; the direction's square point u, v, L(x, w), cos, the mixture's pdf and
+    the tree's pdf of w; L holds the emitter hit through w, in full, with ``sd_direct``
+    or the ``bsdf`` strategy); an SD-tree's share beta is per tree, ``d_beta``. ``out_L2`` sums the
+    square of each path's mean-of-RGB radiance (the variance of an iteration)."""
     has_lights = emitters.shape[0] > 0
     n_emitters = emitters.shape[0]
     n_cells = g_irradiance.shape[0]
+    guided = guide_kind == 1  # the Q-guide
+    sd_guided = guide_kind == 2
+    sd_learning = learning and sd_guided
     for i in prange(pixels.shape[0]):
         pixel = pixels[i]
         col, row = pixel % width, pixel // width
         stack = np.empty(128, dtype=np.int64)
+        # the SD-tree's records of one path: vertex j's tree, direction (u, v) and pdf; the
+        # radiance sum and throughput sum on arrival at vertex j (after its emission)
+        v_tree = np.empty(max_depth + 1, dtype=np.int64)
+        v_sd = np.empty((max_depth + 1, 5))  # u, v, cos, the mixture's pdf, the tree's pdf
+        v_L, v_b = np.empty(max_depth + 2), np.empty(max_depth + 2)
         for si in range(samples.shape[0]):
             sample = samples[si]
             path = i * samples.shape[0] + si
@@ -81,15 +97,18 @@ def render_pixels(
             b0, b1, b2 = 1.0, 1.0, 1.0
             L0, L1, L2 = 0.0, 0.0, 0.0
             pdf_bsdf = 1.0
+            sampled = 0  # vertices whose next direction was drawn (and traced, unless it ended)
+            escaped = False
             for depth in range(max_depth + 1):
                 t, prim = _intersect(
                     ox, oy, oz, dx, dy, dz, 0.0, np.inf, False, bvh_lo, bvh_hi, second, start, count, order,
                     quads, n_quads, spheres, stack,
                 )  # fmt: skip
                 if prim < 0:
-                    if learning and depth > 0:  # a segment that leaves the scene: target 0
+                    if guided and learning and depth > 0:  # a segment that leaves the scene: target 0
                         rec_key[path, depth - 1], rec_patch[path, depth - 1] = pending_key, pending_patch
                         rec_target[path, depth - 1] = 0.0
+                    escaped = depth > 0
                     break
                 if depth > 0:
                     out_segments[i] += 1
@@ -105,7 +124,7 @@ def render_pixels(
                     nx, ny, nz = -nx, -ny, -nz
                 mat = prim_material[prim]
                 r0, r1, r2 = reflectance[mat, 0], reflectance[mat, 1], reflectance[mat, 2]
-                key, cell, target = -1, -1, 0.0
+                key, cell, target, w = -1, -1, 0.0, 1.0
                 if cos_in > 0:
                     if depth == 0 or strategy == 2:
                         w = 1.0
@@ -117,6 +136,10 @@ def render_pixels(
                     L0 += b0 * emission[mat, 0] * w
                     L1 += b1 * emission[mat, 1] * w
                     L2 += b2 * emission[mat, 2] * w
+                if sd_learning:  # on arrival; an emitter hit through the last direction is
+                    v_L[depth], v_b[depth] = L0 + L1 + L2, b0 + b1 + b2  # left out with NEE on,
+                    if (strategy == 2 or sd_direct) and cos_in > 0 and depth > 0:  # unless sd_direct
+                        v_L[depth] -= b0 * emission[mat, 0] + b1 * emission[mat, 1] + b2 * emission[mat, 2]
                 if depth == 0:
                     out_albedo[i, 0] += r0
                     out_albedo[i, 1] += r1
@@ -132,6 +155,15 @@ def render_pixels(
                     target = (r0 + r1 + r2) / 3 / math.pi * irradiance
                     if strategy == 2 and cos_in > 0:
                         target += (emission[mat, 0] + emission[mat, 1] + emission[mat, 2]) / 3
+                root, g_share, has_data, sd_pg = 0, 0.0, False, 0.0  # x's SD-tree, its share (0: no data)
+                if sd_guided:
+                    tree = s_dtree[
+                        sk.spatial_leaf(s_child, s_axis, s_box, px, py, pz, sk.normal_class(nx, ny, nz))
+                    ]
+                    root = d_start[tree]
+                    has_data = sk.tree_energy(d_energy, root) > 0
+                    g_share = d_beta[tree] if has_data else 0.0
+                    v_tree[depth] = tree
                 if depth == max_depth:  # y's NEE is not traced: no target for the last segment
                     break
                 u0, u1, u2, u3 = _dimension_set(sampler, seed, pixel, sample, depth + 1, 4, tables)
@@ -175,16 +207,46 @@ def render_pixels(
                                         wx * s0 + wy * s1 + wz * s2, cos_x,
                                     )  # fmt: skip
                                     p_b = g_beta * p_g + (1 - g_beta) * p_b
+                                elif g_share > 0:
+                                    p_g = sk.guide_direction_pdf(d_child, d_energy, root, wx, wy, wz)
+                                    p_b = g_share * p_g + (1 - g_share) * p_b
                                 g *= p_light * p_light / (p_light * p_light + p_b * p_b)
                             L0 += b0 * r0 * emission[lm, 0] * g
                             L1 += b1 * r1 * emission[lm, 1] * g
                             L2 += b2 * r2 * emission[lm, 2] * g
-                if learning and depth > 0:  # the segment that arrived here, now that its target is known
+                if guided and learning and depth > 0:  # the segment that arrived here: its target is known
                     rec_key[path, depth - 1], rec_patch[path, depth - 1] = pending_key, pending_patch
                     rec_target[path, depth - 1] = target
                 # -- the next direction: cosine-weighted about n, or the guide mixture
                 t0, t1, t2, s0, s1, s2 = _basis(nx, ny, nz)
-                if not guided:
+                world = False  # the direction came as (dx, dy, dz), not local (cx, cy, z)
+                if g_share > 0 and u0 < g_share:  # the SD-tree's share of the mixture
+                    su, sv, p_g = sk.dtree_sample(
+                        d_child, d_energy, root, min(u0 / g_share, sk.ONE_BELOW), u1
+                    )
+                    wx, wy, wz = sk.square_to_direction(su, sv)
+                    z = wx * nx + wy * ny + wz * nz
+                    p_g /= 4 * math.pi
+                    world = True
+                if g_share > 0:  # beta p_guide + (1 - beta) cos / pi
+                    if not world:
+                        u0c = min(max((u0 - g_share) / (1 - g_share), 0.0), 1 - 1e-12)
+                        rr, phi = math.sqrt(u0c), 2 * math.pi * u1
+                        z = math.sqrt(max(1 - u0c, 0.0))
+                        cx, cy = rr * math.cos(phi), rr * math.sin(phi)
+                        wx, wy, wz = (
+                            cx * t0 + cy * s0 + z * nx,
+                            cx * t1 + cy * s1 + z * ny,
+                            cx * t2 + cy * s2 + z * nz,
+                        )
+                        p_g = sk.guide_direction_pdf(d_child, d_energy, root, wx, wy, wz)
+                        world = True
+                    pdf = g_share * p_g + (1 - g_share) * max(z, 0.0) / math.pi
+                    weight = max(z, 0.0) / math.pi / max(pdf, 1e-300)
+                    sd_pg = p_g
+                    b0, b1, b2 = b0 * r0 * weight, b1 * r1 * weight, b2 * r2 * weight
+                    dx, dy, dz = wx, wy, wz
+                elif not guided:
                     rr, phi = math.sqrt(u0), 2 * math.pi * u1
                     z = math.sqrt(max(1 - u0, 0.0))
                     cx, cy = rr * math.cos(phi), rr * math.sin(phi)
@@ -200,11 +262,20 @@ def render_pixels(
                     weight = z / math.pi / max(pdf, 1e-300)
                     b0, b1, b2 = b0 * r0 * weight, b1 * r1 * weight, b2 * r2 * weight
                     pending_key, pending_patch = key, patch
-                dx, dy, dz = (
-                    cx * t0 + cy * s0 + z * nx,
-                    cx * t1 + cy * s1 + z * ny,
-                    cx * t2 + cy * s2 + z * nz,
-                )
+                if not world:
+                    dx, dy, dz = (
+                        cx * t0 + cy * s0 + z * nx,
+                        cx * t1 + cy * s1 + z * ny,
+                        cx * t2 + cy * s2 + z * nz,
+                    )
+                if sd_learning:  # the direction, its cos and pdfs (the tree's: 0 where it has no data)
+                    su, sv = sk.direction_to_square(dx, dy, dz)
+                    if g_share <= 0:
+                        sd_pg = (
+                            sk.dtree_pdf(d_child, d_energy, root, su, sv) / (4 * math.pi) if has_data else 0.0
+                        )
+                    v_sd[depth, 0], v_sd[depth, 1] = su, sv
+                    v_sd[depth, 2], v_sd[depth, 3], v_sd[depth, 4] = z, pdf, sd_pg
                 ox, oy, oz = qx, qy, qz
                 if pdf <= 0:
                     break
@@ -221,9 +292,27 @@ def render_pixels(
                 if max(b0, b1, b2) <= 0:
                     break
                 pdf_bsdf = pdf
+                sampled = depth + 1
+            if sd_learning:  # L(x_j, w_j): what the path gathered after arriving at x_j+1
+                total = L0 + L1 + L2
+                for j in range(sampled):  # segment j was traced: it left the scene or reached x_j+1
+                    if j == sampled - 1 and escaped:
+                        value = 0.0
+                    elif j + 1 < max_depth and v_b[j + 1] > 0:  # x_j+1's NEE was traced
+                        value = max((total - v_L[j + 1]) / v_b[j + 1], 0.0)
+                    else:
+                        continue
+                    rec_key[path, j] = v_tree[j]
+                    rec_sd[path, j, 0], rec_sd[path, j, 1], rec_sd[path, j, 2] = v_sd[j, 0], v_sd[j, 1], value
+                    rec_sd[path, j, 3], rec_sd[path, j, 4], rec_sd[path, j, 5] = (
+                        v_sd[j, 2],
+                        v_sd[j, 3],
+                        v_sd[j, 4],
+                    )
             out_L[i, 0] += L0
             out_L[i, 1] += L1
             out_L[i, 2] += L2
+            out_L2[i] += ((L0 + L1 + L2) / 3) ** 2
             if max(L0, L1, L2) <= 0:
                 out_zero[i] += 1
 
@@ -312,6 +401,10 @@ def compiled_scene(scene, packed: dict) -> dict:
 
 
 NO_GUIDE = {
+    "kind": 0,
+    "learning": False,
+    "beta": 0.0,
+    # the Q-guide's tables (QGuide.tables)
     "keys": np.zeros(0, dtype=np.int64),
     "slots": np.zeros(0, dtype=np.int64),
     "cdf": np.zeros(0),
@@ -320,32 +413,79 @@ NO_GUIDE = {
     "rows": 1,
     "cols": 1,
     "cell_size": 1.0,
-    "beta": 0.0,
-    "learning": False,
+    # the SD-tree's (SDTreeGuide.tables): one leaf holding a tree without data
+    "s_child": np.full((6, 2), -1, dtype=np.int64),
+    "s_axis": np.zeros(6, dtype=np.int64),
+    "s_dtree": np.zeros(6, dtype=np.int64),
+    "box": np.array([-1.0, -1.0, -1.0, 1.0, 1.0, 1.0]),
+    "d_child": np.full((1, 4), -1, dtype=np.int64),
+    "d_energy": np.zeros((1, 4)),
+    "d_start": np.array([0, 1], dtype=np.int64),
+    "d_beta": np.zeros(1),
+    "product": False,
+    "direct": False,
 }
+
+
+@njit(cache=True, error_model="numpy")
+def _compact(rec_key, rec_sd):
+    """The SD-tree's records (rec_key >= 0) as (trees (N,), (N, 6)), in path order."""
+    keys = rec_key.ravel()
+    n = 0
+    for k in keys:
+        n += k >= 0
+    trees, sd = np.empty(n, dtype=np.int64), np.empty((n, 6))
+    flat = rec_sd.reshape(keys.shape[0], 6)
+    j = 0
+    for i in range(keys.shape[0]):
+        if keys[i] >= 0:
+            trees[j] = keys[i]
+            sd[j] = flat[i]
+            j += 1
+    return trees, sd
+
+
+_RECORD_BUFFERS: dict = {}  # reused across calls: fresh pages of ~100 MB cost more than the copy
+
+
+def _record_buffer(name: str, shape: tuple, dtype, fill=None) -> np.ndarray:
+    size = int(np.prod(shape))
+    buf = _RECORD_BUFFERS.get((name, np.dtype(dtype).str))
+    if buf is None or buf.size < size:
+        buf = np.empty(max(size, 1), dtype=dtype)
+        _RECORD_BUFFERS[(name, np.dtype(dtype).str)] = buf
+    out = buf[:size].reshape(shape)
+    if fill is not None:
+        out.fill(fill)
+    return out
 
 
 def trace_pixels(
     compiled: dict, settings, pixels: np.ndarray, samples: np.ndarray, guide: dict | None = None
 ) -> dict:
     """Sums over ``samples`` of every path at each of ``pixels``: L, albedo, normal (P, 3)
-    float64, zero-contribution paths and segments (P,) int64. ``guide``: the tables of a
-    QGuide (``QGuide.tables()``); while it learns, ``records`` holds (keys, patches,
-    targets) of every traced segment for ``QGuide.update_keys``."""
+    float64, L2 (the squared mean-of-RGB radiance), zero-contribution paths and segments
+    (P,) int64. ``guide``: a guide's ``tables()`` (``QGuide``, ``SDTreeGuide``); while it
+    learns, ``records`` holds the kernel's records for the guide's ``record``: (keys,
+    patches, targets) of a Q-guide, (trees, (N, 6) u, v, L, cos, pdf, tree pdf) of an
+    SD-tree."""
     global _compile_seconds
     n = pixels.shape[0]
-    g = NO_GUIDE if guide is None else guide
-    learning = bool(g["learning"])
+    g = NO_GUIDE if guide is None else {**NO_GUIDE, **guide}
+    learning = bool(g["learning"]) and g["kind"] > 0
     shape = (n * samples.shape[0], settings.max_depth) if learning else (0, 0)
+    sd_shape = shape if g["kind"] == 2 else (0, 0)
     out = {
         "L": np.zeros((n, 3)),
+        "L2": np.zeros(n),
         "albedo": np.zeros((n, 3)),
         "normal": np.zeros((n, 3)),
         "zero": np.zeros(n, dtype=np.int64),
         "segments": np.zeros(n, dtype=np.int64),
-        "rec_key": np.full(shape, -1, dtype=np.int64),
-        "rec_patch": np.zeros(shape, dtype=np.int64),
-        "rec_target": np.zeros(shape),
+        "rec_key": _record_buffer("key", shape, np.int64, fill=-1),
+        "rec_patch": np.zeros(shape if g["kind"] == 1 else (0, 0), dtype=np.int64),
+        "rec_target": np.zeros(shape if g["kind"] == 1 else (0, 0)),
+        "rec_sd": _record_buffer("sd", (*sd_shape, 6), np.float64),  # read only where rec_key >= 0
     }
     c, bvh = compiled, compiled["bvh"]
     camera = np.concatenate([c["camera_frame"], [settings.width / settings.height]])
@@ -359,16 +499,21 @@ def trace_pixels(
         settings.max_depth, settings.rr_depth, STRATEGY_CODES[settings.strategy],
         SAMPLER_CODES[settings.sampler], int(settings.seed), 1e-4 * c["scale"], c["scale"], TABLES,
         SALT_ROULETTE,
-        out["L"], out["albedo"], out["normal"], out["zero"], out["segments"],
-        guide is not None, learning, g["keys"], g["slots"], g["cdf"], g["P"], g["irradiance"],
+        out["L"], out["L2"], out["albedo"], out["normal"], out["zero"], out["segments"],
+        int(g["kind"]), learning, g["keys"], g["slots"], g["cdf"], g["P"], g["irradiance"],
         int(g["rows"]), int(g["cols"]), float(g["cell_size"]), float(g["beta"]), SALT_GUIDE_PATCH,
-        out["rec_key"], out["rec_patch"], out["rec_target"],
+        g["s_child"], g["s_axis"], g["s_dtree"], g["box"], g["d_child"], g["d_energy"], g["d_start"],
+        g["d_beta"], bool(g["product"]), bool(g["direct"]),
+        out["rec_key"], out["rec_patch"], out["rec_target"], out["rec_sd"],
     )  # fmt: skip
     if _compile_seconds is None:
         _compile_seconds = time.perf_counter() - t0
     if learning:
-        keep = out["rec_key"] >= 0
-        out["records"] = (out["rec_key"][keep], out["rec_patch"][keep], out["rec_target"][keep])
+        if g["kind"] == 1:
+            keep = out["rec_key"] >= 0
+            out["records"] = (out["rec_key"][keep], out["rec_patch"][keep], out["rec_target"][keep])
+        else:
+            out["records"] = _compact(out["rec_key"], out["rec_sd"])
     return out
 
 

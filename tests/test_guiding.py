@@ -203,9 +203,12 @@ def test_guiding_benchmark_and_cli(tmp_path, monkeypatch, capsys):
     )
     assert rc == 0
     result = json.loads((tmp_path / "guiding.json").read_text())
-    summary = result["summary"]["cornell-box"]
-    assert set(summary["equal_spp_rmse_ratio"]) == {"4", "8"}
-    assert all(math.isfinite(v) and v > 0 for v in summary["equal_time_rmse_ratio"].values())
+    assert result["methods"] == ["mis", "q-learning", "sd-tree"]
+    for method in ("q-learning", "sd-tree"):
+        summary = result["summary"]["cornell-box"][method]
+        assert set(summary["equal_spp_rmse_ratio"]) == {"4", "8"}
+        assert all(math.isfinite(v) and v > 0 for v in summary["equal_time_rmse_ratio"].values())
+        assert all(v > 0 for v in summary["guide_bytes"].values())
     assert (tmp_path / "guiding.png").is_file() and (tmp_path / "guiding_images.png").is_file()
     rc = main(
         [
@@ -229,5 +232,13 @@ def test_guiding_benchmark_and_cli(tmp_path, monkeypatch, capsys):
     )
     stats = json.loads((tmp_path / "g.json").read_text())
     assert rc == 0 and stats["guiding"]["cells"] > 0 and stats["guiding"]["training"]["spp"] == 4
+    # the SD-tree from the command line, within a time budget: its iterations are in the JSON
+    out = tmp_path / "sd.exr"
+    size = ["--width", "8", "--height", "8"]
+    budget = ["--time-budget", "0.5", "--guide-rho", "0.05", "--no-progress", "--out", str(out)]
+    rc = main(["render", "--scene", "door", *size, "--guiding", "sd-tree", *budget])
+    stats = json.loads(out.with_suffix(".json").read_text())
+    assert rc == 0 and stats["guiding"]["method"] == "sd-tree" and stats["guiding"]["rho"] == 0.05
+    assert len(stats["iterations"]) >= 2 and stats["spp"] == sum(it["passes"] for it in stats["iterations"])
     assert main(["render", "--guide-training-spp", "4", "--out", str(tmp_path / "x.exr")]) == 2
     assert "needs --guiding" in capsys.readouterr().err

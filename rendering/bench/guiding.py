@@ -1,4 +1,4 @@
-"""``mcnn-render bench guiding``: guided against unguided tracing at equal spp and time."""
+"""``mcnn-render bench guiding``: each guide against unguided tracing at equal spp and time."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from mcnn.bench.common import machine_info, pyplot
 from mcnn.files import atomic_save_figure, atomic_write_csv, atomic_write_json
 
 from ..film import rel_mse, rmse, srgb
-from ..guiding import QGuide
+from ..guide import GUIDES, make_guide
 from ..integrator import RenderSettings, render
 from ..scenes import builtin_scene
 from .reference import check_benchmark_args, reference_image
@@ -28,36 +28,46 @@ def _interp_rmse_at(seconds: float, curve: list[dict]) -> float:
     return float(math.exp(e[i] + (e[i + 1] - e[i]) * (x - t[i]) / (t[i + 1] - t[i])))
 
 
+LABELS = {"mis": "unguided (BSDF+NEE, MIS)", "q-learning": "Q-learning guide", "sd-tree": "SD-tree guide"}
+COLORS = {"mis": "C2", "q-learning": "C3", "sd-tree": "C0"}
+
+
 def guiding_benchmark(
-    scenes=("occluded", "cornell-box"),
+    scenes=("cornell-box", "uplight", "door", "occluded"),
     size: int = 64,
-    spps=(16, 32, 64, 128, 256, 512, 1024),
-    reference_spp: int = 16384,
+    spps=(16, 64, 256, 1024, 4096),
+    reference_spp: int = 65536,
     out_dir="benchmarks",
     progress: bool = True,
     command: str = "",
     guide_options: dict | None = None,
+    methods=GUIDES,
 ) -> dict:
-    """Equal-spp and equal-time RMSE of Q-guided against unguided (both MIS, Sobol')
-    rendering, each run from scratch (the guide learns online from an empty table).
+    """Equal-spp and equal-time RMSE of each guide (``methods``) against unguided MIS
+    path tracing (Sobol', max depth 8), every run from scratch: the guide trains in the
+    render's own iterations and its time counts from the first pass to the final image.
 
     Equal time: each guided run's RMSE against the unguided curve read at the guided
     run's time (log-log interpolation). Writes guiding.{json,csv,png} and
-    guiding_images.png (unguided | guided | reference at equal paths).
+    guiding_images.png (unguided | each guide | reference at equal spp).
     """
     check_benchmark_args(scenes, size, spps, reference_spp)
+    for method in methods:
+        if method not in GUIDES:
+            raise ValueError(f"methods={list(methods)}: {method!r} is not one of {', '.join(GUIDES)}")
     guide_options = dict(guide_options or {})
     rows, images, refs = [], {}, {}
     for scene_name in scenes:
         ref = reference_image(scene_name, size, reference_spp, progress)
         refs[scene_name] = ref
         scene = builtin_scene(scene_name)
-        for method in ("mis", "q-learning"):
+        for method in ("mis", *methods):
             for spp in spps:
-                guide = QGuide.for_scene(scene, **guide_options) if method == "q-learning" else None
+                guide = None if method == "mis" else make_guide(method, scene, guide_options)
                 r = render(scene, RenderSettings(width=size, height=size, spp=spp, seed=1), guide=guide)
                 img = r.image.float().numpy()
                 images[(scene_name, method, spp)] = img
+                stats = guide.stats() if guide else {}
                 rows.append(
                     {
                         "scene": scene_name,
@@ -69,37 +79,42 @@ def guiding_benchmark(
                         "samples_per_second": r.stats["samples_per_second"],
                         "zero_contribution_fraction": r.stats["zero_contribution_fraction"],
                         "mean_path_length": r.stats["mean_path_length"],
-                        "guide_cells": guide.stats()["cells"] if guide else 0,
-                        "guide_bytes": guide.stats()["bytes"] if guide else 0,
+                        "iterations": len(r.stats["iterations"]),
+                        "guide_cells": stats.get("cells", 0),
+                        "guide_bytes": stats.get("bytes", 0),
                     }
                 )
     summary = {}
     for scene_name in scenes:
         plain = [r for r in rows if r["scene"] == scene_name and r["method"] == "mis"]
-        guided = [r for r in rows if r["scene"] == scene_name and r["method"] == "q-learning"]
         by_spp = {r["spp"]: r for r in plain}
-        summary[scene_name] = {
-            "equal_spp_rmse_ratio": {str(g["spp"]): g["rmse"] / by_spp[g["spp"]]["rmse"] for g in guided},
-            "equal_time_rmse_ratio": {
-                str(g["spp"]): g["rmse"] / _interp_rmse_at(g["seconds"], plain) for g in guided
-            },
-            "zero_contribution_ratio": {
-                str(g["spp"]): g["zero_contribution_fraction"]
-                / max(by_spp[g["spp"]]["zero_contribution_fraction"], 1e-12)
-                for g in guided
-            },
-            "time_per_sample_ratio": {
-                str(g["spp"]): by_spp[g["spp"]]["samples_per_second"] / g["samples_per_second"]
-                for g in guided
-            },
-        }
+        summary[scene_name] = {}
+        for method in methods:
+            guided = [r for r in rows if r["scene"] == scene_name and r["method"] == method]
+            summary[scene_name][method] = {
+                "equal_spp_rmse_ratio": {str(g["spp"]): g["rmse"] / by_spp[g["spp"]]["rmse"] for g in guided},
+                "equal_time_rmse_ratio": {
+                    str(g["spp"]): g["rmse"] / _interp_rmse_at(g["seconds"], plain) for g in guided
+                },
+                "zero_contribution_ratio": {
+                    str(g["spp"]): g["zero_contribution_fraction"]
+                    / max(by_spp[g["spp"]]["zero_contribution_fraction"], 1e-12)
+                    for g in guided
+                },
+                "time_per_sample_ratio": {
+                    str(g["spp"]): by_spp[g["spp"]]["samples_per_second"] / g["samples_per_second"]
+                    for g in guided
+                },
+                "guide_bytes": {str(g["spp"]): g["guide_bytes"] for g in guided},
+            }
     result = {
         "benchmark": "guiding",
         "command": command,
         "size": size,
         "reference_spp": reference_spp,
         "reference": "MIS path tracing, independent sampler, seed 12345",
-        "guide": {"cell_size": "scene extent / 8", **{k: v for k, v in guide_options.items()}},
+        "methods": ["mis", *methods],
+        "guide": {k: v for k, v in guide_options.items() if v is not None},
         "machine": machine_info(),
         "summary": summary,
         "rows": rows,
@@ -108,46 +123,27 @@ def guiding_benchmark(
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(result, out_dir / "guiding.json")
     atomic_write_csv(rows, out_dir / "guiding.csv")
-    _plot_guiding(rows, scenes, out_dir / "guiding.png")
-    side_spp = 256 if 256 in spps else spps[len(spps) // 2]
-    _side_by_side(images, refs, scenes, side_spp, out_dir / "guiding_images.png")
+    _plot_guiding(rows, scenes, ("mis", *methods), out_dir / "guiding.png")
+    side_spp = 1024 if 1024 in spps else spps[len(spps) // 2]
+    _side_by_side(images, refs, scenes, ("mis", *methods), side_spp, out_dir / "guiding_images.png")
     return result
 
 
-def _plot_guiding(rows, scenes, path: Path) -> None:
+def _plot_guiding(rows, scenes, methods, path: Path) -> None:
     plt = pyplot()
     fig, axes = plt.subplots(len(scenes), 3, figsize=(14, 4 * len(scenes)), squeeze=False)
     for i, scene in enumerate(scenes):
-        for method, color in (("mis", "C2"), ("q-learning", "C3")):
+        for method in methods:
             mine = [r for r in rows if (r["scene"], r["method"]) == (scene, method)]
-            label = "BSDF+NEE (MIS)" if method == "mis" else "Q-guided (MIS)"
-            axes[i][0].plot(
-                [r["spp"] for r in mine],
-                [r["rmse"] for r in mine],
-                marker="o",
-                ms=3,
-                color=color,
-                label=label,
-            )
-            axes[i][1].plot(
-                [r["seconds"] for r in mine],
-                [r["rmse"] for r in mine],
-                marker="o",
-                ms=3,
-                color=color,
-                label=label,
-            )
+            style = {"marker": "o", "ms": 3, "color": COLORS[method], "label": LABELS[method]}
+            axes[i][0].plot([r["spp"] for r in mine], [r["rmse"] for r in mine], **style)
+            axes[i][1].plot([r["seconds"] for r in mine], [r["rmse"] for r in mine], **style)
             axes[i][2].plot(
-                [r["spp"] for r in mine],
-                [100 * r["zero_contribution_fraction"] for r in mine],
-                marker="o",
-                ms=3,
-                color=color,
-                label=label,
+                [r["spp"] for r in mine], [100 * r["zero_contribution_fraction"] for r in mine], **style
             )
         for ax, xlabel, ylabel in zip(
             axes[i],
-            ("samples per pixel", "seconds", "samples per pixel"),
+            ("samples per pixel", "seconds (training included)", "samples per pixel"),
             ("RMSE vs reference", "RMSE vs reference", "zero-contribution paths (%)"),
         ):
             ax.set_xscale("log")
@@ -162,22 +158,21 @@ def _plot_guiding(rows, scenes, path: Path) -> None:
     plt.close(fig)
 
 
-def _side_by_side(images, refs, scenes, spp: int, path: Path) -> None:
-    """Unguided | guided | reference per scene, each exposed so the reference's 99th
+def _side_by_side(images, refs, scenes, methods, spp: int, path: Path) -> None:
+    """Unguided | each guide | reference per scene, each exposed so the reference's 99th
     percentile maps to white."""
     plt = pyplot()
-    fig, axes = plt.subplots(len(scenes), 3, figsize=(9, 3.2 * len(scenes)), squeeze=False)
+    cols = len(methods) + 1
+    fig, axes = plt.subplots(len(scenes), cols, figsize=(3 * cols, 3.2 * len(scenes)), squeeze=False)
     for i, scene in enumerate(scenes):
         ref = refs[scene]
         exposure = 1.0 / max(float(np.percentile(ref, 99)), 1e-6)
-        panels = (
-            (images[(scene, "mis", spp)], f"BSDF+NEE (MIS), {spp} spp"),
-            (images[(scene, "q-learning", spp)], f"Q-guided, {spp} spp"),
-            (ref, "reference"),
-        )
+        panels = [(images[(scene, m, spp)], f"{LABELS[m]}, {spp} spp") for m in methods] + [
+            (ref, "reference")
+        ]
         for ax, (img, title) in zip(axes[i], panels):
             ax.imshow(srgb(img, exposure), interpolation="nearest")
-            ax.set_title(f"{scene}: {title}" if ax is axes[i][0] else title, fontsize=8)
+            ax.set_title(f"{scene}: {title}" if ax is axes[i][0] else title, fontsize=7)
             ax.axis("off")
     atomic_save_figure(fig, path)
     plt.close(fig)

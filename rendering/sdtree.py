@@ -1,0 +1,401 @@
+"""Practical path guiding: an SD-tree learned from Monte Carlo estimates of the incident
+radiance (Mueller, Gross & Novak, "Practical Path Guiding for Efficient Light-Transport
+Simulation", EGSR 2017; their code: Tom94/practical-path-guiding).
+
+The guide is a binary tree over the scene's bounding cube (split at midpoints, axes x,
+y, z in turn) whose leaves hold quadtrees over the sphere of directions
+(``rendering.sdtree_kernel``). Rendering runs in iterations (``integrator.render``):
+iteration k traces 2^k passes while sampling from the tree built after iteration k - 1
+and recording, at every path vertex x with sampled direction w (mixture pdf p), the
+estimate L(x, w) / p of the radiance arriving along w, splatted into a *building* tree
+of the same structure (every quadtree level adds it, so a node's energy estimates the
+integral of L over its directions). ``build`` then (after each training iteration):
+
+1. spatial refinement: a leaf that received more than c sqrt(2^k) records is halved,
+   recursively (each half assumed to get half), both halves copying its quadtree;
+2. the building trees become the sampling trees;
+3. new building trees: a quadrant whose share of its tree's energy exceeds rho is a
+   node (down to ``max_depth`` levels; a quadrant that was a leaf is split with a
+   quarter of its energy in each child), other quadrants are leaves; energies zeroed.
+
+What is recorded is the radiance NEE does not already find: with NEE on (``mis`` /
+``nee``) an emitter hit straight through w is left out of L(x, w) (as the Q-guide's
+targets do); with ``bsdf`` it is part of it. A leaf whose tree holds no energy samples
+cosine-weighted directions only, so before the first build the guide traces exactly
+the unguided image (tested bit for bit). Directions come from
+beta p_guide + (1 - beta) cos / pi, and that mixed pdf enters the estimator and both
+MIS weights: the image is unbiased given the tree it sampled with, and the tree is
+fixed during an iteration.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from numba import njit
+
+from . import sdtree_kernel as sk
+
+KIND = 2  # the compiled core's code for this guide (rendering.kernel.GUIDE_CODES)
+MAX_LEAVES = 1 << 16
+
+
+@njit(cache=True, error_model="numpy")
+def _splat(b_child, b_energy, b_start, counts, gain, tree, sd, beta, product):
+    """Add each record's energy (L cos / p, or L / p) into every level of its tree, and
+    the two second moments of ``gain`` (serial: deterministic). A record is (u, v, L, cos,
+    p, p_tree): the mixture's pdf p it was drawn with and the tree's pdf p_tree of its
+    direction (0: the tree had no data). With f = L cos / pi, from draws of p:
+    gain[t, 0] += f^2 / (p p_mix), the mixture's second moment E_mix[(f / p_mix)^2],
+    p_mix = beta p_tree + (1 - beta) cos / pi; gain[t, 1] += f^2 / (p cos / pi), cosine
+    sampling's; gain[t, 2] counts the records with p_tree > 0."""
+    for i in range(tree.shape[0]):
+        t = tree[i]
+        root = b_start[t]
+        node = root
+        uu, vv, radiance, cos, p, p_tree = sd[i, 0], sd[i, 1], sd[i, 2], sd[i, 3], sd[i, 4], sd[i, 5]
+        p = max(p, 1e-300)
+        val = radiance * cos / p if product else radiance / p
+        counts[t] += 1.0
+        if p_tree > 0 and cos > 0:
+            f = radiance * cos / math.pi
+            gain[t, 0] += f * f / (p * (beta * p_tree + (1 - beta) * cos / math.pi))
+            gain[t, 1] += f * f / (p * cos / math.pi)
+            gain[t, 2] += 1.0
+        while True:
+            ubit = 1 if uu >= 0.5 else 0
+            vbit = 1 if vv >= 0.5 else 0
+            uu, vv = 2.0 * uu - ubit, 2.0 * vv - vbit
+            q = 2 * vbit + ubit
+            b_energy[node, q] += val
+            child = b_child[node, q]
+            if child < 0:
+                break
+            node = root + child
+
+
+@njit(cache=True, error_model="numpy")
+def _refine(d_child, d_energy, d_start, rho, max_depth, out_child, out_start):
+    """New quadtree structures from energies (step 3 of ``build``) into out_child; returns
+    the rows used, or -1 when out_child is too small."""
+    trees = d_start.shape[0] - 1
+    capacity = out_child.shape[0]
+    stack_old = np.empty(4 * max_depth + 8, dtype=np.int64)
+    stack_new = np.empty(4 * max_depth + 8, dtype=np.int64)
+    stack_depth = np.empty(4 * max_depth + 8, dtype=np.int64)
+    stack_e = np.empty((4 * max_depth + 8, 4))
+    row = 0
+    for t in range(trees):
+        out_start[t] = row
+        if row >= capacity:
+            return -1
+        out_child[row, :] = -1
+        root = d_start[t]
+        total = d_energy[root, 0] + d_energy[root, 1] + d_energy[root, 2] + d_energy[root, 3]
+        row += 1
+        if not total > 0:
+            continue
+        sp = 0
+        stack_old[0], stack_new[0], stack_depth[0] = root, row - 1, 1
+        stack_e[0, :] = d_energy[root, :]
+        sp = 1
+        while sp > 0:
+            sp -= 1
+            old, new, depth = stack_old[sp], stack_new[sp], stack_depth[sp]
+            e = stack_e[sp].copy()
+            for q in range(4):
+                if depth < max_depth and e[q] > rho * total:
+                    if row >= capacity:
+                        return -1
+                    out_child[row, :] = -1
+                    out_child[new, q] = row - out_start[t]
+                    stack_new[sp], stack_depth[sp] = row, depth + 1
+                    if old >= 0 and d_child[old, q] >= 0:
+                        stack_old[sp] = root + d_child[old, q]
+                        stack_e[sp, :] = d_energy[root + d_child[old, q], :]
+                    else:
+                        stack_old[sp] = -1
+                        stack_e[sp, :] = e[q] / 4
+                    sp += 1
+                    row += 1
+    out_start[trees] = row
+    return row
+
+
+@njit(cache=True, error_model="numpy")
+def _leaf(s_child, s_axis, box, p, n):
+    return sk.spatial_leaf(s_child, s_axis, box, p[0], p[1], p[2], sk.normal_class(n[0], n[1], n[2]))
+
+
+@njit(cache=True, error_model="numpy")
+def _sample_many(s_child, s_axis, s_dtree, box, d_child, d_energy, d_start, points, normals, u, out):
+    for i in range(points.shape[0]):
+        leaf = _leaf(s_child, s_axis, box, points[i], normals[i])
+        root = d_start[s_dtree[leaf]]
+        if sk.tree_energy(d_energy, root) > 0:
+            su, sv, _ = sk.dtree_sample(d_child, d_energy, root, u[i, 0], u[i, 1])
+        else:
+            su, sv = u[i, 0], u[i, 1]
+        out[i, 0], out[i, 1], out[i, 2] = sk.square_to_direction(su, sv)
+
+
+@njit(cache=True, error_model="numpy")
+def _pdf_many(s_child, s_axis, s_dtree, box, d_child, d_energy, d_start, points, normals, w, out):
+    for i in range(points.shape[0]):
+        leaf = _leaf(s_child, s_axis, box, points[i], normals[i])
+        root = d_start[s_dtree[leaf]]
+        if sk.tree_energy(d_energy, root) > 0:
+            out[i] = sk.guide_direction_pdf(d_child, d_energy, root, w[i, 0], w[i, 1], w[i, 2])
+        else:
+            out[i] = 1 / (4 * math.pi)
+
+
+class SDTreeGuide:
+    """Record / build / sample / pdf of a practical-path-guiding SD-tree.
+
+    ``box``: (lo, hi) of the region the spatial trees cover, in the packed scene's
+    frame (``for_scene`` uses the scene's bounding cube); there is one spatial tree per
+    normal class (the dominant axis and sign of the shading normal); ``beta``: the
+    guide's share of sampled directions where its tree holds data;
+    ``spatial_threshold``: c of the c sqrt(2^k) records above which a leaf is halved;
+    ``rho``: the energy share above which a quadrant is subdivided; ``max_depth``:
+    quadtree levels; ``min_gain``: a tree keeps guiding only while its records estimate
+    the mixture's second moment min_gain times below cosine sampling's (else it samples
+    cosine-weighted directions at the unguided cost); ``product``: learn
+    L(x, w) cos(theta), the Lambertian integrand (records L cos / p), instead of Mueller
+    et al.'s L(x, w) (records L / p); ``direct``: L holds the light of an emitter hit
+    straight through w also with NEE on (as Mueller et al.), instead of only what NEE
+    does not find.
+    """
+
+    kind = KIND
+    method = "sd-tree"
+
+    def __init__(
+        self,
+        box: tuple,
+        beta: float = 0.3,
+        spatial_threshold: float = 4000.0,
+        rho: float = 0.01,
+        max_depth: int = 20,
+        product: bool = True,
+        direct: bool = False,
+        min_gain: float = 1.2,
+    ):
+        lo, hi = (np.asarray(b, dtype=np.float64).reshape(3) for b in box)
+        if not (np.isfinite(lo).all() and np.isfinite(hi).all() and (hi > lo).all()):
+            raise ValueError(f"box=({lo.tolist()}, {hi.tolist()}): need finite corners with hi > lo")
+        if not 0 < beta <= 1:
+            raise ValueError(f"beta={beta}: the guide's share of directions must be in (0, 1]")
+        if not (math.isfinite(spatial_threshold) and spatial_threshold >= 1):
+            raise ValueError(f"spatial_threshold={spatial_threshold}: must be a number of records >= 1")
+        if not 0 < rho < 1:
+            raise ValueError(f"rho={rho}: the subdivision share must be in (0, 1)")
+        if not 1 <= int(max_depth) <= 30:
+            raise ValueError(f"max_depth={max_depth}: quadtree levels must be in [1, 30]")
+        if not (math.isfinite(min_gain) and min_gain > 0):
+            raise ValueError(f"min_gain={min_gain}: must be a finite number > 0 (1: guide wherever it helps)")
+        self.min_gain = float(min_gain)
+        self.box = np.concatenate([lo, hi])
+        self.beta, self.spatial_threshold, self.rho, self.max_depth = (
+            beta,
+            spatial_threshold,
+            rho,
+            int(max_depth),
+        )
+        self.product, self.direct = bool(product), bool(direct)
+        self.learning = True
+        self.iterations = 0
+        classes = 6  # spatial roots 0..5, one per normal class, each a leaf with its own tree
+        self.s_child = np.full((classes, 2), -1, dtype=np.int64)
+        self.s_axis = np.zeros(classes, dtype=np.int64)
+        self.s_dtree = np.arange(classes, dtype=np.int64)
+        self.d_child, self.d_energy, self.d_start = _empty_trees(classes)  # sampling: no data yet
+        self.b_child, self.b_energy, self.b_start = _empty_trees(classes)  # building
+        self.counts = np.zeros(classes)
+        self.d_beta = np.full(classes, float(beta))  # each sampling tree's share of directions
+        self.gain = np.zeros((classes, 3))
+
+    @classmethod
+    def for_scene(cls, scene, **kw) -> SDTreeGuide:
+        """The scene's bounding box made a cube (as Mueller et al.), padded by 1e-3 of its
+        side, in the packed frame (``Scene.pack``'s origin offset subtracted)."""
+        lo, hi = (b.numpy() - scene.center().numpy() for b in scene.bounds())
+        side = float((hi - lo).max()) * (1 + 2e-3) + 1e-9
+        mid = (lo + hi) / 2
+        return cls((mid - side / 2, mid + side / 2), **kw)
+
+    # -- the compiled core --------------------------------------------------------------
+    def tables(self) -> dict:
+        """The arrays ``rendering.kernel`` samples from (fixed until the next ``build``)."""
+        return {
+            "kind": KIND,
+            "learning": self.learning,
+            "beta": self.beta,
+            "s_child": self.s_child,
+            "s_axis": self.s_axis,
+            "s_dtree": self.s_dtree,
+            "box": self.box,
+            "d_child": self.d_child,
+            "d_energy": self.d_energy,
+            "d_start": self.d_start,
+            "d_beta": self.d_beta,
+            "product": self.product,
+            "direct": self.direct,
+        }
+
+    def record(self, out: dict) -> None:
+        """Splat a kernel call's records (trees (N,), (N, 6) u, v, L, cos, p, p_tree per
+        traced segment) into the building trees and their gain statistics."""
+        tree, sd = out["records"]
+        if tree.size == 0 or not self.learning:
+            return
+        if not np.isfinite(sd).all():
+            raise RuntimeError("non-finite radiance record: the scene produced NaN/Inf radiance")
+        sd = np.ascontiguousarray(sd)
+        sd[:, 2] = np.maximum(sd[:, 2], 0.0)
+        _splat(
+            self.b_child,
+            self.b_energy,
+            self.b_start,
+            self.counts,
+            self.gain,
+            tree,
+            sd,
+            self.beta,
+            self.product,
+        )
+
+    def build(self, passes: int) -> None:
+        """End of a training iteration of ``passes`` passes: refine space, make the building
+        trees the sampling trees, start new building trees (module docstring)."""
+        threshold = self.spatial_threshold * math.sqrt(max(passes, 1))
+        # a tree guides (beta) unless its records say the mixture's second moment is not
+        # min_gain times below cosine sampling's (no records with data: try it)
+        a, b, n = self.gain[:, 0], self.gain[:, 1], self.gain[:, 2]
+        pays = (n == 0) | (a * self.min_gain < b)
+        source = self._refine_space(threshold)
+        self.d_beta = np.where(pays, self.beta, 0.0)[source]
+        self.gain = np.zeros((len(source), 3))
+        rows = [np.arange(self.b_start[t], self.b_start[t + 1]) for t in source]
+        sizes = np.array([r.size for r in rows], dtype=np.int64)
+        take = np.concatenate(rows)
+        self.d_child, self.d_energy = self.b_child[take].copy(), self.b_energy[take].copy()
+        self.d_start = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        self.b_child, self.b_start = _refined(
+            self.d_child, self.d_energy, self.d_start, self.rho, self.max_depth
+        )
+        self.b_energy = np.zeros((self.b_child.shape[0], 4))
+        self.counts = np.zeros(len(source))
+        self.iterations += 1
+
+    def _refine_space(self, threshold: float) -> list[int]:
+        """Halve leaves with more than ``threshold`` records (recursively, each half taking
+        half); returns, for each new tree index, the old tree it copies."""
+        child, axis, dtree = list(map(list, self.s_child)), list(self.s_axis), list(self.s_dtree)
+        source = list(range(len(self.counts)))
+        leaves = [(s, float(self.counts[dtree[s]])) for s in range(len(dtree)) if child[s][0] < 0]
+        while leaves:
+            s, count = leaves.pop()
+            if count <= threshold or len(source) >= MAX_LEAVES:
+                continue
+            first = len(child)
+            child[s] = [first, first + 1]
+            old_tree = dtree[s]
+            for half in range(2):
+                child.append([-1, -1])
+                axis.append((axis[s] + 1) % 3)
+                if half == 0:
+                    dtree.append(old_tree)
+                else:
+                    dtree.append(len(source))
+                    source.append(source[old_tree])
+                leaves.append((first + half, count / 2))
+            dtree[s] = -1
+        self.s_child = np.array(child, dtype=np.int64).reshape(-1, 2)
+        self.s_axis = np.array(axis, dtype=np.int64)
+        self.s_dtree = np.array(dtree, dtype=np.int64)
+        return source
+
+    # -- across ranks ------------------------------------------------------------------
+    def snapshot(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The building energies, record counts and gain sums a round of recording starts from."""
+        return self.b_energy.copy(), self.counts.copy(), self.gain.copy()
+
+    def merge(self, world, base: tuple[np.ndarray, np.ndarray]) -> None:
+        """Add what every rank recorded since ``base`` (its ``snapshot``, the same on every
+        rank): the trees have one structure on every rank, built from the same sums."""
+        for name, start in zip(("b_energy", "counts", "gain"), base):
+            delta = torch.from_numpy(getattr(self, name) - start)
+            world.all_reduce(delta)
+            setattr(self, name, start + delta.numpy())
+
+    # -- sampling and density, for tests and users ---------------------------------------
+    def sample(self, points: np.ndarray, normals: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World directions (N, 3) drawn from the guide at surface ``points`` (N, 3, packed
+        frame) with shading ``normals`` (N, 3) from uniforms u (N, 2), and their solid-angle
+        pdf (uniform 1 / (4 pi) where the tree holds no data)."""
+        points, normals, u = (np.ascontiguousarray(a, np.float64) for a in (points, normals, u))
+        w = np.empty((points.shape[0], 3))
+        _sample_many(
+            self.s_child, self.s_axis, self.s_dtree, self.box, self.d_child, self.d_energy, self.d_start,
+            points, normals, u, w,
+        )  # fmt: skip
+        return w, self.pdf(points, normals, w)
+
+    def pdf(self, points: np.ndarray, normals: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """The guide's solid-angle pdf of unit directions ``w`` (N, 3) at ``points``."""
+        out = np.empty(points.shape[0])
+        points, normals, w = (np.ascontiguousarray(a, np.float64) for a in (points, normals, w))
+        _pdf_many(
+            self.s_child, self.s_axis, self.s_dtree, self.box, self.d_child, self.d_energy, self.d_start,
+            points, normals, w, out,
+        )  # fmt: skip
+        return out
+
+    def stats(self) -> dict:
+        leaves = int((self.s_child[:, 0] < 0).sum())
+        arrays = (
+            self.s_child,
+            self.s_axis,
+            self.s_dtree,
+            self.d_child,
+            self.d_energy,
+            self.d_start,
+            self.d_beta,
+        )
+        building = (self.b_child, self.b_energy, self.b_start, self.counts, self.gain)
+        return {
+            "method": self.method,
+            "leaves": leaves,
+            "cells": leaves,
+            "quadtree_nodes": int(self.d_child.shape[0]),
+            "bytes": int(sum(a.nbytes for a in arrays)),
+            "building_bytes": int(sum(a.nbytes for a in building)),
+            "iterations": self.iterations,
+            "guiding_leaves": int((self.d_beta[self.s_dtree[self.s_child[:, 0] < 0]] > 0).sum()),
+            "min_gain": self.min_gain,
+            "beta": self.beta,
+            "spatial_threshold": self.spatial_threshold,
+            "rho": self.rho,
+            "product": self.product,
+            "direct": self.direct,
+        }
+
+
+def _empty_trees(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """n quadtrees of one root node each, no energy."""
+    return np.full((n, 4), -1, dtype=np.int64), np.zeros((n, 4)), np.arange(n + 1, dtype=np.int64)
+
+
+def _refined(d_child, d_energy, d_start, rho, max_depth) -> tuple[np.ndarray, np.ndarray]:
+    capacity = 4 * d_child.shape[0] + 64 * (d_start.shape[0] - 1)
+    while True:
+        out_child = np.empty((capacity, 4), dtype=np.int64)
+        out_start = np.empty(d_start.shape[0], dtype=np.int64)
+        rows = _refine(d_child, d_energy, d_start, rho, max_depth, out_child, out_start)
+        if rows >= 0:
+            return out_child[:rows].copy(), out_start
+        capacity *= 2
