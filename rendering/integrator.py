@@ -311,38 +311,21 @@ def render(
     normal = torch.zeros(pixels, 3, dtype=torch.float64)
     t0 = time.perf_counter()
     trains = guide is not None and guide.learning
-    iterations, counts, done, k = [], [0, 0], 0, 0
+    counts = [0, 0]  # zero-contribution paths, bounce segments
     try:
         with tqdm(
             total=None if time_budget is not None else settings.spp,
             desc="passes",
             disable=not (progress and world.is_main),
         ) as bar:
-            while True:
-                passes, final = _next_iteration(
-                    k, done, settings.spp, time_budget, t0, iterations, trains, world
-                )
-                if train_only:  # 1, 1, 2, 4, ... passes up to spp, every one learning
-                    passes, final = min(1 << max(k - 1, 0), settings.spp - done), False
-                if guide is not None and trains:
-                    guide.learning = not final
-                film = _trace_passes(
-                    scene, packed, compiled, sampler, settings, guide, world, done, passes,
-                    time_budget if final else None, t0, (albedo, normal), counts, bar,
-                )  # fmt: skip
-                iterations.append(
-                    {**film, "seconds": time.perf_counter() - t0 - sum(i["seconds"] for i in iterations)}
-                )
-                done += film["passes"]
-                if final:
-                    break
-                guide.build(film["passes"])
-                k += 1
-                if train_only and done >= settings.spp:
-                    break
+            iterations = _iterations(
+                scene, packed, compiled, sampler, settings, guide, world, time_budget, t0, train_only,
+                (albedo, normal), counts, bar,
+            )  # fmt: skip
     finally:  # the guide learns again (it was frozen for the final iteration)
         if trains:
             guide.learning = True
+    done = sum(it["passes"] for it in iterations)
     zero, segments = counts
     if world.active:
         for film in (albedo, normal):
@@ -381,6 +364,34 @@ def render(
         "guiding": None if guide is None else guide.stats(),
     }
     return RenderResult(image.reshape(shape), (albedo / done).reshape(shape), normal.reshape(shape), stats)
+
+
+def _iterations(
+    scene, packed, compiled, sampler, settings, guide, world, time_budget, t0, train_only, aovs, counts, bar
+) -> list[dict]:
+    """The render's iterations (one without a learning guide): each one's film sums,
+    passes and seconds (the guide's build counted in the next one's)."""
+    trains = guide is not None and guide.learning
+    iterations, done, k = [], 0, 0
+    while True:
+        passes, final = _next_iteration(k, done, settings.spp, time_budget, t0, iterations, trains, world)
+        if train_only:  # 1, 1, 2, 4, ... passes up to spp, every one learning
+            passes, final = min(1 << max(k - 1, 0), settings.spp - done), False
+        if trains:
+            guide.learning = not final
+        film = _trace_passes(
+            scene, packed, compiled, sampler, settings, guide, world, done, passes,
+            time_budget if final else None, t0, aovs, counts, bar,
+        )  # fmt: skip
+        film["seconds"] = time.perf_counter() - t0 - sum(it["seconds"] for it in iterations)
+        iterations.append(film)
+        done += film["passes"]
+        if final:
+            return iterations
+        guide.build(film["passes"])
+        if train_only and done >= settings.spp:
+            return iterations
+        k += 1
 
 
 def _next_iteration(k, done, spp, time_budget, t0, iterations, trains, world) -> tuple[int | None, bool]:
@@ -470,10 +481,17 @@ def _combine(iterations: list[dict]) -> tuple[torch.Tensor, list[float]]:
     Leaving p out keeps p's weights independent of p's own samples: weights from the
     samples they weight favour iterations that came out dark (measured: 32 % too dark on
     a 2 x 2 image). Few passes underestimate a heavy-tailed variance (2 passes of a dark
-    image look noiseless), so v_k is raised to the least v_j of the later iterations (the
-    guide does not get worse with training); iterations of one pass get no weight, and a
+    image look noiseless), so v_k is raised to the largest v_j of the later iterations
+    (the guide does not get worse with training); iterations of one pass get no weight, and a
     pixel without any weight (or an image of one pixel) takes the plain mean of all
     passes. Returns (image (pixels, 3), each iteration's weight averaged over pixels)."""
+    traced = [k for k, it in enumerate(iterations) if it["passes"] > 0]  # a budget can end one empty
+    if len(traced) < len(iterations):
+        image, w = _combine([iterations[k] for k in traced])
+        weights = [0.0] * len(iterations)
+        for k, wk in zip(traced, w):
+            weights[k] = wk
+        return image, weights
     n = torch.tensor([float(it["passes"]) for it in iterations], dtype=torch.float64)
     flat = torch.stack([it["L"] / it["passes"] for it in iterations])  # (K, P, 3) iteration images
     plain = (flat * n[:, None, None]).sum(0) / n.sum()
@@ -482,11 +500,8 @@ def _combine(iterations: list[dict]) -> tuple[torch.Tensor, list[float]]:
         return plain, (n / n.sum()).tolist()
     s2 = torch.stack([_sample_variance(it) for it in iterations])  # (K, P)
     v = (s2.sum(1, keepdim=True) - s2) / (pixels - 1)  # leave-one-out variance per pass
-    least = torch.full((pixels,), math.inf, dtype=torch.float64)
-    for k in reversed(range(len(iterations))):  # v_k >= min_{j > k} v_j, where v_k is known
-        known = v[k] > 0
-        v[k] = torch.where(known, torch.maximum(v[k], least), v[k])
-        least = torch.where(known, torch.minimum(least, v[k]), least)
+    for k in reversed(range(len(iterations) - 1)):  # v_k >= v_k+1 where v_k is known
+        v[k] = torch.where(v[k] > 0, torch.maximum(v[k], v[k + 1]), v[k])
     w = torch.where(v > 0, n[:, None] / v.clamp(min=1e-300), 0.0)  # (K, P)
     none = w.sum(0) <= 0
     w[:, none] = n[:, None]

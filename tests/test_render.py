@@ -484,3 +484,39 @@ def test_time_budget_traces_passes_until_it_is_spent(tmp_path):
     assert stats["passes"] == stats["spp"] >= 1 and stats["time_budget"] == 0.3
     assert 0.3 <= stats["seconds"] < 3.0
     assert main(["render", "--time-budget", "-1", "--out", str(tmp_path / "x.exr")]) == 2
+
+
+def _iteration(samples: torch.Tensor) -> dict:
+    """Film sums of an iteration from per-pass radiance samples (passes, pixels), grey."""
+    return {
+        "L": samples.sum(0)[:, None].expand(-1, 3).clone(),
+        "L2": (samples**2).sum(0),
+        "passes": samples.shape[0],
+    }
+
+
+def test_iterations_are_combined_by_inverse_variance_from_the_other_pixels():
+    from rendering.integrator import _combine
+
+    g = torch.Generator().manual_seed(0)
+    pixels = 50
+    noisy = 1 + 2.0 * torch.randn(4, pixels, generator=g, dtype=torch.float64)  # variance 4 per pass
+    clean = 1 + 1.0 * torch.randn(16, pixels, generator=g, dtype=torch.float64)  # variance 1
+    its = [_iteration(noisy), _iteration(clean)]
+    image, weights = _combine(its)
+    for p in (0, 17):
+        others = [q for q in range(pixels) if q != p]
+        v = [float(s[:, others].var(0, unbiased=True).mean()) for s in (noisy, clean)]
+        v[0] = max(v[0], v[1])  # the earlier iteration is no better per pass than the later
+        w = torch.tensor([4 / v[0], 16 / v[1]], dtype=torch.float64)
+        w = w / w.sum()
+        expected = w[0] * noisy[:, p].mean() + w[1] * clean[:, p].mean()
+        assert abs(float(image[p, 0]) - float(expected)) < 1e-12
+    assert abs(sum(weights) - 1) < 1e-12 and 0.05 < weights[0] < 0.12  # about 1 / 17
+    # an empty iteration (a spent budget) gets no weight; one pass has no variance: no weight
+    one = _iteration(noisy[:1])
+    image2, weights2 = _combine([one, *its, {**_iteration(clean[:0]), "passes": 0}])
+    assert weights2[0] == 0 and weights2[-1] == 0 and torch.allclose(image2, image)
+    # one pixel: no other pixels to take a variance from, the plain mean of all passes
+    image1, _ = _combine([_iteration(noisy[:, :1]), _iteration(clean[:, :1])])
+    assert abs(float(image1[0, 0]) - float(torch.cat([noisy[:, 0], clean[:, 0]]).mean())) < 1e-12
