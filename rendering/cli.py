@@ -60,7 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--core",
         RenderSettings,
         choices=("auto", "numba", "torch"),
-        help="tracer core: numba (compiled, unguided), torch (the reference; guides), auto",
+        help="tracer core: numba (compiled; unguided and both guides), torch (the reference; "
+        "unguided and q-learning), auto (numba when installed)",
     )
     r.add_argument("--aovs", action="store_true", help="also write OUT.albedo.exr and OUT.normal.exr")
     r.add_argument(

@@ -42,9 +42,9 @@ few visits is not trusted to be dark (each direction the guide wrongly deems dar
 costs a weight of 1 / (1 - beta) per bounce).
 
 Status (``mcnn-render bench guiding``, README): unbiased and tested, but on the
-built-in scenes at 64x64 it is not better than unguided MIS path tracing (occluded,
-256 spp: RMSE 1.23x unguided; cornell-box: 1.00x at equal spp, 1.38x at equal time on
-the compiled core). ``tables`` / ``update_keys`` serve the compiled core
+built-in scenes at 64x64 it is not better than unguided MIS path tracing (equal spp
+0.95-1.22x at 4096 spp; 1.3-1.8x at equal time: its tables are rebuilt after every call
+of 8 passes while it learns). ``tables`` / ``record`` serve the compiled core
 (``rendering.guide_kernel``), ``snapshot`` / ``merge`` runs across processes.
 """
 

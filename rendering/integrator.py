@@ -87,7 +87,7 @@ class RenderSettings:
     sampler: str = "sobol"  # "sobol" or "independent"
     seed: int = 0
     wavefront: int = 1 << 17  # camera paths traced together (bounds memory)
-    core: str = "auto"  # "numba" (compiled, rendering.kernel), "torch" (trace), "auto": numba unguided
+    core: str = "auto"  # "numba" (compiled, rendering.kernel), "torch" (trace), "auto": numba if installed
 
     def __post_init__(self):
         for name in ("width", "height", "spp", "wavefront"):

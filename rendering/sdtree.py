@@ -2,30 +2,41 @@
 radiance (Mueller, Gross & Novak, "Practical Path Guiding for Efficient Light-Transport
 Simulation", EGSR 2017; their code: Tom94/practical-path-guiding).
 
-The guide is a binary tree over the scene's bounding cube (split at midpoints, axes x,
-y, z in turn) whose leaves hold quadtrees over the sphere of directions
-(``rendering.sdtree_kernel``). Rendering runs in iterations (``integrator.render``):
-iteration k traces 2^k passes while sampling from the tree built after iteration k - 1
-and recording, at every path vertex x with sampled direction w (mixture pdf p), the
-estimate L(x, w) / p of the radiance arriving along w, splatted into a *building* tree
-of the same structure (every quadtree level adds it, so a node's energy estimates the
-integral of L over its directions). ``build`` then (after each training iteration):
+Six binary trees over the scene's bounding cube, one per normal class (the dominant
+axis and sign of the shading normal, so a floor and the ceiling above it never share a
+leaf), split at midpoints, axes x, y, z in turn; every leaf holds a quadtree over the
+sphere of directions (``rendering.sdtree_kernel``). Rendering runs in iterations
+(``integrator.render``): iteration k traces 1, 1, 2, 4, ... passes while sampling from
+the trees built after iteration k - 1 and recording, at every path vertex x with
+sampled direction w (mixture pdf p), the estimate L(x, w) of the radiance arriving
+along w; the energy L cos / p (``product``, the Lambertian integrand, default) or L / p
+(Mueller et al.) is splatted into a *building* tree of the same structure (every
+quadtree level adds it, so a node's energy estimates the integral over its directions).
+``build`` then, after each training iteration of n passes:
 
-1. spatial refinement: a leaf that received more than c sqrt(2^k) records is halved,
+1. spatial refinement: a leaf that received more than c sqrt(n) records is halved,
    recursively (each half assumed to get half), both halves copying its quadtree;
-2. the building trees become the sampling trees;
+2. the building trees become the sampling trees; each keeps guiding (share beta) only
+   if its records estimate the mixture's second moment E[(f / p_mix)^2] at least
+   ``min_gain`` times below cosine sampling's E[(f / (cos / pi))^2], f = L cos / pi,
+   both from the same records by importance weights (else beta = 0 there: cosine
+   sampling at the unguided cost, while its data keeps being recorded);
 3. new building trees: a quadrant whose share of its tree's energy exceeds rho is a
    node (down to ``max_depth`` levels; a quadrant that was a leaf is split with a
    quarter of its energy in each child), other quadrants are leaves; energies zeroed.
 
 What is recorded is the radiance NEE does not already find: with NEE on (``mis`` /
 ``nee``) an emitter hit straight through w is left out of L(x, w) (as the Q-guide's
-targets do); with ``bsdf`` it is part of it. A leaf whose tree holds no energy samples
-cosine-weighted directions only, so before the first build the guide traces exactly
-the unguided image (tested bit for bit). Directions come from
+targets do; ``direct=True`` keeps it, as Mueller et al.); with ``bsdf`` it is part of
+it. A tree without energy has beta = 0, so before the first build the guide traces
+exactly the unguided image (tested bit for bit). Directions come from
 beta p_guide + (1 - beta) cos / pi, and that mixed pdf enters the estimator and both
-MIS weights: the image is unbiased given the tree it sampled with, and the tree is
-fixed during an iteration.
+MIS weights: the image is unbiased given the trees it sampled with, which are fixed
+during an iteration.
+
+Status (``mcnn-render bench guiding``, README): unbiased and tested; on the built-in
+scenes at 64x64 it is not better than unguided tracing (equal spp about 1.0x, and its
+recording makes training iterations slower), see the README for the figures.
 """
 
 from __future__ import annotations

@@ -82,6 +82,20 @@ def test_guided_render_merges_the_guide_across_ranks(tmp_path):
     assert stats["cells"] > 0 and stats["visits"] > 0 and stats["training"]["spp"] == 4
 
 
+def test_sd_tree_render_across_ranks_builds_the_one_process_guide(tmp_path):
+    # every rank splats its records; the sums are merged after each round, so both ranks
+    # build the one process's trees and render its image (to the float64 sums' order)
+    guided = ["--guiding", "sd-tree", "--guide-spatial-threshold", "20", "--spp", "32"]
+    run("rendering.cli", *RENDER, *guided, "--out", str(tmp_path / "one.exr"))
+    run("rendering.cli", *RENDER, *guided, "--nproc", "2", "--out", str(tmp_path / "two.exr"))
+    one, two = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("one", "two"))
+    assert one["guiding"]["leaves"] == two["guiding"]["leaves"] > 6
+    assert one["guiding"]["quadtree_nodes"] == two["guiding"]["quadtree_nodes"]
+    assert [it["passes"] for it in one["iterations"]] == [it["passes"] for it in two["iterations"]]
+    a, b = read_exr(tmp_path / "one.exr"), read_exr(tmp_path / "two.exr")
+    assert abs(a - b).max() <= 1e-5 * max(float(abs(a).max()), 1.0)
+
+
 # -- the building blocks, in spawned ranks (functions at module level, so spawn can pickle them)
 
 
