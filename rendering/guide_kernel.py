@@ -114,7 +114,7 @@ def direction_pdf(P, n_cells, rows, cols, cell, x, y, z):
 
 @njit(**JIT)
 def mixture_direction(cdf, P, n_cells, rows, cols, beta, cell, u0, u1, u_inside):
-    """integrator._sample_guided: a local direction from beta p_guide + (1 - beta) cos / pi
+    """wavefront._sample_guided: a local direction from beta p_guide + (1 - beta) cos / pi
     (u0 < beta picks the guide, rescaled; else cosine sampling), its patch and the mixed
     pdf: (x, y, z, patch, pdf)."""
     n = rows * cols

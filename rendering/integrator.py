@@ -1,22 +1,9 @@
-"""A wavefront path tracer for Lambertian scenes with one-sided area emitters.
+"""Rendering: the settings, the core a render runs on, and the driver of both cores.
 
-Every vertex x of a camera path adds (Kajiya 1986; Veach 1997, ch. 9):
-* emission Le(x, -w) seen by the previous BSDF-sampled direction, weighted by the
-  power heuristic w_bsdf = p_bsdf^2 / (p_bsdf^2 + p_light^2) (``mis``), by 1
-  (``bsdf``), or by 0 after the camera vertex (``nee``, which finds light only by
-  next-event estimation);
-* next-event estimation: a point y on the emitters, chosen with probability
-  proportional to area (p_area = 1 / A), a shadow ray, and
-  beta (rho / pi) Le cos_x cos_y / |x - y|^2 / p_area, weighted by
-  w_light = p_light^2 / (p_light^2 + p_bsdf^2) with the solid-angle densities
-  p_light = p_area |x - y|^2 / cos_y and p_bsdf = cos_x / pi (``mis``), or by 1 (``nee``);
-* cosine-weighted hemisphere sampling of the next direction (p = cos / pi), so the
-  throughput beta is multiplied by rho; after ``rr_depth`` bounces Russian roulette
-  continues with probability q = min(max_c beta_c, 0.95) and divides beta by q.
-
-Rays are traced for a whole wavefront (chunk of camera samples) at once with masks
-for the active paths. Ray origins move off surfaces by ``1e-4`` times the scene's
-extent along the side of the normal they leave from.
+``render`` traces passes over all pixels on the compiled core (``rendering.kernel``) or
+the torch core (``rendering.wavefront.trace``, the reference; both implement the same
+estimator, described there), trains a learning guide (``rendering.guide``) in
+iterations and combines them, spends a time budget, and splits the passes across ranks.
 """
 
 from __future__ import annotations
@@ -30,20 +17,11 @@ import torch
 from tqdm.auto import tqdm
 
 from mcnn.distributed import World, current_world
+from mcnn.qmc import SALT_GUIDE_TRAINING, derive_seed
 
-# hashed draws (Russian roulette, points inside guide patches) stay out of the QMC dimensions
-from mcnn.qmc import SALT_GUIDE_PATCH, SALT_GUIDE_TRAINING, SALT_ROULETTE, derive_seed, uniform_from_hash
-
-from .directions import (
-    cosine_local,
-    emitter_pdf,
-    orthonormal_basis,
-    sample_cosine_hemisphere,
-    sample_emitters,
-    to_world,
-)
-from .geometry import intersect, occluded, prepare
+from .geometry import prepare
 from .sampler import make_sampler
+from .wavefront import camera_rays, trace  # noqa: F401  (the torch core, importable from here too)
 
 STRATEGIES = ("mis", "nee", "bsdf")
 CORES = ("auto", "numba", "torch")
@@ -99,156 +77,6 @@ class RenderSettings:
             raise ValueError(f"strategy={self.strategy!r}: expected one of {', '.join(STRATEGIES)}")
         if self.core not in CORES:
             raise ValueError(f"core={self.core!r}: expected one of {', '.join(CORES)}")
-
-
-def camera_rays(scene, settings: RenderSettings, pixel: torch.Tensor, u: torch.Tensor, offset=None):
-    """(origins, unit directions) through jittered points of the given pixels; origins in
-    the packed scene's frame (``offset``: the packed ``origin_offset``, subtracted)."""
-    origin, forward, right, up, half = scene.camera.frame(offset)
-    aspect = settings.width / settings.height
-    col, row = pixel % settings.width, pixel // settings.width
-    x = (2 * (col.double() + u[:, 0]) / settings.width - 1) * half * aspect
-    y = (1 - 2 * (row.double() + u[:, 1]) / settings.height) * half
-    d = forward[None] + x[:, None] * right[None] + y[:, None] * up[None]
-    return origin.expand_as(d).clone(), d / torch.linalg.norm(d, dim=1, keepdim=True)
-
-
-def trace(
-    scene, packed, settings: RenderSettings, pixel: torch.Tensor, sample: torch.Tensor, sampler, guide=None
-) -> dict:
-    """Radiance and statistics of one camera path per (pixel, sample).
-
-    With a ``guide`` (rendering.guiding.QGuide) the next direction is drawn from
-    beta p_guide + (1 - beta) cos / pi, that mixed pdf is used in the estimator and in
-    both MIS weights, and (while the guide learns) every traced segment x -> y updates
-    Q(x, w) with the target (rho_y / pi) (E_nee(y) + sum_k Q(y, w_k) C_k) once y's NEE
-    sample and next direction are drawn, so both MIS weights at y use the same Q. A
-    segment that leaves the scene has target 0.
-    """
-    n = pixel.shape[0]
-    eps = 1e-4 * packed["scale"]
-    rho_of, le_of = packed["reflectance"].double(), packed["emission"].double()
-    has_lights = packed["emitters"].numel() > 0
-    o, d = camera_rays(scene, settings, pixel, sampler.get(pixel, sample, 0, 2), packed.get("origin_offset"))
-    beta = torch.ones(n, 3, dtype=torch.float64)  # path throughput
-    L = torch.zeros(n, 3, dtype=torch.float64)  # radiance estimate
-    pdf_bsdf = torch.ones(n, dtype=torch.float64)  # solid-angle pdf of the last sampled direction
-    active = torch.ones(n, dtype=torch.bool)
-    length = torch.zeros(n, dtype=torch.int64)
-    albedo = torch.zeros(n, 3, dtype=torch.float64)
-    normal = torch.zeros(n, 3, dtype=torch.float64)
-    pending_cell = torch.full((n,), -1, dtype=torch.int64)  # guide entry the last segment updates
-    pending_patch = torch.zeros(n, dtype=torch.int64)
-    for depth in range(settings.max_depth + 1):
-        idx = torch.nonzero(active).flatten()
-        if idx.numel() == 0:
-            break
-        hit = intersect(packed, o[idx], d[idx], 0.0)
-        alive = hit.found
-        if guide is not None and depth > 0:  # the segments just traced: target 0 unless they hit
-            seg_cell, seg_patch = pending_cell[idx], pending_patch[idx]
-            seg_target = torch.zeros(idx.numel(), dtype=torch.float64)
-        idx, t = idx[alive], hit.t[alive]
-        ng, mat = hit.normal[alive], hit.material[alive]
-        active[:] = False
-        if idx.numel() == 0:
-            if guide is not None and depth > 0:
-                guide.update(seg_cell, seg_patch, seg_target)
-            break
-        length[idx] += 1 if depth > 0 else 0
-        di = d[idx]
-        cos_in = -(di * ng).sum(1)  # > 0: the ray hits the front side
-        ns = torch.where((cos_in > 0)[:, None], ng, -ng)  # shading normal on the ray's side
-        p = o[idx] + t[:, None] * di
-        rho = rho_of[mat]
-        # -- emission on the front side of an emitter, seen through the last direction
-        le = le_of[mat] * (cos_in > 0)[:, None]
-        if depth == 0 or settings.strategy == "bsdf":
-            w = torch.ones_like(t)
-        elif settings.strategy == "nee":
-            w = torch.zeros_like(t)
-        else:
-            p_light = emitter_pdf(packed, t, cos_in)
-            w = pdf_bsdf[idx] ** 2 / (pdf_bsdf[idx] ** 2 + p_light**2)
-        L[idx] += beta[idx] * le * w[:, None]
-        if depth == 0:
-            albedo[idx], normal[idx] = rho, ns
-        if guide is not None:
-            cell = guide.cells(p, ns)
-            if depth > 0:  # Q learns what NEE does not find: reflected light, or all of it for "bsdf"
-                seg_target[alive] = guide.reflected_estimate(cell, rho.mean(1))
-                if settings.strategy == "bsdf":
-                    seg_target[alive] += le.mean(1)
-        if depth == settings.max_depth:  # y's NEE is not traced: no target for the last segment
-            break
-        u = sampler.get(pixel[idx], sample[idx], depth + 1, 4)
-        origin = p + eps * ns
-        direct = torch.zeros(idx.numel(), dtype=torch.float64)  # (rho / pi) E_direct, mean of RGB
-        # -- next-event estimation
-        if settings.strategy != "bsdf" and has_lights:
-            y, ny, lmat, p_area = sample_emitters(packed, u[:, 2], u[:, 3])
-            to = y - origin
-            dist = torch.linalg.norm(to, dim=1).clamp(
-                min=1e-30 * packed["scale"]
-            )  # a length: relative to the scene
-            wl = to / dist[:, None]
-            cos_x = (wl * ns).sum(1)
-            cos_y = -(wl * ny).sum(1)
-            if guide is not None:
-                tan, bit = orthonormal_basis(ns)
-            ok = (cos_x > 0) & (cos_y > 0)
-            if ok.any():
-                k = torch.nonzero(ok).flatten()
-                blocked = occluded(packed, origin[k], wl[k], dist[k], eps)
-                k = k[~blocked]
-                geometry = cos_x[k] * cos_y[k] / dist[k] ** 2
-                reflected = rho[k] / math.pi * le_of[lmat[k]] * (geometry / p_area)[:, None]
-                contrib = beta[idx[k]] * reflected
-                if guide is not None:
-                    direct[k] = reflected.mean(1)
-                if settings.strategy == "mis":
-                    p_light = emitter_pdf(packed, dist[k], cos_y[k])
-                    p_b = cos_x[k] / math.pi
-                    if guide is not None:
-                        local = torch.stack([(wl[k] * tan[k]).sum(1), (wl[k] * bit[k]).sum(1), cos_x[k]], 1)
-                        p_b = guide.beta * guide.pdf(cell[k], local) + (1 - guide.beta) * p_b
-                    contrib = contrib * (p_light**2 / (p_light**2 + p_b**2))[:, None]
-                L[idx[k]] += contrib
-        # -- the next direction: cosine sampling, or the guide mixture
-        if guide is None:
-            wo, pdf = sample_cosine_hemisphere(u[:, :2], ns)
-            b = beta[idx] * rho
-        else:
-            wo, pdf, patch = _sample_guided(guide, cell, ns, u, pixel[idx], sample[idx], settings.seed, depth)
-            cos_o = (wo * ns).sum(1)
-            b = beta[idx] * rho * (cos_o / math.pi / pdf.clamp(min=1e-300))[:, None]
-            pending_cell[idx], pending_patch[idx] = cell, patch
-            if depth > 0:  # after this vertex's pdfs are taken, so both MIS weights see one Q
-                seg_target[alive] += direct
-                guide.update(seg_cell, seg_patch, seg_target)
-        keep = pdf > 0
-        if depth + 1 >= settings.rr_depth:
-            q = b.max(dim=1).values.clamp(max=0.95)
-            keep &= uniform_from_hash(settings.seed, pixel[idx], sample[idx], SALT_ROULETTE, depth) < q
-            b = b / q.clamp(min=1e-12)[:, None]
-        keep &= b.max(dim=1).values > 0
-        idx, b, wo, pdf, origin = idx[keep], b[keep], wo[keep], pdf[keep], origin[keep]
-        beta[idx], o[idx], d[idx], pdf_bsdf[idx] = b, origin, wo, pdf
-        active[idx] = True
-    return {"L": L, "length": length, "albedo": albedo, "normal": normal}
-
-
-def _sample_guided(guide, cell, ns, u, pixel, sample, seed, depth):
-    """Directions from beta p_guide + (1 - beta) cos / pi; returns (w, mixed pdf, patch)."""
-    use_guide = u[:, 0] < guide.beta
-    u0_guide = (u[:, 0] / guide.beta).clamp(max=1 - 1e-12)
-    u0_cos = ((u[:, 0] - guide.beta) / max(1 - guide.beta, 1e-12)).clamp(0, 1 - 1e-12)
-    u_inside = uniform_from_hash(seed, pixel, sample, SALT_GUIDE_PATCH, depth)
-    local_g = guide.sample_local(cell, torch.stack([u0_guide, u[:, 1], u_inside], 1))
-    local = torch.where(use_guide[:, None], local_g, cosine_local(u0_cos, u[:, 1]))
-    patch = guide.patch_of(local)
-    pdf = guide.beta * guide.pdf_of_patch(cell, patch) + (1 - guide.beta) * local[:, 2] / math.pi
-    return to_world(local, ns), pdf, patch
 
 
 @dataclass

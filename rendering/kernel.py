@@ -1,6 +1,6 @@
 """The tracer's compiled core: one camera path per (pixel, sample), in numba (LLVM).
 
-The same estimator as ``rendering.integrator.trace`` (which stays the reference):
+The same estimator as ``rendering.wavefront.trace`` (which stays the reference):
 emission weighted by the power heuristic, next-event estimation with a shadow ray,
 cosine-weighted BSDF sampling or the Q-guide mixture (``rendering.guide_kernel``),
 Russian roulette, and the same sample values: the Owen-scrambled Sobol' points with per-bounce padding and the
@@ -59,7 +59,7 @@ def render_pixels(
     ``guide_kind`` 1 (Q-guide) or 2 (SD-tree): directions from
     beta p_guide + (1 - beta) cos / pi with the guide's tables (``QGuide.tables``,
     ``SDTreeGuide.tables``), that pdf in the estimator and both MIS weights, as
-    ``integrator.trace``; an SD-tree leaf without data has beta = 0 (cosine sampling).
+    ``wavefront.trace``; an SD-tree leaf without data has beta = 0 (cosine sampling).
     ``learning``: segment j of path i * len(samples) + s records in rec_*[path, j]
     (key -1: no record): the Q-guide's (x's cell key, patch, target), the SD-tree's
     (x's tree; the direction's square point u, v, L(x, w), cos, the mixture's pdf and
@@ -252,7 +252,7 @@ def render_pixels(
                     cx, cy = rr * math.cos(phi), rr * math.sin(phi)
                     pdf = z / math.pi
                     b0, b1, b2 = b0 * r0, b1 * r1, b2 * r2
-                else:  # integrator._sample_guided
+                else:  # wavefront._sample_guided
                     h = _combine(
                         _combine(_combine(_combine(_combine(GOLDEN, seed), pixel), sample), salt_patch), depth
                     )
