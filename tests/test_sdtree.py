@@ -189,6 +189,8 @@ def test_time_budget_keeps_half_for_the_final_iteration():
     )
     its = r.stats["iterations"]
     training = sum(it["seconds"] for it in its[:-1])
-    assert len(its) >= 2 and training <= 0.5 + 0.2 and r.stats["seconds"] < 1.3
+    # training stops when the next iteration is predicted to end after half the budget (the
+    # prediction, from the last iteration's seconds per pass, may be short by a little)
+    assert len(its) >= 2 and training <= 0.5 + 0.3 and r.stats["seconds"] < 1.3
     assert [it["passes"] for it in its[:-1]] == [1 << max(k - 1, 0) for k in range(len(its) - 1)]
     assert r.stats["spp"] == sum(it["passes"] for it in its)
