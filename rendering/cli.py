@@ -125,6 +125,14 @@ def build_parser() -> argparse.ArgumentParser:
     add_default_argument(
         t, "--kernel", DenoiserConfig, help="predicted filter size (0: predict radiance directly)"
     )
+    add_default_argument(t, "--scales", DenoiserConfig, help="U-Net levels that predict a kernel")
+    t.add_argument(
+        "--noisy-target",
+        default="pooled",
+        choices=("pooled", "pair"),
+        help="Noise2Noise targets: the other half's renders pooled, or the same spp (default pooled)",
+    )
+    t.add_argument("--no-augment", action="store_true", help="no random flips or channel permutations")
     t.add_argument("--out", required=True, help="folder for checkpoint.pt, model.onnx, train.json")
     t.add_argument("--no-progress", action="store_true")
     b = sub.add_parser("bench", help="run a benchmark").add_subparsers(dest="bench", required=True)
@@ -157,8 +165,16 @@ def build_parser() -> argparse.ArgumentParser:
     n = b.add_parser("denoise", help="denoisers on held-out views: PSNR/SSIM/relMSE and time")
     n.set_defaults(func=cmd_bench_denoise)
     _data_arguments(n)
-    n.add_argument("--heldout-views", type=int, default=8)
-    n.add_argument("--heldout-clean-spp", type=int, default=4096)
+    n.add_argument("--heldout-views", type=int, default=6)
+    n.add_argument("--heldout-spp", type=int_tuple, default=(4, 16, 64), help="input spp scored")
+    n.add_argument("--heldout-clean-spp", type=int, default=2048, help="spp of the held-out references")
+    n.add_argument(
+        "--cornell-reference-spp",
+        type=int,
+        default=4096,
+        help="reference spp of the Cornell-box check (16 spp at --size; 0: skip it)",
+    )
+    n.add_argument("--no-dense-twin", action="store_true", help="skip the dense (density 1) twin")
     add_default_argument(n, "--steps", DenoiserConfig, help="optimizer steps of each model")
     n.add_argument("--out", default="benchmarks")
     n.add_argument("--runs", default="runs/denoise", help="where the benchmark's models are written")
@@ -176,12 +192,12 @@ def _data_arguments(p) -> None:
     add_default_argument(p, "--seed", DataSpec, type=seed_arg)
 
 
-def _data_spec(args, name="train", views=None, clean_spp=None):
+def _data_spec(args, name="train", views=None, clean_spp=None, input_spp=None):
     from .denoise.data import DataSpec
 
-    spps = tuple(args.input_spp)
+    spps = tuple(input_spp or args.input_spp)
     if min(spps) < 1:
-        raise ValueError(f"--input-spp {args.input_spp}: expected positive integers like 4,16,64")
+        raise ValueError(f"--input-spp {','.join(map(str, spps))}: expected positive integers like 4,16,64")
     return DataSpec(
         name=name,
         views=views or args.views,
@@ -425,6 +441,9 @@ def cmd_train_denoiser(args) -> int:
         seed=args.seed,
         kernel=args.kernel,
         widths=tuple(args.widths),
+        scales=args.scales,
+        noisy_target=args.noisy_target,
+        augment=not args.no_augment,
     )
     out = Path(args.out)
     if out.exists() and not out.is_dir():
@@ -455,12 +474,14 @@ def cmd_bench_denoise(args) -> int:
 
     result = denoise_benchmark(
         _data_spec(args),
-        _data_spec(args, "heldout", args.heldout_views, args.heldout_clean_spp),
+        _data_spec(args, "heldout", args.heldout_views, args.heldout_clean_spp, args.heldout_spp),
         DenoiserConfig(steps=args.steps, seed=args.seed),
         out_dir=args.out,
         runs_dir=args.runs,
         progress=not args.no_progress,
         command=args.command_line,
+        dense_twin=not args.no_dense_twin,
+        cornell_reference_spp=args.cornell_reference_spp,
     )
     print(json.dumps(result["summary"], indent=1))
     print(f"wrote {args.out}/denoise.{{json,csv,png}}")

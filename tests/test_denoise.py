@@ -7,7 +7,15 @@ import torch
 from rendering.denoise.data import DataSpec, generation_cost, load_views
 from rendering.denoise.export import OnnxDenoiser, export_denoiser
 from rendering.denoise.model import Denoiser, default_model_path, denoise_torch, level_stats, sample_weights
-from rendering.denoise.train import DenoiserConfig, load_checkpoint, relative_l2, train_denoiser
+from rendering.denoise.train import (
+    DenoiserConfig,
+    _augment,
+    load_checkpoint,
+    pooled_render,
+    relative_l2,
+    train_denoiser,
+    training_batch,
+)
 from rendering.film import read_exr, rel_mse, write_exr
 
 
@@ -35,10 +43,18 @@ def test_onnx_runtime_matches_torch_at_any_size(small_model, tmp_path, h, w):
     np.testing.assert_allclose(ort_out, ref, rtol=1e-4, atol=1e-5)
 
 
-@pytest.mark.parametrize("options", [{"kernel": 0}, {"demodulate": False}, {"kernel": 3, "density": 1.0}])
+@pytest.mark.parametrize(
+    "options",
+    [{"kernel": 0}, {"demodulate": False}, {"kernel": 3, "density": 1.0}, {"scales": 1}, {"scales": 2}],
+)
 def test_every_head_and_input_option_matches_in_ort(options, tmp_path):
-    """Direct prediction (kernel=0), no albedo demodulation, a dense 3x3-kernel model."""
-    model = Denoiser(widths=(8, 12), seed=4, **{"density": 0.5, **options})
+    """Direct prediction (kernel=0), no albedo demodulation, a dense 3x3-kernel model, one
+    scale and two of three, with random heads (alpha far from its initial 0.5)."""
+    model = Denoiser(widths=(8, 12, 16), seed=4, **{"density": 0.5, **options})
+    with torch.no_grad():
+        for head in model.heads:
+            head.layer.weight.normal_()
+            head.layer.bias.normal_()
     color, albedo, normal = _images(19, 22, seed=5)
     out = OnnxDenoiser(export_denoiser(model, tmp_path / "d.onnx"))(color, albedo, normal)
     assert np.isfinite(out).all() and out.std() > 1e-3  # a real image, not a constant
@@ -103,6 +119,70 @@ def test_mismatched_or_malformed_aovs_are_clear_errors(small_model, tmp_path, sh
     arrays = [np.zeros(s, np.float32) for s in shapes]
     with pytest.raises(ValueError, match=match):
         session(*arrays)
+
+
+def test_scale_options_are_checked():
+    assert Denoiser(widths=(8, 12, 16)).scales == 3  # 0: every level
+    assert Denoiser(widths=(8, 12, 16), kernel=0).scales == 1
+    with pytest.raises(ValueError, match="scales=4"):
+        Denoiser(widths=(8, 12, 16), scales=4)
+    with pytest.raises(ValueError, match="scales=2"):
+        Denoiser(widths=(8, 12, 16), kernel=0, scales=2)
+
+
+def test_coarse_scales_widen_the_filter():
+    """Uniform kernels at every scale with alpha = beta = 1 average a flat noisy image over
+    far more than one k x k window: the noise falls by 1.6x or more per scale."""
+    rng = np.random.default_rng(0)
+    color = rng.gamma(1.0, 1.0, (64, 64, 3)).astype(np.float32)
+    albedo, normal = np.full_like(color, 0.5), np.zeros_like(color)
+    stds = []
+    for scales in (1, 2, 3):
+        model = Denoiser(widths=(8, 12, 16), scales=scales, seed=1)
+        with torch.no_grad():
+            for head in model.heads:
+                head.layer.weight.zero_()
+                head.layer.bias.zero_()
+                if head.layer.out_features > 25:
+                    head.layer.bias[25:] = 30.0  # alpha = beta = sigmoid(30) = 1
+        stds.append(float(denoise_torch(model, color, albedo, normal)[16:48, 16:48].std()))
+    assert stds[0] > 1.6 * stds[1] > 1.6**2 * stds[2], stds
+
+
+def test_augmentation_moves_every_image_alike_and_turns_the_normals():
+    rng = np.random.default_rng(3)
+    x = torch.from_numpy(rng.random((3, 6, 5), dtype=np.float32))
+    n = torch.nn.functional.normalize(torch.from_numpy(rng.normal(size=(3, 6, 5)).astype(np.float32)), dim=0)
+    seen = set()
+    for seed in range(40):
+        out = _augment(
+            {"input": x, "target": x.clone(), "albedo": x.clone(), "normal": n}, np.random.default_rng(seed)
+        )
+        assert torch.equal(out["input"], out["target"]) and torch.equal(out["input"], out["albedo"])
+        torch.testing.assert_close(out["normal"].norm(dim=0), torch.ones(out["normal"].shape[1:]))
+        seen.add(tuple(out["input"].shape))
+        # the same pixel values, moved and with channels permuted
+        np.testing.assert_allclose(np.sort(out["input"].flatten().numpy()), np.sort(x.flatten().numpy()))
+    assert seen == {(3, 6, 5), (3, 5, 6)}  # transposes happen
+
+
+def test_pooled_targets_weight_renders_by_spp_and_come_from_the_other_half(tiny_views):
+    train, _ = tiny_views
+    view = train[0]
+    np.testing.assert_allclose(
+        pooled_render(view, "b"), (2 * view["noisy_b_2"] + 8 * view["noisy_b_8"]) / 10, rtol=1e-6
+    )
+    config = DenoiserConfig(batch=16, crop=16, augment=False)
+    feat, target = training_batch([view], config, np.random.default_rng(0))
+    halves = set()
+    for f, t in zip(feat, target):
+        t = t.permute(1, 2, 0).numpy()
+        (half,) = [h for h in "ab" if np.array_equal(t, pooled_render(view, h))]
+        other = "b" if half == "a" else "a"
+        x = torch.expm1(f[:3]).permute(1, 2, 0).numpy()
+        assert any(np.allclose(x, view[f"noisy_{other}_{s}"], rtol=1e-4, atol=1e-5) for s in (2, 8))
+        halves.add(half)
+    assert halves == {"a", "b"}
 
 
 def test_relative_l2_is_minimised_by_the_mean():
@@ -275,6 +355,10 @@ def test_train_denoiser_and_bench_denoise_cli(tmp_path, monkeypatch):
             "1",
             "--heldout-clean-spp",
             "16",
+            "--heldout-spp",
+            "2,4",
+            "--cornell-reference-spp",
+            "32",
             "--steps",
             "3",
             "--out",
@@ -287,16 +371,22 @@ def test_train_denoiser_and_bench_denoise_cli(tmp_path, monkeypatch):
     assert rc == 0
     result = json.loads((tmp_path / "bench" / "denoise.json").read_text())
     assert set(result["summary"]["n2n_gain_over_input_db"]) == {"2", "4"}
+    assert {"noisy", "noisy-dense", "clean", "noisy-sampled"} <= set(result["training"])
+    assert result["training"]["noisy-dense"]["pointwise_density"] == 1.0
+    cornell = result["summary"]["cornell_box"]
+    assert cornell["size"] == 16 and np.isfinite(cornell["n2n_gain_over_input_db"])
+    assert set(result["summary"]["ort_seconds"]) == {"256", "512"}
     assert (tmp_path / "bench" / "denoise.png").is_file()
 
 
 def test_tiled_denoising_equals_the_whole_image():
     """Tiles read a HALO-pixel margin (>= the receptive field) from stride-aligned origins,
-    so tiling changes nothing: the shipped model on a 200 x 276 image in 64-pixel tiles."""
+    so tiling changes nothing: the shipped model on a 300 x 420 image in 64-pixel tiles
+    (sub-images of up to 256 x 256 inside, cut by the image's edges)."""
     rng = np.random.default_rng(0)
-    color = (rng.random((200, 276, 3)) * 3).astype(np.float32)
-    albedo = rng.random((200, 276, 3)).astype(np.float32)
-    normal = rng.normal(size=(200, 276, 3)).astype(np.float32)
+    color = (rng.random((300, 420, 3)) * 3).astype(np.float32)
+    albedo = rng.random((300, 420, 3)).astype(np.float32)
+    normal = rng.normal(size=(300, 420, 3)).astype(np.float32)
     normal /= np.linalg.norm(normal, axis=2, keepdims=True)
     denoiser = OnnxDenoiser()
     whole = denoiser(color, albedo, normal, tile=None)

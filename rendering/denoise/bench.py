@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mcnn.bench.common import Timing, machine_info, pyplot, timing
+from mcnn.bench.common import machine_info, pyplot, timing
 from mcnn.files import atomic_save_figure, atomic_write_csv, atomic_write_json
 
 from ..film import linear_from_srgb, psnr, rel_mse, srgb, ssim
@@ -25,6 +25,7 @@ from .data import DataSpec, generation_cost, load_views
 from .export import OnnxDenoiser, export_denoiser
 from .model import level_stats, sample_weights
 from .train import DenoiserConfig, finished_checkpoint, load_checkpoint, train_denoiser
+from .train import spp_levels as spp_levels_of
 
 SKIMAGE_GRIDS = {"nl-means": (0.03, 0.06, 0.12, 0.24), "tv": (0.03, 0.1, 0.3), "bilateral": (0.05, 0.1, 0.2)}
 
@@ -63,8 +64,10 @@ def oidn_denoise(color, albedo, normal):
     )
 
 
-def _pick_strengths(views, spp_levels) -> dict:
-    """Each scikit-image filter's strength with the best mean PSNR on training views."""
+def _pick_strengths(views, spps) -> dict:
+    """Each scikit-image filter's strength with the best mean PSNR on training views, at the
+    input spp of ``spps`` the training views have (all of theirs if none)."""
+    spp_levels = [p for p in spps if f"noisy_a_{p}" in views[0]] or spp_levels_of(views[0])
     best = {}
     for method, grid in SKIMAGE_GRIDS.items():
         scores = {
@@ -81,6 +84,23 @@ def _pick_strengths(views, spp_levels) -> dict:
     return best
 
 
+LABELS = {
+    "noisy": "Noise2Noise (ORT, path-sparse fp32)",
+    "noisy-dense": "Noise2Noise, dense twin (ORT)",
+    "noisy-sampled": "Noise2Noise, integer-sampled 1x1 (ORT)",
+    "clean": "clean-target model (ORT)",
+}
+OIDN_LABEL = "OIDN (pyoidn, albedo+normal)"
+
+
+def _train_or_reuse(views, config: DenoiserConfig, folder: Path, progress: bool):
+    """A finished run with exactly this configuration is reused, else trained."""
+    finished = finished_checkpoint(folder / "checkpoint.pt", config)
+    if finished:
+        return load_checkpoint(folder / "checkpoint.pt"), finished
+    return train_denoiser(views, config, folder, progress)
+
+
 def denoise_benchmark(
     train_spec: DataSpec | None = None,
     heldout_spec: DataSpec | None = None,
@@ -89,25 +109,28 @@ def denoise_benchmark(
     runs_dir="runs/denoise",
     progress: bool = True,
     command: str = "",
+    dense_twin: bool = True,
+    cornell_reference_spp: int = 4096,
 ) -> dict:
+    """Train (or reuse) the models, then score every method on the held-out views and on
+    the Cornell box as users render it (``cornell_reference_spp`` 0: skip that part)."""
     train_spec = train_spec or DataSpec()
-    heldout_spec = heldout_spec or DataSpec(name="heldout", views=8, clean_spp=4096)
+    heldout_spec = heldout_spec or DataSpec(name="heldout", views=6, input_spp=(4, 16, 64), clean_spp=2048)
     train_config = train_config or DenoiserConfig()
     runs_dir = Path(runs_dir)
     train_views = load_views(train_spec, progress)
     heldout = load_views(heldout_spec, progress)
     cost = generation_cost(train_views, train_spec)
 
+    variants = {"noisy": {}, "clean": {"target": "clean"}}
+    if dense_twin:
+        variants["noisy-dense"] = {"density": 1.0}
     models, training = {}, {}
-    for target in ("noisy", "clean"):
-        cfg = DenoiserConfig(**{**train_config.__dict__, "target": target})
-        finished = finished_checkpoint(runs_dir / target / "checkpoint.pt", cfg)
-        if finished:  # a finished run with the same configuration: reuse it
-            model, hist = load_checkpoint(runs_dir / target / "checkpoint.pt"), finished
-        else:
-            model, hist = train_denoiser(train_views, cfg, runs_dir / target, progress)
-        models[target] = model
-        training[target] = {
+    for name, change in variants.items():
+        cfg = DenoiserConfig(**{**train_config.__dict__, **change})
+        model, hist = _train_or_reuse(train_views, cfg, runs_dir / name, progress)
+        models[name] = model
+        training[name] = {
             "seconds": hist["seconds"],
             "final_loss": float(np.mean(hist["losses"][-100:])),
             "steps": cfg.steps,
@@ -120,79 +143,54 @@ def denoise_benchmark(
         path = export_denoiser(model, runs_dir / f"{name}.onnx", {"target": name})
         sessions[name] = OnnxDenoiser(path)
         training[name]["onnx_bytes"] = path.stat().st_size
-    strengths = _pick_strengths(train_views[:8], train_spec.input_spp)
-
-    labels = {
-        "noisy": "Noise2Noise (ORT, path-sparse fp32)",
-        "noisy-sampled": "Noise2Noise, integer-sampled 1x1 (ORT)",
-        "clean": "clean-target model (ORT)",
-    }
-    rows, crops = [], []
     spps = list(heldout_spec.input_spp)
+    strengths = _pick_strengths(train_views[:4], spps)
+    methods = _methods(sessions, strengths)
+
+    rows, crops = [], []
     crop_spp = 16 if 16 in spps else spps[len(spps) // 2]
     for vi, view in enumerate(heldout):
-        ref = view["clean"]
-        for spp in heldout_spec.input_spp:
-            color = view[f"noisy_a_{spp}"]
-            outputs = {"noisy input": Timing((0.0,), color)}
-            for name, sess in sessions.items():
-                outputs[labels[name]] = timing(lambda s=sess: s(color, view["albedo"], view["normal"]))
-            for method, strength in strengths.items():
-                outputs[f"skimage {method}"] = timing(
-                    lambda m=method, s=strength: skimage_denoise(m, color, s)
-                )
-            oidn = timing(lambda: oidn_denoise(color, view["albedo"], view["normal"]))
-            if oidn.result is not None:
-                outputs["OIDN (pyoidn, albedo+normal)"] = oidn
-            for method, t in outputs.items():
-                img, seconds = t.result, t.seconds
+        for spp in spps:
+            outputs = _score(methods, view[f"noisy_a_{spp}"], view["albedo"], view["normal"])
+            for method, (img, seconds) in outputs.items():
                 rows.append(
                     {
                         "view": vi,
                         "scene": view["meta"]["scene"],
                         "spp": spp,
                         "method": method,
-                        "psnr": psnr(img, ref),
-                        "ssim": ssim(img, ref),
-                        "rel_mse": rel_mse(img, ref),
+                        **_metrics(img, view["clean"]),
                         "seconds": seconds,
                     }
                 )
             if spp == crop_spp and len(crops) < 3:
-                crops.append((vi, {k: t.result for k, t in outputs.items()}, ref))
+                crops.append(
+                    (f"held-out view {vi}", {k: img for k, (img, _) in outputs.items()}, view["clean"])
+                )
 
-    methods = list(dict.fromkeys(r["method"] for r in rows))
+    names = list(dict.fromkeys(r["method"] for r in rows))
     table = {}
-    for m in methods:
-        for spp in heldout_spec.input_spp:
+    for m in names:
+        for spp in spps:
             mine = [r for r in rows if r["method"] == m and r["spp"] == spp]
             table[f"{m} @ {spp} spp"] = {
                 k: float(np.mean([r[k] for r in mine])) for k in ("psnr", "ssim", "rel_mse", "seconds")
             }
-    t256 = _ort_time_256(sessions["noisy"])
-    n2n, clean = labels["noisy"], labels["clean"]
-    summary = {
-        "n2n_minus_clean_target_db": {
-            str(s): table[f"{n2n} @ {s} spp"]["psnr"] - table[f"{clean} @ {s} spp"]["psnr"]
-            for s in heldout_spec.input_spp
-        },
-        "n2n_gain_over_input_db": {
-            str(s): table[f"{n2n} @ {s} spp"]["psnr"] - table[f"noisy input @ {s} spp"]["psnr"] for s in spps
-        },
-        "n2n_minus_best_skimage_db": {
-            str(s): table[f"{n2n} @ {s} spp"]["psnr"]
-            - max(table[f"skimage {m} @ {s} spp"]["psnr"] for m in strengths)
-            for s in heldout_spec.input_spp
-        },
-        "ort_256x256_seconds": t256,
-        "skimage_strengths": strengths,
+    summary = _summary(table, names, spps, strengths)
+    summary["ort_seconds"] = {
+        size: {name: _ort_time(sessions[name], size) for name in ("noisy", "noisy-sampled")}
+        for size in (256, 512)
     }
-    if any(r["method"].startswith("OIDN") for r in rows):
-        oidn_name = [m for m in methods if m.startswith("OIDN")][0]
-        summary["n2n_minus_oidn_db"] = {
-            str(s): table[f"{n2n} @ {s} spp"]["psnr"] - table[f"{oidn_name} @ {s} spp"]["psnr"]
-            for s in heldout_spec.input_spp
-        }
+    summary["oidn_seconds"] = {size: _oidn_time(size) for size in (256, 512)}
+    summary["tiled_2048"] = tiled_run_memory(runs_dir / "noisy.onnx", 2048)
+    cornell = None
+    if cornell_reference_spp:
+        cornell = _cornell_box(
+            methods, train_spec.size, cornell_reference_spp, heldout_spec.max_depth, progress
+        )
+        images, reference = cornell.pop("images"), cornell.pop("reference")
+        summary["cornell_box"] = cornell
+        crops.insert(0, ("Cornell box", images, reference))
     result = {
         "benchmark": "denoise",
         "command": command,
@@ -210,17 +208,132 @@ def denoise_benchmark(
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(result, out_dir / "denoise.json")
     atomic_write_csv(rows, out_dir / "denoise.csv")
-    _plot(table, methods, heldout_spec.input_spp, crops, out_dir / "denoise.png")
+    _plot(table, names, spps, crops[:3], out_dir / "denoise.png")
     return result
 
 
-def _ort_time_256(session, repeats: int = 10) -> float:
-    """Median seconds of one 256x256 denoise in ORT (random HDR-like input)."""
+def _methods(sessions: dict, strengths: dict) -> dict:
+    """name -> f(color, albedo, normal): every denoiser of the benchmark, on equal inputs."""
+    methods = {LABELS[name]: s for name, s in sessions.items()}
+    for method, strength in strengths.items():
+        methods[f"skimage {method}"] = lambda c, a, n, m=method, s=strength: skimage_denoise(m, c, s)
+    if oidn_denoise(*(np.zeros((8, 8, 3), np.float32),) * 3) is not None:
+        methods[OIDN_LABEL] = oidn_denoise
+    return methods
+
+
+def _score(methods: dict, color, albedo, normal) -> dict:
+    """method -> (image, seconds), the noisy input first."""
+    outputs = {"noisy input": (color, 0.0)}
+    for name, fn in methods.items():
+        t = timing(lambda f=fn: f(color, albedo, normal))
+        outputs[name] = (t.result, t.seconds)
+    return outputs
+
+
+def _metrics(image, reference) -> dict:
+    return {
+        "psnr": psnr(image, reference),
+        "ssim": ssim(image, reference),
+        "rel_mse": rel_mse(image, reference),
+    }
+
+
+def _summary(table: dict, names, spps, strengths) -> dict:
+    """The issue's margins in dB, per input spp."""
+
+    def margin(a, b):
+        return {str(s): table[f"{a} @ {s} spp"]["psnr"] - table[f"{b} @ {s} spp"]["psnr"] for s in spps}
+
+    n2n = LABELS["noisy"]
+    best_skimage = {str(s): max(table[f"skimage {m} @ {s} spp"]["psnr"] for m in strengths) for s in spps}
+    summary = {
+        "n2n_gain_over_input_db": margin(n2n, "noisy input"),
+        "n2n_minus_clean_target_db": margin(n2n, LABELS["clean"]),
+        "n2n_minus_nl_means_db": margin(n2n, "skimage nl-means"),
+        "n2n_minus_best_skimage_db": {
+            str(s): table[f"{n2n} @ {s} spp"]["psnr"] - best_skimage[str(s)] for s in spps
+        },
+        "skimage_strengths": strengths,
+    }
+    if LABELS["noisy-dense"] in names:
+        summary["n2n_minus_dense_twin_db"] = margin(n2n, LABELS["noisy-dense"])
+    if OIDN_LABEL in names:
+        summary["n2n_minus_oidn_db"] = margin(n2n, OIDN_LABEL)
+    return summary
+
+
+def _cornell_box(methods: dict, size: int, reference_spp: int, max_depth: int, progress: bool) -> dict:
+    """Every method on the Cornell box at ``size`` and 16 spp (the render a user makes with
+    ``mcnn-render render --scene cornell-box --spp 16 --aovs``) against a cached
+    ``reference_spp`` independent-sampler reference."""
+    from ..bench.reference import reference_image
+    from ..integrator import RenderSettings, render
+    from ..scenes import builtin_scene
+
+    result = render(
+        builtin_scene("cornell-box"),
+        RenderSettings(width=size, height=size, spp=16, max_depth=max_depth),
+    )
+    reference = reference_image("cornell-box", size, reference_spp, progress, max_depth)
+    color, albedo, normal = (x.float().numpy() for x in (result.image, result.albedo, result.normal))
+    outputs = _score(methods, color, albedo, normal)
+    scores = {name: _metrics(img, reference) for name, (img, _) in outputs.items()}
+    n2n = scores[LABELS["noisy"]]["psnr"]
+    out = {
+        "size": size,
+        "spp": 16,
+        "reference_spp": reference_spp,
+        "psnr_ssim_rel_mse": scores,
+        "n2n_gain_over_input_db": n2n - scores["noisy input"]["psnr"],
+        "n2n_minus_nl_means_db": n2n - scores["skimage nl-means"]["psnr"],
+        "images": {name: img for name, (img, _) in outputs.items()},
+        "reference": reference,
+    }
+    if OIDN_LABEL in scores:
+        out["n2n_minus_oidn_db"] = n2n - scores[OIDN_LABEL]["psnr"]
+    return out
+
+
+def _test_images(size: int):
     rng = np.random.default_rng(0)
-    color = rng.gamma(1.0, 0.5, (256, 256, 3)).astype(np.float32)
-    albedo = rng.random((256, 256, 3), dtype=np.float32)
-    normal = rng.random((256, 256, 3), dtype=np.float32) * 2 - 1
-    return timing(lambda: session(color, albedo, normal), repeats, warmup=1).median_ms / 1e3
+    color = rng.gamma(1.0, 0.5, (size, size, 3)).astype(np.float32)
+    albedo = rng.random((size, size, 3), dtype=np.float32)
+    normal = rng.random((size, size, 3), dtype=np.float32) * 2 - 1
+    return color, albedo, normal
+
+
+def _ort_time(session, size: int, repeats: int = 7) -> float:
+    """Median seconds of one size x size denoise in ORT (random HDR-like input)."""
+    images = _test_images(size)
+    return timing(lambda: session(*images), repeats, warmup=1).median_ms / 1e3
+
+
+def tiled_run_memory(model_path, size: int, tile: int = 512) -> dict:
+    """Seconds and peak resident memory (its own ru_maxrss) of one size x size denoise in
+    ``tile`` tiles, run in a fresh process, so the peak is that run's alone."""
+    import subprocess
+    import sys
+
+    code = (
+        "import resource, time\n"
+        "from rendering.denoise.bench import _test_images\n"
+        "from rendering.denoise.export import OnnxDenoiser\n"
+        f"d = OnnxDenoiser({str(model_path)!r}); images = _test_images({size})\n"
+        f"t = time.perf_counter(); d(*images, tile={tile}); t = time.perf_counter() - t\n"
+        "print(t, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)\n"
+    )
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    seconds, peak_kb = run.stdout.split()[-2:]
+    return {"size": size, "tile": tile, "seconds": float(seconds), "peak_rss_mb": int(peak_kb) / 1024}
+
+
+def _oidn_time(size: int, repeats: int = 7) -> float | None:
+    """Median seconds of one size x size OIDN denoise (None without pyoidn)."""
+    images = _test_images(size)
+    if oidn_denoise(*images) is None:
+        return None
+    return timing(lambda: oidn_denoise(*images), repeats, warmup=1).median_ms / 1e3
 
 
 def _plot(table, methods, spps, crops, path: Path) -> None:
@@ -235,20 +348,24 @@ def _plot(table, methods, spps, crops, path: Path) -> None:
     ax.set_xscale("log")
     ax.xaxis.set_minor_locator(plt.NullLocator())
     ax.set_xticks(spps, [str(s) for s in spps])
-    ax.set_xlabel(f"input samples per pixel (images below: held-out views at {spps[len(spps) // 2]} spp)")
+    ax.set_xlabel("input samples per pixel (below: the central half of images at 16 spp)")
     ax.set_ylabel("PSNR (dB, sRGB) vs reference")
     ax.set_title("held-out views")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=2)
-    for row, (_vi, outputs, ref) in enumerate(crops, start=1):
+    for row, (title, outputs, ref) in enumerate(crops, start=1):
         panels = list(outputs.items()) + [("reference", ref)]
+        h, w = ref.shape[:2]
+        window = (slice(h // 4, h // 4 + h // 2), slice(w // 4, w // 4 + w // 2))  # the central half
         for col, (name, img) in enumerate(panels[: len(methods) + 1]):
             a = fig.add_subplot(grid[row, col])
-            a.imshow(srgb(img), interpolation="nearest")
-            a.set_title(
-                name.split(" (")[0].replace(", integer-sampled 1x1", "\ninteger-sampled") if row == 1 else "",
-                fontsize=6,
-            )
+            a.imshow(srgb(img[window]), interpolation="nearest")
+            if row == 1:
+                a.set_title(name.split(" (")[0].replace(", ", ",\n"), fontsize=6)
+            if col == 0:
+                a.text(
+                    -0.08, 0.5, title, transform=a.transAxes, rotation=90, va="center", ha="right", fontsize=6
+                )
             a.axis("off")
     atomic_save_figure(fig, path)
     plt.close(fig)

@@ -35,23 +35,29 @@ from ..integrator import RenderSettings, render
 from ..scene import scene_from_dict
 from ..scenes import BUILTIN, LIGHT_RADIANCE
 
+# the built-in scenes views are drawn from (the Cornell box twice: the scene users render most)
+SCENES = ("cornell-box", "cornell-box", "occluded", "uplight", "door", "boxes")
+
 
 @dataclass(frozen=True)
 class DataSpec:
     """What a view set holds; its hash names the cache folder."""
 
     name: str = "train"  # "train" and "heldout" draw views from different seed streams
-    views: int = 64
-    size: int = 64
-    input_spp: tuple = (4, 16, 64)
+    views: int = 40
+    size: int = 256
+    input_spp: tuple = (1, 4, 16, 64)
     clean_spp: int = 512  # 0: no clean targets (views for Noise2Noise only)
-    scenes: tuple = ("cornell-box", "cornell-box", "cornell-box", "occluded")  # drawn uniformly
+    scenes: tuple = SCENES  # drawn uniformly
     seed: int = 0
     max_depth: int = 8
 
     def folder(self) -> Path:
-        key = hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:12]
-        return cache_dir() / "denoise" / f"{self.name}-{key}"
+        """The cache folder: a hash of every setting but ``views`` (view i depends only on
+        the others, so a set grows by rendering the views it lacks)."""
+        key = {k: v for k, v in asdict(self).items() if k != "views"}
+        digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:12]
+        return cache_dir() / "denoise" / f"{self.name}-{digest}"
 
 
 def random_view(scene_name: str, rng: random.Random) -> dict:

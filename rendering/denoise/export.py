@@ -56,18 +56,12 @@ def _block_onnx(g: GraphBuilder, x: str, block: SeparableBlock) -> str:
     return g.op("Relu", [x]) if block.relu else x
 
 
-def _apply_kernel_onnx(g: GraphBuilder, model: Denoiser, logits: str, color: str, albedo: str) -> str:
-    """sum_i softmax(logits)_i * shift_i(pad(color / (albedo + eps))) * (albedo + eps)."""
-    k, r = model.kernel, model.kernel // 2
+def _apply_kernel_onnx(g: GraphBuilder, k: int, logits: str, base: str) -> str:
+    """sum_i softmax(logits)_i * shift_i(pad(base)) over the k x k window (model.apply_kernel)."""
+    r = k // 2
     weights = g.op("Softmax", [logits], axis=1)
-    scale = (
-        g.op("Add", [albedo, g.const("eps", np.array(DEMODULATE_EPS, np.float32))])
-        if model.demodulate
-        else None
-    )
-    base = g.op("Div", [color, scale]) if scale else color
     pads = g.const("pads", np.array([0, 0, r, r, 0, 0, r, r], np.int64))
-    padded = g.op("Pad", [base, pads], mode="reflect")
+    padded = g.op("Pad", [base, pads], mode="edge")
     axes = g.const("axes", np.array([2, 3], np.int64))
     big = np.iinfo(np.int64).max
     terms = []
@@ -78,18 +72,58 @@ def _apply_kernel_onnx(g: GraphBuilder, model: Denoiser, logits: str, color: str
             "ends", np.array([dy - 2 * r if dy < 2 * r else big, dx - 2 * r if dx < 2 * r else big], np.int64)
         )
         shifted = g.op("Slice", [padded, starts, ends, axes])
-        w = g.op(
-            "Slice",
-            [
-                weights,
-                g.const("i0", np.array([i], np.int64)),
-                g.const("i1", np.array([i + 1], np.int64)),
-                g.const("ax1", np.array([1], np.int64)),
-            ],
-        )
+        w = _channels(g, weights, i, i + 1)
         terms.append(g.op("Mul", [shifted, w]))
-    out = g.op("Sum", terms)
-    return g.op("Mul", [out, scale]) if scale else out
+    return g.op("Sum", terms)
+
+
+def _channels(g: GraphBuilder, x: str, start: int, end: int) -> str:
+    """x[:, start:end]."""
+    return g.op(
+        "Slice",
+        [
+            x,
+            g.const("c0", np.array([start], np.int64)),
+            g.const("c1", np.array([end], np.int64)),
+            g.const("ax1", np.array([1], np.int64)),
+        ],
+    )
+
+
+def _reconstruct_onnx(g: GraphBuilder, model: Denoiser, heads: list[str], color: str, albedo: str) -> str:
+    """The kernels of every scale applied and composited coarse to fine (Denoiser.radiance)."""
+    k, k2 = model.kernel, model.kernel**2
+    scale = (
+        g.op("Add", [albedo, g.const("eps", np.array(DEMODULATE_EPS, np.float32))])
+        if model.demodulate
+        else None
+    )
+    colors = [g.op("Div", [color, scale]) if scale else color]
+    for _ in range(1, model.scales):
+        colors.append(g.op("AveragePool", [colors[-1]], kernel_shape=[2, 2], strides=[2, 2]))
+    result = None
+    for lvl in reversed(range(model.scales)):
+        logits = _channels(g, heads[lvl], 0, k2) if lvl < model.scales - 1 else heads[lvl]
+        filtered = _apply_kernel_onnx(g, k, logits, colors[lvl])
+        if result is not None:  # low + alpha (U o - low) + (1 - beta) (f - low)
+            alpha = g.op("Sigmoid", [_channels(g, heads[lvl], k2, k2 + 1)])
+            keep = g.op("Sigmoid", [g.op("Neg", [_channels(g, heads[lvl], k2 + 1, k2 + 2)])])  # 1 - beta
+            pooled = g.op("AveragePool", [filtered], kernel_shape=[2, 2], strides=[2, 2])
+            low = _upsample_onnx(g, pooled)
+            coarse = g.op("Mul", [alpha, g.op("Sub", [_upsample_onnx(g, result), low])])
+            high = g.op("Mul", [keep, g.op("Sub", [filtered, low])])
+            filtered = g.op("Add", [g.op("Add", [low, coarse]), high])
+        result = filtered
+    out = g.op("Mul", [result, scale]) if scale else result
+    if model.scales > 1:
+        out = g.op("Max", [out, g.const("zero", np.array(0, np.float32))])
+    return out
+
+
+def _upsample_onnx(g: GraphBuilder, x: str) -> str:
+    """Bilinear 2x (model.upsample: half-pixel centres, edges clamped)."""
+    scales = g.const("scales", np.array([1, 1, 2, 2], np.float32))
+    return g.op("Resize", [x, "", scales], mode="linear", coordinate_transformation_mode="half_pixel")
 
 
 def build_denoiser_onnx(model: Denoiser, metadata: dict | None = None) -> onnx.ModelProto:
@@ -108,6 +142,7 @@ def build_denoiser_onnx(model: Denoiser, metadata: dict | None = None) -> onnx.M
         for block in seq:
             x = _block_onnx(g, x, block)
         skips.append(x)
+    by_level = {len(model.widths) - 1: x}
     scales = g.const("scales", np.array([1, 1, 2, 2], np.float32))
     for i, seq in enumerate(model.decoder):
         lvl = len(model.widths) - 2 - i
@@ -121,11 +156,12 @@ def build_denoiser_onnx(model: Denoiser, metadata: dict | None = None) -> onnx.M
         x = g.op("Concat", [x, skips[lvl]], axis=1)
         for block in seq:
             x = _block_onnx(g, x, block)
-    head = _pointwise_onnx(g, x, model.head.layer)
+        by_level[lvl] = x
+    heads = [_pointwise_onnx(g, by_level[lvl], head.layer) for lvl, head in enumerate(model.heads)]
     if model.kernel:
-        x = _apply_kernel_onnx(g, model, head, color, albedo)
+        x = _reconstruct_onnx(g, model, heads, color, albedo)
     else:
-        x = g.op("Add", [head, log_color])
+        x = g.op("Add", [heads[0], log_color])
         x = g.op("Min", [x, g.const("logmax", np.array(LOG_MAX, np.float32))])
         x = g.op("Max", [g.op("Sub", [g.op("Exp", [x]), one]), zero])
     shape = ["batch", 3, "height", "width"]
@@ -148,7 +184,7 @@ def export_denoiser(model: Denoiser, path, metadata: dict | None = None) -> Path
 
 
 DEFAULT_TILE = 512  # pixels per tile side of OnnxDenoiser (a multiple of any stride up to 512)
-HALO = 64  # margin read around each tile: >= the model's receptive-field radius (measured, see tests)
+HALO = 96  # margin read around each tile: >= the receptive-field radius (62 px measured for 5 levels)
 
 
 class OnnxDenoiser:

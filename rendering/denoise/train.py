@@ -27,20 +27,25 @@ from .model import Denoiser, features, sanitize
 @dataclass
 class DenoiserConfig:
     target: str = "noisy"  # "noisy" (Noise2Noise) or "clean"
-    steps: int = 6000
-    batch: int = 16
-    crop: int = 48  # random crops of this size (a multiple of the stride)
+    noisy_target: str = "pooled"  # "pooled": the other half's renders pooled; "pair": same spp
+    steps: int = 4000
+    batch: int = 8
+    crop: int = 96  # random crops of this size (a multiple of the stride)
     lr: float = 2e-3
-    widths: tuple = (32, 48, 64, 80)
+    widths: tuple = (32, 48, 64, 80, 96)
     density: float = 0.5
     kernel: int = 5  # predicted filter size (0: direct prediction)
+    scales: int = 0  # U-Net levels that predict a kernel (multi-scale; 0: every level)
     demodulate: bool = True
+    augment: bool = True  # random flips / transposes and colour-channel permutations
     seed: int = 0
     checkpoint_every: int = 250
 
     def __post_init__(self):
         if self.target not in ("noisy", "clean"):
             raise ValueError(f"target={self.target!r}: expected 'noisy' (Noise2Noise) or 'clean'")
+        if self.noisy_target not in ("pooled", "pair"):
+            raise ValueError(f"noisy_target={self.noisy_target!r}: expected 'pooled' or 'pair'")
         for name in ("steps", "batch", "crop"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}={getattr(self, name)}: must be >= 1")
@@ -58,29 +63,76 @@ def _stack(views, keys, idx) -> torch.Tensor:
     return torch.stack([torch.from_numpy(views[i][k]).permute(2, 0, 1) for i, k in zip(idx, keys)])
 
 
+def pooled_render(view: dict, half: str) -> np.ndarray:
+    """The spp-weighted mean of one half's noisy renders, sum_s s x_s / sum_s s: an
+    unbiased render of sum_s s samples per pixel, independent of the other half."""
+    spps = spp_levels(view)
+    return sum(s * view[f"noisy_{half}_{s}"] for s in spps) / sum(spps)
+
+
+def spp_levels(view: dict) -> list[int]:
+    return sorted(int(k.split("_")[-1]) for k in view if k.startswith("noisy_a_"))
+
+
+def _augment(tensors: dict, rng: np.random.Generator) -> dict:
+    """One random flip / transpose of the crop (normals turned with it, for a camera
+    looking down -z with +y up) and one permutation of the colour channels (light
+    transport is independent per channel, so a permuted render is a render)."""
+    out = dict(tensors)
+    perm = torch.from_numpy(rng.permutation(3))
+    for key in ("input", "target", "albedo"):
+        out[key] = out[key][perm]
+    n = out["normal"].clone()
+    if rng.random() < 0.5:  # mirror left-right: x -> -x
+        out = {k: v.flip(-1) for k, v in out.items()}
+        n = n.flip(-1)
+        n[0] = -n[0]
+    if rng.random() < 0.5:  # mirror up-down: y -> -y
+        out = {k: v.flip(-2) for k, v in out.items()}
+        n = n.flip(-2)
+        n[1] = -n[1]
+    if rng.random() < 0.5:  # transpose: image x <-> y, world x <-> -y
+        out = {k: v.transpose(-1, -2) for k, v in out.items()}
+        n = n.transpose(-1, -2)[[1, 0, 2]] * torch.tensor([-1.0, -1.0, 1.0])[:, None, None]
+    out["normal"] = n
+    return out
+
+
 def training_batch(views, config: DenoiserConfig, rng: np.random.Generator):
-    """(features, target) of a random batch: views, input spp, which of the pair is the
-    input, and crop positions are drawn from ``rng``."""
-    idx = rng.integers(len(views), size=config.batch)
-    levels = sorted(int(k.split("_")[-1]) for k in views[0] if k.startswith("noisy_a_"))
-    spps = rng.choice(levels, size=config.batch)
-    swap = rng.random(config.batch) < 0.5
-    inp = _stack(views, [f"noisy_{'b' if s else 'a'}_{p}" for p, s in zip(spps, swap)], idx)
-    if config.target == "noisy":  # the other render of the same view and spp
-        tgt = _stack(views, [f"noisy_{'a' if s else 'b'}_{p}" for p, s in zip(spps, swap)], idx)
-    else:
-        tgt = _stack(views, ["clean"] * config.batch, idx)
-    albedo = _stack(views, ["albedo"] * config.batch, idx)
-    normal = _stack(views, ["normal"] * config.batch, idx)
-    h, w = inp.shape[-2:]
-    c = min(config.crop, h, w)
-    ys, xs = rng.integers(h - c + 1, size=config.batch), rng.integers(w - c + 1, size=config.batch)
-
-    def crop(t):
-        return torch.stack([t[i, :, y : y + c, x : x + c] for i, (y, x) in enumerate(zip(ys, xs))])
-
-    target = sanitize(crop(tgt), "color")
-    return features(crop(inp), crop(albedo), crop(normal)), target
+    """(features, target) of a random batch: views, input spp, which half is the input,
+    crop positions and augmentations are drawn from ``rng``. Noise2Noise targets are
+    the other half's render of the same spp (``noisy_target="pair"``, Lehtinen et al.)
+    or all of the other half's renders pooled (``"pooled"``: still noisy and independent
+    of the input, at no extra rendering cost)."""
+    levels = spp_levels(views[0])
+    samples = []
+    for _ in range(config.batch):
+        view = views[int(rng.integers(len(views)))]
+        spp = int(rng.choice(levels))
+        mine, other = ("b", "a") if rng.random() < 0.5 else ("a", "b")
+        if config.target == "clean":
+            target = view["clean"]
+        elif config.noisy_target == "pooled":
+            target = pooled_render(view, other)
+        else:
+            target = view[f"noisy_{other}_{spp}"]
+        h, w = target.shape[:2]
+        c = min(config.crop, h, w)
+        y, x = int(rng.integers(h - c + 1)), int(rng.integers(w - c + 1))
+        arrays = {
+            "input": view[f"noisy_{mine}_{spp}"],
+            "target": target,
+            "albedo": view["albedo"],
+            "normal": view["normal"],
+        }
+        crop = {
+            k: torch.from_numpy(np.ascontiguousarray(a[y : y + c, x : x + c])).permute(2, 0, 1)
+            for k, a in arrays.items()
+        }
+        samples.append(_augment(crop, rng) if config.augment else crop)
+    batch = {k: torch.stack([s[k] for s in samples]) for k in samples[0]}
+    target = sanitize(batch["target"], "color")
+    return features(batch["input"], batch["albedo"], batch["normal"]), target
 
 
 def train_denoiser(
@@ -96,7 +148,9 @@ def train_denoiser(
     if config.target == "clean" and not all("clean" in v for v in views):
         raise ValueError("target='clean' needs views with clean targets (DataSpec.clean_spp > 0)")
     torch.manual_seed(config.seed)
-    model = model or Denoiser(config.widths, config.density, config.seed, config.kernel, config.demodulate)
+    model = model or Denoiser(
+        config.widths, config.density, config.seed, config.kernel, config.demodulate, config.scales
+    )
     if config.crop % model.stride:
         raise ValueError(f"crop={config.crop}: must be a multiple of the model's stride {model.stride}")
     opt = torch.optim.Adam(model.parameters(), lr=config.lr)
@@ -168,6 +222,9 @@ def load_checkpoint(path) -> Denoiser:
         raise ValueError(
             f"{path}: not an mcnn denoiser checkpoint (train one with `mcnn-render train-denoiser`)"
         )
-    model = Denoiser(**ck["model"])
-    model.load_state_dict(ck["state"])
+    model = Denoiser(**{"scales": 1, **ck["model"]})  # checkpoints before scales had one
+    state = {
+        k.replace("head.", "heads.0.", 1) if k.startswith("head.") else k: v for k, v in ck["state"].items()
+    }
+    model.load_state_dict(state)
     return model
