@@ -104,7 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--tile",
         type=int,
         default=512,
-        help="denoise in tiles of this many pixels a side (bounded memory: 2048x2048 peaks at 1.3 GB "
+        help="denoise in tiles of this many pixels a side (bounded memory: 2048x2048 peaks at 1.95 GB "
         "with 512); 0: the whole image at once (default 512)",
     )
     t = sub.add_parser("train-denoiser", help="render training pairs and train a denoiser")
@@ -175,6 +175,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="reference spp of the Cornell-box check (16 spp at --size; 0: skip it)",
     )
     n.add_argument("--no-dense-twin", action="store_true", help="skip the dense (density 1) twin")
+    n.add_argument("--tiled-size", type=int, default=2048, help="image side of the tiled memory check")
     add_default_argument(n, "--steps", DenoiserConfig, help="optimizer steps of each model")
     n.add_argument("--out", default="benchmarks")
     n.add_argument("--runs", default="runs/denoise", help="where the benchmark's models are written")
@@ -482,6 +483,7 @@ def cmd_bench_denoise(args) -> int:
         command=args.command_line,
         dense_twin=not args.no_dense_twin,
         cornell_reference_spp=args.cornell_reference_spp,
+        tiled_size=args.tiled_size,
     )
     print(json.dumps(result["summary"], indent=1))
     print(f"wrote {args.out}/denoise.{{json,csv,png}}")

@@ -45,16 +45,26 @@ def test_onnx_runtime_matches_torch_at_any_size(small_model, tmp_path, h, w):
 
 @pytest.mark.parametrize(
     "options",
-    [{"kernel": 0}, {"demodulate": False}, {"kernel": 3, "density": 1.0}, {"scales": 1}, {"scales": 2}],
+    [
+        {"kernel": 0},
+        {"demodulate": False},
+        {"kernel": 3, "density": 1.0},
+        {"scales": 1},
+        {"scales": 2},
+        {"guided": False},
+    ],
 )
 def test_every_head_and_input_option_matches_in_ort(options, tmp_path):
     """Direct prediction (kernel=0), no albedo demodulation, a dense 3x3-kernel model, one
-    scale and two of three, with random heads (alpha far from its initial 0.5)."""
+    scale and two of three, no cross-bilateral terms, with random heads (alpha far from its
+    initial 0.5) and random guide weights."""
     model = Denoiser(widths=(8, 12, 16), seed=4, **{"density": 0.5, **options})
     with torch.no_grad():
         for head in model.heads:
             head.layer.weight.normal_()
             head.layer.bias.normal_()
+        if model.guided:
+            model.guide_log_weights.normal_()
     color, albedo, normal = _images(19, 22, seed=5)
     out = OnnxDenoiser(export_denoiser(model, tmp_path / "d.onnx"))(color, albedo, normal)
     assert np.isfinite(out).all() and out.std() > 1e-3  # a real image, not a constant
@@ -138,7 +148,7 @@ def test_coarse_scales_widen_the_filter():
     albedo, normal = np.full_like(color, 0.5), np.zeros_like(color)
     stds = []
     for scales in (1, 2, 3):
-        model = Denoiser(widths=(8, 12, 16), scales=scales, seed=1)
+        model = Denoiser(widths=(8, 12, 16), scales=scales, seed=1, guided=False)
         with torch.no_grad():
             for head in model.heads:
                 head.layer.weight.zero_()
@@ -147,6 +157,26 @@ def test_coarse_scales_widen_the_filter():
                     head.layer.bias[25:] = 30.0  # alpha = beta = sigmoid(30) = 1
         stds.append(float(denoise_torch(model, color, albedo, normal)[16:48, 16:48].std()))
     assert stds[0] > 1.6 * stds[1] > 1.6**2 * stds[2], stds
+
+
+def test_cross_bilateral_terms_stop_the_kernel_at_albedo_edges():
+    """With zero heads the kernels are the guide terms alone: on a flat noisy image split into
+    two albedos (filtered without demodulation, which would hide the step), strong albedo
+    weights keep each side's mean (no bleeding across), weak ones blur the step."""
+    rng = np.random.default_rng(0)
+    albedo = np.full((32, 32, 3), 0.2, np.float32)
+    albedo[:, 16:] = 0.8
+    color = (albedo * rng.gamma(20.0, 1 / 20, (32, 32, 3))).astype(np.float32)  # radiance = albedo x noise
+    normal = np.zeros_like(color)
+    errors = {}
+    for albedo_weight in (1e-3, 1e3):
+        model = Denoiser(widths=(8,), seed=1, demodulate=False)
+        with torch.no_grad():
+            model.heads[0].layer.weight.zero_()
+            model.guide_log_weights[:] = torch.log(torch.tensor([1e-3, albedo_weight, 1e-3]))
+        out = denoise_torch(model, color, albedo, normal)
+        errors[albedo_weight] = float(np.abs(out[:, 14:18] - albedo[:, 14:18]).mean())
+    assert errors[1e3] < 0.5 * errors[1e-3], errors
 
 
 def test_augmentation_moves_every_image_alike_and_turns_the_normals():
@@ -258,6 +288,19 @@ def test_a_tiny_model_trained_noise2noise_lowers_the_error(tiny_views, tmp_path)
     )
 
 
+def test_checkpoints_from_before_scales_still_load(tmp_path):
+    """Checkpoints written before multi-scale heads (one `head`, no `scales`) load as one scale."""
+    model = Denoiser(widths=(8, 12), scales=1, seed=2)
+    config = {k: v for k, v in model.config().items() if k != "scales"}
+    state = {k.replace("heads.0.", "head.", 1): v for k, v in model.state_dict().items()}
+    torch.save({"kind": "mcnn-denoiser", "model": config, "state": state}, tmp_path / "old.pt")
+    restored = load_checkpoint(tmp_path / "old.pt")
+    color, albedo, normal = _images(12, 12)
+    np.testing.assert_array_equal(
+        denoise_torch(restored, color, albedo, normal), denoise_torch(model, color, albedo, normal)
+    )
+
+
 def test_bad_checkpoint_and_model_files(tmp_path):
     bad = tmp_path / "x.pt"
     torch.save({"kind": "something else"}, bad)
@@ -337,6 +380,10 @@ def test_train_denoiser_and_bench_denoise_cli(tmp_path, monkeypatch):
             "8,16",
             "--crop",
             "16",
+            "--scales",
+            "1",
+            "--noisy-target",
+            "pair",
             "--out",
             str(tmp_path / "run"),
             "--no-progress",
@@ -345,6 +392,10 @@ def test_train_denoiser_and_bench_denoise_cli(tmp_path, monkeypatch):
     assert rc == 0
     report = json.loads((tmp_path / "run" / "train.json").read_text())
     assert report["data_cost"]["views"] == 2 and (tmp_path / "run" / "checkpoint.pt").is_file()
+    assert (
+        report["train"]["noisy_target"] == "pair"
+        and load_checkpoint(tmp_path / "run" / "checkpoint.pt").scales == 1
+    )
     assert OnnxDenoiser(tmp_path / "run" / "model.onnx").metadata["target"] == "noisy"
     rc = main(
         [
@@ -359,6 +410,8 @@ def test_train_denoiser_and_bench_denoise_cli(tmp_path, monkeypatch):
             "2,4",
             "--cornell-reference-spp",
             "32",
+            "--tiled-size",
+            "80",
             "--steps",
             "3",
             "--out",
@@ -376,6 +429,7 @@ def test_train_denoiser_and_bench_denoise_cli(tmp_path, monkeypatch):
     cornell = result["summary"]["cornell_box"]
     assert cornell["size"] == 16 and np.isfinite(cornell["n2n_gain_over_input_db"])
     assert set(result["summary"]["ort_seconds"]) == {"256", "512"}
+    assert result["summary"]["tiled"]["size"] == 80 and result["summary"]["tiled"]["peak_rss_mb"] > 10
     assert (tmp_path / "bench" / "denoise.png").is_file()
 
 

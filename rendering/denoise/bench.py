@@ -111,9 +111,12 @@ def denoise_benchmark(
     command: str = "",
     dense_twin: bool = True,
     cornell_reference_spp: int = 4096,
+    tiled_size: int = 2048,
 ) -> dict:
     """Train (or reuse) the models, then score every method on the held-out views and on
-    the Cornell box as users render it (``cornell_reference_spp`` 0: skip that part)."""
+    the Cornell box as users render it (``cornell_reference_spp`` 0: skip that part);
+    time the models at 256 and 512 pixels a side and measure the memory of one
+    ``tiled_size`` image denoised in tiles."""
     train_spec = train_spec or DataSpec()
     heldout_spec = heldout_spec or DataSpec(name="heldout", views=6, input_spp=(4, 16, 64), clean_spp=2048)
     train_config = train_config or DenoiserConfig()
@@ -178,12 +181,10 @@ def denoise_benchmark(
             }
     summary = _summary(table, names, spps, strengths)
     summary["ort_seconds"] = {
-        size: {name: _ort_time(sessions[name], size) for name in ("noisy", "noisy-sampled")}
-        for size in (256, 512)
+        size: {name: _ort_time(session, size) for name, session in sessions.items()} for size in (256, 512)
     }
     summary["oidn_seconds"] = {size: _oidn_time(size) for size in (256, 512)}
-    summary["tiled_2048"] = tiled_run_memory(runs_dir / "noisy.onnx", 2048)
-    cornell = None
+    summary["tiled"] = tiled_run_memory(runs_dir / "noisy.onnx", tiled_size)
     if cornell_reference_spp:
         cornell = _cornell_box(
             methods, train_spec.size, cornell_reference_spp, heldout_spec.max_depth, progress

@@ -56,25 +56,43 @@ def _block_onnx(g: GraphBuilder, x: str, block: SeparableBlock) -> str:
     return g.op("Relu", [x]) if block.relu else x
 
 
-def _apply_kernel_onnx(g: GraphBuilder, k: int, logits: str, base: str) -> str:
-    """sum_i softmax(logits)_i * shift_i(pad(base)) over the k x k window (model.apply_kernel)."""
+def _shifts(g: GraphBuilder, k: int, x: str) -> list[str]:
+    """x shifted by every offset of the k x k window, edges replicated (model's unfold)."""
     r = k // 2
-    weights = g.op("Softmax", [logits], axis=1)
     pads = g.const("pads", np.array([0, 0, r, r, 0, 0, r, r], np.int64))
-    padded = g.op("Pad", [base, pads], mode="edge")
+    padded = g.op("Pad", [x, pads], mode="edge")
     axes = g.const("axes", np.array([2, 3], np.int64))
     big = np.iinfo(np.int64).max
-    terms = []
+    out = []
     for i in range(k * k):
         dy, dx = divmod(i, k)
         starts = g.const("starts", np.array([dy, dx], np.int64))
         ends = g.const(
             "ends", np.array([dy - 2 * r if dy < 2 * r else big, dx - 2 * r if dx < 2 * r else big], np.int64)
         )
-        shifted = g.op("Slice", [padded, starts, ends, axes])
-        w = _channels(g, weights, i, i + 1)
-        terms.append(g.op("Mul", [shifted, w]))
+        out.append(g.op("Slice", [padded, starts, ends, axes]))
+    return out
+
+
+def _apply_kernel_onnx(g: GraphBuilder, k: int, logits: str, base: str) -> str:
+    """sum_i softmax(logits)_i * shift_i(base) over the k x k window (model.apply_kernel)."""
+    weights = g.op("Softmax", [logits], axis=1)
+    terms = [
+        g.op("Mul", [shifted, _channels(g, weights, i, i + 1)])
+        for i, shifted in enumerate(_shifts(g, k, base))
+    ]
     return g.op("Sum", terms)
+
+
+def _guide_distances_onnx(g: GraphBuilder, k: int, guides: str, weights: np.ndarray) -> str:
+    """(N, k^2, H, W) sum_c w_c (G_c - shift_i(G)_c)^2 (model.guide_distances): the weighted
+    channel sum is a 1x1 Conv with fixed weights."""
+    w = g.const("gw", np.repeat(weights, 3).astype(np.float32).reshape(1, -1, 1, 1))  # per channel
+    terms = []
+    for shifted in _shifts(g, k, guides):
+        diff = g.op("Sub", [shifted, guides])
+        terms.append(g.op("Conv", [g.op("Mul", [diff, diff]), w], kernel_shape=[1, 1]))
+    return g.op("Concat", terms, axis=1)
 
 
 def _channels(g: GraphBuilder, x: str, start: int, end: int) -> str:
@@ -90,7 +108,9 @@ def _channels(g: GraphBuilder, x: str, start: int, end: int) -> str:
     )
 
 
-def _reconstruct_onnx(g: GraphBuilder, model: Denoiser, heads: list[str], color: str, albedo: str) -> str:
+def _reconstruct_onnx(
+    g: GraphBuilder, model: Denoiser, heads: list[str], color: str, albedo: str, feat: str
+) -> str:
     """The kernels of every scale applied and composited coarse to fine (Denoiser.radiance)."""
     k, k2 = model.kernel, model.kernel**2
     scale = (
@@ -98,12 +118,16 @@ def _reconstruct_onnx(g: GraphBuilder, model: Denoiser, heads: list[str], color:
         if model.demodulate
         else None
     )
-    colors = [g.op("Div", [color, scale]) if scale else color]
+    colors, guides = [g.op("Div", [color, scale]) if scale else color], [feat]
     for _ in range(1, model.scales):
         colors.append(g.op("AveragePool", [colors[-1]], kernel_shape=[2, 2], strides=[2, 2]))
+        guides.append(g.op("AveragePool", [guides[-1]], kernel_shape=[2, 2], strides=[2, 2]))
     result = None
     for lvl in reversed(range(model.scales)):
         logits = _channels(g, heads[lvl], 0, k2) if lvl < model.scales - 1 else heads[lvl]
+        if model.guided:
+            weights = model.guide_weights(lvl).detach().numpy()
+            logits = g.op("Sub", [logits, _guide_distances_onnx(g, k, guides[lvl], weights)])
         filtered = _apply_kernel_onnx(g, k, logits, colors[lvl])
         if result is not None:  # low + alpha (U o - low) + (1 - beta) (f - low)
             alpha = g.op("Sigmoid", [_channels(g, heads[lvl], k2, k2 + 1)])
@@ -159,7 +183,7 @@ def build_denoiser_onnx(model: Denoiser, metadata: dict | None = None) -> onnx.M
         by_level[lvl] = x
     heads = [_pointwise_onnx(g, by_level[lvl], head.layer) for lvl, head in enumerate(model.heads)]
     if model.kernel:
-        x = _reconstruct_onnx(g, model, heads, color, albedo)
+        x = _reconstruct_onnx(g, model, heads, color, albedo, feat)
     else:
         x = g.op("Add", [heads[0], log_color])
         x = g.op("Min", [x, g.const("logmax", np.array(LOG_MAX, np.float32))])

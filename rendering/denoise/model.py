@@ -46,6 +46,8 @@ DEMODULATE_EPS = 0.01  # radiance / (albedo + eps) is filtered, then multiplied 
 MAX_RADIANCE = 1e6  # inputs are clamped here before log(1 + x)
 LOG_MAX = math.log1p(MAX_RADIANCE)
 INPUTS = ("color", "albedo", "normal")
+GUIDES = ("log radiance", "albedo", "normal")  # the feature groups, in feature order
+GUIDE_WEIGHTS = (1.0, 10.0, 4.0)  # their initial cross-bilateral weights (learned)
 INPUT_RANGES = {"color": (0.0, MAX_RADIANCE), "albedo": (0.0, 1.0), "normal": (-1.0, 1.0)}
 OUTPUT = "denoised"
 
@@ -115,6 +117,7 @@ class Denoiser(nn.Module):
         kernel: int = 5,
         demodulate: bool = True,
         scales: int = 0,
+        guided: bool = True,
     ):
         super().__init__()
         if kernel < 0 or kernel % 2 == 0 and kernel != 0:
@@ -131,6 +134,7 @@ class Denoiser(nn.Module):
                 "when above 1 (scales combine predicted kernels)"
             )
         self.scales = int(scales)
+        self.guided = bool(guided) and self.kernel > 0
         if not 0 < density <= 1:
             raise ValueError(f"density={density}: paths per dense weight must be in (0, 1]")
         self.widths, self.density, self.seed = widths, float(density), int(seed)
@@ -164,6 +168,10 @@ class Denoiser(nn.Module):
             for head in self.heads:
                 head.layer.weight.mul_(0.1)
                 head.layer.bias.zero_()
+        # log-weights of the cross-bilateral terms per scale, starting at w = 1, 10, 4 for
+        # log radiance, albedo, normal (an albedo step of 0.3 or a 60-degree crease: e^-2.7, e^-4)
+        initial = torch.log(torch.tensor(GUIDE_WEIGHTS)).repeat(self.scales, 1)
+        self.guide_log_weights = nn.Parameter(initial) if self.guided else None
 
     @property
     def stride(self) -> int:
@@ -187,8 +195,8 @@ class Denoiser(nn.Module):
 
     def forward(self, feat: torch.Tensor) -> list[torch.Tensor]:
         """(N, 9, H, W) features (H, W multiples of the stride) -> the heads' outputs, finest
-        scale first: (N, k^2 [+ 1], H / 2^l, W / 2^l) kernel logits [and alpha logit] per
-        scale l, or for kernel=0 one (N, 3, H, W) log(1 + radiance)."""
+        scale first: (N, k^2 [+ 2], H / 2^l, W / 2^l) kernel logits [and the compositor's
+        alpha and beta logits] per scale l, or for kernel=0 one (N, 3, H, W) log(1 + radiance)."""
         skips, x = [], feat
         for lvl, block in enumerate(self.encoder):
             if lvl:
@@ -212,7 +220,7 @@ class Denoiser(nn.Module):
         kernel > 0: kernel-predicting outputs (Bako et al., "Kernel-predicting
         convolutional networks for denoising Monte Carlo renderings", SIGGRAPH 2017): per
         pixel, softmax weights over its k x k neighbourhood applied to the noisy radiance
-        demodulated by the albedo, c / (albedo + eps), reflect-padded. With ``scales`` S > 1
+        demodulated by the albedo, c / (albedo + eps), edges replicated. With ``scales`` S > 1
         (after Vogels et al., "Denoising with kernel prediction and asymmetric loss functions",
         SIGGRAPH 2018) the same is done at S resolutions, the demodulated radiance
         average-pooled by 2 per scale, and the filtered images f_l are combined coarse to
@@ -231,12 +239,16 @@ class Denoiser(nn.Module):
         if not self.kernel:
             return torch.expm1(outs[0].clamp(max=LOG_MAX)).clamp(min=0)
         albedo = feat[:, 3:6] + DEMODULATE_EPS if self.demodulate else 1.0
-        colors = [torch.expm1(feat[:, :3]) / albedo]  # the clamped, finite input radiance
+        colors, guides = [torch.expm1(feat[:, :3]) / albedo], [feat]  # the clamped, finite input
         for _ in range(1, self.scales):
             colors.append(F.avg_pool2d(colors[-1], 2))
+            guides.append(F.avg_pool2d(guides[-1], 2))
         k2, result = self.kernel**2, None
         for lvl in reversed(range(self.scales)):
-            filtered = apply_kernel(colors[lvl], outs[lvl][:, :k2], self.kernel)
+            logits = outs[lvl][:, :k2]
+            if self.guided:
+                logits = logits - guide_distances(guides[lvl], self.guide_weights(lvl), self.kernel)
+            filtered = apply_kernel(colors[lvl], logits, self.kernel)
             if result is not None:
                 alpha, beta = torch.sigmoid(outs[lvl][:, k2 : k2 + 1]), torch.sigmoid(outs[lvl][:, k2 + 1 :])
                 low = upsample(F.avg_pool2d(filtered, 2))
@@ -244,6 +256,10 @@ class Denoiser(nn.Module):
             result = filtered
         out = result * albedo
         return out.clamp(min=0) if self.scales > 1 else out
+
+    def guide_weights(self, lvl: int) -> torch.Tensor:
+        """(3,) weights of scale ``lvl``'s cross-bilateral term, one per guide group."""
+        return torch.exp(self.guide_log_weights[lvl])
 
     def pointwise_layers(self) -> list[nn.Module]:
         return [m.layer for m in self.modules() if isinstance(m, Pointwise)]
@@ -269,6 +285,7 @@ class Denoiser(nn.Module):
             "kernel": self.kernel,
             "demodulate": self.demodulate,
             "scales": self.scales,
+            "guided": self.guided,
         }
 
 
@@ -279,6 +296,21 @@ def apply_kernel(color: torch.Tensor, logits: torch.Tensor, k: int) -> torch.Ten
     weights = torch.softmax(logits, dim=1)  # (N, k^2, H, W)
     patches = F.unfold(F.pad(color, (r,) * 4, mode="replicate"), k)
     return (patches.view(n, 3, k * k, h, w) * weights[:, None]).sum(2)
+
+
+def guide_distances(guides: torch.Tensor, weights: torch.Tensor, k: int) -> torch.Tensor:
+    """(N, k^2, H, W) d_i(p) = sum_g w_g |G_g(p) - G_g(p + o_i)|^2 over the k x k offsets o_i
+    and the guide groups g (``GUIDES``, 3 channels each; edges replicated): the
+    cross-bilateral term subtracted from the kernel logits, so a neighbour across a
+    radiance, albedo or normal edge gets exp(-d) less weight before the network says
+    anything (the joint bilateral filter's range kernel, Eisemann and Durand 2004, with
+    learned weights w)."""
+    (n, c, h, w), r = guides.shape, k // 2
+    with torch.no_grad():  # the guides are inputs: only the weights learn
+        shifted = F.unfold(F.pad(guides, (r,) * 4, mode="replicate"), k).view(n, c, k * k, h, w)
+        squared = ((shifted - guides[:, :, None]) ** 2).view(n, len(GUIDES), c // len(GUIDES), k * k, h, w)
+        per_group = squared.sum(2)  # (N, groups, k^2, H, W)
+    return torch.einsum("ngkhw,g->nkhw", per_group, weights)
 
 
 def upsample(x: torch.Tensor) -> torch.Tensor:

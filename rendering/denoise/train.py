@@ -1,9 +1,15 @@
 """Training the denoiser (Lehtinen et al., "Noise2Noise: learning image restoration
-without clean data", ICML 2018): input one noisy render, target an independent noisy render of the
-same view, loss the relative L2 (f - y)^2 / (f_detached + 0.01)^2 in linear HDR,
-whose minimiser over the target's noise is E[y], the clean image, because the
-denominator is held fixed. ``target="clean"`` trains the same model on high-spp
-targets, the baseline Noise2Noise is measured against.
+without clean data", ICML 2018): input one noisy render, target an independent noisy
+render of the same view, loss the relative L2 (f - y)^2 / (f_detached + 0.01)^2 in
+linear HDR, whose minimiser over the target's noise is E[y], the clean image, because
+the denominator is held fixed. Every view has two independent halves (a, b) of renders
+at several spp; the default target (``noisy_target="pooled"``) is the other half's
+renders pooled, sum_s s y_s / sum_s s (85 spp for 1, 4, 16 and 64): still noisy, still
+independent of the input, so still unbiased, and with far fewer of the rare bright
+pixels that make noisy HDR targets hard, at no extra rendering cost (``"pair"``: the
+other half's render at the input's spp, as in the paper). ``target="clean"`` trains the
+same model on high-spp targets, the baseline Noise2Noise is measured against.
+Crops are flipped / transposed and their colour channels permuted (``augment``).
 
 Checkpoints (model config, state, training config, step, losses, seconds) are
 written atomically every ``checkpoint_every`` steps.
@@ -28,7 +34,7 @@ from .model import Denoiser, features, sanitize
 class DenoiserConfig:
     target: str = "noisy"  # "noisy" (Noise2Noise) or "clean"
     noisy_target: str = "pooled"  # "pooled": the other half's renders pooled; "pair": same spp
-    steps: int = 4000
+    steps: int = 2500
     batch: int = 8
     crop: int = 96  # random crops of this size (a multiple of the stride)
     lr: float = 2e-3
@@ -36,6 +42,7 @@ class DenoiserConfig:
     density: float = 0.5
     kernel: int = 5  # predicted filter size (0: direct prediction)
     scales: int = 0  # U-Net levels that predict a kernel (multi-scale; 0: every level)
+    guided: bool = True  # cross-bilateral terms (radiance, albedo, normal) in the kernels
     demodulate: bool = True
     augment: bool = True  # random flips / transposes and colour-channel permutations
     seed: int = 0
@@ -149,7 +156,13 @@ def train_denoiser(
         raise ValueError("target='clean' needs views with clean targets (DataSpec.clean_spp > 0)")
     torch.manual_seed(config.seed)
     model = model or Denoiser(
-        config.widths, config.density, config.seed, config.kernel, config.demodulate, config.scales
+        config.widths,
+        config.density,
+        config.seed,
+        config.kernel,
+        config.demodulate,
+        config.scales,
+        config.guided,
     )
     if config.crop % model.stride:
         raise ValueError(f"crop={config.crop}: must be a multiple of the model's stride {model.stride}")
@@ -222,7 +235,7 @@ def load_checkpoint(path) -> Denoiser:
         raise ValueError(
             f"{path}: not an mcnn denoiser checkpoint (train one with `mcnn-render train-denoiser`)"
         )
-    model = Denoiser(**{"scales": 1, **ck["model"]})  # checkpoints before scales had one
+    model = Denoiser(**{"scales": 1, "guided": False, **ck["model"]})  # older checkpoints: one, none
     state = {
         k.replace("head.", "heads.0.", 1) if k.startswith("head.") else k: v for k, v in ck["state"].items()
     }
