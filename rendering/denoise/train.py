@@ -117,25 +117,25 @@ def training_batch(views, config: DenoiserConfig, rng: np.random.Generator):
         view = views[int(rng.integers(len(views)))]
         spp = int(rng.choice(levels))
         mine, other = ("b", "a") if rng.random() < 0.5 else ("a", "b")
-        if config.target == "clean":
-            target = view["clean"]
-        elif config.noisy_target == "pooled":
-            target = pooled_render(view, other)
-        else:
-            target = view[f"noisy_{other}_{spp}"]
-        h, w = target.shape[:2]
+        h, w = view["albedo"].shape[:2]
         c = min(config.crop, h, w)
         y, x = int(rng.integers(h - c + 1)), int(rng.integers(w - c + 1))
+        window = {
+            k: a[y : y + c, x : x + c] for k, a in view.items() if isinstance(a, np.ndarray) and a.ndim == 3
+        }
+        if config.target == "clean":
+            target = window["clean"]
+        elif config.noisy_target == "pooled":
+            target = pooled_render(window, other)  # pooled on the crop only
+        else:
+            target = window[f"noisy_{other}_{spp}"]
         arrays = {
-            "input": view[f"noisy_{mine}_{spp}"],
+            "input": window[f"noisy_{mine}_{spp}"],
             "target": target,
-            "albedo": view["albedo"],
-            "normal": view["normal"],
+            "albedo": window["albedo"],
+            "normal": window["normal"],
         }
-        crop = {
-            k: torch.from_numpy(np.ascontiguousarray(a[y : y + c, x : x + c])).permute(2, 0, 1)
-            for k, a in arrays.items()
-        }
+        crop = {k: torch.from_numpy(np.ascontiguousarray(a)).permute(2, 0, 1) for k, a in arrays.items()}
         samples.append(_augment(crop, rng) if config.augment else crop)
     batch = {k: torch.stack([s[k] for s in samples]) for k in samples[0]}
     target = sanitize(batch["target"], "color")
