@@ -17,10 +17,10 @@ import argparse
 from pathlib import Path
 
 from rendering.denoise import OnnxDenoiser
-from rendering.film import rmse, write_exr, write_png
-from rendering.guiding import QGuide
-from rendering.integrator import RenderSettings, render, train_guide
-from rendering.scenes import builtin_scene
+from rendering.driver import RenderSettings, render, train_guide
+from rendering.guiding.qlearning import QGuide
+from rendering.image import rmse, write_exr, write_png
+from rendering.scene.builtin import builtin_scene
 
 parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
 parser.add_argument("--small", action="store_true", help="32x32 instead of 128x128")

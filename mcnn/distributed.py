@@ -11,7 +11,7 @@ itself (``--nproc N`` of both console scripts) with the same environment on
   all-reduces the gradients, so step k sees the same examples and the same gradient
   as one process (torch's DistributedSampler would instead give every rank its own
   stream of batches, which changes what a step means);
-* rendering (``rendering.integrator.render``): each rank traces the sample indices
+* rendering (``rendering.driver.render``): each rank traces the sample indices
   s = rank, rank + size, ... of the same Sobol' sequence and the float64 film sums
   are all-reduced.
 

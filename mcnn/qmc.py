@@ -22,11 +22,7 @@ INV_2_32 = 1.0 / 4294967296.0
 
 # Salts: one named stream key per use of the hash, so no two uses draw the same numbers.
 SALT_STRATIFIED_SHIFT = 0x5EED  # sampling: the per-row shift of systematic sampling
-SALT_ROULETTE = 0x7A11  # integrator: Russian roulette (kept out of the QMC dimensions)
-SALT_GUIDE_PATCH = 0x6D1D  # integrator: the point inside a guide patch
-SALT_GUIDE_TRAINING = 0x9E37  # rendering: the seed of a guide's training passes
 SALT_EPOCH_SHUFFLE = 0x5F1E  # train: the order of the training set in each epoch
-SALT_DENOISER_LAYER = 0xD1A7  # denoiser: the paths and initialisation of each 1x1 layer
 
 
 def hash32(x: torch.Tensor) -> torch.Tensor:

@@ -1,9 +1,16 @@
 """rendering: the light-transport client of mcnn (may import mcnn, never the reverse).
 
-* ``scene`` (shapes, materials, camera, JSON), ``scenes`` (the built-in scenes);
-* ``geometry`` (ray intersection), ``sampler`` (independent, Owen-scrambled Sobol');
-* ``integrator`` (wavefront path tracer with NEE, MIS and Russian roulette);
-* ``guiding`` (the Q-learning path guide), ``film`` (EXR/PNG I/O, tonemap, metrics);
-* ``denoise/`` (the Noise2Noise denoiser: model, data, train, export, bench);
-* ``bench/`` (convergence and guiding benchmarks), ``cli`` (``mcnn-render``).
+The face: ``render`` and ``RenderSettings`` (``driver``), ``load_scene`` and
+``builtin_scene`` (``scene``), ``make_guide`` (``guiding``). The rest lives in
+``scene/`` (description, built-in scenes, packed form, BVH), ``tracer/`` (the torch and
+compiled cores), ``guiding/`` (Q-learning, SD-tree), ``denoise/`` (the Noise2Noise
+denoiser), ``image`` (EXR/PNG, metrics), ``bench/`` and ``cli`` (``mcnn-render``);
+ARCHITECTURE.md is the map.
 """
+
+from .driver import RenderResult, RenderSettings, render, train_guide
+from .guiding import GUIDES, make_guide
+from .scene import builtin_scene, load_scene
+
+__all__ = ["GUIDES", "RenderResult", "RenderSettings", "builtin_scene", "load_scene", "make_guide", "render",
+           "train_guide"]  # fmt: skip

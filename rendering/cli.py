@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -20,26 +21,27 @@ from mcnn.cli_args import (
 )
 from mcnn.files import atomic_open, atomic_write_json, locked_output_dir
 
-from .guide import GUIDES, make_guide
+from .guiding.guide import GUIDE_OPTIONS, GUIDES, make_guide
 
 
 def _scene(name: str):
-    from .scene import load_scene
-    from .scenes import BUILTIN, builtin_scene
+    from .scene.builtin import BUILTIN, builtin_scene
+    from .scene.description import load_scene
 
     return builtin_scene(name) if name in BUILTIN or not name.endswith(".json") else load_scene(name)
 
 
 def build_parser() -> argparse.ArgumentParser:
     from .denoise.train import DenoiserConfig
-    from .integrator import STRATEGIES, RenderSettings
-    from .sampler import SAMPLERS
+    from .driver import STRATEGIES, RenderSettings
+    from .scene.builtin import BUILTIN
+    from .tracer.sampler import SAMPLERS
 
     parser = argparse.ArgumentParser(prog="mcnn-render", description="quasi-Monte Carlo path tracer")
     sub = parser.add_subparsers(dest="command", required=True)
     r = sub.add_parser("render", help="render a scene to EXR + PNG + JSON")
     r.set_defaults(func=cmd_render)
-    r.add_argument("--scene", default="cornell-box", help="cornell-box, occluded, furnace, or a .json file")
+    r.add_argument("--scene", default="cornell-box", help=f"{', '.join(BUILTIN)}, or a scene .json file")
     add_default_argument(r, "--spp", RenderSettings, help="samples per pixel")
     add_default_argument(r, "--width", RenderSettings)
     add_default_argument(r, "--height", RenderSettings)
@@ -69,8 +71,9 @@ def build_parser() -> argparse.ArgumentParser:
         default="none",
         choices=("none", *GUIDES),
         help="path guiding, trained in iterations of 1, 2, 4, ... passes, the last (at least half "
-        "the passes or time) frozen: q-learning (Dahm & Keller, rendering/guiding.py) or sd-tree "
-        "(Mueller et al.'s practical path guiding, rendering/sdtree.py; compiled core only)",
+        "the passes or time) frozen: q-learning (Dahm & Keller, rendering/guiding/qlearning.py) or "
+        "sd-tree (Mueller et al.'s practical path guiding, rendering/guiding/sdtree.py; compiled core "
+        "only); each guide's options are the --guide-* flags that name it",
     )
     _guide_arguments(r)
     r.add_argument(
@@ -210,47 +213,48 @@ def _data_spec(args, name="train", views=None, clean_spp=None, input_spp=None):
 
 
 def _guide_arguments(p) -> None:
-    p.add_argument(
-        "--guide-cell-size",
-        type=float,
-        default=None,
-        help="q-learning: hash-grid cell size (default: the scene extent / 8)",
-    )
-    from .guiding import QGuide
-    from .sdtree import SDTreeGuide
-
-    add_default_argument(
-        p,
-        "--guide-spatial-threshold",
-        SDTreeGuide,
-        "spatial_threshold",
-        help="sd-tree: a leaf is halved above this many x sqrt(passes) records",
-    )
-    add_default_argument(
-        p, "--guide-rho", SDTreeGuide, "rho", help="sd-tree: energy share above which a quadrant splits"
-    )
-
-    add_default_argument(p, "--guide-beta", QGuide, "beta", help="share of directions the guide draws")
-    add_default_argument(p, "--guide-rows", QGuide, "rows", help="patch rows of each hemisphere")
-    add_default_argument(p, "--guide-cols", QGuide, "cols", help="patch columns of each hemisphere")
-    p.add_argument(
-        "--guide-alpha",
-        type=float,
-        default=None,
-        help="constant learning rate (default: 1 / (1 + visits), the running mean)",
-    )
+    """One ``--guide-NAME`` flag per field of every guide's options dataclass
+    (``rendering.guiding.GUIDE_OPTIONS``); a field several guides have is one flag whose
+    help names each guide's own default (left out, each guide keeps its own)."""
+    owners: dict = {}
+    for method, cls in GUIDE_OPTIONS.items():
+        for f in dataclasses.fields(cls):
+            owners.setdefault(f.name, []).append((method, f))
+    for name, fields in owners.items():
+        flag = "--guide-" + name.replace("_", "-")
+        kind = type(next((f.default for _, f in fields if f.default is not None), 0.0))
+        defaults = ", ".join(f"{m} {f.default}" for m, f in fields)
+        helps = fields[0][1].metadata["help"]
+        who = "/".join(m for m, _ in fields)
+        if kind is bool:
+            p.add_argument(
+                flag,
+                action=argparse.BooleanOptionalAction,
+                default=None,
+                help=f"{who}: {helps} (default: {defaults})",
+            )
+        else:
+            p.add_argument(flag, type=kind, default=None, help=f"{who}: {helps} (default: {defaults})")
 
 
-def _guide_options(args) -> dict:
-    return {
-        "cell_size": args.guide_cell_size,
-        "beta": args.guide_beta,
-        "rows": args.guide_rows,
-        "cols": args.guide_cols,
-        "constant_alpha": args.guide_alpha,
-        "spatial_threshold": args.guide_spatial_threshold,
-        "rho": args.guide_rho,
+def _guide_options(args, method: str, strict: bool = True) -> dict:
+    """The ``--guide-*`` values given for ``method`` (the rest keep the guide's defaults);
+    ``strict``: a flag given that ``method`` has no option for is an error."""
+    mine = {f.name for f in dataclasses.fields(GUIDE_OPTIONS[method])}
+    given = {
+        name: getattr(args, "guide_" + name)
+        for cls in GUIDE_OPTIONS.values()
+        for name in (f.name for f in dataclasses.fields(cls))
+        if getattr(args, "guide_" + name, None) is not None
     }
+    foreign = sorted(set(given) - mine)
+    if strict and foreign:
+        flags = ", ".join("--guide-" + n.replace("_", "-") for n in foreign)
+        raise ValueError(
+            f"{flags}: not an option of --guiding {method} (its options: "
+            f"{', '.join('--guide-' + n.replace('_', '-') for n in sorted(mine))})"
+        )
+    return {k: v for k, v in given.items() if k in mine}
 
 
 def _check_writable_parent(out: Path) -> None:
@@ -274,25 +278,27 @@ def cmd_render(args) -> int:
         return _render(args, world)
 
 
-def _say_if_compiling(settings, world) -> None:
-    """One line on stderr before a first run compiles the tracer kernel (a minute or two)."""
-    from .integrator import resolve_core
+def _say_if_compiling(settings, world, guide=None) -> None:
+    """One line on stderr before a first run compiles the tracer's path loop for this guide."""
+    from .driver import resolve_core
 
-    if world.is_main and resolve_core(settings, None) == "numba":
-        from .kernel import will_compile
+    if world.is_main and resolve_core(settings, guide) == "numba":
+        from .guiding.guide import GUIDE_NONE
+        from .tracer.pathtracer_numba import will_compile
 
-        if will_compile():
+        if will_compile(GUIDE_NONE if guide is None else guide.kind):
+            what = "the tracer's path loop" + ("" if guide is None else f" for {guide.method}")
             print(
-                "mcnn-render: compiling the tracer kernel (numba, once per installation: about 1-2 "
-                "minutes on 2 cores; later runs load it from the cache)",
+                f"mcnn-render: compiling {what} (numba, once per installation: about 20-30 s on 2 cores; "
+                "later runs load it from the cache)",
                 file=sys.stderr,
                 flush=True,
             )
 
 
 def _render(args, world) -> int:
-    from .film import write_exr, write_png
-    from .integrator import RenderSettings, render, train_guide
+    from .driver import RenderSettings, render, train_guide
+    from .image import write_exr, write_png
 
     settings = RenderSettings(
         width=args.width,
@@ -311,18 +317,20 @@ def _render(args, world) -> int:
         raise ValueError(f"--out {out}: expected a .exr file name")
     _check_writable_parent(out)  # before the render, not after it
     scene = _scene(args.scene)
-    _say_if_compiling(settings, world)
     guide, training = None, None
     if args.guide_training_spp < 0:
         raise ValueError(f"--guide-training-spp {args.guide_training_spp}: must be >= 0")
     if args.guiding != "none":
-        guide = make_guide(args.guiding, scene, _guide_options(args))
+        guide = make_guide(args.guiding, scene, _guide_options(args, args.guiding))
+        _say_if_compiling(settings, world, guide)
         if args.guide_training_spp:
             training = train_guide(
                 scene, settings, guide, args.guide_training_spp, not args.no_progress, world=world
             )
     elif args.guide_training_spp:
         raise ValueError("--guide-training-spp needs --guiding q-learning or sd-tree")
+    else:
+        _say_if_compiling(settings, world)
     budget = args.time_budget
     if budget is not None:
         if not (budget > 0 and budget < float("inf")):
@@ -386,7 +394,13 @@ def cmd_bench_convergence(args) -> int:
 def cmd_bench_guiding(args) -> int:
     from .bench.guiding import guiding_benchmark
 
-    options = {k: v for k, v in _guide_options(args).items() if v is not None}
+    methods = [m for m in args.methods.split(",") if m]
+    for m in methods:
+        if m not in GUIDES:
+            raise ValueError(
+                f"--methods {args.methods}: {m!r} is not a guide (expected some of {', '.join(GUIDES)})"
+            )
+    options = {m: _guide_options(args, m, strict=False) for m in methods}
     result = guiding_benchmark(
         scenes=[s for s in args.scenes.split(",") if s],
         size=args.size,
@@ -396,7 +410,7 @@ def cmd_bench_guiding(args) -> int:
         progress=not args.no_progress,
         guide_options=options,
         command=args.command_line,
-        methods=[m for m in args.methods.split(",") if m],
+        methods=methods,
     )
     print(json.dumps(result["summary"], indent=1))
     print(f"wrote {args.out}/guiding.{{json,csv,png}} and {args.out}/guiding_images.png")
@@ -405,7 +419,7 @@ def cmd_bench_guiding(args) -> int:
 
 def cmd_denoise(args) -> int:
     from .denoise.export import OnnxDenoiser
-    from .film import read_exr, write_exr, write_png
+    from .image import read_exr, write_exr, write_png
 
     out = Path(args.out)
     if out.suffix.lower() != ".exr":
@@ -470,7 +484,7 @@ def cmd_train_denoiser(args) -> int:
 
 
 def cmd_bench_denoise(args) -> int:
-    from .denoise.bench import denoise_benchmark
+    from .bench.denoise import denoise_benchmark
     from .denoise.train import DenoiserConfig
 
     result = denoise_benchmark(

@@ -16,7 +16,7 @@ from rendering.denoise.train import (
     train_denoiser,
     training_batch,
 )
-from rendering.film import read_exr, rel_mse, write_exr
+from rendering.image import read_exr, rel_mse, write_exr
 
 
 def _images(h, w, seed=0, scale=3.0):

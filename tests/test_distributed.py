@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from mcnn.distributed import DistributedError, World, check_same, process_group, spawn
-from rendering.film import read_exr
+from rendering.image import read_exr
 
 TRAIN = [
     "--dataset",

@@ -18,9 +18,10 @@ from mcnn.data import DatasetError, read_idx
 from mcnn.export import OnnxClassifier, export_onnx
 from mcnn.layers import PathMLP
 from mcnn.train import read_checkpoint, save_checkpoint
-from rendering.film import read_exr, write_exr
-from rendering.scene import SceneError, scene_from_dict
-from rendering.scenes import CORNELL_BOX
+from rendering.image import read_exr, write_exr
+from rendering.scene.builtin import CORNELL_BOX
+from rendering.scene.description import SceneError, scene_from_dict
+from rendering.scene.packed import pack
 
 FUZZ = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 
@@ -136,7 +137,7 @@ def test_corrupt_scene_json(path, value):
         scene = scene_from_dict(d)
     except SceneError:
         return
-    packed = scene.pack(torch.float64)
+    packed = pack(scene).tensors
     assert all(
         torch.isfinite(t).all() for t in packed.values() if torch.is_tensor(t) and t.is_floating_point()
     )

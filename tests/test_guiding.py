@@ -4,10 +4,10 @@ import pytest
 import torch
 from scipy import stats
 
-from rendering.film import rel_mse
-from rendering.guiding import QGuide, hemisphere_to_square, square_to_hemisphere
-from rendering.integrator import RenderSettings, render
-from rendering.scenes import builtin_scene
+from rendering.driver import RenderSettings, render
+from rendering.guiding.qlearning import QGuide, hemisphere_to_square, square_to_hemisphere
+from rendering.image import rel_mse
+from rendering.scene.builtin import builtin_scene
 
 
 def _trained_guide(spp=16, **kw):

@@ -7,15 +7,17 @@ import numpy as np
 import pytest
 import torch
 
-from mcnn.qmc import SALT_ROULETTE, uniform_from_hash
-from rendering.bvh import build_bvh, primitive_boxes
-from rendering.geometry import intersect, prepare
-from rendering.integrator import RenderSettings, render, train_guide
-from rendering.kernel import compiled_scene, nearest_hits
-from rendering.sampler import IndependentSampler, SobolSampler
-from rendering.sampler_kernel import GOLDEN, INV_2_32, TABLES, _combine, _dimension_set
-from rendering.scene import scene_from_dict
-from rendering.scenes import CORNELL_BOX, builtin_scene
+from mcnn.qmc import uniform_from_hash
+from rendering.driver import RenderSettings, render, train_guide
+from rendering.salts import SALT_ROULETTE
+from rendering.scene.builtin import CORNELL_BOX, builtin_scene
+from rendering.scene.bvh import build_bvh, primitive_boxes
+from rendering.scene.description import scene_from_dict
+from rendering.scene.packed import pack
+from rendering.tracer.intersect import intersect
+from rendering.tracer.intersect_numba import nearest_hits
+from rendering.tracer.sampler import IndependentSampler, SobolSampler
+from rendering.tracer.sampler_numba import GOLDEN, INV_2_32, TABLES, dimension_set, hash_combine
 
 
 def sphere_scene() -> dict:
@@ -37,22 +39,22 @@ def test_compiled_samples_are_the_torch_samplers_bit_for_bit(sampler_code, sampl
             expected = sampler(seed).get(pixel, sample, dim_set, 4).numpy()
             got = np.array(
                 [
-                    _dimension_set(sampler_code, seed, int(p), int(s), dim_set, 4, TABLES)
+                    dimension_set(sampler_code, seed, int(p), int(s), dim_set, 4, TABLES)
                     for p, s in zip(pixel, sample)
                 ]
             )
             assert np.array_equal(got, expected)
-            two = _dimension_set(sampler_code, seed, int(pixel[0]), int(sample[0]), dim_set, 2, TABLES)
+            two = dimension_set(sampler_code, seed, int(pixel[0]), int(sample[0]), dim_set, 2, TABLES)
             assert two[:2] == tuple(expected[0, :2])
         # Russian roulette's hashed number: uniform_from_hash(seed, pixel, sample, SALT, depth)
         h = GOLDEN
         for key in (seed, int(pixel[0]), int(sample[0]), SALT_ROULETTE, 3):
-            h = _combine(h, key)
+            h = hash_combine(h, key)
         assert h * INV_2_32 == float(uniform_from_hash(seed, pixel[0], sample[0], SALT_ROULETTE, 3))
 
 
 def test_bvh_holds_every_primitive_once_inside_its_leaf_boxes():
-    packed = prepare(builtin_scene("boxes"))
+    packed = pack(builtin_scene("boxes")).tensors
     bvh = build_bvh(packed)
     lo, hi = primitive_boxes(packed)
     assert sorted(bvh.order.tolist()) == list(range(606))
@@ -65,8 +67,8 @@ def test_bvh_holds_every_primitive_once_inside_its_leaf_boxes():
 @pytest.mark.parametrize("name", ["boxes", "sphere"])
 def test_bvh_nearest_hits_match_brute_force(name):
     scene = builtin_scene("boxes") if name == "boxes" else scene_from_dict(sphere_scene())
-    packed = prepare(scene)
-    compiled = compiled_scene(scene, packed)
+    packed_scene = pack(scene)
+    packed, compiled = packed_scene.tensors, packed_scene.compiled
     g = torch.Generator().manual_seed(0)
     o = (torch.rand(20000, 3, generator=g, dtype=torch.float64) * 1.9 - 0.95) * torch.tensor([1.0, 1.0, 1.0])
     d = torch.randn(20000, 3, generator=g, dtype=torch.float64)
@@ -108,7 +110,7 @@ def test_a_frozen_guide_gives_the_same_image_on_both_cores(strategy):
     are QGuide's: with the same frozen guide both cores trace the same paths."""
     import copy
 
-    from rendering.guiding import QGuide
+    from rendering.guiding.qlearning import QGuide
 
     scene = builtin_scene("cornell-box")
     guide = QGuide.for_scene(scene)
@@ -124,7 +126,7 @@ def test_a_frozen_guide_gives_the_same_image_on_both_cores(strategy):
 
 
 def test_a_guide_learns_on_the_compiled_core():
-    from rendering.guiding import QGuide
+    from rendering.guiding.qlearning import QGuide
 
     scene = builtin_scene("cornell-box")
     learnt = {}

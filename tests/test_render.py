@@ -6,13 +6,13 @@ import pytest
 import torch
 from scipy import stats
 
-from rendering.directions import cosine_hemisphere_pdf, sample_cosine_hemisphere
-from rendering.film import read_exr, rel_mse, write_exr, write_png
-from rendering.geometry import intersect
-from rendering.integrator import RenderSettings, render
-from rendering.sampler import IndependentSampler, SobolSampler
-from rendering.scene import SceneError, scene_from_dict
-from rendering.scenes import CORNELL_BOX, FURNACE, builtin_scene
+from rendering.driver import RenderSettings, render
+from rendering.image import read_exr, rel_mse, write_exr, write_png
+from rendering.scene.builtin import CORNELL_BOX, FURNACE, builtin_scene
+from rendering.scene.description import SceneError, scene_from_dict
+from rendering.tracer.directions import cosine_hemisphere_pdf, sample_cosine_hemisphere
+from rendering.tracer.intersect import intersect
+from rendering.tracer.sampler import IndependentSampler, SobolSampler
 
 
 @pytest.mark.parametrize("strategy", ["mis", "nee", "bsdf"])
@@ -135,9 +135,9 @@ def test_occluded_scene_mostly_zero_contribution():
 
 
 def _packed(scene):
-    from rendering.geometry import prepare
+    from rendering.scene.packed import pack
 
-    return prepare(scene)
+    return pack(scene).tensors
 
 
 def test_edges_corners_and_grazing_rays():
@@ -285,7 +285,7 @@ def test_exr_png_and_cli(tmp_path, capsys):
 
 
 def test_sobol_points_match_torch_sobol_engine():
-    from rendering.sampler import sobol_int32
+    from rendering.tracer.sampler import sobol_int32
 
     ref = torch.quasirandom.SobolEngine(4, scramble=False).draw(1024, dtype=torch.float64)
     mine = torch.stack([sobol_int32(torch.arange(1024), d).double() / 2**32 for d in range(4)], 1)
@@ -377,7 +377,7 @@ def test_scene_files_with_typos_or_that_are_not_files(tmp_path):
     d["materials"]["white"]["reflectence"] = [1, 1, 1]
     with pytest.raises(SceneError, match="unknown key.s. reflectence"):
         scene_from_dict(d)
-    from rendering.scene import load_scene
+    from rendering.scene.description import load_scene
 
     with pytest.raises(SceneError, match="not a file"):
         load_scene(tmp_path)
@@ -447,7 +447,7 @@ def test_a_rotated_scene_renders_the_same_image():
 def test_guiding_scenes_are_lit_only_indirectly():
     """uplight: the light faces the ceiling over a plate; door: the light is in the side room,
     on its ceiling, so the camera never sees it (no pixel is as bright as the emitter)."""
-    from rendering.scenes import builtin_scene
+    from rendering.scene.builtin import builtin_scene
 
     for name, normal in (("uplight", (0.0, 1.0, 0.0)), ("door", (0.0, -1.0, 0.0))):
         scene = builtin_scene(name)
@@ -496,7 +496,7 @@ def _iteration(samples: torch.Tensor) -> dict:
 
 
 def test_iterations_are_combined_by_inverse_variance_from_the_other_pixels():
-    from rendering.integrator import _combine
+    from rendering.driver import _combine
 
     g = torch.Generator().manual_seed(0)
     pixels = 50

@@ -8,12 +8,12 @@ import pytest
 import torch
 from scipy import stats
 
-from rendering.film import rel_mse
-from rendering.guide import make_guide
-from rendering.integrator import RenderSettings, render, train_guide
-from rendering.scenes import builtin_scene
-from rendering.sdtree import SDTreeGuide
-from rendering.sdtree_kernel import direction_to_square, square_to_direction
+from rendering.driver import RenderSettings, render, train_guide
+from rendering.guiding.guide import make_guide
+from rendering.guiding.sdtree import SDTreeGuide
+from rendering.guiding.sdtree_numba import direction_to_square, square_to_direction
+from rendering.image import rel_mse
+from rendering.scene.builtin import builtin_scene
 
 CORNELL = builtin_scene("cornell-box")
 
@@ -174,8 +174,10 @@ def test_bad_sd_tree_parameters(kw, match):
 
 
 def test_sd_tree_refuses_the_torch_core_and_make_guide_refuses_unknown_methods():
-    guide = make_guide("sd-tree", CORNELL, {"cell_size": 0.3, "spatial_threshold": 100, "rows": None})
-    assert isinstance(guide, SDTreeGuide) and guide.spatial_threshold == 100
+    guide = make_guide("sd-tree", CORNELL, {"spatial_threshold": 100, "rows": None})
+    assert isinstance(guide, SDTreeGuide) and guide.spatial_threshold == 100 and guide.beta == 0.3
+    with pytest.raises(ValueError, match="sd-tree has no option cell_size, rows"):
+        make_guide("sd-tree", CORNELL, {"cell_size": 0.3, "rows": 4})
     with pytest.raises(ValueError, match="compiled core"):
         render(CORNELL, RenderSettings(width=2, height=2, spp=1, core="torch"), guide=guide)
     with pytest.raises(ValueError, match="q-learning, sd-tree"):

@@ -9,9 +9,9 @@ from pathlib import Path
 from mcnn.bench.common import loglog_slope, machine_info, pyplot
 from mcnn.files import atomic_save_figure, atomic_write_json
 
-from ..film import rel_mse, rmse
-from ..integrator import RenderSettings, render
-from ..scenes import builtin_scene
+from ..driver import RenderSettings, render
+from ..image import rel_mse, rmse
+from ..scene.builtin import builtin_scene
 from .reference import check_benchmark_args, reference_image
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -10,10 +11,11 @@ import numpy as np
 from mcnn.bench.common import machine_info, pyplot
 from mcnn.files import atomic_save_figure, atomic_write_csv, atomic_write_json
 
-from ..film import rel_mse, rmse, srgb
-from ..guide import GUIDES, make_guide
-from ..integrator import RenderSettings, render
-from ..scenes import builtin_scene
+from ..driver import RenderSettings, render
+from ..guiding.guide import GUIDES, make_guide
+from ..guiding.guide import guide_options as guide_options_of
+from ..image import rel_mse, rmse, srgb
+from ..scene.builtin import builtin_scene
 from .reference import check_benchmark_args, reference_image
 
 
@@ -40,7 +42,7 @@ def guiding_benchmark(
     out_dir="benchmarks",
     progress: bool = True,
     command: str = "",
-    guide_options: dict | None = None,
+    guide_options: dict | None = None,  # method -> its options (dataclass or dict of fields)
     methods=GUIDES,
 ) -> dict:
     """Equal-spp and equal-time RMSE of each guide (``methods``) against unguided MIS
@@ -55,7 +57,8 @@ def guiding_benchmark(
     for method in methods:
         if method not in GUIDES:
             raise ValueError(f"methods={list(methods)}: {method!r} is not one of {', '.join(GUIDES)}")
-    guide_options = dict(guide_options or {})
+    # each guide's options dataclass (its own defaults where ``guide_options[method]`` is silent)
+    options = {m: guide_options_of(m, (guide_options or {}).get(m)) for m in methods}
     rows, images, refs = [], {}, {}
     for scene_name in scenes:
         ref = reference_image(scene_name, size, reference_spp, progress)
@@ -63,7 +66,7 @@ def guiding_benchmark(
         scene = builtin_scene(scene_name)
         for method in ("mis", *methods):
             for spp in spps:
-                guide = None if method == "mis" else make_guide(method, scene, guide_options)
+                guide = None if method == "mis" else make_guide(method, scene, options[method])
                 r = render(scene, RenderSettings(width=size, height=size, spp=spp, seed=1), guide=guide)
                 img = r.image.float().numpy()
                 images[(scene_name, method, spp)] = img
@@ -114,7 +117,7 @@ def guiding_benchmark(
         "reference_spp": reference_spp,
         "reference": "MIS path tracing, independent sampler, seed 12345",
         "methods": ["mis", *methods],
-        "guide": {k: v for k, v in guide_options.items() if v is not None},
+        "guide": {m: dataclasses.asdict(o) for m, o in options.items()},
         "machine": machine_info(),
         "summary": summary,
         "rows": rows,

@@ -8,9 +8,9 @@ import numpy as np
 
 from mcnn.files import cache_dir
 
-from ..film import read_exr, write_exr
-from ..integrator import RenderSettings, render
-from ..scenes import builtin_scene
+from ..driver import RenderSettings, render
+from ..image import read_exr, write_exr
+from ..scene.builtin import builtin_scene
 
 
 def reference_image(

@@ -29,11 +29,11 @@ import numpy as np
 
 from mcnn.bench.common import loglog_slope
 
-from ..film import rmse
-from ..guiding import QGuide
-from ..integrator import RenderSettings, render, train_guide
-from ..kernel import compile_seconds
-from ..scenes import builtin_scene
+from ..driver import RenderSettings, render, train_guide
+from ..guiding.qlearning import QGuide
+from ..image import rmse
+from ..scene.builtin import builtin_scene
+from ..tracer.pathtracer_numba import compile_seconds
 from . import mitsuba_peer
 from .reference import reference_image
 

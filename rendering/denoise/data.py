@@ -31,9 +31,9 @@ from tqdm.auto import tqdm
 
 from mcnn.files import atomic_open, cache_dir
 
-from ..integrator import RenderSettings, render
-from ..scene import scene_from_dict
-from ..scenes import BUILTIN, LIGHT_RADIANCE
+from ..driver import RenderSettings, render
+from ..scene.builtin import BUILTIN, LIGHT_RADIANCE
+from ..scene.description import scene_from_dict
 
 # the built-in scenes views are drawn from (the Cornell box twice: the scene users render most)
 SCENES = ("cornell-box", "cornell-box", "occluded", "uplight", "door", "boxes")

@@ -37,10 +37,12 @@ from torch import nn
 
 from mcnn.layers import EdgeLinear, PathLinear, dense_weight_of
 from mcnn.paths import generate_paths
-from mcnn.qmc import SALT_DENOISER_LAYER, derive_seed
+from mcnn.qmc import derive_seed
 from mcnn.quantize import QuantizedLinear
 from mcnn.sampling import sample_layer
 from mcnn.topology import edges_from_paths
+
+from ..salts import SALT_DENOISER_LAYER
 
 DEMODULATE_EPS = 0.01  # radiance / (albedo + eps) is filtered, then multiplied back
 MAX_RADIANCE = 1e6  # inputs are clamped here before log(1 + x)

@@ -5,8 +5,8 @@ Conventions follow Mitsuba 3: a ``rectangle`` is the square [-1, 1]^2 in the xy-
 (normal +z) mapped by a row-major 4x4 ``to_world``; a ``cube`` is [-1, 1]^3 mapped the
 same way; an emitter emits on the side its normal points to. Normals transform by the
 inverse transpose of the linear part, so reflections keep them pointing the intended
-way. ``Scene.pack()`` flattens everything into tensors for the integrator: boxes become
-their six faces, so a scene is quads + spheres.
+way. ``rendering.scene.packed.pack`` flattens a scene into the arrays the tracer reads:
+boxes become their six faces, so a packed scene is quads + spheres.
 
 Scenes load from JSON (``scene_from_dict`` / ``load_scene``) and are validated where
 the value enters: a degenerate shape, a non-finite number, a reflectance outside
@@ -206,41 +206,6 @@ class Scene:
                 raise SceneError("emissive spheres are not supported; use an emissive rectangle")
         if not self.quads and not self.spheres:
             raise SceneError(f"scene {self.name!r} has no shapes")
-
-    def pack(self, dtype=torch.float32) -> dict:
-        """Tensors for the integrator: quads (Q, ...), spheres (S, ...), per-shape materials.
-
-        Positions are given relative to ``center()`` (``origin_offset``, subtracted in
-        float64): radiance does not change under translation, and a scene far from the
-        origin keeps the precision of one at it.
-        ``scale`` is half the box's largest side, the length ray offsets follow.
-        """
-        names = list(self.materials)
-        mat = {n: i for i, n in enumerate(names)}
-        center = self.center()
-        t = lambda rows, width: torch.tensor(rows, dtype=torch.float64).reshape(-1, width).to(dtype)  # noqa: E731
-
-        def shifted(points):
-            return (torch.tensor(points, dtype=torch.float64).reshape(-1, 3) - center).to(dtype)
-
-        return {
-            "quad_p0": shifted([q.p0 for q in self.quads]),
-            "quad_u": t([q.u for q in self.quads], 3),
-            "quad_v": t([q.v for q in self.quads], 3),
-            "quad_n": t([q.normal for q in self.quads], 3),
-            "quad_area": t([q.area for q in self.quads], 1).flatten(),
-            "quad_material": torch.tensor([mat[q.material] for q in self.quads], dtype=torch.int64),
-            "sphere_center": shifted([s.center for s in self.spheres]),
-            "sphere_radius": t([s.radius for s in self.spheres], 1).flatten(),
-            "sphere_material": torch.tensor([mat[s.material] for s in self.spheres], dtype=torch.int64),
-            "reflectance": t([self.materials[n].reflectance for n in names], 3),
-            "emission": t([self.materials[n].emission for n in names], 3),
-            "emitters": torch.tensor(
-                [i for i, q in enumerate(self.quads) if self.materials[q.material].emits], dtype=torch.int64
-            ),
-            "scale": self.extent(),
-            "origin_offset": center,
-        }
 
     def bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(lo, hi) float64 corners of the axis-aligned box around all shapes."""

@@ -5,7 +5,7 @@ Simulation", EGSR 2017; their code: Tom94/practical-path-guiding).
 Six binary trees over the scene's bounding cube, one per normal class (the dominant
 axis and sign of the shading normal, so a floor and the ceiling above it never share a
 leaf), split at midpoints, axes x, y, z in turn; every leaf holds a quadtree over the
-sphere of directions (``rendering.sdtree_kernel``). Rendering runs in iterations
+sphere of directions (``rendering.guiding.sdtree_numba``). Rendering runs in iterations
 (``integrator.render``): iteration k traces 1, 1, 2, 4, ... passes while sampling from
 the trees built after iteration k - 1 and recording, at every path vertex x with
 sampled direction w (mixture pdf p), the estimate L(x, w) of the radiance arriving
@@ -41,16 +41,18 @@ recording makes training iterations slower), see the README for the figures.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import torch
 from numba import njit
 
-from . import sdtree_kernel as sk
+from . import sdtree_numba as sk
+from .guide import GUIDE_SD_TREE, SDTreeOptions
 
-KIND = 2  # the compiled core's code for this guide (rendering.kernel.GUIDE_CODES)
 MAX_LEAVES = 1 << 16
+_warm = False  # warm_up ran in this process
 
 
 @njit(cache=True, error_model="numpy")
@@ -181,7 +183,7 @@ class SDTreeGuide:
     does not find.
     """
 
-    kind = KIND
+    kind = GUIDE_SD_TREE  # the compiled core's specialisation for this guide
     method = "sd-tree"
 
     def __init__(
@@ -209,6 +211,15 @@ class SDTreeGuide:
         if not (math.isfinite(min_gain) and min_gain > 0):
             raise ValueError(f"min_gain={min_gain}: must be a finite number > 0 (1: guide wherever it helps)")
         self.min_gain = float(min_gain)
+        self.options = SDTreeOptions(
+            beta=beta,
+            spatial_threshold=spatial_threshold,
+            rho=rho,
+            max_depth=int(max_depth),
+            product=bool(product),
+            direct=bool(direct),
+            min_gain=self.min_gain,
+        )
         self.box = np.concatenate([lo, hi])
         self.beta, self.spatial_threshold, self.rho, self.max_depth = (
             beta,
@@ -238,24 +249,45 @@ class SDTreeGuide:
         mid = (lo + hi) / 2
         return cls((mid - side / 2, mid + side / 2), **kw)
 
+    @classmethod
+    def from_options(cls, scene, options) -> SDTreeGuide:
+        """The guide of an ``SDTreeOptions`` for ``scene`` (``make_guide``)."""
+        return cls.for_scene(scene, **dataclasses.asdict(options))
+
     # -- the compiled core --------------------------------------------------------------
     def tables(self) -> dict:
-        """The arrays ``rendering.kernel`` samples from (fixed until the next ``build``)."""
+        """The arrays the compiled core (``rendering.tracer.pathtracer_numba``) samples from,
+        fixed until the next ``build``. ``sd``: (s_child, s_axis, s_dtree, box, d_child,
+        d_energy, d_start, d_beta, product, direct), ``sdtree_numba``'s layout."""
         return {
-            "kind": KIND,
+            "kind": self.kind,
             "learning": self.learning,
-            "beta": self.beta,
-            "s_child": self.s_child,
-            "s_axis": self.s_axis,
-            "s_dtree": self.s_dtree,
-            "box": self.box,
-            "d_child": self.d_child,
-            "d_energy": self.d_energy,
-            "d_start": self.d_start,
-            "d_beta": self.d_beta,
-            "product": self.product,
-            "direct": self.direct,
+            "sd": (
+                self.s_child,
+                self.s_axis,
+                self.s_dtree,
+                self.box,
+                self.d_child,
+                self.d_energy,
+                self.d_start,
+                np.asarray(self.d_beta, dtype=np.float64),
+                bool(self.product),
+                bool(self.direct),
+            ),
         }
+
+    def warm_up(self) -> None:
+        """Compile (or load from numba's cache) what ``record`` and ``build`` call, once per
+        process, so that a render's clock and time budget never pay for it: a throwaway
+        guide records one segment and builds twice."""
+        global _warm
+        if _warm:
+            return
+        scratch = SDTreeGuide((self.box[:3], self.box[3:]), product=self.product)
+        scratch.record({"records": (np.zeros(1, dtype=np.int64), np.array([[0.5, 0.5, 1.0, 1.0, 1.0, 1.0]]))})
+        scratch.build(1)
+        scratch.build(1)
+        _warm = True
 
     def record(self, out: dict) -> None:
         """Splat a kernel call's records (trees (N,), (N, 6) u, v, L, cos, p, p_tree per
@@ -351,9 +383,18 @@ class SDTreeGuide:
         points, normals, u = (np.ascontiguousarray(a, np.float64) for a in (points, normals, u))
         w = np.empty((points.shape[0], 3))
         _sample_many(
-            self.s_child, self.s_axis, self.s_dtree, self.box, self.d_child, self.d_energy, self.d_start,
-            points, normals, u, w,
-        )  # fmt: skip
+            self.s_child,
+            self.s_axis,
+            self.s_dtree,
+            self.box,
+            self.d_child,
+            self.d_energy,
+            self.d_start,
+            points,
+            normals,
+            u,
+            w,
+        )
         return w, self.pdf(points, normals, w)
 
     def pdf(self, points: np.ndarray, normals: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -361,9 +402,18 @@ class SDTreeGuide:
         out = np.empty(points.shape[0])
         points, normals, w = (np.ascontiguousarray(a, np.float64) for a in (points, normals, w))
         _pdf_many(
-            self.s_child, self.s_axis, self.s_dtree, self.box, self.d_child, self.d_energy, self.d_start,
-            points, normals, w, out,
-        )  # fmt: skip
+            self.s_child,
+            self.s_axis,
+            self.s_dtree,
+            self.box,
+            self.d_child,
+            self.d_energy,
+            self.d_start,
+            points,
+            normals,
+            w,
+            out,
+        )
         return out
 
     def stats(self) -> dict:
@@ -393,6 +443,7 @@ class SDTreeGuide:
             "rho": self.rho,
             "product": self.product,
             "direct": self.direct,
+            "options": dataclasses.asdict(self.options),
         }
 
 

@@ -37,7 +37,7 @@ def _byte_tables() -> torch.Tensor:
     return tables
 
 
-_TABLES = _byte_tables()
+TABLES = _byte_tables()
 
 
 def sobol_int32(index: torch.Tensor, dim: int) -> torch.Tensor:
@@ -47,7 +47,7 @@ def sobol_int32(index: torch.Tensor, dim: int) -> torch.Tensor:
     digital construction), taken a byte at a time from precomputed tables.
     """
     index = index.to(torch.int64) & ((1 << _SOBOL_BITS) - 1)
-    t = _TABLES[dim]
+    t = TABLES[dim]
     value = t[0][index & 255] ^ t[1][(index >> 8) & 255] ^ t[2][(index >> 16) & 255] ^ t[3][index >> 24]
     return (value << (32 - _SOBOL_BITS)) & MASK32
 

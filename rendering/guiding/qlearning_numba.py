@@ -1,4 +1,4 @@
-"""The Q-guide's lookups for the compiled core: ``rendering.guiding.QGuide``'s cell keys,
+"""The Q-guide's lookups for the compiled core: ``rendering.guiding.qlearning.QGuide``'s cell keys,
 patch maps, sampling and pdf, on scalars, from the tables ``QGuide.tables()`` exports.
 
 Each function is the numba twin of the QGuide method named in its docstring (same

@@ -1,4 +1,4 @@
-"""The SD-tree's lookups on scalars, for the compiled core and for ``rendering.sdtree``.
+"""The SD-tree's lookups on scalars, for the compiled core and for ``rendering.guiding.sdtree``.
 
 An SD-tree (Mueller, Gross & Novak, "Practical Path Guiding for Efficient Light-Transport
 Simulation", EGSR 2017) is a binary tree over space whose every leaf holds a quadtree
@@ -6,7 +6,7 @@ over the sphere of directions. The quadtree lives on the square [0, 1]^2 carried
 sphere by the cylindrical map (cos theta, phi) = (2 u - 1, 2 pi v), which preserves area:
 dw = 4 pi du dv, so a density p on the square is p / (4 pi) per steradian.
 
-Arrays (built by ``rendering.sdtree.SDTreeGuide``):
+Arrays (built by ``rendering.guiding.sdtree.SDTreeGuide``):
 * spatial trees: one per normal class (``normal_class``), rooted at nodes 0..5 of
   ``s_child`` (S, 2) int64 (-1 at leaves), ``s_axis`` (S,), all over the box
   ``box`` (6,) = (lo, hi); a node halves its box at the midpoint of its axis; leaf node

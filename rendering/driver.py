@@ -1,8 +1,8 @@
 """Rendering: the settings, the core a render runs on, and the driver of both cores.
 
-``render`` traces passes over all pixels on the compiled core (``rendering.kernel``) or
-the torch core (``rendering.wavefront.trace``, the reference; both implement the same
-estimator, described there), trains a learning guide (``rendering.guide``) in
+``render`` traces passes over all pixels on the compiled core (``rendering.tracer.pathtracer_numba``) or
+the torch core (``rendering.tracer.pathtracer.trace``, the reference; both implement the same
+estimator, described there), trains a learning guide (``rendering.guiding.guide``) in
 iterations and combines them, spends a time budget, and splits the passes across ranks.
 """
 
@@ -17,11 +17,13 @@ import torch
 from tqdm.auto import tqdm
 
 from mcnn.distributed import World, current_world
-from mcnn.qmc import SALT_GUIDE_TRAINING, derive_seed
+from mcnn.qmc import derive_seed
 
-from .geometry import prepare
-from .sampler import make_sampler
-from .wavefront import camera_rays, trace  # noqa: F401  (the torch core, importable from here too)
+from .guiding.guide import GUIDE_Q_LEARNING, GUIDE_SD_TREE
+from .salts import SALT_GUIDE_TRAINING
+from .scene.packed import PackedScene, pack
+from .tracer.pathtracer import trace
+from .tracer.sampler import make_sampler
 
 STRATEGIES = ("mis", "nee", "bsdf")
 CORES = ("auto", "numba", "torch")
@@ -40,7 +42,7 @@ def numba_available() -> bool:
 
 def resolve_core(settings, guide) -> str:
     """The core a render runs on: numba when it is installed (``auto``), else torch."""
-    sd_tree = guide is not None and getattr(guide, "kind", 1) == 2
+    sd_tree = guide is not None and guide.kind == GUIDE_SD_TREE
     if settings.core == "torch" or (settings.core == "auto" and not numba_available()):
         if sd_tree:
             raise ValueError(
@@ -65,7 +67,7 @@ class RenderSettings:
     sampler: str = "sobol"  # "sobol" or "independent"
     seed: int = 0
     wavefront: int = 1 << 17  # camera paths traced together (bounds memory)
-    core: str = "auto"  # "numba" (compiled, rendering.kernel), "torch" (trace), "auto": numba if installed
+    core: str = "auto"  # "numba" (compiled, tracer.pathtracer_numba), "torch" (tracer.pathtracer), "auto"
 
     def __post_init__(self):
         for name in ("width", "height", "spp", "wavefront"):
@@ -122,44 +124,41 @@ def render(
     first, per camera path), ``iterations`` (passes, seconds and weight of each).
     """
     world = world or current_world()
-    packed = prepare(scene)
-    core = resolve_core(settings, guide)
-    compiled = None
-    if core == "numba":
+    run = _Run(pack(scene), resolve_core(settings, guide), settings, guide, world)
+    if run.core == "numba":
         import numba
 
-        from .kernel import compiled_scene, warm_up
+        from .tracer.pathtracer_numba import warm_up
 
-        compiled = compiled_scene(scene, packed)
         numba.set_num_threads(min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))
-        warm_up(compiled, settings)  # the JIT's first call is reported apart (stats["compile_seconds"])
-    sampler = make_sampler(settings.sampler, settings.seed)
+        # the JIT's first calls are reported apart (stats["compile_seconds"]): the path loop of
+        # this guide's kind, and what the guide's record / build call
+        warm_up(run.packed.compiled, settings, None if guide is None else guide.tables())
+        if guide is not None:
+            guide.warm_up()
     pixels = settings.width * settings.height
     albedo = torch.zeros(pixels, 3, dtype=torch.float64)
     normal = torch.zeros(pixels, 3, dtype=torch.float64)
-    t0 = time.perf_counter()
+    run.aovs = (albedo, normal)
+    run.t0 = time.perf_counter()
     trains = guide is not None and guide.learning
-    counts = [0, 0]  # zero-contribution paths, bounce segments
     try:
         with tqdm(
             total=None if time_budget is not None else settings.spp,
             desc="passes",
             disable=not (progress and world.is_main),
-        ) as bar:
-            iterations = _iterations(
-                scene, packed, compiled, sampler, settings, guide, world, time_budget, t0, train_only,
-                (albedo, normal), counts, bar,
-            )  # fmt: skip
+        ) as run.bar:
+            iterations = _iterations(run, time_budget, train_only)
     finally:  # the guide learns again (it was frozen for the final iteration)
         if trains:
             guide.learning = True
     done = sum(it["passes"] for it in iterations)
-    zero, segments = counts
+    zero, segments = run.counts
     if world.active:
         for film in (albedo, normal):
             world.all_reduce(film)
         zero, segments = (int(v) for v in world.all_reduce(torch.tensor([zero, segments], dtype=torch.int64)))
-    seconds = time.perf_counter() - t0
+    seconds = time.perf_counter() - run.t0
     if done == 0:
         raise ValueError(f"time_budget={time_budget}: no pass fits; give at least the time of one pass")
     image, weights = _combine(iterations)
@@ -183,8 +182,8 @@ def render(
         "sampler": settings.sampler,
         "seed": settings.seed,
         "world_size": world.size,
-        "core": core,
-        "compile_seconds": _compile_seconds() if core == "numba" else None,
+        "core": run.core,
+        "compile_seconds": _compile_seconds() if run.core == "numba" else None,
         "iterations": [
             {"passes": it["passes"], "seconds": it["seconds"], "weight": w}
             for it, w in zip(iterations, weights)
@@ -194,24 +193,39 @@ def render(
     return RenderResult(image.reshape(shape), (albedo / done).reshape(shape), normal.reshape(shape), stats)
 
 
-def _iterations(
-    scene, packed, compiled, sampler, settings, guide, world, time_budget, t0, train_only, aovs, counts, bar
-) -> list[dict]:
+@dataclass
+class _Run:
+    """What one render's passes share: the packed scene, the core, settings, guide and ranks;
+    the AOV films, the counters (zero-contribution paths, bounce segments), the clock and
+    the progress bar."""
+
+    packed: PackedScene
+    core: str
+    settings: RenderSettings
+    guide: object
+    world: World
+    aovs: tuple = ()
+    counts: list = dataclasses.field(default_factory=lambda: [0, 0])
+    t0: float = 0.0
+    bar: object = None
+
+
+def _iterations(run: _Run, time_budget: float | None, train_only: bool) -> list[dict]:
     """The render's iterations (one without a learning guide): each one's film sums,
     passes and seconds (the guide's build counted in the next one's)."""
+    guide, settings = run.guide, run.settings
     trains = guide is not None and guide.learning
     iterations, done, k = [], 0, 0
     while True:
-        passes, final = _next_iteration(k, done, settings.spp, time_budget, t0, iterations, trains, world)
+        passes, final = _next_iteration(
+            k, done, settings.spp, time_budget, run.t0, iterations, trains, run.world
+        )
         if train_only:  # 1, 1, 2, 4, ... passes up to spp, every one learning
             passes, final = min(1 << max(k - 1, 0), settings.spp - done), False
         if trains:
             guide.learning = not final
-        film = _trace_passes(
-            scene, packed, compiled, sampler, settings, guide, world, done, passes,
-            time_budget if final else None, t0, aovs, counts, bar,
-        )  # fmt: skip
-        film["seconds"] = time.perf_counter() - t0 - sum(it["seconds"] for it in iterations)
+        film = _trace_passes(run, done, passes, time_budget if final else None)
+        film["seconds"] = time.perf_counter() - run.t0 - sum(it["seconds"] for it in iterations)
         iterations.append(film)
         done += film["passes"]
         if final:
@@ -244,37 +258,24 @@ def _next_iteration(k, done, spp, time_budget, t0, iterations, trains, world) ->
     return n, False
 
 
-def _trace_passes(
-    scene,
-    packed,
-    compiled,
-    sampler,
-    settings,
-    guide,
-    world,
-    first,
-    passes,
-    time_budget,
-    t0,
-    aovs,
-    counts,
-    bar,
-) -> dict:
+def _trace_passes(run: _Run, first: int, passes, time_budget: float | None) -> dict:
     """One iteration: the passes (sample indices) [first, first + passes) of every rank, or
     within ``time_budget`` rounds from ``first`` until it is spent; returns its film sums
     (L (pixels, 3), L2 (pixels,), all-reduced across ranks) and its number of passes."""
+    settings, guide, world = run.settings, run.guide, run.world
+    sampler = make_sampler(settings.sampler, settings.seed)
     pixels = settings.width * settings.height
     L = torch.zeros(pixels, 3, dtype=torch.float64)
     L2 = torch.zeros(pixels, dtype=torch.float64)
-    films = (L, L2, *aovs)
+    films = (L, L2, *run.aovs)
     # a wavefront holds whole passes when the image is small, else a slice of one pass
     per_chunk = max(1, settings.wavefront // pixels)
     learning = guide is not None and guide.learning
-    if compiled is not None:  # memory per pixel, not per path: rounds of ~4 M paths (progress, merging),
+    if run.core == "numba":  # memory per pixel, not per path: rounds of ~4 M paths (progress, merging),
         # or of <= 2^15 paths and 8 passes while a Q-guide learns (its records are applied after
         # every call, and Q-learning bootstraps: targets read the Q earlier calls left), or of
         # <= 2^18 paths while an SD-tree records (the records' memory)
-        if learning and guide.kind == 1:
+        if learning and guide.kind == GUIDE_Q_LEARNING:
             per_chunk = min(LEARNING_PASSES_PER_CALL, max(1, LEARNING_PATHS_PER_CALL // pixels))
         elif learning:
             per_chunk = max(1, RECORDING_PATHS_PER_CALL // pixels)
@@ -282,19 +283,19 @@ def _trace_passes(
             per_chunk = max(per_chunk, COMPILED_PATHS_PER_CALL // pixels)
     merging = learning and world.active
     done = 0
-    for ids, round_passes in _rounds(first, passes, per_chunk, world, time_budget, t0):
+    for ids, round_passes in _rounds(first, passes, per_chunk, world, time_budget, run.t0):
         base = guide.snapshot() if merging else None
         for start in range(0, pixels if ids.numel() else 0, settings.wavefront):
             stop = min(start + settings.wavefront, pixels)
-            if compiled is not None:
-                c = _trace_compiled(compiled, settings, start, stop, ids, films, guide)
+            if run.core == "numba":
+                c = _trace_compiled(run.packed.compiled, settings, start, stop, ids, films, guide)
             else:
-                c = _trace_torch(scene, packed, settings, start, stop, ids, sampler, guide, films)
-            counts[0], counts[1] = counts[0] + c[0], counts[1] + c[1]
+                c = _trace_torch(run.packed, settings, start, stop, ids, sampler, guide, films)
+            run.counts[0], run.counts[1] = run.counts[0] + c[0], run.counts[1] + c[1]
         if merging:
             guide.merge(world, base)
         done += round_passes
-        bar.update(round_passes)
+        run.bar.update(round_passes)
     if world.active:
         world.all_reduce(L)
         world.all_reduce(L2)
@@ -372,11 +373,11 @@ def _rounds(first: int, passes, per_chunk: int, world: World, time_budget: float
         k += 1
 
 
-def _trace_torch(scene, packed, settings, start, stop, ids, sampler, guide, films) -> tuple[int, int]:
+def _trace_torch(packed, settings, start, stop, ids, sampler, guide, films) -> tuple[int, int]:
     """Pixels [start, stop) x samples ``ids`` on the torch core (one wavefront), into ``films``."""
     pixel = torch.arange(start, stop).repeat(ids.numel())
     sample = ids.repeat_interleave(stop - start)
-    out = trace(scene, packed, settings, pixel, sample, sampler, guide)
+    out = trace(packed, settings, pixel, sample, sampler, guide)
     out["L2"] = out["L"].mean(1) ** 2
     finite = torch.isfinite(out["L"]).all(1)
     if not finite.all():
@@ -393,7 +394,7 @@ def _trace_torch(scene, packed, settings, start, stop, ids, sampler, guide, film
 def _trace_compiled(compiled, settings, start, stop, ids, films, guide=None) -> tuple[int, int]:
     """Pixels [start, stop) x samples ``ids`` on the compiled core, added into ``films``; a
     learning guide is updated from the call's records afterwards."""
-    from .kernel import trace_pixels
+    from .tracer.pathtracer_numba import trace_pixels
 
     tables = None if guide is None else guide.tables()
     out = trace_pixels(compiled, settings, torch.arange(start, stop).numpy(), ids.numpy(), tables)
@@ -411,7 +412,7 @@ def _trace_compiled(compiled, settings, start, stop, ids, films, guide=None) -> 
 
 
 def _compile_seconds():
-    from .kernel import compile_seconds
+    from .tracer.pathtracer_numba import compile_seconds
 
     return compile_seconds()
 

@@ -1,7 +1,7 @@
 """Ray queries for the compiled core: quad and sphere hits and the BVH walk, in numba.
 
-``_intersect`` is ``rendering.geometry.intersect`` for one ray through the BVH of
-``rendering.bvh`` (float64; the torch core tests quads in float32). Rays are passed as
+``intersect`` is ``rendering.tracer.intersect.intersect`` for one ray through the BVH of
+``rendering.scene.bvh`` (float64; the torch core tests quads in float32). Rays are passed as
 scalars throughout: small arrays passed between compiled functions cost about 40 ns a
 call here (measured), 10x a quad test.
 """
@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -85,12 +85,11 @@ def _sphere_t(spheres, k, ox, oy, oz, dx, dy, dz, t_min, t_max):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _intersect(
-    ox, oy, oz, dx, dy, dz, t_min, t_max, any_hit, bvh_lo, bvh_hi, second, start, count, order,
-    quads, n_quads, spheres, stack,
-):  # fmt: skip
+def intersect(ox, oy, oz, dx, dy, dz, t_min, t_max, any_hit, bvh, quads, n_quads, spheres, stack):
     """(t, primitive) of the nearest hit in (t_min, t_max), or (inf, -1); ``any_hit``: stop at
-    the first hit (shadow rays)."""
+    the first hit (shadow rays). ``bvh``: (lo, hi, second, start, count, order) of
+    ``rendering.scene.bvh.BVH``; ``stack``: int64 scratch of the walk."""
+    bvh_lo, bvh_hi, second, start, count, order = bvh
     best, prim_best = t_max, -1
     if second.shape[0] == 1:  # a flat scene (bvh.FLAT_SCENE): every primitive, in two plain loops
         for q in range(n_quads):
@@ -143,9 +142,41 @@ def _intersect(
 
 
 @njit(cache=True, error_model="numpy")
-def _basis(nx, ny, nz):
-    """Tangents (t, b) with (t, b, n) orthonormal (Duff et al., JCGT 2017), as 6 scalars."""
-    sign = 1.0 if nz >= 0 else -1.0
-    a = -1.0 / (sign + nz)
-    b = nx * ny * a
-    return 1.0 + sign * nx * nx * a, sign * b, -sign * nx, b, sign + ny * ny * a, -ny
+def occluded(ox, oy, oz, dx, dy, dz, t_max, bvh, quads, n_quads, spheres, stack):
+    """Whether something lies on the ray in (0, t_max) (a shadow ray): ``intersect`` with
+    ``any_hit``, as a call rather than inlined (a second inlined copy of the BVH walk in
+    the path loop doubled its compile time and bought ~3 % of speed, measured)."""
+    return intersect(ox, oy, oz, dx, dy, dz, 0.0, t_max, True, bvh, quads, n_quads, spheres, stack)[1] >= 0
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def _hits(origins, directions, t_max, any_hit, bvh, quads, n_quads, spheres, out_t, out_prim):
+    for i in prange(origins.shape[0]):
+        stack = np.empty(128, dtype=np.int64)
+        o, d = origins[i], directions[i]
+        out_t[i], out_prim[i] = intersect(
+            o[0], o[1], o[2], d[0], d[1], d[2], 0.0, t_max[i], any_hit, bvh, quads, n_quads, spheres, stack
+        )
+
+
+def nearest_hits(compiled, origins: np.ndarray, directions: np.ndarray, t_max=None, any_hit=False):
+    """(t (N,), primitive (N,)) of rays through a ``CompiledScene``'s BVH: nearest hits in
+    (0, t_max) (inf, -1 on a miss); ``any_hit``: some hit (shadow rays). The BVH's answer
+    to ``rendering.tracer.intersect.intersect``."""
+    n = origins.shape[0]
+    t_max = np.full(n, np.inf) if t_max is None else np.ascontiguousarray(t_max, dtype=np.float64)
+    out_t, out_prim = np.empty(n), np.empty(n, dtype=np.int64)
+    quads, n_quads, spheres = compiled.shapes
+    _hits(
+        np.ascontiguousarray(origins, dtype=np.float64),
+        np.ascontiguousarray(directions, dtype=np.float64),
+        t_max,
+        any_hit,
+        compiled.bvh,
+        quads,
+        n_quads,
+        spheres,
+        out_t,
+        out_prim,
+    )
+    return out_t, out_prim

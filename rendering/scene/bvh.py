@@ -14,7 +14,7 @@ node whose box it enters beyond the nearest hit found so far, so time per ray gr
 about logarithmically with the number of shapes.
 
 Primitive ids: 0..Q-1 are quads, Q..Q+S-1 spheres (the packed order, as in
-``rendering.geometry``). Boxes are padded by 1e-9 of the scene's extent so that a quad
+``rendering.tracer.intersect``). Boxes are padded by 1e-9 of the scene's extent so that a quad
 lying in an axis plane still has a box that a ray can enter.
 """
 

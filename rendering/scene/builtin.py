@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import copy
 
-from .scene import Scene, SceneError, scene_from_dict
+from .description import Scene, SceneError, scene_from_dict
 
 WHITE = (0.885809, 0.698859, 0.666422)
 GREEN = (0.105421, 0.37798, 0.076425)

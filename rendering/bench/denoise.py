@@ -20,12 +20,12 @@ import numpy as np
 from mcnn.bench.common import machine_info, pyplot, timing
 from mcnn.files import atomic_save_figure, atomic_write_csv, atomic_write_json
 
-from ..film import linear_from_srgb, psnr, rel_mse, srgb, ssim
-from .data import DataSpec, generation_cost, load_views
-from .export import OnnxDenoiser, export_denoiser
-from .model import level_stats, sample_weights
-from .train import DenoiserConfig, finished_checkpoint, load_checkpoint, train_denoiser
-from .train import spp_levels as spp_levels_of
+from ..denoise.data import DataSpec, generation_cost, load_views
+from ..denoise.export import OnnxDenoiser, export_denoiser
+from ..denoise.model import level_stats, sample_weights
+from ..denoise.train import DenoiserConfig, finished_checkpoint, load_checkpoint, train_denoiser
+from ..denoise.train import spp_levels as spp_levels_of
+from ..image import linear_from_srgb, psnr, rel_mse, srgb, ssim
 
 SKIMAGE_GRIDS = {"nl-means": (0.03, 0.06, 0.12, 0.24), "tv": (0.03, 0.1, 0.3), "bilateral": (0.05, 0.1, 0.2)}
 
@@ -268,9 +268,9 @@ def _cornell_box(methods: dict, size: int, reference_spp: int, max_depth: int, p
     """Every method on the Cornell box at ``size`` and 16 spp (the render a user makes with
     ``mcnn-render render --scene cornell-box --spp 16 --aovs``) against a cached
     ``reference_spp`` independent-sampler reference."""
-    from ..bench.reference import reference_image
-    from ..integrator import RenderSettings, render
-    from ..scenes import builtin_scene
+    from ..driver import RenderSettings, render
+    from ..scene.builtin import builtin_scene
+    from .reference import reference_image
 
     result = render(
         builtin_scene("cornell-box"),
@@ -318,7 +318,7 @@ def tiled_run_memory(model_path, size: int, tile: int = 512) -> dict:
 
     code = (
         "import resource, time\n"
-        "from rendering.denoise.bench import _test_images\n"
+        "from rendering.bench.denoise import _test_images\n"
         "from rendering.denoise.export import OnnxDenoiser\n"
         f"d = OnnxDenoiser({str(model_path)!r}); images = _test_images({size})\n"
         f"t = time.perf_counter(); d(*images, tile={tile}); t = time.perf_counter() - t\n"

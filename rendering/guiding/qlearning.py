@@ -45,14 +45,17 @@ Status (``mcnn-render bench guiding``, README): unbiased and tested, but on the
 built-in scenes at 64x64 it is not better than unguided MIS path tracing (equal spp
 0.95-1.22x at 4096 spp; 1.3-1.8x at equal time: its tables are rebuilt after every call
 of 8 passes while it learns). ``tables`` / ``record`` serve the compiled core
-(``rendering.guide_kernel``), ``snapshot`` / ``merge`` runs across processes.
+(``rendering.guiding.qlearning_numba``), ``snapshot`` / ``merge`` runs across processes.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import torch
+
+from .guide import GUIDE_Q_LEARNING, QLearningOptions
 
 
 def square_to_hemisphere(uv: torch.Tensor) -> torch.Tensor:
@@ -93,7 +96,7 @@ class QGuide:
     Q from the paths traced (set False to render with a trained, frozen guide).
     """
 
-    kind = 1  # the compiled core's code for this guide (rendering.kernel)
+    kind = GUIDE_Q_LEARNING  # the compiled core's specialisation for this guide
     method = "q-learning"
 
     def __init__(
@@ -123,6 +126,15 @@ class QGuide:
         self.constant_alpha, self.product, self.learning = constant_alpha, product, learning
         self.prior_visits = float(prior_visits)
         self.n = self.rows * self.cols
+        self.options = QLearningOptions(
+            beta=beta,
+            cell_size=self.cell_size,
+            rows=self.rows,
+            cols=self.cols,
+            alpha=constant_alpha,
+            product=product,
+            prior_visits=self.prior_visits,
+        )
         self.cos_integral = self._cos_integrals()  # (n,) C_k
         self.keys = torch.zeros(0, dtype=torch.int64)  # sorted cell keys
         self.slots = torch.zeros(0, dtype=torch.int64)  # slot of each sorted key
@@ -135,6 +147,22 @@ class QGuide:
         """The guide ``mcnn-render render --guiding q-learning`` uses: cells of
         ``cell_size`` (default: the scene's extent / 8), other options as given."""
         return cls(scene.extent() / 8 if cell_size is None else cell_size, **kw)
+
+    @classmethod
+    def from_options(cls, scene, options) -> QGuide:
+        """The guide of a ``QLearningOptions`` for ``scene`` (``make_guide``)."""
+        guide = cls.for_scene(
+            scene,
+            cell_size=options.cell_size,
+            rows=options.rows,
+            cols=options.cols,
+            beta=options.beta,
+            constant_alpha=options.alpha,
+            product=options.product,
+            prior_visits=options.prior_visits,
+        )
+        guide.options = options
+        return guide
 
     # -- cells -----------------------------------------------------------------
     def _keys(self, p: torch.Tensor, ns: torch.Tensor) -> torch.Tensor:
@@ -268,22 +296,28 @@ class QGuide:
 
     # -- the compiled core ----------------------------------------------------------
     def tables(self) -> dict:
-        """The numpy tables ``rendering.kernel`` samples from: views, valid until the next
-        ``update`` (the kernel reads them and never writes; the records of a call are
-        applied after it returns)."""
+        """The numpy tables the compiled core (``rendering.tracer.pathtracer_numba``) samples
+        from: views, valid until the next ``update`` (the kernel reads them and never writes;
+        the records of a call are applied after it returns). ``q``: (keys, slots, flat CDF,
+        P, each cell's sum_k Q_k C_k, rows, cols, cell size, beta)."""
         return {
             "kind": self.kind,
-            "keys": self.keys.numpy(),
-            "slots": self.slots.numpy(),
-            "cdf": self.cdf_flat.numpy(),
-            "P": self.P.reshape(-1).numpy(),
-            "irradiance": self.irradiance.numpy(),
-            "rows": self.rows,
-            "cols": self.cols,
-            "cell_size": self.cell_size,
-            "beta": self.beta,
             "learning": self.learning,
+            "q": (
+                self.keys.numpy(),
+                self.slots.numpy(),
+                self.cdf_flat.numpy(),
+                self.P.reshape(-1).numpy(),
+                self.irradiance.numpy(),
+                int(self.rows),
+                int(self.cols),
+                float(self.cell_size),
+                float(self.beta),
+            ),
         }
+
+    def warm_up(self) -> None:
+        """Nothing to compile: ``record`` and ``build`` are torch code."""
 
     def update_keys(self, keys: torch.Tensor, patch: torch.Tensor, target: torch.Tensor) -> None:
         """``update`` from cell keys (the kernel's records): cells not held yet are
@@ -294,7 +328,7 @@ class QGuide:
         self.update(slot, patch, target)
 
     def record(self, out: dict) -> None:
-        """The guide interface's record (``rendering.sdtree``): apply a kernel call's
+        """The guide interface's record (``rendering.guiding.sdtree``): apply a kernel call's
         records (``update_keys``)."""
         self.update_keys(*(torch.from_numpy(a) for a in out["records"]))
 
@@ -356,6 +390,7 @@ class QGuide:
             "cell_size": self.cell_size,
             "beta": self.beta,
             "visits": int(self.visits.sum()),
+            "options": dataclasses.asdict(self.options),
         }
 
 

@@ -1,5 +1,5 @@
 """The sampler's numbers for the compiled core: ``mcnn.qmc``'s counter-based hashes and
-Owen scrambling and ``rendering.sampler``'s padded Sobol' dimension sets, in numba.
+Owen scrambling and ``rendering.tracer.sampler``'s padded Sobol' dimension sets, in numba.
 
 Every function is the scalar twin of the torch formula it names, in the same int64
 arithmetic (the low 32 bits kept), so the compiled core draws the torch core's sample
@@ -11,12 +11,13 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from .sampler import _TABLES
+from .sampler import TABLES as SOBOL_TABLES
 
 MASK32 = 0xFFFFFFFF
 INV_2_32 = 1.0 / 4294967296.0
 GOLDEN = 0x9E3779B9
-TABLES = np.ascontiguousarray(_TABLES.numpy())  # (4 dims, 4 bytes, 256) Sobol' byte tables
+SOBOL, INDEPENDENT = 0, 1  # the sampler codes of dimension_set
+TABLES = np.ascontiguousarray(SOBOL_TABLES.numpy())  # (4 dims, 4 bytes, 256) Sobol' byte tables
 
 
 @njit(cache=True, error_model="numpy")
@@ -30,7 +31,7 @@ def _hash32(x):
 
 
 @njit(cache=True, error_model="numpy")
-def _combine(h, k):
+def hash_combine(h, k):
     return _hash32(h ^ (k + GOLDEN + (h << 6) + (h >> 2)))
 
 
@@ -62,23 +63,32 @@ def _sobol(tables, k, index, stream):
         ^ tables[k, 2, (index >> 16) & 255]
         ^ tables[k, 3, index >> 24]
     )
-    return (_owen((x << 2) & MASK32, _combine(_combine(GOLDEN, stream), k + 1)) + 0.5) * INV_2_32
+    return (_owen((x << 2) & MASK32, hash_combine(hash_combine(GOLDEN, stream), k + 1)) + 0.5) * INV_2_32
 
 
 @njit(cache=True, error_model="numpy")
-def _dimension_set(sampler, seed, pixel, sample, dim_set, count, tables):
-    """The first ``count`` (2 or 4) values of (pixel, sample, dim_set), as rendering.sampler
+def dimension_set(sampler, seed, pixel, sample, dim_set, count, tables):
+    """The first ``count`` (2 or 4) values of (pixel, sample, dim_set), as rendering.tracer.sampler
     (a 4-tuple; unused entries 0). Sobol': the sample index shuffled by an Owen scramble
     of (seed, pixel, dim_set) (padding), then each dimension's point Owen-scrambled."""
-    if sampler == 1:  # independent: uniform_from_hash(seed, pixel, sample, dim_set, k)
-        base = _combine(_combine(_combine(_combine(GOLDEN, seed), pixel), sample), dim_set)
-        u0, u1 = _combine(base, 0) * INV_2_32, _combine(base, 1) * INV_2_32
+    if sampler == INDEPENDENT:  # independent: uniform_from_hash(seed, pixel, sample, dim_set, k)
+        base = hash_combine(hash_combine(hash_combine(hash_combine(GOLDEN, seed), pixel), sample), dim_set)
+        u0, u1 = hash_combine(base, 0) * INV_2_32, hash_combine(base, 1) * INV_2_32
         if count == 2:
             return u0, u1, 0.0, 0.0
-        return u0, u1, _combine(base, 2) * INV_2_32, _combine(base, 3) * INV_2_32
-    stream = _combine(_combine(_combine(GOLDEN, seed), pixel), dim_set)
+        return u0, u1, hash_combine(base, 2) * INV_2_32, hash_combine(base, 3) * INV_2_32
+    stream = hash_combine(hash_combine(hash_combine(GOLDEN, seed), pixel), dim_set)
     index = _owen(sample, stream) & ((1 << 30) - 1)
     u0, u1 = _sobol(tables, 0, index, stream), _sobol(tables, 1, index, stream)
     if count == 2:
         return u0, u1, 0.0, 0.0
     return u0, u1, _sobol(tables, 2, index, stream), _sobol(tables, 3, index, stream)
+
+
+@njit(cache=True, error_model="numpy")
+def vertex_hash(seed, pixel, sample, salt, depth):
+    """The 32-bit hash of (seed, pixel, sample, salt, depth): a path vertex's number of its own
+    stream ``salt`` (``mcnn.qmc.uniform_from_hash`` of the same keys, times 2^32)."""
+    return hash_combine(
+        hash_combine(hash_combine(hash_combine(hash_combine(GOLDEN, seed), pixel), sample), salt), depth
+    )

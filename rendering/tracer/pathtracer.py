@@ -1,5 +1,5 @@
 """The torch core: a wavefront path tracer for Lambertian scenes with one-sided area
-emitters, the reference every test of the compiled core (``rendering.kernel``) compares with.
+emitters, the reference every test of the compiled core (``rendering.tracer.pathtracer_numba``) compares with.
 
 Every vertex x of a camera path adds (Kajiya 1986; Veach 1997, ch. 9):
 * emission Le(x, -w) seen by the previous BSDF-sampled direction, weighted by the
@@ -27,8 +27,9 @@ import math
 import torch
 
 # hashed draws (Russian roulette, points inside guide patches) stay out of the QMC dimensions
-from mcnn.qmc import SALT_GUIDE_PATCH, SALT_ROULETTE, uniform_from_hash
+from mcnn.qmc import uniform_from_hash
 
+from ..salts import SALT_GUIDE_PATCH, SALT_ROULETTE
 from .directions import (
     cosine_local,
     emitter_pdf,
@@ -37,13 +38,13 @@ from .directions import (
     sample_emitters,
     to_world,
 )
-from .geometry import intersect, occluded
+from .intersect import intersect, occluded
 
 
-def camera_rays(scene, settings, pixel: torch.Tensor, u: torch.Tensor, offset=None):
-    """(origins, unit directions) through jittered points of the given pixels; origins in
-    the packed scene's frame (``offset``: the packed ``origin_offset``, subtracted)."""
-    origin, forward, right, up, half = scene.camera.frame(offset)
+def camera_rays(camera, settings, pixel: torch.Tensor, u: torch.Tensor, offset=None):
+    """(origins, unit directions) through jittered points of the given pixels of a ``Camera``;
+    origins in the packed scene's frame (``offset``: the packed ``origin_offset``, subtracted)."""
+    origin, forward, right, up, half = camera.frame(offset)
     aspect = settings.width / settings.height
     col, row = pixel % settings.width, pixel // settings.width
     x = (2 * (col.double() + u[:, 0]) / settings.width - 1) * half * aspect
@@ -52,10 +53,10 @@ def camera_rays(scene, settings, pixel: torch.Tensor, u: torch.Tensor, offset=No
     return origin.expand_as(d).clone(), d / torch.linalg.norm(d, dim=1, keepdim=True)
 
 
-def trace(scene, packed, settings, pixel: torch.Tensor, sample: torch.Tensor, sampler, guide=None) -> dict:
-    """Radiance and statistics of one camera path per (pixel, sample).
+def trace(packed_scene, settings, pixel: torch.Tensor, sample: torch.Tensor, sampler, guide=None) -> dict:
+    """Radiance and statistics of one camera path per (pixel, sample) of a ``PackedScene``.
 
-    With a ``guide`` (rendering.guiding.QGuide) the next direction is drawn from
+    With a ``guide`` (rendering.guiding.qlearning.QGuide) the next direction is drawn from
     beta p_guide + (1 - beta) cos / pi, that mixed pdf is used in the estimator and in
     both MIS weights, and (while the guide learns) every traced segment x -> y updates
     Q(x, w) with the target (rho_y / pi) (E_nee(y) + sum_k Q(y, w_k) C_k) once y's NEE
@@ -63,10 +64,12 @@ def trace(scene, packed, settings, pixel: torch.Tensor, sample: torch.Tensor, sa
     segment that leaves the scene has target 0.
     """
     n = pixel.shape[0]
+    packed = packed_scene.tensors
     eps = 1e-4 * packed["scale"]
     rho_of, le_of = packed["reflectance"].double(), packed["emission"].double()
     has_lights = packed["emitters"].numel() > 0
-    o, d = camera_rays(scene, settings, pixel, sampler.get(pixel, sample, 0, 2), packed.get("origin_offset"))
+    u = sampler.get(pixel, sample, 0, 2)
+    o, d = camera_rays(packed_scene.scene.camera, settings, pixel, u, packed["origin_offset"])
     beta = torch.ones(n, 3, dtype=torch.float64)  # path throughput
     L = torch.zeros(n, 3, dtype=torch.float64)  # radiance estimate
     pdf_bsdf = torch.ones(n, dtype=torch.float64)  # solid-angle pdf of the last sampled direction

@@ -1,0 +1,145 @@
+"""The guide interface the tracer samples through, each guide's options, and the factory.
+
+A guide is what ``rendering.driver.render`` (and the compiled core,
+``rendering.tracer.pathtracer_numba``) asks for the next direction's distribution at a
+path vertex; it is trained in iterations (``render``'s docstring): sample with it as it
+stands, ``record`` what the paths found, ``build`` after each training iteration. The
+tracer draws directions from beta p_guide + (1 - beta) cos / pi and uses that pdf in the
+estimator and both MIS weights, so an image is unbiased given the guide it sampled with.
+Unguided tracing is the path loop without tables, which is the same as an SD-tree without
+data: its leaves have beta = 0 (tested bit for bit).
+
+Two guides: ``q-learning`` (``qlearning.QGuide``, Dahm & Keller 2017: Q-values on
+hemispheres of a hash grid, learned online from bootstrapped targets) and ``sd-tree``
+(``sdtree.SDTreeGuide``, Mueller et al. 2017: a spatial binary tree of directional
+quadtrees rebuilt after each iteration from Monte Carlo radiance). Each reads its own
+options dataclass with its own defaults (``QLearningOptions``, ``SDTreeOptions``); the
+command line's ``--guide-*`` flags are made from their fields.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Protocol
+
+# the compiled core's specialisations (``pathtracer_numba.path_loop``): one per guide kind
+GUIDE_NONE, GUIDE_Q_LEARNING, GUIDE_SD_TREE = 0, 1, 2
+
+
+@dataclass(frozen=True)
+class QLearningOptions:
+    """``q-learning``'s options (``qlearning.QGuide``)."""
+
+    beta: float = field(
+        default=0.5, metadata={"help": "share of directions the guide draws (the rest: cosine sampling)"}
+    )
+    cell_size: float | None = field(
+        default=None, metadata={"help": "hash-grid cell edge, scene units (None: the scene's extent / 8)"}
+    )
+    rows: int = field(default=8, metadata={"help": "patch rows of each hemisphere"})
+    cols: int = field(default=16, metadata={"help": "patch columns of each hemisphere"})
+    alpha: float | None = field(
+        default=None, metadata={"help": "constant learning rate (None: 1 / (1 + visits), the running mean)"}
+    )
+    product: bool = field(
+        default=False,
+        metadata={"help": "sample patches ~ Q_k C_k (the Lambertian integrand) instead of ~ Q_k"},
+    )
+    prior_visits: float = field(
+        default=4.0, metadata={"help": "visits of the cell mean a patch is shrunk towards"}
+    )
+
+
+@dataclass(frozen=True)
+class SDTreeOptions:
+    """``sd-tree``'s options (``sdtree.SDTreeGuide``)."""
+
+    beta: float = field(
+        default=0.3, metadata={"help": "share of directions the guide draws where its tree holds data"}
+    )
+    spatial_threshold: float = field(
+        default=4000.0, metadata={"help": "a leaf is halved above this many x sqrt(passes) records"}
+    )
+    rho: float = field(default=0.01, metadata={"help": "energy share above which a quadrant splits"})
+    max_depth: int = field(default=20, metadata={"help": "quadtree levels"})
+    product: bool = field(
+        default=True, metadata={"help": "learn L cos (the Lambertian integrand) instead of L"}
+    )
+    direct: bool = field(
+        default=False,
+        metadata={"help": "records hold an emitter hit through w also with NEE on (Mueller et al.)"},
+    )
+    min_gain: float = field(
+        default=1.2,
+        metadata={"help": "a tree guides while its records say it cuts the second moment this much"},
+    )
+
+
+GUIDE_OPTIONS = {"q-learning": QLearningOptions, "sd-tree": SDTreeOptions}
+GUIDES = tuple(GUIDE_OPTIONS)
+
+
+class Guide(Protocol):
+    """What the tracer uses of a guide."""
+
+    kind: int  # the compiled core's specialisation: GUIDE_Q_LEARNING or GUIDE_SD_TREE
+    method: str  # one of GUIDES
+    learning: bool  # whether the tracer records into it
+    beta: float  # its share of sampled directions
+    options: object  # its options dataclass, as built
+
+    def tables(self) -> dict:
+        """kind, learning and the arrays the compiled core samples from; fixed until the next record/build."""
+
+    def warm_up(self) -> None:
+        """Compile (or load) whatever record / build call, before a render's clock starts."""
+
+    def record(self, out: dict) -> None:
+        """Take a kernel call's ``out["records"]``."""
+
+    def build(self, passes: int) -> None:
+        """End of a training iteration of ``passes`` passes."""
+
+    def snapshot(self):
+        """The learnt state a round starts from, for ``merge``."""
+
+    def merge(self, world, base) -> None:
+        """Combine every rank's learning since ``base`` (identical result on every rank)."""
+
+    def stats(self) -> dict:
+        """method, options, cells/leaves, bytes, ..., for the render's JSON."""
+
+
+def guide_options(method: str, options=None):
+    """``method``'s options dataclass from ``options``: an instance of it, or a dict of some of
+    its fields (None values keep the default). A field another guide has but this one lacks
+    is refused, naming the fields this guide takes."""
+    if method not in GUIDE_OPTIONS:
+        raise ValueError(f"guiding={method!r}: expected one of {', '.join(GUIDES)}")
+    cls = GUIDE_OPTIONS[method]
+    if isinstance(options, cls):
+        return options
+    if options is not None and not isinstance(options, dict):
+        raise TypeError(f"options={options!r}: expected a {cls.__name__} or a dict of its fields")
+    given = {k: v for k, v in (options or {}).items() if v is not None}
+    fields = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(given) - fields)
+    if unknown:
+        raise ValueError(
+            f"{method} has no option {', '.join(unknown)}: its options are {', '.join(sorted(fields))}"
+        )
+    return cls(**given)
+
+
+def make_guide(method: str, scene, options=None) -> Guide:
+    """A fresh guide for ``scene``: ``method`` one of GUIDES; ``options`` its options
+    dataclass or a dict of its fields (``guide_options``)."""
+    opts = guide_options(method, options)
+    if method == "q-learning":
+        from .qlearning import QGuide
+
+        return QGuide.from_options(scene, opts)
+    from .sdtree import SDTreeGuide
+
+    return SDTreeGuide.from_options(scene, opts)
