@@ -15,11 +15,11 @@ training) about 4 seconds.
 import argparse
 
 from mcnn import PathMLP
+from mcnn.baselines import magnitude_prune
 from mcnn.data import ArrayDataset, load_dataset
 from mcnn.quantize import (
     fc_density,
     freeze_all_but_scales,
-    magnitude_prune,
     paths_for_fraction,
     quantization_stats,
     sample_model,

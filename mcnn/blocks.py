@@ -289,21 +289,3 @@ class BlockPathLinear(SparseLinear):
             f"block_edges={self.num_block_edges}, nnz={self.nnz}, density={self.density:.4f}, "
             f"kernel={'auto' if self.auto else self.kernel}, bias={self.bias is not None}"
         )
-
-
-def block_path_layers(
-    sizes, block: int, paths, kernel: str = "auto", generator: torch.Generator | None = None
-) -> list[BlockPathLinear]:
-    """One BlockPathLinear per layer transition from paths drawn through ``block_widths``."""
-    from .topology import edges_from_paths
-
-    sizes = tuple(int(s) for s in sizes)
-    if tuple(paths.widths) != block_widths(sizes, block):
-        raise ValueError(
-            f"paths run through widths {tuple(paths.widths)}, not the block widths "
-            f"{block_widths(sizes, block)} of {sizes} with block {block}"
-        )
-    return [
-        BlockPathLinear(a, b, block, e, kernel=kernel, generator=generator)
-        for a, b, e in zip(sizes[:-1], sizes[1:], edges_from_paths(paths))
-    ]

@@ -13,10 +13,9 @@ from . import __version__
 from .cli_args import (
     add_default_argument,
     add_distributed_arguments,
-    command_line,
     int_tuple,
     nonnegative_int,
-    run_ranks,
+    run_main,
     seed_arg,
 )
 from .files import check_output_dir, locked_output_dir
@@ -67,7 +66,8 @@ def _add_train_args(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .layers import INITS, KERNELS, PathMLP
+    from .layers import INITS, KERNELS
+    from .mlp import PathMLP
     from .train import TrainConfig
 
     parser = argparse.ArgumentParser(prog="mcnn", description="Sparse Monte Carlo neural networks")
@@ -441,7 +441,6 @@ def cmd_sample(args) -> int:
 
 def _write_sampled(args, sampled, source, dataset, metrics) -> Path:
     """OUT/checkpoint.pt and OUT/metrics.json of a sampled model (the checkpoint first)."""
-    import os
 
     from .files import atomic_write_json
     from .quantize import model_config_of
@@ -594,19 +593,8 @@ def cmd_bench_kernels(args) -> int:
 
 
 def main(argv=None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
-    args = build_parser().parse_args(argv)
-    args.command_line = command_line("mcnn", argv)
     warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta state")
-    try:
-        if getattr(args, "distributed", False) and (status := run_ranks(args, argv, main)) is not None:
-            return status
-        return args.func(args)
-    except (ValueError, OSError, RuntimeError) as err:  # bad input, a full disk; programming errors propagate
-        rank = os.environ.get("RANK")
-        where = f" (rank {rank})" if rank is not None and os.environ.get("WORLD_SIZE", "1") != "1" else ""
-        print(f"mcnn {args.command}: error{where}: {err}", file=sys.stderr)
-        return 2
+    return run_main("mcnn", build_parser(), argv, main)
 
 
 if __name__ == "__main__":

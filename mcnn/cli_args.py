@@ -10,7 +10,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import inspect
+import os
 import shlex
+import sys
 
 
 def default_of(source, name: str):
@@ -138,3 +140,22 @@ def run_ranks(args, argv, main) -> int | None:
 def command_line(prog: str, argv) -> str:
     """The command as a user would type it again (shell-quoted)."""
     return " ".join([prog] + [shlex.quote(a) for a in argv])
+
+
+def run_main(prog: str, parser: argparse.ArgumentParser, argv, main) -> int:
+    """The body of both console scripts' ``main``: parse ``argv``, start the ranks of a
+    distributed command (``run_ranks``), run the subcommand; bad input, a full disk or a
+    failed run (ValueError, OSError, RuntimeError) is one line on stderr naming the
+    subcommand (and rank) and exit status 2; programming errors propagate."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = parser.parse_args(argv)
+    args.command_line = command_line(prog, argv)
+    try:
+        if getattr(args, "distributed", False) and (status := run_ranks(args, argv, main)) is not None:
+            return status
+        return args.func(args)
+    except (ValueError, OSError, RuntimeError) as err:
+        rank = os.environ.get("RANK")
+        where = f" (rank {rank})" if rank is not None and os.environ.get("WORLD_SIZE", "1") != "1" else ""
+        print(f"{prog} {args.command}: error{where}: {err}", file=sys.stderr)
+        return 2

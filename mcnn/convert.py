@@ -39,13 +39,11 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from .blocks import BlockPathLinear, block_widths
-from .layers import PathLinear, SparseLinear
-from .paths import generate_paths, resolve_num_paths
+from .layers import SparseLinear
+from .mlp import path_layers
 from .qmc import derive_seed
 from .quantize import QuantizedLinear, paths_for_weights
 from .sampling import sample_network
-from .topology import edges_from_paths
 
 Chain = list[tuple[str, nn.Module]]
 CALIBRATION_FLOOR = 1.0  # r_i + CALIBRATION_FLOOR * r_mean: measured best of 0.25, 1, 4 (see above)
@@ -108,42 +106,13 @@ def sparsify(
     """
     sparse = copy.deepcopy(model)
     for c, chain in enumerate(linear_chains(sparse, layers)):
-        widths = _widths(chain)
-        chain_seed = derive_seed(seed, c)
-        generator = torch.Generator().manual_seed(chain_seed)
-        if block is None:
-            paths = generate_paths(
-                widths, num_paths, paths_per_input=paths_per_input, walk=walk, seed=chain_seed
-            )
-        else:
-            per_block = None if paths_per_input is None else paths_per_input / block
-            count = resolve_num_paths(widths, num_paths, per_block)
-            paths = generate_paths(block_widths(widths, block), count, walk=walk, seed=chain_seed)
-        for (name, linear), edges in zip(chain, edges_from_paths(paths)):
-            bias, dtype = linear.bias is not None, linear.weight.dtype
-            if block is None:
-                new = PathLinear(
-                    linear.in_features,
-                    linear.out_features,
-                    edges,
-                    bias,
-                    kernel,
-                    generator=generator,
-                    dtype=dtype,
-                )
-            else:
-                layer_kernel = "auto" if kernel in ("auto", "csr") else kernel
-                new = BlockPathLinear(
-                    linear.in_features,
-                    linear.out_features,
-                    block,
-                    edges,
-                    bias,
-                    layer_kernel,
-                    generator=generator,
-                    dtype=dtype,
-                )
-            _replace(sparse, name, new.to(linear.weight.device))
+        linears = [linear for _, linear in chain]
+        _, new_layers = path_layers(
+            _widths(chain), walk, paths_per_input, num_paths, derive_seed(seed, c), kernel, block=block,
+            bias=[linear.bias is not None for linear in linears], dtype=linears[0].weight.dtype,
+        )  # fmt: skip
+        for (name, linear), new in zip(chain, new_layers):
+            _replace(sparse, name, new.to(device=linear.weight.device, dtype=linear.weight.dtype))
     return sparse
 
 

@@ -46,7 +46,8 @@ from onnx import TensorProto, helper
 from torch import nn
 
 from .blocks import BlockPathLinear
-from .layers import MLP, dense_weight_of
+from .layers import dense_weight_of
+from .mlp import MLP
 from .models import LeNet5
 from .onnx_feature_major import feature_major_mlp
 from .onnx_graph import GraphBuilder, finish_model, open_session, save_model

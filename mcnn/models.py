@@ -16,7 +16,8 @@ import math
 import torch
 from torch import nn
 
-from .layers import MLP, Normalize, PathMLP, uniform_init_
+from .layers import uniform_init_
+from .mlp import MLP, Normalize, PathMLP
 
 
 class LeNet5(nn.Module):

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import sys
 import tempfile
 import time
@@ -14,14 +13,13 @@ from pathlib import Path
 from mcnn.cli_args import (
     add_default_argument,
     add_distributed_arguments,
-    command_line,
     int_tuple,
-    run_ranks,
+    run_main,
     seed_arg,
 )
 from mcnn.files import atomic_open, atomic_write_json, locked_output_dir
 
-from .guiding.guide import GUIDE_OPTIONS, GUIDES, make_guide
+from .guiding import GUIDE_OPTIONS, GUIDES, make_guide
 
 
 def _scene(name: str):
@@ -143,13 +141,15 @@ def build_parser() -> argparse.ArgumentParser:
     c.set_defaults(func=cmd_bench_convergence)
     c.add_argument("--scenes", default="cornell-box,occluded")
     c.add_argument("--size", type=int, default=64, help="image width and height")
-    c.add_argument("--spp", default="1,4,16,64,256")
+    c.add_argument(
+        "--spp", type=int_tuple, default=(1, 4, 16, 64, 256), help="spp of each row, comma-separated"
+    )
     c.add_argument("--reference-spp", type=int, default=4096)
     c.add_argument(
         "--no-peer", action="store_true", help="skip Mitsuba, BVH, guiding-overhead and memory rows"
     )
     c.add_argument("--peer-size", type=int, default=256)
-    c.add_argument("--peer-spp", default="4,16,64")
+    c.add_argument("--peer-spp", type=int_tuple, default=(4, 16, 64), help="spp of the Mitsuba rows")
     c.add_argument("--peer-reference-spp", type=int, default=2048)
     c.add_argument("--memory-size", type=int, default=1024, help="image side of the memory check (0: skip)")
     c.add_argument("--memory-spp", type=int, default=256)
@@ -160,7 +160,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--scenes", default="cornell-box,uplight,door,occluded")
     g.add_argument("--methods", default=",".join(GUIDES), help="guides to compare with unguided tracing")
     g.add_argument("--size", type=int, default=64, help="image width and height")
-    g.add_argument("--spp", default="16,64,256,1024,4096")
+    g.add_argument("--spp", type=int_tuple, default=(16, 64, 256, 1024, 4096), help="spp of each row")
     g.add_argument("--reference-spp", type=int, default=65536)
     g.add_argument("--out", default="benchmarks")
     g.add_argument("--no-progress", action="store_true")
@@ -283,7 +283,7 @@ def _say_if_compiling(settings, world, guide=None) -> None:
     from .driver import resolve_core
 
     if world.is_main and resolve_core(settings, guide) == "numba":
-        from .guiding.guide import GUIDE_NONE
+        from .guiding.options import GUIDE_NONE
         from .tracer.pathtracer_numba import will_compile
 
         if will_compile(GUIDE_NONE if guide is None else guide.kind):
@@ -372,14 +372,14 @@ def cmd_bench_convergence(args) -> int:
     result = convergence_benchmark(
         scenes=[s for s in args.scenes.split(",") if s],
         size=args.size,
-        spps=[int(s) for s in args.spp.split(",") if s],
+        spps=list(args.spp),
         reference_spp=args.reference_spp,
         out_dir=args.out,
         progress=not args.no_progress,
         command=args.command_line,
         peer=not args.no_peer,
         peer_size=args.peer_size,
-        peer_spps=[int(s) for s in args.peer_spp.split(",") if s],
+        peer_spps=list(args.peer_spp),
         peer_reference_spp=args.peer_reference_spp,
         memory_size=args.memory_size,
         memory_spp=args.memory_spp,
@@ -404,7 +404,7 @@ def cmd_bench_guiding(args) -> int:
     result = guiding_benchmark(
         scenes=[s for s in args.scenes.split(",") if s],
         size=args.size,
-        spps=[int(s) for s in args.spp.split(",") if s],
+        spps=list(args.spp),
         reference_spp=args.reference_spp,
         out_dir=args.out,
         progress=not args.no_progress,
@@ -505,18 +505,7 @@ def cmd_bench_denoise(args) -> int:
 
 
 def main(argv=None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
-    args = build_parser().parse_args(argv)
-    args.command_line = command_line("mcnn-render", argv)
-    try:
-        if getattr(args, "distributed", False) and (status := run_ranks(args, argv, main)) is not None:
-            return status
-        return args.func(args)
-    except (ValueError, OSError, RuntimeError) as err:  # bad input, a full disk; programming errors propagate
-        rank = os.environ.get("RANK")
-        where = f" (rank {rank})" if rank is not None and os.environ.get("WORLD_SIZE", "1") != "1" else ""
-        print(f"mcnn-render {args.command}: error{where}: {err}", file=sys.stderr)
-        return 2
+    return run_main("mcnn-render", build_parser(), argv, main)
 
 
 if __name__ == "__main__":

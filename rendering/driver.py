@@ -19,7 +19,7 @@ from tqdm.auto import tqdm
 from mcnn.distributed import World, current_world
 from mcnn.qmc import derive_seed
 
-from .guiding.guide import GUIDE_Q_LEARNING, GUIDE_SD_TREE
+from .guiding.options import GUIDE_Q_LEARNING, GUIDE_SD_TREE
 from .salts import SALT_GUIDE_TRAINING
 from .scene.packed import PackedScene, pack
 from .tracer.pathtracer import trace

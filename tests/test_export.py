@@ -14,7 +14,7 @@ from mcnn.export import (
     optimized_ops,
     resolve_format,
 )
-from mcnn.layers import MLP, PathMLP
+from mcnn.mlp import MLP, PathMLP
 from mcnn.models import LeNet5
 from mcnn.quantize import sample_model
 from mcnn.train import TrainConfig, train

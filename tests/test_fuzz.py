@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 
 from mcnn.data import DatasetError, read_idx
 from mcnn.export import OnnxClassifier, export_onnx
-from mcnn.layers import PathMLP
+from mcnn.mlp import PathMLP
 from mcnn.train import read_checkpoint, save_checkpoint
 from rendering.image import read_exr, write_exr
 from rendering.scene.builtin import CORNELL_BOX

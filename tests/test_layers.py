@@ -2,7 +2,8 @@ import pytest
 import torch
 from torch import nn
 
-from mcnn.layers import PathLinear, PathMLP, auto_kernel
+from mcnn.layers import PathLinear, auto_kernel
+from mcnn.mlp import PathMLP
 from mcnn.topology import EdgeSet
 
 

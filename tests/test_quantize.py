@@ -3,20 +3,19 @@ import json
 import pytest
 import torch
 
+from mcnn.baselines import magnitude_prune, ternarize_twn
 from mcnn.cli import main
 from mcnn.data import ArrayDataset, load_dataset
-from mcnn.layers import PathMLP
+from mcnn.mlp import PathMLP
 from mcnn.models import LeNet5
 from mcnn.quantize import (
     QuantizedLinear,
     QuantizedMLP,
     fc_density,
     freeze_all_but_scales,
-    magnitude_prune,
     paths_for_fraction,
     quantization_stats,
     sample_model,
-    ternarize_twn,
 )
 from mcnn.train import TrainConfig, evaluate, load_checkpoint, train
 

@@ -20,7 +20,7 @@ from tqdm.auto import tqdm
 
 from ..export import OnnxClassifier, export_onnx, integer_kernels
 from ..files import atomic_save_figure, atomic_write_json
-from ..layers import PathMLP
+from ..mlp import PathMLP
 from ..quantize import paths_for_fraction, quantization_stats, sample_model
 from ..train import TrainConfig, evaluate, train
 from .common import machine_info, pyplot, timing

@@ -7,7 +7,7 @@ the layer's inputs over 1000 training images), against what users would pick tod
 magnitude pruning (fp32 values, and followed by int8 with per-neuron scales),
 activation-aware pruning (|W| x ||x||, Wanda), and TWN, at equal nnz per layer, each
 without and with a scale-only fine-tune of at most one epoch; and pruning + int8 at
-equal model bytes (``mcnn.quantize.packed_bytes``: CSR pattern, value bits, scales,
+equal model bytes (``mcnn.baselines.packed_bytes``: CSR pattern, value bits, scales,
 biases). Stochastic methods run for every seed in ``seeds``; rows record their seed.
 Every row records the seconds its method took.
 """
@@ -20,21 +20,13 @@ from pathlib import Path
 
 from tqdm.auto import tqdm
 
+from ..baselines import activation_prune, magnitude_prune, packed_bytes, prune_int8, ternarize_twn
 from ..convert import compress, input_rms
 from ..files import atomic_save_figure, atomic_write_csv, atomic_write_json
-from ..layers import PathMLP, layer_nnz
+from ..layers import layer_nnz
+from ..mlp import PathMLP
 from ..models import LeNet5
-from ..quantize import (
-    activation_prune,
-    fc_density,
-    fc_layers,
-    freeze_all_but_scales,
-    magnitude_prune,
-    packed_bytes,
-    prune_int8,
-    quantization_stats,
-    ternarize_twn,
-)
+from ..quantize import fc_density, fc_layers, freeze_all_but_scales, quantization_stats
 from ..sampling import SAMPLERS
 from ..train import TrainConfig, evaluate, train
 from .common import machine_info, pyplot

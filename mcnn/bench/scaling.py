@@ -33,7 +33,7 @@ from tqdm.auto import tqdm
 from ..blocks import block_widths
 from ..export import OnnxClassifier, export_onnx
 from ..files import atomic_save_figure, atomic_write_json
-from ..layers import PathMLP
+from ..mlp import PathMLP
 from ..train import TrainConfig, train
 from .common import loglog_slope, machine_info, pyplot, timing
 

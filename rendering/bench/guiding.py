@@ -12,8 +12,8 @@ from mcnn.bench.common import machine_info, pyplot
 from mcnn.files import atomic_save_figure, atomic_write_csv, atomic_write_json
 
 from ..driver import RenderSettings, render
-from ..guiding.guide import GUIDES, make_guide
-from ..guiding.guide import guide_options as guide_options_of
+from ..guiding import GUIDES, make_guide
+from ..guiding import guide_options as guide_options_of
 from ..image import rel_mse, rmse, srgb
 from ..scene.builtin import builtin_scene
 from .reference import check_benchmark_args, reference_image

@@ -13,71 +13,18 @@ Two guides: ``q-learning`` (``qlearning.QGuide``, Dahm & Keller 2017: Q-values o
 hemispheres of a hash grid, learned online from bootstrapped targets) and ``sd-tree``
 (``sdtree.SDTreeGuide``, Mueller et al. 2017: a spatial binary tree of directional
 quadtrees rebuilt after each iteration from Monte Carlo radiance). Each reads its own
-options dataclass with its own defaults (``QLearningOptions``, ``SDTreeOptions``); the
-command line's ``--guide-*`` flags are made from their fields.
+options dataclass with its own defaults (``options.QLearningOptions``,
+``options.SDTreeOptions``); the command line's ``--guide-*`` flags are made from their fields.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
 from typing import Protocol
 
-# the compiled core's specialisations (``pathtracer_numba.path_loop``): one per guide kind
-GUIDE_NONE, GUIDE_Q_LEARNING, GUIDE_SD_TREE = 0, 1, 2
-
-
-@dataclass(frozen=True)
-class QLearningOptions:
-    """``q-learning``'s options (``qlearning.QGuide``)."""
-
-    beta: float = field(
-        default=0.5, metadata={"help": "share of directions the guide draws (the rest: cosine sampling)"}
-    )
-    cell_size: float | None = field(
-        default=None, metadata={"help": "hash-grid cell edge, scene units (None: the scene's extent / 8)"}
-    )
-    rows: int = field(default=8, metadata={"help": "patch rows of each hemisphere"})
-    cols: int = field(default=16, metadata={"help": "patch columns of each hemisphere"})
-    alpha: float | None = field(
-        default=None, metadata={"help": "constant learning rate (None: 1 / (1 + visits), the running mean)"}
-    )
-    product: bool = field(
-        default=False,
-        metadata={"help": "sample patches ~ Q_k C_k (the Lambertian integrand) instead of ~ Q_k"},
-    )
-    prior_visits: float = field(
-        default=4.0, metadata={"help": "visits of the cell mean a patch is shrunk towards"}
-    )
-
-
-@dataclass(frozen=True)
-class SDTreeOptions:
-    """``sd-tree``'s options (``sdtree.SDTreeGuide``)."""
-
-    beta: float = field(
-        default=0.3, metadata={"help": "share of directions the guide draws where its tree holds data"}
-    )
-    spatial_threshold: float = field(
-        default=4000.0, metadata={"help": "a leaf is halved above this many x sqrt(passes) records"}
-    )
-    rho: float = field(default=0.01, metadata={"help": "energy share above which a quadrant splits"})
-    max_depth: int = field(default=20, metadata={"help": "quadtree levels"})
-    product: bool = field(
-        default=True, metadata={"help": "learn L cos (the Lambertian integrand) instead of L"}
-    )
-    direct: bool = field(
-        default=False,
-        metadata={"help": "records hold an emitter hit through w also with NEE on (Mueller et al.)"},
-    )
-    min_gain: float = field(
-        default=1.2,
-        metadata={"help": "a tree guides while its records say it cuts the second moment this much"},
-    )
-
-
-GUIDE_OPTIONS = {"q-learning": QLearningOptions, "sd-tree": SDTreeOptions}
-GUIDES = tuple(GUIDE_OPTIONS)
+from .options import GUIDE_OPTIONS, GUIDES
+from .qlearning import QGuide
+from .sdtree import SDTreeGuide
 
 
 class Guide(Protocol):
@@ -136,10 +83,4 @@ def make_guide(method: str, scene, options=None) -> Guide:
     """A fresh guide for ``scene``: ``method`` one of GUIDES; ``options`` its options
     dataclass or a dict of its fields (``guide_options``)."""
     opts = guide_options(method, options)
-    if method == "q-learning":
-        from .qlearning import QGuide
-
-        return QGuide.from_options(scene, opts)
-    from .sdtree import SDTreeGuide
-
-    return SDTreeGuide.from_options(scene, opts)
+    return {"q-learning": QGuide, "sd-tree": SDTreeGuide}[method].from_options(scene, opts)

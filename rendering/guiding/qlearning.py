@@ -55,7 +55,7 @@ import math
 
 import torch
 
-from .guide import GUIDE_Q_LEARNING, QLearningOptions
+from .options import GUIDE_Q_LEARNING, QLearningOptions
 
 
 def square_to_hemisphere(uv: torch.Tensor) -> torch.Tensor:

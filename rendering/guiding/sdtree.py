@@ -49,7 +49,7 @@ import torch
 from numba import njit
 
 from . import sdtree_numba as sk
-from .guide import GUIDE_SD_TREE, SDTreeOptions
+from .options import GUIDE_SD_TREE, SDTreeOptions
 
 MAX_LEAVES = 1 << 16
 _warm = False  # warm_up ran in this process

@@ -32,7 +32,7 @@ from numba import njit, prange
 
 from ..guiding import qlearning_numba as qk
 from ..guiding import sdtree_numba as sk
-from ..guiding.guide import GUIDE_NONE, GUIDE_Q_LEARNING, GUIDE_SD_TREE
+from ..guiding.options import GUIDE_NONE, GUIDE_Q_LEARNING, GUIDE_SD_TREE
 from ..salts import SALT_GUIDE_PATCH, SALT_ROULETTE
 from . import numba_cache
 from .directions_numba import cosine_local, local_to_world, orthonormal_basis
