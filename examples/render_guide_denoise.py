@@ -5,10 +5,13 @@
 2. trains a Q-learning guide (Dahm & Keller 2017) on separate passes, freezes it and
    renders the same image guided;
 3. denoises the unguided render with the shipped Noise2Noise model in ONNX Runtime;
-4. writes everything as EXR (linear HDR) with PNG previews, and prints the RMSE of
-   each against a 256-spp render.
+4. writes everything as EXR (linear HDR) with PNG previews, and prints the RMSE (linear)
+   and PSNR (sRGB) of each against a 256-spp render. The shipped denoiser improves the
+   sRGB image (+4 to +6 dB here) but not yet its linear RMSE: it spreads the light's
+   radiance into the pixels around it, and below about 96x96 it makes the image worse
+   (known defects of the shipped model, stated in the README).
 
-Takes about 20 seconds on 2 cores at 128x128 (measured); ``--small`` (32x32) about 4 seconds.
+Takes about 13 seconds on 2 cores at 256x256 (measured); ``--small`` (128x128) about 5 seconds.
 
     python examples/render_guide_denoise.py [--small] [--out DIR]
 """
@@ -16,18 +19,20 @@ Takes about 20 seconds on 2 cores at 128x128 (measured); ``--small`` (32x32) abo
 import argparse
 from pathlib import Path
 
+import numpy as np
+
 from rendering.denoise import OnnxDenoiser
 from rendering.driver import RenderSettings, render, train_guide
 from rendering.guiding.qlearning import QGuide
-from rendering.image import rmse, write_exr, write_png
+from rendering.image import psnr, rmse, srgb, write_exr, write_png
 from rendering.scene.builtin import builtin_scene
 
 parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-parser.add_argument("--small", action="store_true", help="32x32 instead of 128x128")
+parser.add_argument("--small", action="store_true", help="128x128 instead of 256x256")
 parser.add_argument("--out", default="out/example", help="folder for the EXR and PNG files")
 args = parser.parse_args()
 
-size = 32 if args.small else 128
+size = 128 if args.small else 256
 scene = builtin_scene("cornell-box")
 settings = RenderSettings(width=size, height=size, spp=16, seed=0)
 noisy = render(scene, settings)
@@ -40,15 +45,16 @@ guided = render(scene, settings, guide=guide)
 denoised = OnnxDenoiser()(noisy.image.numpy(), noisy.albedo.numpy(), noisy.normal.numpy())
 
 out = Path(args.out)
-for name, image in [
-    ("noisy", noisy.image),
-    ("guided", guided.image),
-    ("denoised", denoised),
-    ("reference", reference),
-]:
+write_exr(out / "reference.exr", reference)
+write_png(out / "reference.png", reference)
+print(f"reference: 256 spp -> {out / 'reference'}.exr, .png")
+for name, image in [("noisy", noisy.image), ("guided", guided.image), ("denoised", denoised)]:
     write_exr(out / f"{name}.exr", image)
     write_png(out / f"{name}.png", image)
-    print(f"{name:>9}: RMSE {rmse(image, reference):.4f} -> {out / name}.exr, .png")
+    shown = psnr(srgb(np.asarray(image)), srgb(reference.numpy()))
+    print(
+        f"{name:>9}: RMSE {rmse(image, reference):.4f}, PSNR (sRGB) {shown:.2f} dB -> {out / name}.exr, .png"
+    )
 write_exr(out / "albedo.exr", noisy.albedo)
 write_exr(out / "normal.exr", noisy.normal)
 print(

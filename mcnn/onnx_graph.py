@@ -86,6 +86,20 @@ def save_model(proto: onnx.ModelProto, path) -> Path:
     return path
 
 
+def _check_finite_initializers(proto, path, hint: str) -> None:
+    """Every floating-point initializer holds finite numbers (mcnn never writes NaN or Inf
+    weights, so a file that holds them is damaged)."""
+    from onnx import numpy_helper
+
+    for init in proto.graph.initializer:
+        if init.data_type in (onnx.TensorProto.FLOAT, onnx.TensorProto.DOUBLE, onnx.TensorProto.FLOAT16):
+            values = numpy_helper.to_array(init)
+            if not np.isfinite(values).all():
+                bad = int((~np.isfinite(values)).sum())
+                raise ValueError(f"{path}: initializer {init.name!r} holds {bad} NaN/Inf values (a damaged "
+                                 f"file); {hint}")  # fmt: skip
+
+
 def open_session(path, kind: str, hint: str, threads=None, optimized_model_path=None) -> tuple[object, dict]:
     """(ORT InferenceSession, metadata) of a checked mcnn model file of ``kind``.
 
@@ -106,6 +120,7 @@ def open_session(path, kind: str, hint: str, threads=None, optimized_model_path=
         onnx.checker.check_model(proto)
     except Exception as err:  # onnx raises DecodeError, ValidationError, ...
         raise ValueError(f"{path}: not a valid ONNX model ({type(err).__name__}: {err}); {hint}") from err
+    _check_finite_initializers(proto, path, hint)
     metadata = {p.key: p.value for p in proto.metadata_props}
     found = metadata.get("kind", "classifier")
     if found != kind:

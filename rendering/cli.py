@@ -426,8 +426,9 @@ def cmd_denoise(args) -> int:
         raise ValueError(f"--out {out}: expected a .exr file name")
     _check_writable_parent(out)
     denoiser = OnnxDenoiser(args.model, threads=args.threads)
-    color, alpha = read_exr(args.input, with_alpha=True)  # RGBA keeps its alpha through
-    albedo, normal = (read_exr(p) for p in (args.albedo, args.normal))
+    # RGBA keeps its alpha through; NaN/Inf pixels are the denoiser's to repair
+    color, alpha = read_exr(args.input, with_alpha=True, finite=False)
+    albedo, normal = (read_exr(p, finite=False) for p in (args.albedo, args.normal))
     t0 = time.perf_counter()
     if args.tile < 0:
         raise ValueError(f"--tile {args.tile}: expected a tile side in pixels, or 0 for the whole image")

@@ -56,10 +56,13 @@ def write_exr(path, image, alpha=None) -> Path:
     return path
 
 
-def read_exr(path, with_alpha: bool = False):
+def read_exr(path, with_alpha: bool = False, finite: bool = True):
     """(H, W, 3) float32 RGB of an RGB or RGBA EXR; with ``with_alpha``, (rgb, alpha or None).
 
     A single-channel (Y) or otherwise non-RGB file is a clear error naming its channels.
+    ``finite``: a NaN or Inf value is an error naming how many and the first pixel (the
+    renderer never writes them; a damaged file or another program's may); False reads
+    them as they are (the denoiser repairs such pixels itself).
     """
     import OpenEXR
 
@@ -84,6 +87,13 @@ def read_exr(path, with_alpha: bool = False):
             "a single-channel (Y) image has no colour to denoise: convert it to RGB"
         )
     rgb = np.ascontiguousarray(rgb)
+    if finite:
+        for name, values in (("RGB", rgb), ("alpha", alpha)):
+            bad = None if values is None else ~np.isfinite(values)
+            if bad is not None and bad.any():
+                row, col = np.argwhere(bad)[0][:2]
+                raise ValueError(f"{path}: {int(bad.sum())} NaN/Inf {name} values, the first at row {row}, "
+                                 f"column {col}; read it with finite=False to keep them")  # fmt: skip
     return (rgb, alpha) if with_alpha else rgb
 
 

@@ -82,6 +82,18 @@ def test_guided_render_merges_the_guide_across_ranks(tmp_path):
     assert stats["cells"] > 0 and stats["visits"] > 0 and stats["training"]["spp"] == 4
 
 
+def test_q_guide_is_the_same_on_both_ranks_after_merging(tmp_path):
+    # the ranks trace different passes, so they learn from different records; after every
+    # round's merge both hold the same cells, Q and visits, and the visits count both
+    # ranks' records (more than either rank's own passes could give)
+    spawn(2, _guided_rank, tmp_path)
+    a, b = (torch.load(tmp_path / f"guide{r}.pt", weights_only=True) for r in range(2))
+    assert torch.equal(a["keys"], b["keys"]) and a["keys"].numel() > 0
+    torch.testing.assert_close(a["Q"], b["Q"], rtol=0, atol=0)
+    torch.testing.assert_close(a["visits"], b["visits"], rtol=0, atol=0)
+    assert float(a["visits"].sum()) > 12 * 8 * 2  # at least one segment per path of both ranks' passes
+
+
 def test_sd_tree_render_across_ranks_builds_the_one_process_guide(tmp_path):
     # every rank splats its records; the sums are merged after each round, so both ranks
     # build the one process's trees and render its image (to the float64 sums' order)
@@ -103,6 +115,24 @@ def _sum_ranks(out_dir):
     with process_group(timeout=20) as world:
         value = world.all_reduce(torch.tensor([float(world.rank + 1)]))
         (out_dir / f"rank{world.rank}").write_text(str(float(value)))
+
+
+def _guided_rank(out_dir):
+    """A Q-guided render on this rank; saves the rank's guide tables."""
+    from rendering import RenderSettings, builtin_scene, make_guide, render
+
+    with process_group(timeout=60) as world:
+        scene = builtin_scene("cornell-box")
+        guide = make_guide("q-learning", scene)
+        render(
+            scene,
+            RenderSettings(width=12, height=8, spp=4, core="torch", wavefront=96),
+            guide=guide,
+            world=world,
+        )
+        torch.save(
+            {"keys": guide.keys, "Q": guide.Q, "visits": guide.visits}, out_dir / f"guide{world.rank}.pt"
+        )
 
 
 def _different_models(out_dir):

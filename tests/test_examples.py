@@ -40,6 +40,12 @@ def test_paths_vs_dense():
 def test_compress_by_sampling():
     out = run_example("compress_by_sampling.py")
     assert out.count("of the weights") == 2 and out.count("scale-only fine-tune") == 2
+    dense = float(out.split("dense: ")[1].split(" %")[0])
+    sampled = [
+        float(line.split("sampled ")[1].split(" %")[0]) for line in out.splitlines() if "sampled" in line
+    ]
+    assert dense > 60 and len(sampled) == 2  # digits, 10 classes: chance is 10 %
+    assert sampled[1] > dense - 5  # 30 % of the weights keep most of the accuracy
 
 
 def test_export_onnx(tmp_path):
@@ -51,6 +57,8 @@ def test_export_onnx(tmp_path):
 def test_pathlinear_in_your_cnn():
     out = run_example("pathlinear_in_your_cnn.py")
     assert "nn.Linear classifier" in out and "PathLinear classifier" in out
+    accuracy = [float(line.rsplit(" ", 2)[1]) for line in out.splitlines() if "classifier:" in line]
+    assert len(accuracy) == 2 and min(accuracy) > 30  # trained: chance is 10 %
 
 
 def test_sparsify_your_model(tmp_path):
@@ -58,6 +66,12 @@ def test_sparsify_your_model(tmp_path):
     assert "sparsified:" in out and "compressed:" in out
     errors = [float(line.rsplit("=", 1)[1]) for line in out.splitlines() if "max |ORT - torch|" in line]
     assert len(errors) == 2 and max(errors) < 1e-4
+    accuracy = [
+        float(line.split("test accuracy ")[1].split(" %")[0])
+        for line in out.splitlines()
+        if "accuracy" in line
+    ]
+    assert len(accuracy) == 2 and min(accuracy) > 30 and accuracy[1] > accuracy[0] - 10
     assert sorted(p.name for p in tmp_path.iterdir()) == ["compressed.onnx", "sparsified.onnx"]
 
 
@@ -67,6 +81,15 @@ def test_render_guide_denoise(tmp_path):
     for name in ("noisy", "guided", "denoised"):
         assert (tmp_path / f"{name}.exr").is_file() and (tmp_path / f"{name}.png").is_file()
     assert "guide: trained on 32 spp" in out
+    scores = {line.split(":")[0].strip(): line for line in out.splitlines() if "RMSE" in line}
+    rmse = {k: float(v.split("RMSE ")[1].split(",")[0]) for k, v in scores.items()}
+    shown = {
+        k: float(v.split("PSNR (sRGB) ")[1].split(" dB")[0]) for k, v in scores.items() if k != "reference"
+    }
+    assert rmse["guided"] < 1.5 * rmse["noisy"]  # a guide of 32 passes: not much worse, unbiased
+    # denoising helps what is seen (sRGB); in linear radiance the light still blooms into its
+    # neighbours (the shipped model's known defect, stated in the README)
+    assert shown["denoised"] > shown["noisy"] + 1
 
 
 TESTED = {

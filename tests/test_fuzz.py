@@ -14,7 +14,7 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mcnn.data import DatasetError, read_idx
+from mcnn.data import IDX_DTYPES, DatasetError, read_idx
 from mcnn.export import OnnxClassifier, export_onnx
 from mcnn.mlp import PathMLP
 from mcnn.train import read_checkpoint, save_checkpoint
@@ -60,7 +60,10 @@ def test_corrupt_idx_files(tmp_path, corrupt):
         array = read_idx(path)
     except DatasetError:
         return
-    assert array.ndim >= 1 and array.size == int(np.prod(array.shape))
+    # read_idx accepts only a file that is exactly its header and data: re-encoding gives it back
+    code = {np.dtype(t): c for c, t in IDX_DTYPES.items()}[array.dtype.newbyteorder(">")]
+    header = bytes([0, 0, code, array.ndim]) + b"".join(int(d).to_bytes(4, "big") for d in array.shape)
+    assert header + array.astype(array.dtype.newbyteorder(">")).tobytes() == path.read_bytes()
 
 
 @pytest.fixture(scope="module")
@@ -100,7 +103,7 @@ def test_corrupt_onnx_files(tmp_path, onnx_bytes, corrupt):
         logits = session(np.full((2, session.in_features), 0.5, np.float32))
     except ValueError:
         return
-    assert logits.shape[0] == 2
+    assert logits.shape == (2, 3) and np.isfinite(logits).all()
 
 
 @FUZZ
@@ -159,4 +162,29 @@ def test_corrupt_exr_files(tmp_path, exr_bytes, corrupt):
         image = read_exr(path)
     except ValueError:
         return
-    assert image.ndim == 3 and image.shape[-1] == 3
+    assert image.ndim == 3 and image.shape[-1] == 3 and np.isfinite(image).all()
+
+
+def test_nan_weights_and_nan_pixels_are_named(tmp_path, onnx_bytes):
+    """The targeted cases of the fuzzers above: a weight made NaN in an ONNX file, a NaN
+    pixel in an EXR file."""
+    import onnx
+    from onnx import numpy_helper
+
+    proto = onnx.load_from_string(onnx_bytes)
+    init = next(i for i in proto.graph.initializer if i.data_type == onnx.TensorProto.FLOAT and i.dims)
+    values = numpy_helper.to_array(init).copy()
+    values.flat[0] = np.nan
+    init.CopyFrom(numpy_helper.from_array(values, init.name))
+    bad = tmp_path / "nan.onnx"
+    bad.write_bytes(proto.SerializeToString())
+    with pytest.raises(ValueError, match=f"initializer '{init.name}' holds 1 NaN/Inf"):
+        OnnxClassifier(bad)
+    import OpenEXR
+
+    image = np.ones((4, 5, 3), np.float32)
+    image[2, 3, 1] = np.nan  # another program's file (write_exr refuses NaN)
+    OpenEXR.File({"type": OpenEXR.scanlineimage}, {"RGB": image}).write(str(tmp_path / "nan.exr"))
+    with pytest.raises(ValueError, match="1 NaN/Inf RGB values, the first at row 2, column 3"):
+        read_exr(tmp_path / "nan.exr")
+    assert np.isnan(read_exr(tmp_path / "nan.exr", finite=False)[2, 3, 1])

@@ -1,6 +1,8 @@
 """The SD-tree guide: its quadtrees' densities and samples, building, and rendering with it
 (unbiased, unguided where it holds no data, deterministic)."""
 
+import dataclasses
+import json
 import math
 
 import numpy as np
@@ -196,3 +198,42 @@ def test_time_budget_keeps_half_for_the_final_iteration():
     assert len(its) >= 2 and training <= 0.5 + 0.3 and r.stats["seconds"] < 1.3
     assert [it["passes"] for it in its[:-1]] == [1 << max(k - 1, 0) for k in range(len(its) - 1)]
     assert r.stats["spp"] == sum(it["passes"] for it in its)
+
+
+def test_each_guide_runs_at_its_own_defaults_through_the_cli(tmp_path, capsys):
+    """--guiding sd-tree records the SD-tree's own options (beta 0.3), not the Q-guide's
+    (0.5); a flag of the other guide is refused; a given flag reaches its guide."""
+    from rendering.cli import main
+    from rendering.guiding import QLearningOptions, SDTreeOptions
+
+    base = [
+        "render",
+        "--scene",
+        "cornell-box",
+        "--width",
+        "8",
+        "--height",
+        "8",
+        "--spp",
+        "4",
+        "--no-progress",
+    ]
+    for method, defaults in (("sd-tree", SDTreeOptions()), ("q-learning", QLearningOptions())):
+        out = tmp_path / f"{method}.exr"
+        assert main([*base, "--guiding", method, "--out", str(out)]) == 0
+        recorded = json.loads(out.with_suffix(".json").read_text())["guiding"]["options"]
+        expected = dataclasses.asdict(defaults)
+        if method == "q-learning":
+            expected["cell_size"] = recorded["cell_size"]  # None: resolved from the scene's extent
+        assert recorded == expected
+    assert SDTreeOptions().beta == 0.3 and QLearningOptions().beta == 0.5
+    out = tmp_path / "given.exr"
+    assert (
+        main([*base, "--guiding", "sd-tree", "--guide-beta", "0.4", "--guide-rho", "0.05", "--out", str(out)])
+        == 0
+    )
+    recorded = json.loads(out.with_suffix(".json").read_text())["guiding"]["options"]
+    assert recorded["beta"] == 0.4 and recorded["rho"] == 0.05
+    capsys.readouterr()
+    assert main([*base, "--guiding", "sd-tree", "--guide-rows", "4", "--out", str(tmp_path / "x.exr")]) == 2
+    assert "--guide-rows: not an option of --guiding sd-tree" in capsys.readouterr().err
