@@ -208,17 +208,12 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--out", default="benchmarks")
     i.add_argument("--no-progress", action="store_true")
 
-    pr = bench.add_parser("processes", help="training and rendering throughput against process count")
+    pr = bench.add_parser("processes", help="training throughput against process count")
     pr.set_defaults(func=cmd_bench_processes)
     pr.add_argument("--nproc", type=int, default=2, help="processes of the multi-process runs (default 2)")
     pr.add_argument("--repeats", type=int, default=2, help="runs of every configuration; the fastest is kept")
     pr.add_argument(
         "--train-args", default=None, help="arguments of mcnn train (default: Fashion-MNIST, 2 epochs)"
-    )
-    pr.add_argument(
-        "--render-args",
-        default=None,
-        help="arguments of mcnn-render render (default: Cornell box 128x128, 32 spp)",
     )
     pr.add_argument("--out", default="benchmarks")
 
@@ -540,7 +535,6 @@ def cmd_bench_processes(args) -> int:
     result = processes_benchmark(
         nproc=args.nproc,
         train_args=shlex.split(args.train_args) if args.train_args else None,
-        render_args=shlex.split(args.render_args) if args.render_args else None,
         repeats=args.repeats,
         out_dir=args.out,
         command=args.command_line,

@@ -165,6 +165,16 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--out", default="benchmarks")
     g.add_argument("--no-progress", action="store_true")
     _guide_arguments(g)
+    pr = b.add_parser("processes", help="rendering throughput against process count (1 and N ranks)")
+    pr.set_defaults(func=cmd_bench_processes)
+    pr.add_argument("--nproc", type=int, default=2, help="processes of the multi-process runs (default 2)")
+    pr.add_argument("--repeats", type=int, default=2, help="runs of every configuration; the fastest is kept")
+    pr.add_argument(
+        "--render-args",
+        default=None,
+        help="arguments of mcnn-render render (default: Cornell box 128x128, 32 spp)",
+    )
+    pr.add_argument("--out", default="benchmarks")
     n = b.add_parser("denoise", help="denoisers on held-out views: PSNR/SSIM/relMSE and time")
     n.set_defaults(func=cmd_bench_denoise)
     _data_arguments(n)
@@ -414,6 +424,23 @@ def cmd_bench_guiding(args) -> int:
     )
     print(json.dumps(result["summary"], indent=1))
     print(f"wrote {args.out}/guiding.{{json,csv,png}} and {args.out}/guiding_images.png")
+    return 0
+
+
+def cmd_bench_processes(args) -> int:
+    import shlex
+
+    from .bench.processes import render_processes_benchmark
+
+    result = render_processes_benchmark(
+        nproc=args.nproc,
+        render_args=shlex.split(args.render_args) if args.render_args else None,
+        repeats=args.repeats,
+        out_dir=args.out,
+        command=args.command_line,
+    )
+    print(json.dumps(result["summary"], indent=1))
+    print(f"wrote {args.out}/render_processes.{{json,csv,png}}")
     return 0
 
 
