@@ -308,9 +308,8 @@ def _combine(iterations: list[dict]) -> tuple[torch.Tensor, list[float]]:
     n_k / v_k, v_k the variance per pass, estimated as the mean over the *other* pixels
     of the unbiased sample variance over the n_k passes of the mean-of-RGB radiance.
     Leaving p out keeps p's weights independent of p's own samples: weights from the
-    samples they weight favour iterations that came out dark (measured on a 2 x 2 image
-    of the Cornell box: relMSE 0.073 against unguided, its brightest pixel 0.25 for
-    0.40). Few passes underestimate a heavy-tailed variance (2 passes of a dark image
+    samples they weight favour iterations that came out dark (a biased image: the
+    results page has the measurement). Few passes underestimate a heavy-tailed variance (2 passes of a dark image
     look noiseless), so v_k is raised to the largest v_j of the later iterations (the
     guide does not get worse with training); iterations of one pass get no weight, and
     a pixel without any weight (or an image of one pixel) takes the plain mean of all

@@ -1,5 +1,7 @@
-"""Rendering benchmarks (``mcnn-render bench ...``): convergence (RMSE against spp and time, per sampler and
-strategy) and guiding (Q-learning guide against BSDF+NEE (MIS) path tracing).
+"""Rendering benchmarks (``mcnn-render bench ...``): convergence (RMSE against spp and time,
+per sampler and strategy, and the tracer against Mitsuba 3), guiding (each guide against
+BSDF+NEE (MIS) path tracing), denoise (the denoisers on held-out views) and processes
+(rendering across ranks).
 
 For each scene, a high-spp reference (MIS, independent sampler, its own seed) is
 rendered once and cached outside git (``$XDG_CACHE_HOME/mcnn/render``); then every

@@ -18,7 +18,7 @@ to fine (``Denoiser.radiance``) and the albedo is multiplied back, so flat regio
 average over up to 80 x 80 pixels while edges keep the fine kernel. ``kernel=0``
 predicts log(1 + radiance) directly, as a residual over the input. Non-finite inputs
 are zeroed and radiance is clamped to [0, MAX_RADIANCE] first, so fireflies cannot
-produce NaN/Inf. What each choice measured is in the README's denoiser section.
+produce NaN/Inf. What each choice measured is on the results page (benchmarks/README.md).
 
 Training is in ``rendering.denoise.train``, ONNX export and the ONNX Runtime session
 in ``rendering.denoise.export``.

@@ -41,10 +41,8 @@ probabilities are formed, P_k ~ (v_k Q_k + v0 Q_cell) / (v_k + v0), so a patch w
 few visits is not trusted to be dark (each direction the guide wrongly deems dark
 costs a weight of 1 / (1 - beta) per bounce).
 
-Status (``mcnn-render bench guiding``, README): unbiased and tested, but on the
-built-in scenes at 64x64 it is not better than unguided MIS path tracing (equal spp
-0.95-1.22x at 4096 spp; 1.3-1.8x at equal time: its tables are rebuilt after every call
-of 8 passes while it learns). ``tables`` / ``record`` serve the compiled core
+Unbiased and tested; what it gains (or costs) on each scene is on the results page
+(``mcnn-render bench guiding``, benchmarks/README.md). ``tables`` / ``record`` serve the compiled core
 (``rendering.guiding.qlearning_numba``), ``snapshot`` / ``merge`` runs across processes.
 """
 

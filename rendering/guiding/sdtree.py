@@ -34,9 +34,8 @@ beta p_guide + (1 - beta) cos / pi, and that mixed pdf enters the estimator and 
 MIS weights: the image is unbiased given the trees it sampled with, which are fixed
 during an iteration.
 
-Status (``mcnn-render bench guiding``, README): unbiased and tested; on the built-in
-scenes at 64x64 it is not better than unguided tracing (equal spp about 1.0x, and its
-recording makes training iterations slower), see the README for the figures.
+Unbiased and tested; what it gains (or costs) on each scene is on the results page
+(``mcnn-render bench guiding``, benchmarks/README.md).
 """
 
 from __future__ import annotations

@@ -6,8 +6,8 @@ primitives, sorted by box centre along each axis, are split where
 A(left) n_left + A(right) n_right is least (A: box surface area, the chance that a ray
 through the node enters the child), until a leaf holds at most ``LEAF_SIZE``
 primitives. SAH keeps the room's large walls near the root instead of inflating the
-leaves of the small boxes beside them (``boxes``, 256x256: 1.38 M samples/s, against
-0.52 M with median splits). Up to ``FLAT_SCENE`` primitives the tree is one leaf.
+leaves of the small boxes beside them (on ``boxes`` median splits were 2.7x slower).
+Up to ``FLAT_SCENE`` primitives the tree is one leaf.
 Flattened depth-first, so an inner node's first child is the next node and only the
 second child's index is stored; a ray visits the nearer child first and skips a
 node whose box it enters beyond the nearest hit found so far, so time per ray grows
