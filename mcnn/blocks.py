@@ -68,6 +68,12 @@ class _BlockMatmul(torch.autograd.Function):
         return d_xb, d_Wp, None, None
 
 
+def _rebuild_table_hook(module, _incompatible_keys) -> None:
+    """After ``load_state_dict``: the gather table of the loaded blocks (module-level, so
+    the layer pickles)."""
+    module._rebuild_table()
+
+
 def num_blocks(width: int, block: int) -> int:
     return -(-int(width) // int(block))
 
@@ -127,7 +133,7 @@ class BlockPathLinear(SparseLinear):
         self.register_buffer("block_cols", block_edges.cols[order].int())
         self.register_buffer("multiplicity", block_edges.multiplicity[order].int())
         self._rebuild_table()
-        self.register_load_state_dict_post_hook(lambda module, _: module._rebuild_table())
+        self.register_load_state_dict_post_hook(_rebuild_table_hook)
         dtype = dtype or torch.get_default_dtype()
         e, b = self.block_rows.numel(), self.block
         self.weight = nn.Parameter(torch.empty(e, b, b, dtype=dtype))  # (E, B, B): W_JI[r, c]
@@ -150,6 +156,9 @@ class BlockPathLinear(SparseLinear):
         self.register_buffer("table", table.flatten(), persistent=False)  # (nb_out F,)
         self.fan_width = width
 
+    def _edge_shape(self, name: str) -> tuple:
+        return (self.block, self.block) if name == "weight" else ()
+
     def _check_saved_pattern(self, state_dict: dict, prefix: str) -> None:
         rows, cols = state_dict.get(prefix + "block_rows"), state_dict.get(prefix + "block_cols")
         weight = state_dict.get(prefix + "weight")
@@ -162,9 +171,14 @@ class BlockPathLinear(SparseLinear):
             )
         if not rows.shape == cols.shape == weight.shape[:1]:
             raise ValueError("block_rows, block_cols and weight disagree on the number of block edges")
+        self._check_edge_tensors(state_dict, prefix, rows.shape[0])
         rows, cols = rows.long(), cols.long()
         for name, ids, limit, width in (("rows", rows, self.nb_out, "out"), ("cols", cols, self.nb_in, "in")):
-            if ids.numel() and (int(ids.min()) < 0 or int(ids.max()) >= limit):
+            if ids.numel() and int(ids.min()) < 0:
+                raise ValueError(
+                    f"block_{name}: holds the negative block {int(ids.min())}; block ids are >= 0"
+                )
+            if ids.numel() and int(ids.max()) >= limit:
                 raise ValueError(
                     f"the saved block_{name} reach block {int(ids.max())}, this layer has {limit} "
                     f"{width} blocks of {self.block}: build it with the saved widths"

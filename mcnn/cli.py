@@ -66,6 +66,7 @@ def _add_train_args(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .export import FORMATS
     from .layers import INITS, KERNELS
     from .mlp import PathMLP
     from .train import TrainConfig
@@ -145,7 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
     ex = sub.add_parser("export", help="export a checkpoint to ONNX")
     ex.set_defaults(func=cmd_export)
     ex.add_argument("--checkpoint", required=True)
-    ex.add_argument("--format", default="fp32", choices=("fp32", "int8", "sparse", "auto"))
+    ex.add_argument("--format", default="fp32", choices=FORMATS, help="ONNX form (default fp32)")
     ex.add_argument(
         "--sparse-compute",
         default="densify",

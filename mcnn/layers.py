@@ -167,6 +167,33 @@ class SparseLinear(nn.Module):
         """Raise ValueError (naming the key and the fix) if the saved pattern cannot fit."""
         raise NotImplementedError
 
+    def _edge_shape(self, name: str) -> tuple:
+        """The shape of one edge's entry in the per-edge tensor ``name`` (a scalar here)."""
+        return ()
+
+    def _check_edge_tensors(self, state_dict: dict, prefix: str, count: int) -> None:
+        """Every saved per-edge tensor (``_edge_tensors``) holds one entry (``_edge_shape``)
+        per saved edge, ``count`` of them, with the dtype kind of the layer's own (integer ids
+        and levels stay integers, weights stay floats): a mismatch would make the kernels
+        read past the buffers."""
+        for name in self._edge_tensors:
+            saved, own = state_dict.get(prefix + name), getattr(self, name, None)
+            if saved is None or own is None:
+                continue
+            if not torch.is_tensor(saved):
+                raise ValueError(f"{name}: a {type(saved).__name__}, expected a tensor")
+            if saved.is_floating_point() != own.is_floating_point() or saved.is_complex():
+                kind = "a floating-point" if own.is_floating_point() else "an integer"
+                raise ValueError(
+                    f"{name}: dtype {saved.dtype}, expected {kind} tensor like the layer's {own.dtype}"
+                )
+            expected = (count, *self._edge_shape(name))
+            if tuple(saved.shape) != expected:
+                raise ValueError(
+                    f"{name}: shape {tuple(saved.shape)}, expected {expected}: one value per saved edge "
+                    "(the state dict is damaged or of another layer)"
+                )
+
     def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing, unexpected, errors):
         """Adopt the saved edges: a layer of the same shapes loads any pattern (another seed,
         another number of paths) by first resizing its per-edge tensors to the saved ones;
@@ -188,6 +215,12 @@ class SparseLinear(nn.Module):
             else:
                 self._buffers[name] = fresh
         super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing, unexpected, errors)
+
+
+def _rebuild_pattern_hook(module, _incompatible_keys) -> None:
+    """After ``load_state_dict``: the derived buffers of the loaded pattern (a module-level
+    function, so the layer pickles with ``torch.save(model)``)."""
+    module._rebuild_pattern()
 
 
 def _crow(rows: torch.Tensor, num_rows: int) -> torch.Tensor:
@@ -225,7 +258,7 @@ class EdgeLinear(SparseLinear):
         self.register_buffer("crow", _crow(edges.rows, out_features).int())
         self.register_buffer("cols", edges.cols.int())
         self._rebuild_pattern()
-        self.register_load_state_dict_post_hook(lambda module, _: module._rebuild_pattern())
+        self.register_load_state_dict_post_hook(_rebuild_pattern_hook)
         self.bias = None
 
     _edge_tensors = ("cols",)
@@ -239,11 +272,25 @@ class EdgeLinear(SparseLinear):
                 f"the saved pattern has {crow.numel() - 1} output rows (crow {tuple(crow.shape)}), this "
                 f"{type(self).__name__} has out_features={self.out_features}: build it with the saved widths"
             )
+        for name, ids in (("crow", crow), ("cols", cols)):
+            if (
+                not torch.is_tensor(ids)
+                or ids.is_floating_point()
+                or ids.is_complex()
+                or ids.dtype == torch.bool
+            ):
+                raise ValueError(
+                    f"{name}: dtype {getattr(ids, 'dtype', type(ids).__name__)}, expected an integer tensor"
+                )
+        if cols.ndim != 1:
+            raise ValueError(f"cols: shape {tuple(cols.shape)}, expected one column id per saved edge (1-D)")
         crow, cols = crow.long(), cols.long()
         counts = crow[1:] - crow[:-1]
         if int(crow[0]) != 0 or bool((counts < 0).any()) or int(crow[-1]) != cols.numel():
             raise ValueError(f"crow is not a CSR row pointer of {cols.numel()} saved columns")
-        if cols.numel() and (int(cols.min()) < 0 or int(cols.max()) >= self.in_features):
+        if cols.numel() and int(cols.min()) < 0:
+            raise ValueError(f"cols: holds the negative column {int(cols.min())}; column ids are >= 0")
+        if cols.numel() and int(cols.max()) >= self.in_features:
             raise ValueError(
                 f"the saved pattern has columns up to {int(cols.max())}, this {type(self).__name__} has "
                 f"in_features={self.in_features}: build it with the saved widths"
@@ -251,6 +298,7 @@ class EdgeLinear(SparseLinear):
         rows = torch.repeat_interleave(torch.arange(self.out_features), counts)
         if cols.numel() > 1 and bool(((rows * self.in_features + cols).diff() <= 0).any()):
             raise ValueError("the saved columns are not sorted and unique within each row (CSR order)")
+        self._check_edge_tensors(state_dict, prefix, cols.numel())
 
     def _rebuild_pattern(self) -> None:
         """Row ids and the CSR of W^T (as a permutation of the edges) from crow/cols."""

@@ -309,9 +309,9 @@ def _combine(iterations: list[dict]) -> tuple[torch.Tensor, list[float]]:
     of the unbiased sample variance over the n_k passes of the mean-of-RGB radiance.
     Leaving p out keeps p's weights independent of p's own samples: weights from the
     samples they weight favour iterations that came out dark (a biased image: the
-    results page has the measurement). Few passes underestimate a heavy-tailed variance (2 passes of a dark image
-    look noiseless), so v_k is raised to the largest v_j of the later iterations (the
-    guide does not get worse with training); iterations of one pass get no weight, and
+    results page has the measurement). Few passes underestimate a heavy-tailed variance
+    (2 passes of a dark image look noiseless), so v_k is raised to the largest v_j of the
+    later iterations (the guide does not get worse with training); iterations of one pass get no weight, and
     a pixel without any weight (or an image of one pixel) takes the plain mean of all
     passes. Returns (image (pixels, 3), each iteration's weight averaged over pixels)."""
     traced = [k for k, it in enumerate(iterations) if it["passes"] > 0]  # a budget can end one empty

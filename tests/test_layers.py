@@ -166,3 +166,46 @@ def test_inference_rule_and_kernel_benchmark(tmp_path):
     assert {"csr_ms", "dense_ms", "block16_ms", "csr_infer_ms_batch8", "rule_pick_batch8"} <= set(row)
     assert result["inference_rule_regret"]["max"] >= 1.0
     assert (tmp_path / "kernels.png").read_bytes()[:4] == b"\x89PNG"
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (lambda sd: {"layers.0.weight": sd["layers.0.weight"][:1]}, r"weight: shape \(1,\), expected"),
+        (lambda sd: {"layers.0.weight": sd["layers.0.weight"][None]}, r"weight: shape \(1, \d+\), expected"),
+        (
+            lambda sd: {"layers.0.cols": sd["layers.0.cols"].float()},
+            "cols: dtype torch.float32, expected an integer",
+        ),
+        (
+            lambda sd: {"layers.0.multiplicity": sd["layers.0.multiplicity"][:2]},
+            r"multiplicity: shape \(2,\)",
+        ),
+        (
+            lambda sd: {"layers.0.weight": sd["layers.0.weight"].long()},
+            "weight: dtype torch.int64, expected a float",
+        ),
+        (lambda sd: {"layers.0.cols": sd["layers.0.cols"] - 100}, "cols: holds the negative column -"),
+    ],
+)
+def test_load_state_dict_checks_every_per_edge_tensor(change, message):
+    """A state dict whose per-edge tensors do not match its pattern is refused, naming the
+    key (the CSR kernel would otherwise read past the buffer)."""
+    sd = PathMLP((8, 6, 3), paths_per_input=2, kernel="csr").state_dict()
+    model = PathMLP((8, 6, 3), paths_per_input=3, kernel="csr")
+    with pytest.raises(RuntimeError, match=message):
+        model.load_state_dict({**sd, **change(sd)})
+
+
+def test_levels_of_a_quantized_layer_are_checked_and_whole_models_pickle(tmp_path):
+    from mcnn.quantize import sample_model
+
+    q = sample_model(PathMLP((8, 6, 3), walk="dense"), 20)
+    sd = q.state_dict()
+    with pytest.raises(RuntimeError, match=r"levels: shape \(1,\), expected"):
+        q.load_state_dict({**sd, "layers.0.levels": sd["layers.0.levels"][:1]})
+    x = torch.rand(5, 8)
+    for model in (q, PathMLP((8, 6, 3), paths_per_input=2), PathMLP((8, 6, 3), num_paths=4, block=2)):
+        torch.save(model, tmp_path / "m.pt")  # whole-model save, as for any torch module
+        back = torch.load(tmp_path / "m.pt", weights_only=False)
+        assert torch.equal(back(x), model(x))
