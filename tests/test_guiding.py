@@ -60,7 +60,7 @@ def test_patches_have_equal_solid_angle_and_cos_integrals_sum_to_pi():
 def test_guide_pdf_integrates_to_one_and_matches_samples(product):
     """P_k ~ q_k, or with product=True ~ q_k C_k (times the patch's cosine integral), where
     q_k = (v_k Q_k + v0 mean) / (v_k + v0) is Q shrunk towards its visit-weighted mean."""
-    guide = _trained_guide(product=product)
+    guide = _trained_guide(spp=64, product=product)  # enough visits for a peaked distribution
     cell = torch.tensor([int(guide.visits.sum(1).argmax())])
     assert guide.P[cell[0]].max() > 2 / guide.n  # a learned, non-uniform distribution
     local, dw = _hemisphere_grid(512)  # a grid in (cos theta, phi), independent of the patch map

@@ -54,7 +54,7 @@ class SDTreeOptions:
     )
     min_gain: float = field(
         default=1.2,
-        metadata={"help": "a tree guides while its records say it cuts the second moment this much"},
+        metadata={"help": "a tree guides while its records say it cuts the variance this much"},
     )
 
 

@@ -17,13 +17,20 @@ quadtree level adds it, so a node's energy estimates the integral over its direc
 1. spatial refinement: a leaf that received more than c sqrt(n) records is halved,
    recursively (each half assumed to get half), both halves copying its quadtree;
 2. the building trees become the sampling trees; each keeps guiding (share beta) only
-   if its records estimate the mixture's second moment E[(f / p_mix)^2] at least
-   ``min_gain`` times below cosine sampling's E[(f / (cos / pi))^2], f = L cos / pi,
-   both from the same records by importance weights (else beta = 0 there: cosine
-   sampling at the unguided cost, while its data keeps being recorded);
+   if its records estimate the mixture's variance E[(f / p_mix)^2] - I^2 at least
+   ``min_gain`` times below cosine sampling's E[(f / (cos / pi))^2] - I^2, f = L cos / pi,
+   I = E[f / p] their common mean, all from the same records by importance weights
+   (else beta = 0 there: cosine sampling at the unguided cost, while its data keeps
+   being recorded);
 3. new building trees: a quadrant whose share of its tree's energy exceeds rho is a
    node (down to ``max_depth`` levels; a quadrant that was a leaf is split with a
    quarter of its energy in each child), other quadrants are leaves; energies zeroed.
+
+Russian roulette takes its survival probability from the *unguided* throughput (the
+guide's cos / (pi p_mix) weights divided out, as Cycles does), so the paths the guide
+sends towards the light are not the ones it kills, and a record of a vertex whose
+segment survived the roulette with probability q carries L / q, so the records stay
+unbiased under roulette (Mueller et al. turn roulette off on guided vertices instead).
 
 What is recorded is the radiance NEE does not already find: with NEE on (``mis`` /
 ``nee``) an emitter hit straight through w is left out of L(x, w) (as the Q-guide's
@@ -62,7 +69,8 @@ def _splat(b_child, b_energy, b_start, counts, gain, tree, sd, beta, product):
     direction (0: the tree had no data). With f = L cos / pi, from draws of p:
     gain[t, 0] += f^2 / (p p_mix), the mixture's second moment E_mix[(f / p_mix)^2],
     p_mix = beta p_tree + (1 - beta) cos / pi; gain[t, 1] += f^2 / (p cos / pi), cosine
-    sampling's; gain[t, 2] counts the records with p_tree > 0."""
+    sampling's; gain[t, 2] counts the records with p_tree > 0; gain[t, 3] += f / p, the
+    mean both estimators share (so their variances are M2 - mean^2)."""
     for i in range(tree.shape[0]):
         t = tree[i]
         root = b_start[t]
@@ -76,6 +84,7 @@ def _splat(b_child, b_energy, b_start, counts, gain, tree, sd, beta, product):
             gain[t, 0] += f * f / (p * (beta * p_tree + (1 - beta) * cos / math.pi))
             gain[t, 1] += f * f / (p * cos / math.pi)
             gain[t, 2] += 1.0
+            gain[t, 3] += f / p
         while True:
             ubit = 1 if uu >= 0.5 else 0
             vbit = 1 if vv >= 0.5 else 0
@@ -174,7 +183,7 @@ class SDTreeGuide:
     ``spatial_threshold``: c of the c sqrt(2^k) records above which a leaf is halved;
     ``rho``: the energy share above which a quadrant is subdivided; ``max_depth``:
     quadtree levels; ``min_gain``: a tree keeps guiding only while its records estimate
-    the mixture's second moment min_gain times below cosine sampling's (else it samples
+    the mixture's variance min_gain times below cosine sampling's (else it samples
     cosine-weighted directions at the unguided cost); ``product``: learn
     L(x, w) cos(theta), the Lambertian integrand (records L cos / p), instead of Mueller
     et al.'s L(x, w) (records L / p); ``direct``: L holds the light of an emitter hit
@@ -237,7 +246,7 @@ class SDTreeGuide:
         self.b_child, self.b_energy, self.b_start = _empty_trees(classes)  # building
         self.counts = np.zeros(classes)
         self.d_beta = np.full(classes, float(beta))  # each sampling tree's share of directions
-        self.gain = np.zeros((classes, 3))
+        self.gain = np.zeros((classes, 4))
 
     @classmethod
     def for_scene(cls, scene, **kw) -> SDTreeGuide:
@@ -316,11 +325,15 @@ class SDTreeGuide:
         threshold = self.spatial_threshold * math.sqrt(max(passes, 1))
         # a tree guides (beta) unless its records say the mixture's second moment is not
         # min_gain times below cosine sampling's (no records with data: try it)
-        a, b, n = self.gain[:, 0], self.gain[:, 1], self.gain[:, 2]
-        pays = (n == 0) | (a * self.min_gain < b)
+        # variances, not second moments: both estimators have the mean sum(f / p) / n
+        a, b, n, s = self.gain[:, 0], self.gain[:, 1], self.gain[:, 2], self.gain[:, 3]
+        mean2 = np.where(n > 0, (s / np.maximum(n, 1)) ** 2, 0.0)
+        var_mix = np.maximum(a / np.maximum(n, 1) - mean2, 0.0)
+        var_cos = np.maximum(b / np.maximum(n, 1) - mean2, 0.0)
+        pays = (n == 0) | (var_mix * self.min_gain < var_cos)
         source = self._refine_space(threshold)
         self.d_beta = np.where(pays, self.beta, 0.0)[source]
-        self.gain = np.zeros((len(source), 3))
+        self.gain = np.zeros((len(source), 4))
         rows = [np.arange(self.b_start[t], self.b_start[t + 1]) for t in source]
         sizes = np.array([r.size for r in rows], dtype=np.int64)
         take = np.concatenate(rows)

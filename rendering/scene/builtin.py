@@ -145,14 +145,17 @@ def _uplight() -> dict:
     return d
 
 
-def _door() -> dict:
+def _door(name: str = "door", door_z: float = 0.15, light_scale: float = 4.0) -> dict:
+    """The Cornell box whose right wall has a door (z in [-door_z, door_z], y up to 0.4)
+    into a side room lit by a small ceiling light near its far wall: light reaches the
+    box only through the door."""
     d = copy.deepcopy(CORNELL_BOX)
-    d["name"] = "door"
-    d["materials"]["light"]["emission"] = [4 * c for c in LIGHT_RADIANCE]
+    d["name"] = name
+    d["materials"]["light"]["emission"] = [light_scale * c for c in LIGHT_RADIANCE]
     # floor, ceiling and back wall (the first three shapes) and the two boxes stay; the side
     # walls and the light are rebuilt
     d["shapes"] = d["shapes"][:3] + [s for s in d["shapes"] if s["type"] == "cube"]
-    door_z, door_top = 0.15, 0.4  # the door: z in [-0.15, 0.15], y in [-1, 0.4]
+    door_top = 0.4
     d["shapes"] += [
         _panel([-1, 0, 0], [0, 0, 1], [0, 1, 0], "red"),  # left wall
         # right wall (x = 1) around the door
@@ -166,6 +169,36 @@ def _door() -> dict:
         _panel([1.5, 0, 1], [0.5, 0, 0], [0, 1, 0], "white"),
         _panel([2, 0, 0], [0, 0, 1], [0, 1, 0], "white"),
         _panel([1.7, 0.99, 0], [0.2, 0, 0], [0, 0, 0.2], "light"),  # facing -y, near the far wall
+    ]
+    return d
+
+
+def _window() -> dict:
+    """The Cornell box without its ceiling light, lit only through a small window in its
+    left wall (y in [0.2, 0.6], z in [-0.2, 0.2]) by a large emitter outside: a 2 x 2
+    panel at x = -2 facing the window, in a closed white annex x in [-2, -1]. NEE picks
+    points on the large emitter, and most are hidden behind the wall."""
+    d = copy.deepcopy(CORNELL_BOX)
+    d["name"] = "window"
+    d["materials"]["sky"] = {"reflectance": [0.0, 0.0, 0.0], "emission": [6.0, 6.0, 6.0]}
+    d["shapes"] = [s for s in d["shapes"] if s.get("material") not in ("light", "red")]
+    w_lo, w_hi, w_z = 0.2, 0.6, 0.2
+    d["shapes"] += [
+        # the left wall (x = -1, facing +x) around the window
+        _panel([-1, (-1 + w_lo) / 2, 0], [0, 0, -1], [0, (w_lo + 1) / 2, 0], "red"),
+        _panel([-1, (w_hi + 1) / 2, 0], [0, 0, -1], [0, (1 - w_hi) / 2, 0], "red"),
+        _panel(
+            [-1, (w_lo + w_hi) / 2, (-1 - w_z) / 2], [0, 0, -(1 - w_z) / 2], [0, (w_hi - w_lo) / 2, 0], "red"
+        ),
+        _panel(
+            [-1, (w_lo + w_hi) / 2, (1 + w_z) / 2], [0, 0, -(1 - w_z) / 2], [0, (w_hi - w_lo) / 2, 0], "red"
+        ),
+        # the annex x in [-2, -1]: floor, ceiling, back, front (facing inwards), the sky panel
+        _panel([-1.5, -1, 0], [0.5, 0, 0], [0, 0, -1], "white"),
+        _panel([-1.5, 1, 0], [0.5, 0, 0], [0, 0, 1], "white"),
+        _panel([-1.5, 0, -1], [0.5, 0, 0], [0, 1, 0], "white"),
+        _panel([-1.5, 0, 1], [-0.5, 0, 0], [0, 1, 0], "white"),
+        _panel([-1.99, 0, 0], [0, 0, -1], [0, 1, 0], "sky"),  # facing +x, towards the window
     ]
     return d
 
@@ -211,6 +244,9 @@ BUILTIN = {
     "boxes": _boxes,
     "uplight": _uplight,
     "door": _door,
+    # the door ajar: a gap of 0.05 instead of 0.3, the light 6x brighter (about the same flux)
+    "door-ajar": lambda: _door("door-ajar", door_z=0.025, light_scale=24.0),
+    "window": _window,
 }
 
 

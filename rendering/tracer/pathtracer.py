@@ -79,6 +79,7 @@ def trace(packed_scene, settings, pixel: torch.Tensor, sample: torch.Tensor, sam
     normal = torch.zeros(n, 3, dtype=torch.float64)
     pending_cell = torch.full((n,), -1, dtype=torch.int64)  # guide entry the last segment updates
     pending_patch = torch.zeros(n, dtype=torch.int64)
+    g_weight = torch.ones(n, dtype=torch.float64)  # product of the guide's cos / (pi p_mix)
     for depth in range(settings.max_depth + 1):
         idx = torch.nonzero(active).flatten()
         if idx.numel() == 0:
@@ -161,14 +162,17 @@ def trace(packed_scene, settings, pixel: torch.Tensor, sample: torch.Tensor, sam
         else:
             wo, pdf, patch = _sample_guided(guide, cell, ns, u, pixel[idx], sample[idx], settings.seed, depth)
             cos_o = (wo * ns).sum(1)
-            b = beta[idx] * rho * (cos_o / math.pi / pdf.clamp(min=1e-300))[:, None]
+            weight = cos_o / math.pi / pdf.clamp(min=1e-300)
+            b = beta[idx] * rho * weight[:, None]
+            g_weight[idx] *= weight
             pending_cell[idx], pending_patch[idx] = cell, patch
             if depth > 0:  # after this vertex's pdfs are taken, so both MIS weights see one Q
                 seg_target[alive] += direct
                 guide.update(seg_cell, seg_patch, seg_target)
         keep = pdf > 0
-        if depth + 1 >= settings.rr_depth:
-            q = b.max(dim=1).values.clamp(max=0.95)
+        if depth + 1 >= settings.rr_depth:  # from the unguided throughput: the guide's weights divided out
+            gw = g_weight[idx]
+            q = torch.where(gw > 0, b.max(dim=1).values / gw.clamp(min=1e-300), 0.0).clamp(max=0.95)
             keep &= uniform_from_hash(settings.seed, pixel[idx], sample[idx], SALT_ROULETTE, depth) < q
             b = b / q.clamp(min=1e-12)[:, None]
         keep &= b.max(dim=1).values > 0

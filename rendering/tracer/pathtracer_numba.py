@@ -91,6 +91,7 @@ def _make_path_loop(guide_kind: int):
             v_tree = np.empty(max_depth + 1, dtype=np.int64)
             v_sd = np.empty((max_depth + 1, 5))  # u, v, cos, the mixture's pdf, the tree's pdf
             v_L, v_b = np.empty(max_depth + 2), np.empty(max_depth + 2)
+            v_q = np.empty(max_depth + 1)  # the roulette's survival probability after vertex j
             for si in range(samples.shape[0]):
                 sample = samples[si]
                 path = i * samples.shape[0] + si
@@ -106,6 +107,7 @@ def _make_path_loop(guide_kind: int):
                 norm = math.sqrt(dx * dx + dy * dy + dz * dz)
                 dx, dy, dz = dx / norm, dy / norm, dz / norm
                 b0, b1, b2 = 1.0, 1.0, 1.0  # throughput beta
+                g_weight = 1.0  # product of the guide's cos / (pi p_mix): beta / g_weight is unguided
                 L0, L1, L2 = 0.0, 0.0, 0.0  # radiance gathered so far
                 pdf_bsdf = 1.0  # solid-angle pdf of the direction that reached this vertex
                 sampled = 0  # vertices whose next direction was drawn (and traced, unless it ended)
@@ -249,6 +251,7 @@ def _make_path_loop(guide_kind: int):
                         )
                         weight = z / math.pi / max(pdf, 1e-300)
                         b0, b1, b2 = b0 * r0 * weight, b1 * r1 * weight, b2 * r2 * weight
+                        g_weight *= weight
                         pending_key, pending_patch = key, patch
                         dx, dy, dz = local_to_world(cx, cy, z, t0, t1, t2, s0, s1, s2, nx, ny, nz)
                     elif guide_kind == GUIDE_SD_TREE and g_share > 0:  # beta p_tree + (1 - beta) cos / pi
@@ -269,6 +272,7 @@ def _make_path_loop(guide_kind: int):
                         weight = max(z, 0.0) / math.pi / max(pdf, 1e-300)
                         sd_pg = p_g
                         b0, b1, b2 = b0 * r0 * weight, b1 * r1 * weight, b2 * r2 * weight
+                        g_weight *= weight
                     else:  # cosine-weighted: the weight cos / (pi pdf) is 1
                         cx, cy, z = cosine_local(u0, u1)
                         pdf = z / math.pi
@@ -287,13 +291,18 @@ def _make_path_loop(guide_kind: int):
                     ox, oy, oz = qx, qy, qz
                     if pdf <= 0:
                         break
-                    # -- Russian roulette from the throughput
+                    # -- Russian roulette from the unguided throughput (the guide's weights divided
+                    # out, as Cycles does: the paths the guide sends to the light are not killed)
+                    if guide_kind == GUIDE_SD_TREE and learning:
+                        v_q[depth] = 1.0
                     if depth + 1 >= rr_depth:
-                        qrr = min(max(b0, b1, b2), 0.95)
+                        qrr = min(max(b0, b1, b2) / g_weight, 0.95) if g_weight > 0 else 0.0
                         if not vertex_hash(seed, pixel, sample, SALT_ROULETTE, depth) * INV_2_32 < qrr:
                             break
                         qrr = max(qrr, 1e-12)
                         b0, b1, b2 = b0 / qrr, b1 / qrr, b2 / qrr
+                        if guide_kind == GUIDE_SD_TREE and learning:
+                            v_q[depth] = qrr
                     if max(b0, b1, b2) <= 0:
                         break
                     pdf_bsdf = pdf
@@ -303,8 +312,8 @@ def _make_path_loop(guide_kind: int):
                     for j in range(sampled):  # segment j was traced: it left the scene or reached x_j+1
                         if j == sampled - 1 and escaped:
                             value = 0.0
-                        elif j + 1 < max_depth and v_b[j + 1] > 0:  # x_j+1's NEE was traced
-                            value = max((total - v_L[j + 1]) / v_b[j + 1], 0.0)
+                        elif j + 1 < max_depth and v_b[j + 1] > 0:  # x_j+1's NEE was traced; / q_j:
+                            value = max((total - v_L[j + 1]) / v_b[j + 1], 0.0) / v_q[j]  # RR-unbiased
                         else:
                             continue
                         rec_key[path, j] = v_tree[j]
