@@ -7,11 +7,11 @@
 3. denoises the unguided render with the shipped Noise2Noise model in ONNX Runtime;
 4. writes everything as EXR (linear HDR) with PNG previews, and prints the RMSE (linear)
    and PSNR (sRGB) of each against a 256-spp render. The shipped denoiser improves the
-   sRGB image (+4 to +6 dB here) but not yet its linear RMSE: it spreads the light's
-   radiance into the pixels around it, and below about 96x96 it makes the image worse
-   (known defects of the shipped model, stated in the README).
+   sRGB image (+6 dB at 256x256, +9 dB at 512x512, measured) but not its linear RMSE: it
+   spreads the light's radiance into the pixels around it, and at 128x128 and below it
+   makes the image worse (known defects of the shipped model, stated in the README).
 
-Takes about 13 seconds on 2 cores at 256x256 (measured); ``--small`` (128x128) about 5 seconds.
+Takes about 46 seconds on 2 cores at 512x512 (measured); ``--small`` (256x256) about 13 seconds.
 
     python examples/render_guide_denoise.py [--small] [--out DIR]
 """
@@ -24,15 +24,15 @@ import numpy as np
 from rendering.denoise import OnnxDenoiser
 from rendering.driver import RenderSettings, render, train_guide
 from rendering.guiding.qlearning import QGuide
-from rendering.image import psnr, rmse, srgb, write_exr, write_png
+from rendering.image import psnr, rmse, write_exr, write_png
 from rendering.scene.builtin import builtin_scene
 
 parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-parser.add_argument("--small", action="store_true", help="128x128 instead of 256x256")
+parser.add_argument("--small", action="store_true", help="256x256 instead of 512x512")
 parser.add_argument("--out", default="out/example", help="folder for the EXR and PNG files")
 args = parser.parse_args()
 
-size = 128 if args.small else 256
+size = 256 if args.small else 512
 scene = builtin_scene("cornell-box")
 settings = RenderSettings(width=size, height=size, spp=16, seed=0)
 noisy = render(scene, settings)
@@ -51,7 +51,7 @@ print(f"reference: 256 spp -> {out / 'reference'}.exr, .png")
 for name, image in [("noisy", noisy.image), ("guided", guided.image), ("denoised", denoised)]:
     write_exr(out / f"{name}.exr", image)
     write_png(out / f"{name}.png", image)
-    shown = psnr(srgb(np.asarray(image)), srgb(reference.numpy()))
+    shown = psnr(np.asarray(image), reference.numpy())
     print(
         f"{name:>9}: RMSE {rmse(image, reference):.4f}, PSNR (sRGB) {shown:.2f} dB -> {out / name}.exr, .png"
     )
