@@ -60,6 +60,19 @@ def int_tuple(text: str) -> tuple[int, ...]:
     return values
 
 
+def float_tuple(text: str) -> tuple[float, ...]:
+    """Comma-separated numbers, e.g. ``5,15,45``."""
+    try:
+        values = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected comma-separated numbers, e.g. 5,15,45"
+        ) from None
+    if not values:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected at least one number")
+    return values
+
+
 def seed_arg(text: str) -> int:
     """A seed: an integer in [0, 2^63) (torch generators hold 64-bit seeds)."""
     try:

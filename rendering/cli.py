@@ -13,6 +13,7 @@ from pathlib import Path
 from mcnn.cli_args import (
     add_default_argument,
     add_distributed_arguments,
+    float_tuple,
     int_tuple,
     run_main,
     seed_arg,
@@ -155,13 +156,37 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--memory-spp", type=int, default=256)
     c.add_argument("--out", default="benchmarks")
     c.add_argument("--no-progress", action="store_true")
-    g = b.add_parser("guiding", help="each guide vs BSDF+NEE (MIS): equal-spp and equal-time RMSE")
+    g = b.add_parser("guiding", help="each guide vs unguided tracing: equal-time relMSE (or equal spp)")
     g.set_defaults(func=cmd_bench_guiding)
-    g.add_argument("--scenes", default="cornell-box,uplight,door,occluded")
+    g.add_argument(
+        "--scenes",
+        default=None,
+        help="comma-separated (default: door-ajar,window,uplight,"
+        "cornell-box,door; with --spp: cornell-box,uplight,door,occluded)",
+    )
     g.add_argument("--methods", default=",".join(GUIDES), help="guides to compare with unguided tracing")
-    g.add_argument("--size", type=int, default=64, help="image width and height")
-    g.add_argument("--spp", type=int_tuple, default=(16, 64, 256, 1024, 4096), help="spp of each row")
-    g.add_argument("--reference-spp", type=int, default=65536)
+    g.add_argument(
+        "--size", type=int, default=None, help="image width and height (default 128; with --spp 64)"
+    )
+    g.add_argument(
+        "--budgets",
+        type=float_tuple,
+        default=(5.0, 15.0, 45.0),
+        help="seconds of each equal-time row, training counted (default 5,15,45)",
+    )
+    g.add_argument("--bsdf-scenes", default="door-ajar", help="scenes also run BSDF-only (no NEE)")
+    g.add_argument(
+        "--spp",
+        type=int_tuple,
+        default=None,
+        help="the equal-spp regime instead: spp of each row (e.g. 16,64,256,1024,4096)",
+    )
+    g.add_argument(
+        "--reference-spp",
+        type=int,
+        default=None,
+        help="spp of each reference half (default 12288; with --spp: 65536, one image)",
+    )
     g.add_argument("--out", default="benchmarks")
     g.add_argument("--no-progress", action="store_true")
     _guide_arguments(g)
@@ -234,17 +259,27 @@ def _guide_arguments(p) -> None:
         flag = "--guide-" + name.replace("_", "-")
         kind = type(next((f.default for _, f in fields if f.default is not None), 0.0))
         defaults = ", ".join(f"{m} {f.default}" for m, f in fields)
-        helps = fields[0][1].metadata["help"]
+        texts = {f.metadata["help"] for _, f in fields}
         who = "/".join(m for m, _ in fields)
+        helps = (
+            next(iter(texts))
+            if len(texts) == 1
+            else "; ".join(f"{m}: {f.metadata['help']}" for m, f in fields)
+        )
         if kind is bool:
             p.add_argument(
                 flag,
                 action=argparse.BooleanOptionalAction,
                 default=None,
-                help=f"{who}: {helps} (default: {defaults})",
+                help=f"{helps if len(texts) > 1 else who + ': ' + helps} (default: {defaults})",
             )
         else:
-            p.add_argument(flag, type=kind, default=None, help=f"{who}: {helps} (default: {defaults})")
+            p.add_argument(
+                flag,
+                type=kind,
+                default=None,
+                help=f"{helps if len(texts) > 1 else who + ': ' + helps} (default: {defaults})",
+            )
 
 
 def _guide_options(args, method: str, strict: bool = True) -> dict:
@@ -411,11 +446,29 @@ def cmd_bench_guiding(args) -> int:
                 f"--methods {args.methods}: {m!r} is not a guide (expected some of {', '.join(GUIDES)})"
             )
     options = {m: _guide_options(args, m, strict=False) for m in methods}
+    if args.spp is None:
+        from .bench.guiding_time import SCENES, guiding_time_benchmark
+
+        result = guiding_time_benchmark(
+            scenes=[s for s in args.scenes.split(",") if s] if args.scenes else SCENES,
+            size=args.size or 128,
+            budgets=list(args.budgets),
+            reference_spp=args.reference_spp or 12288,
+            methods=methods,
+            bsdf_scenes=[s for s in args.bsdf_scenes.split(",") if s],
+            out_dir=args.out,
+            progress=not args.no_progress,
+            command=args.command_line,
+            guide_options=options,
+        )
+        print(json.dumps(result["summary"], indent=1))
+        print(f"wrote {args.out}/guiding.{{json,csv,png}} and {args.out}/guiding_images.png")
+        return 0
     result = guiding_benchmark(
-        scenes=[s for s in args.scenes.split(",") if s],
-        size=args.size,
+        scenes=[s for s in (args.scenes or "cornell-box,uplight,door,occluded").split(",") if s],
+        size=args.size or 64,
         spps=list(args.spp),
-        reference_spp=args.reference_spp,
+        reference_spp=args.reference_spp or 65536,
         out_dir=args.out,
         progress=not args.no_progress,
         guide_options=options,

@@ -1,5 +1,6 @@
 import math
 
+import numpy as np
 import pytest
 import torch
 from scipy import stats
@@ -242,3 +243,18 @@ def test_guiding_benchmark_and_cli(tmp_path, monkeypatch, capsys):
     assert len(stats["iterations"]) >= 2 and stats["spp"] == sum(it["passes"] for it in stats["iterations"])
     assert main(["render", "--guide-training-spp", "4", "--out", str(tmp_path / "x.exr")]) == 2
     assert "needs --guiding" in capsys.readouterr().err
+
+
+def test_reference_noise_correction_is_unbiased():
+    """E[(I - R)^2 - (A - B)^2 / 4] = E[(I - T)^2] for a reference R = (A + B) / 2 of two
+    independent halves of the true image T (the equal-time guiding benchmark's errors)."""
+    from rendering.bench.guiding_time import corrected_errors
+
+    g = np.random.default_rng(0)
+    truth = g.uniform(0.1, 1.0, (512, 512, 3))  # 786k values: the estimate is within 2 % (1 sigma)
+    image = truth + g.normal(0, 0.05, truth.shape)
+    a, b = (truth + g.normal(0, 0.2, truth.shape) for _ in range(2))  # references noisier than the image
+    errors = corrected_errors(image, a, b)
+    true_mse = float(np.mean((image - truth) ** 2))
+    assert abs(errors["mse"] / true_mse - 1) < 0.1  # 0.0025 from a raw MSE about 9x larger
+    assert errors["raw_mse"] > 5 * true_mse

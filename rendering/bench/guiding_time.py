@@ -1,0 +1,245 @@
+"""``mcnn-render bench guiding`` at equal time: each guide against unguided tracing within
+the same time budgets, training counted, on scenes that need guiding.
+
+Every run starts from scratch: a guide trains in the render's own iterations and the
+budget counts from the first pass to the final image (``render(time_budget=)``; the
+compile of the path loop and of the guide's code is outside it). Errors are measured
+against a reference of two independent halves A and B (MIS, independent sampler), and
+corrected for the reference's own noise: with R = (A + B) / 2, E[(A - B)^2] / 4 is the
+variance of R, so
+
+    MSE = mean((I - R)^2 - (A - B)^2 / 4),  relMSE = mean(((I - R)^2 - (A - B)^2 / 4) / (R^2 + 0.01))
+
+are unbiased for the errors against the true image (the reference's noise would
+otherwise be added to every method's error alike and pull every ratio towards 1).
+``reference_self_rel_mse`` (of A against B) says how noisy the reference is. The direct
+share is the mean of a direct-light-only render (``max_depth=1``) over the reference's:
+that part of the image is next-event estimation's to get right, not a guide's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from mcnn.bench.common import machine_info, pyplot
+from mcnn.files import atomic_save_figure, atomic_write_csv, atomic_write_json, cache_dir
+
+from ..driver import RenderSettings, render
+from ..guiding import GUIDES, make_guide
+from ..guiding import guide_options as guide_options_of
+from ..image import read_exr, srgb, write_exr
+from ..scene.builtin import builtin_scene
+
+SCENES = ("door-ajar", "window", "uplight", "cornell-box", "door")
+LABELS = {"none": "unguided", "q-learning": "Q-learning guide", "sd-tree": "SD-tree guide"}
+COLORS = {"none": "C2", "q-learning": "C3", "sd-tree": "C0"}
+
+
+def reference_halves(scene: str, size: int, spp: int, strategy: str = "mis", progress: bool = False):
+    """Two independent renders (A, B) of ``spp`` spp each, independent sampler, seeds 12345
+    and 54321, cached in $XDG_CACHE_HOME/mcnn/render."""
+    halves = []
+    for seed in (12345, 54321):
+        path = Path(cache_dir()) / "render" / f"{scene}-{size}x{size}-{spp}spp-{strategy}-seed{seed}.exr"
+        if not path.is_file():
+            settings = RenderSettings(width=size, height=size, spp=spp, sampler="independent", seed=seed)
+            write_exr(path, render(builtin_scene(scene), settings, progress=progress).image)
+        halves.append(read_exr(path).astype(np.float64))
+    return halves
+
+
+def corrected_errors(image: np.ndarray, a: np.ndarray, b: np.ndarray) -> dict:
+    """MSE and relMSE of ``image`` against the true image, from the reference halves (the
+    module's docstring); the raw ones against R = (A + B) / 2 beside them."""
+    ref = (a + b) / 2
+    sq = (image.astype(np.float64) - ref) ** 2
+    noise = (a - b) ** 2 / 4
+    weight = 1.0 / (ref**2 + 0.01)
+    return {
+        "mse": float(np.mean(sq - noise)),
+        "rel_mse": float(np.mean((sq - noise) * weight)),
+        "raw_mse": float(np.mean(sq)),
+        "raw_rel_mse": float(np.mean(sq * weight)),
+    }
+
+
+def guiding_time_benchmark(
+    scenes=SCENES,
+    size: int = 128,
+    budgets=(5.0, 15.0, 45.0),
+    reference_spp: int = 12288,
+    methods=GUIDES,
+    bsdf_scenes=("door-ajar",),
+    out_dir="benchmarks",
+    progress: bool = True,
+    command: str = "",
+    guide_options: dict | None = None,
+) -> dict:
+    """Rows per (scene, strategy, method, budget): spp reached, corrected MSE / relMSE,
+    zero-contribution fraction, time per sample of the frozen and the learning iterations;
+    the strategy is MIS everywhere and also BSDF-only (no NEE: the guide must find the
+    light) on ``bsdf_scenes``. Writes guiding.{json,csv,png} and guiding_images.png."""
+    for scene in scenes:
+        builtin_scene(scene)  # unknown names fail before any long render
+    if size < 1 or reference_spp < 1 or not budgets or min(budgets) <= 0:
+        raise ValueError(
+            f"size={size}, budgets={list(budgets)}, reference_spp={reference_spp}: need positive values"
+        )
+    options = {m: guide_options_of(m, (guide_options or {}).get(m)) for m in methods}
+    rows, images, references = [], {}, {}
+    for scene_name in scenes:
+        scene = builtin_scene(scene_name)
+        a, b = reference_halves(scene_name, size, reference_spp, progress=progress)
+        references[scene_name] = (a + b) / 2
+        direct = render(
+            scene, RenderSettings(width=size, height=size, spp=256, max_depth=1, seed=7)
+        ).image.numpy()
+        ref_info = {
+            "reference_self_rel_mse": float(np.mean((a - b) ** 2 / (((a + b) / 2) ** 2 + 0.01))),
+            "direct_share": float(direct.mean() / max(references[scene_name].mean(), 1e-300)),
+        }
+        for strategy in ("mis", "bsdf") if scene_name in bsdf_scenes else ("mis",):
+            for method in ("none", *methods):
+                for budget in budgets:
+                    guide = None if method == "none" else make_guide(method, scene, options[method])
+                    settings = RenderSettings(width=size, height=size, seed=1, strategy=strategy)
+                    r = render(scene, settings, guide=guide, time_budget=float(budget))
+                    image = r.image.numpy()
+                    images[(scene_name, strategy, method, budget)] = image
+                    its = r.stats["iterations"]
+                    pixels = size * size
+                    final, learning = its[-1], its[:-1]
+                    learn_passes = sum(it["passes"] for it in learning)
+                    rows.append(
+                        {
+                            "scene": scene_name,
+                            "strategy": strategy,
+                            "method": method,
+                            "budget": float(budget),
+                            "seconds": r.stats["seconds"],
+                            "spp": r.stats["spp"],
+                            **corrected_errors(image, a, b),
+                            "zero_contribution_fraction": r.stats["zero_contribution_fraction"],
+                            "mean_path_length": r.stats["mean_path_length"],
+                            "us_per_sample_final": 1e6 * final["seconds"] / max(final["passes"] * pixels, 1),
+                            "us_per_sample_learning": (
+                                1e6 * sum(it["seconds"] for it in learning) / (learn_passes * pixels)
+                                if learn_passes
+                                else None
+                            ),
+                            "training_passes": learn_passes,
+                            **ref_info,
+                        }
+                    )
+    summary = _summary(rows)
+    result = {
+        "benchmark": "guiding",
+        "regime": "equal time, training counted",
+        "command": command,
+        "size": size,
+        "budgets": [float(b) for b in budgets],
+        "reference_spp": 2 * reference_spp,
+        "reference": "two halves of MIS path tracing, independent sampler, seeds 12345 and 54321; errors "
+        "corrected for the reference's noise",
+        "methods": ["none", *methods],
+        "guide": {m: dataclasses.asdict(o) for m, o in options.items()},
+        "machine": machine_info(),
+        "summary": summary,
+        "rows": rows,
+    }
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(result, out_dir / "guiding.json")
+    atomic_write_csv(rows, out_dir / "guiding.csv")
+    _plot(rows, out_dir / "guiding.png")
+    _side_by_side(
+        images, references, scenes, ("none", *methods), max(budgets), out_dir / "guiding_images.png"
+    )
+    return result
+
+
+def _summary(rows: list[dict]) -> dict:
+    """Per scene and strategy, per guide: relMSE and MSE ratios to unguided at each budget,
+    the frozen guide's and the learning iterations' time per sample against unguided's."""
+    summary: dict = {}
+    for row in rows:
+        if row["method"] == "none":
+            continue
+        plain = next(
+            r
+            for r in rows
+            if (r["scene"], r["strategy"], r["method"], r["budget"])
+            == (row["scene"], row["strategy"], "none", row["budget"])
+        )
+        entry = (
+            summary.setdefault(row["scene"], {}).setdefault(row["strategy"], {}).setdefault(row["method"], {})
+        )
+        key = f"{row['budget']:g}"
+
+        def ratio(x, y):
+            return x / y if y > 0 else None
+
+        entry.setdefault("rel_mse_ratio", {})[key] = ratio(row["rel_mse"], plain["rel_mse"])
+        entry.setdefault("mse_ratio", {})[key] = ratio(row["mse"], plain["mse"])
+        entry.setdefault("zero_contribution", {})[key] = row["zero_contribution_fraction"]
+        entry.setdefault("frozen_time_per_sample_ratio", {})[key] = ratio(
+            row["us_per_sample_final"], plain["us_per_sample_final"]
+        )
+        if row["us_per_sample_learning"] is not None:
+            entry.setdefault("learning_time_per_sample_ratio", {})[key] = ratio(
+                row["us_per_sample_learning"], plain["us_per_sample_final"]
+            )
+        entry["direct_share"] = row["direct_share"]
+    return summary
+
+
+def _plot(rows: list[dict], path: Path) -> None:
+    plt = pyplot()
+    panels = sorted({(r["scene"], r["strategy"]) for r in rows}, key=lambda p: (SCENES + (p[0],)).index(p[0]))
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.6 * len(panels), 3.4), squeeze=False)
+    for ax, (scene, strategy) in zip(axes[0], panels):
+        for method in LABELS:
+            mine = sorted(
+                (r for r in rows if (r["scene"], r["strategy"], r["method"]) == (scene, strategy, method)),
+                key=lambda r: r["budget"],
+            )
+            if mine:
+                ax.plot(
+                    [r["budget"] for r in mine],
+                    [max(r["rel_mse"], 1e-12) for r in mine],
+                    marker="o",
+                    ms=3,
+                    color=COLORS[method],
+                    label=LABELS[method],
+                )
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("seconds (training included)")
+        ax.set_ylabel("relMSE (reference noise removed)")
+        ax.set_title(f"{scene} ({strategy})", fontsize=9)
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    atomic_save_figure(fig, path)
+    plt.close(fig)
+
+
+def _side_by_side(images, references, scenes, methods, budget, path: Path) -> None:
+    """Each method's MIS image at the largest budget and the reference, per scene, exposed
+    so the reference's 99th percentile maps to white."""
+    plt = pyplot()
+    cols = len(methods) + 1
+    fig, axes = plt.subplots(len(scenes), cols, figsize=(2.6 * cols, 2.8 * len(scenes)), squeeze=False)
+    for i, scene in enumerate(scenes):
+        ref = references[scene]
+        exposure = 1.0 / max(float(np.percentile(ref, 99)), 1e-6)
+        panels = [(images[(scene, "mis", m, budget)], f"{LABELS[m]}, {budget:g} s") for m in methods]
+        for ax, (img, title) in zip(axes[i], [*panels, (ref, "reference")]):
+            ax.imshow(srgb(img, exposure), interpolation="nearest")
+            ax.set_title(f"{scene}: {title}" if ax is axes[i][0] else title, fontsize=7)
+            ax.axis("off")
+    atomic_save_figure(fig, path)
+    plt.close(fig)
