@@ -155,13 +155,39 @@ def command_line(prog: str, argv) -> str:
     return " ".join([prog] + [shlex.quote(a) for a in argv])
 
 
+def _subcommand_parser(parser: argparse.ArgumentParser, argv: list[str]) -> argparse.ArgumentParser:
+    """The innermost (sub)command parser that ``argv`` selects (``mcnn-render bench guiding``)."""
+    while True:
+        actions = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+        choice = next((i for i, a in enumerate(argv) if actions and a in actions[0].choices), None)
+        if choice is None:
+            return parser
+        parser, argv = actions[0].choices[argv[choice]], argv[choice + 1 :]
+
+
+def _refuse_unknown(parser: argparse.ArgumentParser, argv: list[str], unknown: list[str]) -> None:
+    """Report unknown arguments against the subcommand they were given to, with the closest
+    valid option (argparse reports them against the top-level usage, without one)."""
+    import difflib
+
+    sub = _subcommand_parser(parser, argv)
+    options = [o for a in sub._actions for o in a.option_strings if o.startswith("--")]
+    hints = []
+    for arg in unknown:
+        close = difflib.get_close_matches(arg.split("=", 1)[0], options, n=1, cutoff=0.6)
+        hints.append(f"{arg} (did you mean {close[0]}?)" if close else arg)
+    sub.error(f"unrecognized arguments: {' '.join(hints)}")
+
+
 def run_main(prog: str, parser: argparse.ArgumentParser, argv, main) -> int:
     """The body of both console scripts' ``main``: parse ``argv``, start the ranks of a
     distributed command (``run_ranks``), run the subcommand; bad input, a full disk or a
     failed run (ValueError, OSError, RuntimeError) is one line on stderr naming the
     subcommand (and rank) and exit status 2; programming errors propagate."""
     argv = sys.argv[1:] if argv is None else list(argv)
-    args = parser.parse_args(argv)
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:
+        _refuse_unknown(parser, argv, unknown)
     args.command_line = command_line(prog, argv)
     try:
         if getattr(args, "distributed", False) and (status := run_ranks(args, argv, main)) is not None:

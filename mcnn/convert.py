@@ -54,8 +54,16 @@ def linear_chains(model: nn.Module, names: Sequence[str] | None = None, kinds=(n
 
     ``names`` picks layers by their qualified names (``model.named_modules()``); an
     unknown name or a module of another kind is an error that lists the candidates.
+    The output projection of ``nn.MultiheadAttention`` is never a candidate: attention
+    reads ``out_proj.weight`` directly (``F.multi_head_attention_forward``), so a path
+    layer there would break it; its in-projection is a parameter, not a Linear.
     """
-    found = [(n, m) for n, m in model.named_modules() if isinstance(m, kinds) and n]
+    attention = {n for n, m in model.named_modules() if isinstance(m, nn.MultiheadAttention)}
+    found = [
+        (n, m)
+        for n, m in model.named_modules()
+        if isinstance(m, kinds) and n and n.rpartition(".")[0] not in attention
+    ]
     if names is not None:
         names = list(names)
         available = {n for n, _ in found}

@@ -70,6 +70,31 @@ def locked_output_dir(path):
             fcntl.flock(lock, fcntl.LOCK_UN)
 
 
+@contextmanager
+def locked_output_file(path, overwrite: bool = False):
+    """Hold an exclusive lock on an output file's name while a run writes it and its
+    companions (``.png``, ``.json``, ...): an existing file is refused unless ``overwrite``,
+    and a second run on the same name fails at once (``flock`` on ``.NAME.lock`` beside
+    it), instead of both exiting 0 with one result lost."""
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise OutputDirError(f"--out {path}: exists; pass --overwrite to replace it, or choose another --out")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lock_path = path.with_name(f".{path.name}.lock")
+    with open(lock_path, "w") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise OutputDirError(
+                f"--out {path} is being written by another run (lock {lock_path}); wait for it to finish "
+                "or choose another --out"
+            ) from None
+        try:
+            yield path
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+
+
 def cache_dir() -> Path:
     """``$XDG_CACHE_HOME/mcnn`` or ``~/.cache/mcnn``: datasets and render caches."""
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")

@@ -18,7 +18,7 @@ from mcnn.cli_args import (
     run_main,
     seed_arg,
 )
-from mcnn.files import atomic_open, atomic_write_json, locked_output_dir
+from mcnn.files import atomic_open, atomic_write_json, locked_output_dir, locked_output_file
 
 from .guiding import GUIDE_OPTIONS, GUIDES, make_guide
 
@@ -92,7 +92,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="trace passes until this many seconds are spent (guide training included) instead of "
         "--spp; the JSON records passes, spp and seconds",
     )
-    r.add_argument("--out", required=True, help="the .exr file; the .png and .json go beside it")
+    r.add_argument(
+        "--out",
+        default=None,
+        help="the .exr file; the .png and .json (and with --aovs the albedo and normal) go beside it "
+        "(default: out/SCENE.exr)",
+    )
+    r.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     add_distributed_arguments(r)
     d = sub.add_parser("denoise", help="denoise an EXR render with its albedo and normal AOVs (ONNX Runtime)")
     d.set_defaults(func=cmd_denoise)
@@ -319,8 +325,16 @@ def _check_writable_parent(out: Path) -> None:
 def cmd_render(args) -> int:
     from mcnn.distributed import process_group
 
+    if args.out is None:
+        args.out = str(Path("out") / f"{Path(args.scene).stem}.exr")
+    out = Path(args.out)
+    if out.exists() and not args.overwrite:  # every rank refuses alike, before any collective
+        raise ValueError(f"--out {out}: exists; pass --overwrite to replace it, or choose another --out")
     with process_group(args.timeout, args.threads) as world:
-        return _render(args, world)
+        if not world.is_main:
+            return _render(args, world)
+        with locked_output_file(out, overwrite=True):  # rank 0 writes: a second run on --out stops
+            return _render(args, world)
 
 
 def _say_if_compiling(settings, world, guide=None) -> None:

@@ -220,3 +220,18 @@ def test_torch_compile_matches_eager():
     (g_eager,) = torch.autograd.grad(y_eager.square().sum(), model.layers[0].weight)
     (g_compiled,) = torch.autograd.grad(y_compiled.square().sum(), model.layers[0].weight)
     torch.testing.assert_close(g_compiled, g_eager)
+
+
+def test_attention_out_projections_are_left_alone():
+    """nn.MultiheadAttention reads out_proj.weight itself: sparsify and compress keep it an
+    nn.Linear and change the feed-forward layers around it, and the model still runs."""
+    torch.manual_seed(0)
+    model = nn.Sequential(
+        nn.TransformerEncoderLayer(32, 4, 64, batch_first=True), nn.Flatten(), nn.Linear(160, 10)
+    )
+    x = torch.rand(3, 5, 32)
+    sparse = mcnn.sparsify(model, paths_per_input=2)
+    assert type(sparse[0].self_attn.out_proj) is type(model[0].self_attn.out_proj)
+    assert isinstance(sparse[0].linear1, mcnn.PathLinear) and sparse(x).shape == (3, 10)
+    small = mcnn.compress(model, fraction=0.3, calibration=x)
+    assert isinstance(small[0].linear1, QuantizedLinear) and small(x).shape == (3, 10)

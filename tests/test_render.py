@@ -520,3 +520,47 @@ def test_iterations_are_combined_by_inverse_variance_from_the_other_pixels():
     # one pixel: no other pixels to take a variance from, the plain mean of all passes
     image1, _ = _combine([_iteration(noisy[:, :1]), _iteration(clean[:, :1])])
     assert abs(float(image1[0, 0]) - float(torch.cat([noisy[:, 0], clean[:, 0]]).mean())) < 1e-12
+
+
+def test_coincident_shapes_are_refused_naming_both():
+    import copy
+
+    doubled = copy.deepcopy(CORNELL_BOX)
+    doubled["shapes"] = doubled["shapes"] * 2  # every shape twice: the light would count twice
+    with pytest.raises(SceneError, match="quads 0 and 18 .* coincide"):
+        scene_from_dict(doubled)
+    light = copy.deepcopy(CORNELL_BOX)
+    light["shapes"].append(next(s for s in CORNELL_BOX["shapes"] if s.get("material") == "light"))
+    with pytest.raises(SceneError, match="'light', 'light'\\) coincide"):
+        scene_from_dict(light)
+
+
+def test_render_keeps_an_existing_out_and_locks_it(tmp_path, capsys):
+    """A render never replaces an existing --out silently (--overwrite does), and a second
+    run on an --out that is being written stops at once (exit 2), nothing lost."""
+    import fcntl
+
+    from rendering.cli import main
+
+    out = tmp_path / "a.exr"
+    base = ["render", "--width", "8", "--height", "8", "--spp", "2", "--no-progress", "--out", str(out)]
+    assert main(base) == 0
+    before = out.read_bytes()
+    assert main([*base, "--seed", "3"]) == 2 and "exists; pass --overwrite" in capsys.readouterr().err
+    assert out.read_bytes() == before
+    with open(tmp_path / ".a.exr.lock", "w") as lock:  # another run holds the name
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        assert main([*base, "--overwrite"]) == 2
+        assert "being written by another run" in capsys.readouterr().err
+    assert out.read_bytes() == before
+    assert main([*base, "--overwrite", "--seed", "3"]) == 0 and out.read_bytes() != before
+
+
+def test_unknown_option_is_reported_against_its_subcommand_with_the_closest_one(capsys):
+    from rendering.cli import main
+
+    with pytest.raises(SystemExit) as stop:
+        main(["render", "--sppp", "3"])
+    assert stop.value.code == 2
+    err = capsys.readouterr().err
+    assert "mcnn-render render: error: unrecognized arguments: --sppp (did you mean --spp?)" in err

@@ -206,6 +206,38 @@ class Scene:
                 raise SceneError("emissive spheres are not supported; use an emissive rectangle")
         if not self.quads and not self.spheres:
             raise SceneError(f"scene {self.name!r} has no shapes")
+        self._refuse_coincident_shapes()
+
+    def _refuse_coincident_shapes(self) -> None:
+        """Two shapes on the same surface (the same four corners, or the same sphere) would
+        count that surface, and an emitter's light, twice: refused, naming both."""
+        if self.quads:
+            import numpy as np
+
+            p0, u, v = (
+                np.array([getattr(q, k) for q in self.quads], dtype=np.float64) for k in ("p0", "u", "v")
+            )
+            corners = np.stack([p0, p0 + u, p0 + v, p0 + u + v], axis=1)  # (Q, 4, 3)
+            tol = 1e-9 * max(float(np.abs(corners).max()), 1.0)
+            keys = np.round(corners / tol).astype(np.int64)
+            order = np.lexsort(keys.transpose(2, 0, 1)[::-1])  # (4, Q): each quad's corners in order
+            keys = np.take_along_axis(keys, order[..., None], axis=1).reshape(len(self.quads), 12)
+            _, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+            dup = np.nonzero(first[inverse.reshape(-1)] != np.arange(len(self.quads)))[0]
+            if dup.size:
+                i, j = int(first[inverse.reshape(-1)[dup[0]]]), int(dup[0])
+                raise SceneError(
+                    f"quads {i} and {j} (materials {self.quads[i].material!r}, {self.quads[j].material!r}) "
+                    "coincide: a duplicated shape counts its surface and its light twice; remove one"
+                )
+        seen: dict = {}
+        for i, s in enumerate(self.spheres):
+            key = ("sphere", tuple(round(c, 12) for c in s.center), round(s.radius, 12))
+            if key in seen:
+                raise SceneError(
+                    f"spheres {seen[key]} and {i} coincide (centre {s.center}, radius {s.radius})"
+                )
+            seen[key] = i
 
     def bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(lo, hi) float64 corners of the axis-aligned box around all shapes."""
