@@ -205,5 +205,8 @@ def compress(
         sampled = sample_network(weights, count, method, sampler, chain_seed)
         for (name, layer), s, scale in zip(chain, sampled, input_scales):
             bias = None if layer.bias is None else layer.bias.detach().float().cpu()
-            _replace(compressed, name, QuantizedLinear.from_sampled(s, bias, input_scale=scale))
+            # the model's dtype and device are kept (float64, fp16, bf16)
+            reference = next(p for p in layer.parameters() if p.is_floating_point())
+            new = QuantizedLinear.from_sampled(s, bias, input_scale=scale)
+            _replace(compressed, name, new.to(dtype=reference.dtype, device=reference.device))
     return compressed

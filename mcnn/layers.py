@@ -39,6 +39,7 @@ SMALL_LAYER_CROSSOVER = 0.1
 LARGE_LAYER_CROSSOVER = 0.25
 LARGE_LAYER_WEIGHTS = 1 << 20  # in * out from which a layer counts as large
 KERNELS = ("auto", "csr", "dense")
+CSR_DTYPES = (torch.float32, torch.float64)  # what torch.sparse.mm runs on the CPU (not fp16 / bf16)
 # torch warns on every first CSR construction that the API is in beta; the CSR ops used
 # here (sparse.mm, sampled_addmm) are tested against dense references, so say it once here
 warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta state")
@@ -363,6 +364,8 @@ class EdgeLinear(SparseLinear):
         if self.auto and not training:  # per call, by the measured rule (cheap: a few comparisons)
             batch = x.numel() // self.in_features
             kernel = inference_kernel(self.in_features, self.out_features, self._density, batch)
+        if kernel == "csr" and x.dtype not in CSR_DTYPES:  # MKL's sparse kernels: float32 / float64 only
+            kernel = "dense"
         if kernel == "dense" or x.numel() == 0:
             W = self.dense_weight() if training else self._inference_weight()
             return F.linear(x, W, self.bias)  # any leading dimensions

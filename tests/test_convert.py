@@ -235,3 +235,16 @@ def test_attention_out_projections_are_left_alone():
     assert isinstance(sparse[0].linear1, mcnn.PathLinear) and sparse(x).shape == (3, 10)
     small = mcnn.compress(model, fraction=0.3, calibration=x)
     assert isinstance(small[0].linear1, QuantizedLinear) and small(x).shape == (3, 10)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float16, torch.bfloat16])
+def test_sparsify_and_compress_keep_the_model_dtype(dtype):
+    """fp16 / bf16 path layers train through the dense kernel (MKL's CSR runs float32 and
+    float64 only); compress returns layers of the model's own dtype."""
+    model = nn.Sequential(nn.Linear(16, 8), nn.ReLU(), nn.Linear(8, 4)).to(dtype)
+    x = torch.rand(5, 16, dtype=dtype, requires_grad=True)
+    sparse = mcnn.sparsify(model, paths_per_input=2, kernel="csr")
+    sparse(x).float().sum().backward()
+    assert x.grad.dtype == dtype and sparse[0].weight.grad.dtype == dtype
+    small = mcnn.compress(model, fraction=0.5)
+    assert small(x.detach()).dtype == dtype and small[0].scale.dtype == dtype
