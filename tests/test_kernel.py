@@ -140,3 +140,38 @@ def test_a_guide_learns_on_the_compiled_core():
     assert learnt["numba"]["visits"] == pytest.approx(learnt["torch"]["visits"], rel=0.05)
     with pytest.raises(ValueError, match="core='gpu'"):
         RenderSettings(core="gpu")
+
+
+def _packed_quads(p0, u, v) -> dict:
+    t = lambda a: torch.tensor(a, dtype=torch.float64)  # noqa: E731
+    none = torch.zeros(0, 3, dtype=torch.float64)
+    return {
+        "quad_p0": t(p0),
+        "quad_u": t(u),
+        "quad_v": t(v),
+        "sphere_center": none,
+        "sphere_radius": torch.zeros(0, dtype=torch.float64),
+        "scale": 1.0,
+    }
+
+
+def test_bvh_of_coincident_and_of_many_quads_builds_without_recursion():
+    """1000 coincident quads are one leaf (splitting them off one by one recursed once per
+    quad); 1e5 random quads build in seconds, no deeper than the walk's stack allows."""
+    import time
+
+    from rendering.scene.bvh import MAX_DEPTH
+
+    n = 1000
+    same = build_bvh(
+        _packed_quads(np.zeros((n, 3)), np.tile([1.0, 0, 0], (n, 1)), np.tile([0, 1.0, 0], (n, 1)))
+    )
+    assert same.num_nodes == 1 and sorted(same.order.tolist()) == list(range(n))
+    g = np.random.default_rng(0)
+    n = 100_000
+    t0 = time.perf_counter()
+    many = build_bvh(
+        _packed_quads(g.uniform(-1, 1, (n, 3)), g.normal(0, 0.01, (n, 3)), g.normal(0, 0.01, (n, 3)))
+    )
+    assert time.perf_counter() - t0 < 30
+    assert sorted(many.order.tolist()) == list(range(n)) and many.depth() <= MAX_DEPTH + 1

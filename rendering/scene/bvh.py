@@ -28,6 +28,7 @@ LEAF_SIZE = 4
 # up to this many primitives the whole scene is one leaf: testing all of them (4 ns each,
 # measured) is cheaper than walking boxes (the Cornell box's 18 quads: 81 against 184 ns a ray)
 FLAT_SCENE = 32
+MAX_DEPTH = 64  # levels of the tree: the traversal's stack (128 entries) holds one sibling per level
 
 
 @dataclass
@@ -45,13 +46,13 @@ class BVH:
 
     def depth(self) -> int:
         """Longest root-to-leaf path (in nodes)."""
-
-        def walk(node: int) -> int:
-            if self.second[node] < 0:
-                return 1
-            return 1 + max(walk(node + 1), walk(int(self.second[node])))
-
-        return walk(0) if self.num_nodes else 0
+        longest, stack = 0, [(0, 1)] if self.num_nodes else []
+        while stack:
+            node, level = stack.pop()
+            longest = max(longest, level)
+            if self.second[node] >= 0:
+                stack += [(node + 1, level + 1), (int(self.second[node]), level + 1)]
+        return longest
 
 
 def primitive_boxes(packed: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -71,8 +72,8 @@ def _area(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return 2 * (e[..., 0] * e[..., 1] + e[..., 1] * e[..., 2] + e[..., 2] * e[..., 0])
 
 
-def _sah_split(ids, lo, hi, centre) -> tuple[np.ndarray, int]:
-    """(ids ordered along the chosen axis, split position) of least SAH cost."""
+def _sah_split(ids, lo, hi, centre) -> tuple[np.ndarray, int, float]:
+    """(ids ordered along the chosen axis, split position, its SAH cost) of least cost."""
     best = (np.inf, None, 0)
     n = len(ids)
     for axis in range(3):
@@ -86,35 +87,39 @@ def _sah_split(ids, lo, hi, centre) -> tuple[np.ndarray, int]:
         i = int(np.argmin(cost))
         if cost[i] < best[0]:
             best = (float(cost[i]), ranked, i + 1)
-    return best[1], best[2]
+    return best[1], best[2], best[0]
 
 
 def build_bvh(packed: dict) -> BVH:
-    """The BVH of a packed scene (``Scene.pack``)."""
+    """The BVH of a packed scene (``rendering.scene.packed``), built without recursion: a
+    node becomes a leaf when it holds at most the leaf size, when no split is cheaper by
+    SAH than the leaf (coincident or fully overlapping primitives: splitting them off one
+    by one made a tree as deep as the scene is large), or at ``MAX_DEPTH`` (the walk's
+    stack holds 128 entries)."""
     lo, hi = primitive_boxes(packed)
     pad = 1e-9 * float(packed["scale"])
     lo, hi = lo - pad, hi + pad
     centre = (lo + hi) / 2
     nodes: list[list] = []  # [lo, hi, second, start, count]
     order: list[int] = []
-
     leaf_size = FLAT_SCENE if lo.shape[0] <= FLAT_SCENE else LEAF_SIZE
-
-    def build(ids: np.ndarray) -> int:
-        index = len(nodes)
-        nodes.append([lo[ids].min(axis=0), hi[ids].max(axis=0), -1, 0, 0])
-        if len(ids) <= leaf_size:
-            nodes[index][3], nodes[index][4] = len(order), len(ids)
-            order.extend(int(i) for i in ids)
-            return index
-        ranked, half = _sah_split(ids, lo, hi, centre)
-        build(ranked[:half])  # the first child is the next node
-        nodes[index][2] = build(ranked[half:])
-        return index
-
     n = lo.shape[0]
-    if n:
-        build(np.arange(n))
+    stack = [(np.arange(n), -1, 0)] if n else []  # (ids, parent whose second child this is, depth)
+    while stack:  # depth first, so an inner node's first child is the next node
+        ids, parent, depth = stack.pop()
+        index = len(nodes)
+        if parent >= 0:
+            nodes[parent][2] = index
+        box_lo, box_hi = lo[ids].min(axis=0), hi[ids].max(axis=0)
+        nodes.append([box_lo, box_hi, -1, 0, 0])
+        if len(ids) > leaf_size and depth < MAX_DEPTH:
+            ranked, half, cost = _sah_split(ids, lo, hi, centre)
+            if cost < len(ids) * float(_area(box_lo, box_hi)) * (1 - 1e-9):
+                stack.append((ranked[half:], index, depth + 1))
+                stack.append((ranked[:half], -1, depth + 1))
+                continue
+        nodes[index][3], nodes[index][4] = len(order), len(ids)
+        order.extend(int(i) for i in ids)
     return BVH(
         lo=np.array([x[0] for x in nodes], dtype=np.float64).reshape(-1, 3),
         hi=np.array([x[1] for x in nodes], dtype=np.float64).reshape(-1, 3),
