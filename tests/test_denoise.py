@@ -447,3 +447,28 @@ def test_tiled_denoising_equals_the_whole_image():
     np.testing.assert_allclose(denoiser(color, albedo, normal, tile=64), whole, rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match="multiple of the model's stride"):
         denoiser(color, albedo, normal, tile=60)
+
+
+def test_bad_pixels_are_repaired_locally_and_named():
+    """One NaN albedo pixel or one +Inf colour pixel is replaced by its neighbours' mean
+    (a RuntimeWarning names it) instead of being clamped to the range's end, which the
+    kernels spread into every pixel (up to 5.4e5 before)."""
+    g = np.random.default_rng(0)
+    y, x = np.mgrid[0:48, 0:48] / 48.0
+    color = np.stack([0.2 + 0.3 * x, 0.3 + 0.2 * y, 0.25 + 0.1 * x * y], -1).astype(np.float32)
+    color += g.normal(0, 0.02, color.shape).astype(np.float32)
+    albedo = np.full((48, 48, 3), 0.6, np.float32)
+    normal = np.zeros((48, 48, 3), np.float32)
+    normal[..., 2] = 1
+    denoiser = OnnxDenoiser()
+    clean = denoiser(color, albedo, normal)
+    for which, row, col, value in (("albedo", 20, 30, np.nan), ("color", 10, 12, np.inf)):
+        images = {"color": color.copy(), "albedo": albedo.copy()}
+        images[which][row, col, 1] = value
+        with pytest.warns(
+            RuntimeWarning, match=f"{which}: 1 NaN/Inf pixels \\(the first at row {row}, column {col}\\)"
+        ):
+            out = denoiser(images["color"], images["albedo"], normal)
+        change = np.abs(out - clean).max(-1)
+        assert np.isfinite(out).all() and change.max() < 0.05 * float(clean.max())
+        assert (change > 1e-3).mean() < 0.2  # a neighbourhood, not the image

@@ -27,6 +27,7 @@ in ``rendering.denoise.export``.
 from __future__ import annotations
 
 import math
+import warnings
 from importlib import resources
 from pathlib import Path
 
@@ -330,6 +331,34 @@ def pad_to_stride(x: torch.Tensor, stride: int) -> tuple[torch.Tensor, tuple[int
     return x, (h, w)
 
 
+def repair_nonfinite(a: np.ndarray, name: str) -> np.ndarray:
+    """``a`` (H, W, 3) with every pixel that holds a NaN or Inf replaced by the mean of its
+    finite 3x3 neighbours (0 where it has none), named in a RuntimeWarning. The repair is
+    local: a bad pixel clamped to the input's range instead (an Inf radiance to its
+    maximum) would be spread by the kernels into every pixel they reach."""
+    bad = ~np.isfinite(a).all(axis=-1)  # (H, W)
+    if not bad.any():
+        return a
+    h, w = bad.shape
+    good = (~bad).astype(np.float32)
+    clean = np.where(bad[..., None], 0.0, a).astype(np.float32)
+
+    def box(x):  # 3x3 sums, zero outside the image
+        pad = np.pad(x, [(1, 1), (1, 1)] + [(0, 0)] * (x.ndim - 2))
+        return sum(pad[i : i + h, j : j + w] for i in range(3) for j in range(3))
+
+    total, count = box(clean * good[..., None]), box(good)
+    clean[bad] = total[bad] / np.maximum(count[bad], 1.0)[:, None]
+    row, col = np.argwhere(bad)[0]
+    warnings.warn(
+        f"{name}: {int(bad.sum())} NaN/Inf pixels (the first at row {row}, column {col}) replaced by "
+        "the mean of their finite neighbours",
+        RuntimeWarning,
+        stacklevel=3,
+    )
+    return clean
+
+
 def check_images(color, albedo, normal) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(H, W, 3) float32 arrays, or a ValueError naming the mismatch and the fix."""
     arrays = []
@@ -342,7 +371,7 @@ def check_images(color, albedo, normal) -> tuple[np.ndarray, np.ndarray, np.ndar
             )
         if a.shape[0] < 1 or a.shape[1] < 1:
             raise ValueError(f"{name}: empty image of shape {a.shape}")
-        arrays.append(a.astype(np.float32, copy=False))
+        arrays.append(repair_nonfinite(a.astype(np.float32, copy=False), name))
     shapes = {n: a.shape for n, a in zip(INPUTS, arrays)}
     if len(set(shapes.values())) != 1:
         raise ValueError(
