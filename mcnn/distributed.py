@@ -23,6 +23,7 @@ raises ``DistributedError`` naming the rank that failed first) instead of a hang
 from __future__ import annotations
 
 import hashlib
+import math
 import os
 import socket
 import traceback
@@ -79,6 +80,9 @@ class World:
             dist.barrier()
 
 
+MAX_TIMEOUT = 7 * 24 * 3600.0  # a week: gloo's timeout is a timedelta of milliseconds
+
+
 def _env_int(name: str, default: int) -> int:
     value = os.environ.get(name)
     if value is None:
@@ -110,8 +114,13 @@ def process_group(timeout: float = DEFAULT_TIMEOUT, threads: int | None = None):
     if size <= 1 or (dist.is_initialized()):
         yield current_world()
         return
-    if not timeout > 0:
-        raise ValueError(f"timeout={timeout}: a collective needs a positive number of seconds to wait")
+    if not (timeout > 0 and math.isfinite(timeout) and timeout <= MAX_TIMEOUT):
+        raise ValueError(
+            f"timeout={timeout}: a collective needs a number of seconds to wait in (0, {MAX_TIMEOUT:g}]"
+        )
+    rank = _env_int("RANK", 0)
+    if not 0 <= rank < size:
+        raise ValueError(f"environment variable RANK={rank}: expected 0 <= RANK < WORLD_SIZE={size}")
     local = max(_env_int("LOCAL_WORLD_SIZE", size), 1)
     torch.set_num_threads(threads or max(1, (os.cpu_count() or 1) // local))
     dist.init_process_group("gloo", timeout=timedelta(seconds=timeout))

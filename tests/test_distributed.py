@@ -204,3 +204,23 @@ def test_nproc_inside_torchrun_world_is_refused(tmp_path, monkeypatch):
 
     monkeypatch.setenv("WORLD_SIZE", "4")
     assert main(["train", *TRAIN, "--nproc", "2", "--out", str(tmp_path / "x")]) == 2
+
+
+@pytest.mark.parametrize(
+    "env, timeout, message",
+    [
+        ({"WORLD_SIZE": "abc"}, 30.0, "WORLD_SIZE='abc': expected an integer"),
+        ({"WORLD_SIZE": "2", "RANK": "5"}, 30.0, "RANK=5: expected 0 <= RANK < WORLD_SIZE=2"),
+        (
+            {"WORLD_SIZE": "2", "RANK": "0"},
+            float("inf"),
+            "timeout=inf: a collective needs a number of seconds",
+        ),
+    ],
+)
+def test_bad_rank_environment_is_a_clear_error(monkeypatch, env, timeout, message):
+    for key, value in env.items():
+        monkeypatch.setenv(key, value)
+    with pytest.raises(ValueError, match=message):
+        with process_group(timeout=timeout):
+            pass
