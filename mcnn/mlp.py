@@ -36,6 +36,11 @@ def path_layers(
     generator seeded with ``seed``; ``bias`` per layer (or one for all), ``dtype`` of the
     parameters."""
     sizes = tuple(int(s) for s in sizes)
+    if block is not None and max(sizes) <= block:
+        raise ValueError(
+            f"block={block}: every width of {sizes} fits in one block, so the net would be dense; "
+            f"give a block smaller than the widest layer ({max(sizes)}) or walk='dense'"
+        )
     biases = [bias] * (len(sizes) - 1) if isinstance(bias, bool) else list(bias)
     if len(biases) != len(sizes) - 1:
         raise ValueError(f"bias={bias!r}: expected one flag per layer ({len(sizes) - 1})")
@@ -160,6 +165,10 @@ class PathMLP(MLP):
         block: int | None = None,
     ):
         sizes = tuple(int(s) for s in sizes)
+        if walk == "dense" and block is not None:
+            raise ValueError(
+                f"walk='dense' with block={block}: a dense net has no blocks; drop the block or walk paths"
+            )
         if walk == "dense":
             paths = None
             generator = torch.Generator().manual_seed(seed)

@@ -143,3 +143,15 @@ def test_bad_block_arguments():
     edges = edges_from_paths(generate_paths((4, 2), 4))[0]
     with pytest.raises(ValueError, match="needs"):
         BlockPathLinear(32, 32, 8, edges)  # an edge set for (2, 4) blocks, not (4, 4)
+
+
+@pytest.mark.parametrize(
+    "kw, message",
+    [
+        ({"walk": "dense", "block": 4}, "walk='dense' with block=4: a dense net has no blocks"),
+        ({"num_paths": 4, "block": 32}, r"block=32: every width of \(20, 10\) fits in one block"),
+    ],
+)
+def test_a_block_that_would_make_a_dense_net_is_refused(kw, message):
+    with pytest.raises(ValueError, match=message):
+        PathMLP((20, 10), **kw)

@@ -258,3 +258,10 @@ def test_reference_noise_correction_is_unbiased():
     true_mse = float(np.mean((image - truth) ** 2))
     assert abs(errors["mse"] / true_mse - 1) < 0.1  # 0.0025 from a raw MSE about 9x larger
     assert errors["raw_mse"] > 5 * true_mse
+
+
+def test_a_hemisphere_of_too_many_patches_is_refused():
+    with pytest.raises(
+        ValueError, match=r"rows=100000, cols=16: patches per hemisphere side must be in \[1, 64\]"
+    ):
+        QGuide(cell_size=1.0, rows=100000)

@@ -55,6 +55,8 @@ import torch
 
 from .options import GUIDE_Q_LEARNING, QLearningOptions
 
+MAX_PATCH_SIDE = 64  # rows and cols: 4096 patches a cell at most (32 kB of Q per cell)
+
 
 def square_to_hemisphere(uv: torch.Tensor) -> torch.Tensor:
     """(N, 2) points of [0, 1]^2 -> (N, 3) unit directions with z >= 0, area-preserving:
@@ -110,8 +112,11 @@ class QGuide:
     ):
         if not (isinstance(cell_size, (int, float)) and math.isfinite(cell_size) and cell_size > 0):
             raise ValueError(f"cell_size={cell_size}: must be a finite number > 0 (scene units)")
-        if int(rows) < 1 or int(cols) < 1:
-            raise ValueError(f"rows={rows}, cols={cols}: the hemisphere needs at least 1 x 1 patches")
+        if not (1 <= int(rows) <= MAX_PATCH_SIDE and 1 <= int(cols) <= MAX_PATCH_SIDE):
+            raise ValueError(
+                f"rows={rows}, cols={cols}: patches per hemisphere side must be in [1, {MAX_PATCH_SIDE}] "
+                "(each cell holds rows x cols values)"
+            )
         if not 0 < beta <= 1:
             raise ValueError(f"beta={beta}: the guide's share of directions must be in (0, 1]")
         if constant_alpha is not None and not 0 < constant_alpha <= 1:
