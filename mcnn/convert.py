@@ -87,8 +87,33 @@ def linear_chains(model: nn.Module, names: Sequence[str] | None = None, kinds=(n
 
 
 def _replace(model: nn.Module, name: str, new: nn.Module) -> None:
-    parent, _, child = name.rpartition(".")
-    setattr(model.get_submodule(parent) if parent else model, child, new)
+    """Put ``new`` in place of the module at ``name`` and at every other name that refers to
+    the same module object (a layer used twice stays one layer, now replaced everywhere)."""
+    old = model.get_submodule(name)
+    for alias, module in list(model.named_modules(remove_duplicate=False)):
+        if module is old and alias:
+            parent, _, child = alias.rpartition(".")
+            setattr(model.get_submodule(parent) if parent else model, child, new)
+
+
+def _refuse_tied_weights(model: nn.Module, chains: list[Chain]) -> None:
+    """A layer whose weight is also another module's parameter (an output head tied to an
+    embedding) cannot become a path layer without untying it: refused, naming both."""
+    owners: dict = {}
+    for name, param in model.named_parameters(remove_duplicate=False):
+        owners.setdefault(id(param), []).append(name.rpartition(".")[0])
+    for chain in chains:
+        for name, layer in chain:
+            weight = getattr(layer, "weight", None)
+            if not isinstance(weight, nn.Parameter):
+                continue
+            aliases = {n for n, m in model.named_modules(remove_duplicate=False) if m is layer}
+            others = [o for o in owners.get(id(weight), []) if o not in aliases]
+            if others:
+                raise ValueError(
+                    f"layer {name!r}: its weight is tied to {others[0]!r} (one parameter, two modules); "
+                    f"a path layer would untie them: leave it out with layers= (the other linear layers)"
+                )
 
 
 def _widths(chain: Chain) -> tuple[int, ...]:
@@ -113,7 +138,9 @@ def sparsify(
     bias (or its absence) and their dtype.
     """
     sparse = copy.deepcopy(model)
-    for c, chain in enumerate(linear_chains(sparse, layers)):
+    chains = linear_chains(sparse, layers)
+    _refuse_tied_weights(sparse, chains)
+    for c, chain in enumerate(chains):
         linears = [linear for _, linear in chain]
         _, new_layers = path_layers(
             _widths(chain), walk, paths_per_input, num_paths, derive_seed(seed, c), kernel, block=block,
@@ -187,6 +214,7 @@ def compress(
         raise ValueError(f"give exactly one of fraction={fraction!r} and paths={paths!r}")
     compressed = copy.deepcopy(model)
     chains = linear_chains(compressed, layers, kinds=(nn.Linear, SparseLinear))
+    _refuse_tied_weights(compressed, chains)
     rms = None
     if calibration is not None:
         flat = [layer for chain in chains for _, layer in chain]

@@ -248,3 +248,29 @@ def test_sparsify_and_compress_keep_the_model_dtype(dtype):
     assert x.grad.dtype == dtype and sparse[0].weight.grad.dtype == dtype
     small = mcnn.compress(model, fraction=0.5)
     assert small(x.detach()).dtype == dtype and small[0].scale.dtype == dtype
+
+
+def test_a_layer_used_twice_stays_one_layer_and_tied_weights_are_refused():
+    class Twice(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.fc, self.out = nn.Linear(8, 8), nn.Linear(8, 3)
+            self.again = self.fc  # the same layer, applied twice
+
+        def forward(self, x):
+            return self.out(torch.relu(self.again(torch.relu(self.fc(x)))))
+
+    model = Twice()
+    for new in (mcnn.sparsify(model, paths_per_input=2), mcnn.compress(model, fraction=0.5)):
+        assert new.fc is new.again and not isinstance(new.again, nn.Linear)
+        assert new(torch.rand(2, 8)).shape == (2, 3)
+
+    class Tied(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.emb, self.head = nn.Embedding(10, 8), nn.Linear(8, 10, bias=False)
+            self.head.weight = self.emb.weight  # an output head tied to the embedding
+
+    for convert in (lambda m: mcnn.sparsify(m, paths_per_input=2), lambda m: mcnn.compress(m, fraction=0.5)):
+        with pytest.raises(ValueError, match="layer 'head': its weight is tied to 'emb'"):
+            convert(Tied())
