@@ -172,6 +172,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--paths-per-input (P = k * sizes[0] / B^2 block paths); default none",
     )
     b.add_argument("--out", default="benchmarks", help="directory for the JSON, CSV and PNG")
+    b.add_argument(
+        "--resume",
+        action="store_true",
+        help="skip the configurations an earlier run of the same settings wrote into --out "
+        "(results are written after every configuration)",
+    )
 
     s = bench.add_parser("sampling", help="sampled networks vs pruning and TWN at equal nnz")
     s.set_defaults(func=cmd_bench_sampling)
@@ -347,6 +353,7 @@ def cmd_bench_paths(args) -> int:
         out_dir=args.out,
         progress=not args.no_progress,
         command=args.command_line,
+        resume=args.resume,
     )
     for row in result["summary"]:
         k = row["paths_per_input"]

@@ -99,6 +99,44 @@ def test_bench_paths_cli_writes_json_csv_png(tmp_path):
     assert all(r["seeds"] == 2 for r in result["summary"])
     assert (tmp_path / "accuracy_vs_paths.csv").read_text().startswith("walk,paths_per_input")
     assert (tmp_path / "accuracy_vs_paths.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert result["complete"] is True
+
+
+def test_bench_paths_writes_each_configuration_and_resumes(tmp_path, monkeypatch):
+    """An interrupted bench keeps what it finished (``complete`` false) and --resume runs
+    only the rest, ending with the results of an uninterrupted run."""
+    import mcnn.bench.paths as bench_paths
+
+    argv = ["bench", "paths", "--dataset", "digits", "--sizes", "64,16,10", "--paths-per-input", "2,4"]
+    argv += [
+        "--walk",
+        "sobol,uniform",
+        "--seeds",
+        "1",
+        "--epochs",
+        "1",
+        "--out",
+        str(tmp_path),
+        "--no-progress",
+    ]
+    real_train, calls = bench_paths.train, []
+
+    def train_then_stop(*args, **kw):
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # the user stops the third configuration
+        calls.append(1)
+        return real_train(*args, **kw)
+
+    monkeypatch.setattr(bench_paths, "train", train_then_stop)
+    with pytest.raises(KeyboardInterrupt):
+        main(argv)
+    partial = json.loads((tmp_path / "accuracy_vs_paths.json").read_text())
+    assert partial["complete"] is False and len(partial["runs"]) == 2
+    monkeypatch.setattr(bench_paths, "train", lambda *a, **kw: calls.append(2) or real_train(*a, **kw))
+    assert main([*argv, "--resume"]) == 0
+    final = json.loads((tmp_path / "accuracy_vs_paths.json").read_text())
+    assert final["complete"] is True and len(final["runs"]) == 4 and calls.count(2) == 2
+    assert final["runs"][:2] == partial["runs"]
 
 
 def test_train_with_zero_epochs_is_bad_input(tmp_path, capsys):

@@ -37,8 +37,13 @@ def accuracy_vs_paths(
     out_dir="benchmarks",
     progress: bool = True,
     command: str = "",
+    resume: bool = False,
 ) -> dict:
-    """Train every (walk, paths per input, seed) and write accuracy_vs_paths.{json,csv,png}."""
+    """Train every (walk, paths per input, seed) and write accuracy_vs_paths.{json,csv,png}.
+
+    The results are written after every configuration (``"complete": false`` until the
+    last), so an interrupted run keeps what it finished; ``resume`` reads them back and
+    skips the configurations already done (same dataset, sizes and training settings)."""
     if seeds < 1 or not walks or not paths_per_input:
         raise ValueError(
             f"seeds={seeds}, walks={list(walks)}, paths_per_input={list(paths_per_input)}: need at least "
@@ -53,8 +58,12 @@ def accuracy_vs_paths(
         for k in ([None] if walk == "dense" else paths_per_input)
     ]
     jobs += [("sobol", k, seed, b) for seed in range(seeds) for b in blocks for k in paths_per_input]
-    runs = []
+    out_dir = Path(out_dir)
+    runs = _finished_runs(out_dir, dataset, sizes, config) if resume else []
+    done = {(r["walk"], r["paths_per_input"], r["seed"]) for r in runs}
     for walk, k, seed, block in tqdm(jobs, desc="bench paths", disable=not progress):
+        if ((walk if block is None else f"{walk}-block{block}"), k, seed) in done:
+            continue
         model_config = {
             "sizes": list(sizes),
             "walk": walk,
@@ -86,6 +95,30 @@ def accuracy_vs_paths(
                 "kernels": [layer["kernel"] for layer in metrics["layers"]],
             }
         )
+        _write(runs, False, dataset, sizes, seeds, config, command, out_dir)
+    return _write(runs, True, dataset, sizes, seeds, config, command, out_dir)
+
+
+def _finished_runs(out_dir: Path, dataset: str, sizes, config: TrainConfig) -> list[dict]:
+    """The runs of an earlier (possibly interrupted) benchmark in ``out_dir``, if it ran the
+    same dataset, sizes and training settings; else an error naming what differs."""
+    import json
+
+    path = out_dir / "accuracy_vs_paths.json"
+    if not path.is_file():
+        return []
+    earlier = json.loads(path.read_text())
+    mine = {"dataset": dataset, "sizes": list(sizes), "train_config": config.__dict__}
+    for key, value in mine.items():
+        if json.loads(json.dumps(earlier.get(key))) != json.loads(json.dumps(value)):
+            raise ValueError(
+                f"--resume: {path} was run with {key}={earlier.get(key)!r}, this run has {value!r}; "
+                "give the same settings or another --out"
+            )
+    return list(earlier.get("runs", []))
+
+
+def _write(runs, complete: bool, dataset, sizes, seeds, config, command, out_dir: Path) -> dict:
     summary = _summarise(runs)
     result = {
         "benchmark": "accuracy_vs_paths",
@@ -95,10 +128,10 @@ def accuracy_vs_paths(
         "seeds": seeds,
         "train_config": config.__dict__,
         "machine": machine_info(),
+        "complete": complete,
         "summary": summary,
         "runs": runs,
     }
-    out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(result, out_dir / "accuracy_vs_paths.json")
     atomic_write_csv(summary, out_dir / "accuracy_vs_paths.csv")
