@@ -95,6 +95,22 @@ def locked_output_file(path, overwrite: bool = False):
             fcntl.flock(lock, fcntl.LOCK_UN)
 
 
+def load_torch_file(path, what: str, hint: str = ""):
+    """``torch.load(path, weights_only=True)``: tensors and plain containers only, so a file
+    cannot run code. A damaged or foreign file is a ValueError naming it and the error's
+    kind, never torch's own message (which advises ``weights_only=False``, i.e. running
+    whatever the file holds)."""
+    import torch
+
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises several types for a damaged file
+        raise ValueError(
+            f"{path}: not a readable {what} ({type(err).__name__}: a damaged file, or not one of mcnn's)"
+            + (f"; {hint}" if hint else "")
+        ) from None
+
+
 def cache_dir() -> Path:
     """``$XDG_CACHE_HOME/mcnn`` or ``~/.cache/mcnn``: datasets and render caches."""
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")

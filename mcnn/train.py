@@ -30,7 +30,7 @@ from tqdm.auto import tqdm
 
 from .data import ArrayDataset
 from .distributed import World, check_same, current_world
-from .files import atomic_save, atomic_write_json, check_output_dir, locked_output_dir
+from .files import atomic_save, atomic_write_json, check_output_dir, load_torch_file, locked_output_dir
 from .layers import SparseLinear
 from .models import build_model
 from .qmc import SALT_EPOCH_SHUFFLE, derive_seed
@@ -124,10 +124,7 @@ def read_checkpoint(path) -> dict:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {path} does not exist")
-    try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # torch raises several types for a damaged file
-        raise ValueError(f"{path}: not a readable checkpoint ({err})") from err
+    checkpoint = load_torch_file(path, "checkpoint")
     if not isinstance(checkpoint, dict) or checkpoint.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path}: not an mcnn checkpoint (expected format {CHECKPOINT_FORMAT})")
     missing = [k for k in ("model_config", "model_state") if k not in checkpoint]

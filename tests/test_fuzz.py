@@ -188,3 +188,18 @@ def test_nan_weights_and_nan_pixels_are_named(tmp_path, onnx_bytes):
     with pytest.raises(ValueError, match="1 NaN/Inf RGB values, the first at row 2, column 3"):
         read_exr(tmp_path / "nan.exr")
     assert np.isnan(read_exr(tmp_path / "nan.exr", finite=False)[2, 3, 1])
+
+
+def test_unloadable_checkpoints_never_advise_running_their_code(tmp_path):
+    """torch's message for a file weights_only refuses advises weights_only=False (running
+    the file's code): the loaders name the file and the error's kind instead."""
+    from pathlib import PurePosixPath
+
+    from rendering.denoise.train import load_checkpoint
+
+    path = tmp_path / "odd.pt"
+    torch.save({"kind": "mcnn-denoiser", "model": PurePosixPath("x")}, path)  # an object, not weights
+    for load in (load_checkpoint, read_checkpoint):
+        with pytest.raises(ValueError) as err:
+            load(path)
+        assert "not a readable" in str(err.value) and "weights_only" not in str(err.value)

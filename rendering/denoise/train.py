@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from mcnn.files import atomic_save
+from mcnn.files import atomic_save, load_torch_file
 
 from .model import Denoiser, features, sanitize
 
@@ -224,7 +224,7 @@ def finished_checkpoint(path, config: DenoiserConfig) -> dict | None:
     path = Path(path)
     if not path.is_file():
         return None
-    ck = torch.load(path, map_location="cpu", weights_only=True)
+    ck = load_torch_file(path, "denoiser checkpoint")
     train = {**asdict(config), "widths": list(config.widths)}
     saved = {**ck.get("train", {}), "widths": list(ck.get("train", {}).get("widths", []))}
     if saved != train or ck.get("step") != config.steps or "seconds" not in ck:
@@ -236,7 +236,7 @@ def load_checkpoint(path) -> Denoiser:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such denoiser checkpoint")
-    ck = torch.load(path, map_location="cpu", weights_only=True)
+    ck = load_torch_file(path, "denoiser checkpoint", "train one with `mcnn-render train-denoiser`")
     if not isinstance(ck, dict) or ck.get("kind") != "mcnn-denoiser":
         raise ValueError(
             f"{path}: not an mcnn denoiser checkpoint (train one with `mcnn-render train-denoiser`)"
