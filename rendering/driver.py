@@ -27,7 +27,7 @@ from .tracer.sampler import make_sampler
 
 STRATEGIES = ("mis", "nee", "bsdf")
 CORES = ("auto", "numba", "torch")
-COMPILED_PATHS_PER_CALL = 1 << 22
+COMPILED_PATHS_PER_CALL = 1 << 20  # ~0.4 s a call: Ctrl-C (checked between calls) stops a render at once
 LEARNING_PATHS_PER_CALL, LEARNING_PASSES_PER_CALL = 1 << 15, 8
 RECORDING_PATHS_PER_CALL = 1 << 18
 
