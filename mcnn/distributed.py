@@ -11,9 +11,8 @@ itself (``--nproc N`` of both console scripts) with the same environment on
   all-reduces the gradients, so step k sees the same examples and the same gradient
   as one process (torch's DistributedSampler would instead give every rank its own
   stream of batches, which changes what a step means);
-* rendering (``rendering.driver.render``): each rank traces the sample indices
-  s = rank, rank + size, ... of the same Sobol' sequence and the float64 film sums
-  are all-reduced.
+* any other client (a renderer, say) uses ``World.all_reduce`` on what its ranks
+  share, and ``World.rank`` / ``World.size`` to split its own work.
 
 Failure: every collective waits at most ``timeout`` seconds, so a rank that dies or
 hangs makes the others stop with an error (``spawn`` then stops every rank and

@@ -112,7 +112,7 @@ def load_torch_file(path, what: str, hint: str = ""):
 
 
 def cache_dir() -> Path:
-    """``$XDG_CACHE_HOME/mcnn`` or ``~/.cache/mcnn``: datasets and render caches."""
+    """``$XDG_CACHE_HOME/mcnn`` or ``~/.cache/mcnn``: datasets and the clients' caches."""
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     return Path(base) / "mcnn"
 
