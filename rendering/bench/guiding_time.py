@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from mcnn.bench.common import machine_info, pyplot
-from mcnn.files import atomic_save_figure, atomic_write_csv, atomic_write_json, cache_dir
+from mcnn.files import atomic_open, atomic_save_figure, atomic_write_csv, atomic_write_json, cache_dir
 
 from ..driver import RenderSettings, render
 from ..guiding import GUIDES, make_guide
@@ -154,6 +154,8 @@ def guiding_time_benchmark(
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(result, out_dir / "guiding.json")
     atomic_write_csv(rows, out_dir / "guiding.csv")
+    with atomic_open(out_dir / "guiding.md", "w") as f:  # the results page's table
+        f.write(markdown_table(result))
     _plot(rows, out_dir / "guiding.png")
     _side_by_side(
         images, references, scenes, ("none", *methods), max(budgets), out_dir / "guiding_images.png"
@@ -243,3 +245,37 @@ def _side_by_side(images, references, scenes, methods, budget, path: Path) -> No
             ax.axis("off")
     atomic_save_figure(fig, path)
     plt.close(fig)
+
+
+def markdown_table(result: dict) -> str:
+    """The results page's table of an equal-time run (``guiding.json``): per scene and
+    strategy, each guide's relMSE ratio to unguided at every budget, the spp reached at the
+    largest budget, the frozen and learning time per sample against unguided's."""
+    budgets = [f"{b:g}" for b in result["budgets"]]
+    rows = result["rows"]
+    head = "| scene | strategy | guide | " + " | ".join(f"relMSE ratio at {b} s" for b in budgets)
+    head += " | spp at the largest budget (unguided) | frozen / learning time per sample |"
+    lines = [head, "|" + "---|" * (len(budgets) + 5)]
+    for scene, strategies in result["summary"].items():
+        for strategy, methods in strategies.items():
+            for method, entry in methods.items():
+                ratios = " | ".join(
+                    "-" if entry["rel_mse_ratio"].get(b) is None else f"{entry['rel_mse_ratio'][b]:.2f}x"
+                    for b in budgets
+                )
+                last = float(budgets[-1])
+
+                def spp(m):
+                    return next(
+                        r["spp"]
+                        for r in rows
+                        if (r["scene"], r["strategy"], r["method"], r["budget"]) == (scene, strategy, m, last)
+                    )
+
+                frozen = entry["frozen_time_per_sample_ratio"].get(budgets[-1])
+                learning = entry.get("learning_time_per_sample_ratio", {}).get(budgets[-1])
+                cost = f"{frozen:.2f}x / " + ("-" if learning is None else f"{learning:.2f}x")
+                lines.append(
+                    f"| {scene} | {strategy} | {method} | {ratios} | {spp(method)} ({spp('none')}) | {cost} |"
+                )
+    return "\n".join(lines) + "\n"
