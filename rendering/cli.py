@@ -325,16 +325,20 @@ def _check_writable_parent(out: Path) -> None:
 def cmd_render(args) -> int:
     from mcnn.distributed import process_group
 
+    scene = _scene(args.scene)  # a bad scene is named before anything about --out
     if args.out is None:
         args.out = str(Path("out") / f"{Path(args.scene).stem}.exr")
     out = Path(args.out)
+    if out.suffix.lower() != ".exr":
+        raise ValueError(f"--out {out}: expected a .exr file name")
+    _check_writable_parent(out)  # before the render, not after it
     if out.exists() and not args.overwrite:  # every rank refuses alike, before any collective
         raise ValueError(f"--out {out}: exists; pass --overwrite to replace it, or choose another --out")
     with process_group(args.timeout, args.threads) as world:
         if not world.is_main:
-            return _render(args, world)
+            return _render(args, world, scene)
         with locked_output_file(out, overwrite=True):  # rank 0 writes: a second run on --out stops
-            return _render(args, world)
+            return _render(args, world, scene)
 
 
 def _say_if_compiling(settings, world, guide=None) -> None:
@@ -355,7 +359,7 @@ def _say_if_compiling(settings, world, guide=None) -> None:
             )
 
 
-def _render(args, world) -> int:
+def _render(args, world, scene) -> int:
     from .driver import RenderSettings, render, train_guide
     from .image import write_exr, write_png
 
@@ -371,11 +375,7 @@ def _render(args, world) -> int:
         wavefront=args.wavefront,
         core=args.core,
     )
-    out = Path(args.out)
-    if out.suffix.lower() != ".exr":
-        raise ValueError(f"--out {out}: expected a .exr file name")
-    _check_writable_parent(out)  # before the render, not after it
-    scene = _scene(args.scene)
+    out = Path(args.out)  # checked and locked by cmd_render
     guide, training = None, None
     if args.guide_training_spp < 0:
         raise ValueError(f"--guide-training-spp {args.guide_training_spp}: must be >= 0")
@@ -541,6 +541,11 @@ def cmd_train_denoiser(args) -> int:
     from .denoise.train import DenoiserConfig, train_denoiser
 
     spec = _data_spec(args)
+    if args.crop > spec.size:
+        raise ValueError(
+            f"--crop {args.crop}: larger than the training views (--size {spec.size}); give a crop of at "
+            "most the view size or render larger views"
+        )
     config = DenoiserConfig(
         target=args.target,
         steps=args.steps,

@@ -472,3 +472,12 @@ def test_bad_pixels_are_repaired_locally_and_named():
         change = np.abs(out - clean).max(-1)
         assert np.isfinite(out).all() and change.max() < 0.05 * float(clean.max())
         assert (change > 1e-3).mean() < 0.2  # a neighbourhood, not the image
+
+
+def test_a_crop_larger_than_the_training_views_is_refused(tmp_path, capsys):
+    from rendering.cli import main
+
+    argv = ["train-denoiser", "--views", "1", "--size", "16", "--crop", "32", "--out", str(tmp_path / "r")]
+    assert main([*argv, "--no-progress"]) == 2
+    assert "--crop 32: larger than the training views (--size 16)" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()

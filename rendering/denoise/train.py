@@ -166,12 +166,6 @@ def train_denoiser(
     )
     if config.crop % model.stride:
         raise ValueError(f"crop={config.crop}: must be a multiple of the model's stride {model.stride}")
-    sizes = sorted({min(v["albedo"].shape[:2]) for v in views}) if views else []
-    if sizes and config.crop > sizes[0]:
-        raise ValueError(
-            f"crop={config.crop}: larger than the smallest training view ({sizes[0]} px); give a crop "
-            f"of at most {sizes[0] // model.stride * model.stride} or render larger views (--size)"
-        )
     opt = torch.optim.Adam(model.parameters(), lr=config.lr)
     sched = torch.optim.lr_scheduler.OneCycleLR(
         opt, max_lr=config.lr, total_steps=config.steps, pct_start=0.1

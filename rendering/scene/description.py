@@ -218,7 +218,7 @@ class Scene:
                 np.array([getattr(q, k) for q in self.quads], dtype=np.float64) for k in ("p0", "u", "v")
             )
             corners = np.stack([p0, p0 + u, p0 + v, p0 + u + v], axis=1)  # (Q, 4, 3)
-            tol = 1e-9 * max(float(np.abs(corners).max()), 1.0)
+            tol = 1e-9 * max(float(np.abs(corners).max()), 1e-300)  # relative: scenes of any scale
             keys = np.round(corners / tol).astype(np.int64)
             order = np.lexsort(keys.transpose(2, 0, 1)[::-1])  # (4, Q): each quad's corners in order
             keys = np.take_along_axis(keys, order[..., None], axis=1).reshape(len(self.quads), 12)
