@@ -134,8 +134,10 @@ def render(
         # the JIT's first calls are reported apart (stats["compile_seconds"]): the path loop of
         # this guide's kind, and what the guide's record / build call
         warm_up(run.packed.compiled, settings, None if guide is None else guide.tables())
-        if guide is not None:
+        if guide is not None and type(guide) not in _GUIDE_WARM_SECONDS:
+            t = time.perf_counter()
             guide.warm_up()
+            _GUIDE_WARM_SECONDS[type(guide)] = time.perf_counter() - t
     pixels = settings.width * settings.height
     albedo = torch.zeros(pixels, 3, dtype=torch.float64)
     normal = torch.zeros(pixels, 3, dtype=torch.float64)
@@ -183,7 +185,7 @@ def render(
         "seed": settings.seed,
         "world_size": world.size,
         "core": run.core,
-        "compile_seconds": _compile_seconds() if run.core == "numba" else None,
+        "compile_seconds": _compile_seconds(guide) if run.core == "numba" else None,
         "iterations": [
             {"passes": it["passes"], "seconds": it["seconds"], "weight": w}
             for it, w in zip(iterations, weights)
@@ -410,10 +412,17 @@ def _trace_compiled(compiled, settings, start, stop, ids, films, guide=None) -> 
     return int(out["zero"].sum()), int(out["segments"].sum())
 
 
-def _compile_seconds():
+_GUIDE_WARM_SECONDS: dict = {}  # guide class -> seconds of its first warm_up in this process
+
+
+def _compile_seconds(guide) -> float:
+    """This process's first-call seconds of the path loop a render of ``guide`` runs (its
+    compile, or its load from numba's cache) and of the guide's own numba code."""
+    from .guiding.options import GUIDE_NONE
     from .tracer.pathtracer_numba import compile_seconds
 
-    return compile_seconds()
+    kind = GUIDE_NONE if guide is None else guide.kind
+    return (compile_seconds(kind) or 0.0) + _GUIDE_WARM_SECONDS.get(type(guide), 0.0)
 
 
 def train_guide(
