@@ -129,6 +129,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sp.add_argument("--seed", type=seed_arg, default=0)
     sp.add_argument(
+        "--calibrate",
+        type=int,
+        default=1000,
+        metavar="N",
+        help="importance |w| x RMS of each input over N training images, the best variant measured "
+        "(benchmarks/sampling.json; 0: plain |w|) (default 1000)",
+    )
+    sp.add_argument(
         "--finetune-epochs",
         type=nonnegative_int,
         default=0,
@@ -392,13 +400,34 @@ def cmd_sample(args) -> int:
         )
     dataset = source.get("dataset") or "fashion-mnist"
     train_set, test_set = load_dataset(dataset, args.data_dir, download_missing=not args.no_download)
+    if args.calibrate < 0 or args.calibrate > len(train_set.images):
+        raise ValueError(
+            f"--calibrate {args.calibrate}: expected 0 (no calibration) to {len(train_set.images)} "
+            f"training images of {dataset}"
+        )
     t0 = time.perf_counter()
-    paths = (
-        args.paths
-        if args.paths is not None
-        else paths_for_fraction(model, args.fraction, args.method, args.sampler, args.seed)
-    )
-    sampled = sample_model(model, paths, args.method, args.sampler, args.seed)
+    if args.calibrate:  # importance |w_ji| (r_i + r_mean): the measured best (benchmarks/sampling.json)
+        from .convert import compress
+        from .quantize import fc_layers, with_fc_layers
+
+        compressed, counts = compress(
+            model,
+            fraction=args.fraction,
+            paths=args.paths,
+            sampler=args.sampler,
+            method=args.method,
+            seed=args.seed,
+            calibration=train_set.images[: args.calibrate],
+            return_paths=True,
+        )
+        sampled, paths = with_fc_layers(model, fc_layers(compressed)), counts[0]
+    else:
+        paths = (
+            args.paths
+            if args.paths is not None
+            else paths_for_fraction(model, args.fraction, args.method, args.sampler, args.seed)
+        )
+        sampled = sample_model(model, paths, args.method, args.sampler, args.seed)
     sample_seconds = time.perf_counter() - t0
     source_accuracy = evaluate(model, test_set)["accuracy"]
     accuracy = evaluate(sampled, test_set)["accuracy"]
@@ -415,6 +444,7 @@ def cmd_sample(args) -> int:
         "method": args.method,
         "seed": args.seed,
         "fraction": args.fraction,
+        "calibration_images": args.calibrate,
         "sample_seconds": sample_seconds,
         "dataset": dataset,
         "finetune_epochs": args.finetune_epochs,

@@ -201,21 +201,23 @@ def compress(
     seed: int = 0,
     calibration=None,
     layers: Sequence[str] | None = None,
-) -> nn.Module:
+    return_paths: bool = False,
+):
     """A copy of a trained ``model`` whose linear layers (nn.Linear and mcnn path layers)
     are ``QuantizedLinear``: integer/ternary levels and per-neuron scales by sampling.
 
     Give exactly one of ``fraction`` (each chain keeps at least this share of its
     weights: the smallest path count that does, by ``paths_for_weights``) and
     ``paths`` (backward paths per chain). Chain c samples with seed
-    ``derive_seed(seed, c)``; biases are kept.
+    ``derive_seed(seed, c)``; biases are kept. ``return_paths``: (copy, the path count
+    of each chain) instead of the copy alone.
     """
     if (fraction is None) == (paths is None):
         raise ValueError(f"give exactly one of fraction={fraction!r} and paths={paths!r}")
     compressed = copy.deepcopy(model)
     chains = linear_chains(compressed, layers, kinds=(nn.Linear, SparseLinear))
     _refuse_tied_weights(compressed, chains)
-    rms = None
+    rms, counts = None, []
     if calibration is not None:
         flat = [layer for chain in chains for _, layer in chain]
         rms = iter(input_rms(compressed, flat, calibration))
@@ -230,6 +232,7 @@ def compress(
         count = (
             paths if paths is not None else paths_for_weights(weights, fraction, method, sampler, chain_seed)
         )
+        counts.append(int(count))
         sampled = sample_network(weights, count, method, sampler, chain_seed)
         for (name, layer), s, scale in zip(chain, sampled, input_scales):
             bias = None if layer.bias is None else layer.bias.detach().float().cpu()
@@ -237,4 +240,4 @@ def compress(
             reference = next(p for p in layer.parameters() if p.is_floating_point())
             new = QuantizedLinear.from_sampled(s, bias, input_scale=scale)
             _replace(compressed, name, new.to(dtype=reference.dtype, device=reference.device))
-    return compressed
+    return (compressed, counts) if return_paths else compressed

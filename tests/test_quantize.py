@@ -156,6 +156,11 @@ def test_sample_cli_checkpoint_round_trip(trained, tmp_path):
     again = ["sample", "--checkpoint", str(src / "checkpoint.pt"), "--paths", "100", "--out", str(out)]
     assert main([*again, "--no-progress"]) == 2
     assert main([*again, "--no-progress", "--overwrite"]) == 0
+    assert json.loads((out / "metrics.json").read_text())["calibration_images"] == 1000  # the default
+    assert main([*again, "--no-progress", "--overwrite", "--calibrate", "0"]) == 0
+    plain = json.loads((out / "metrics.json").read_text())
+    assert plain["calibration_images"] == 0 and plain["paths"] == 100
+    assert main([*again, "--no-progress", "--overwrite", "--calibrate", "-1"]) == 2
     huge = [
         "sample",
         "--checkpoint",
