@@ -262,30 +262,17 @@ def _guide_arguments(p) -> None:
         for f in dataclasses.fields(cls):
             owners.setdefault(f.name, []).append((method, f))
     for name, fields in owners.items():
-        flag = "--guide-" + name.replace("_", "-")
-        kind = type(next((f.default for _, f in fields if f.default is not None), 0.0))
-        defaults = ", ".join(f"{m} {f.default}" for m, f in fields)
         texts = {f.metadata["help"] for _, f in fields}
-        who = "/".join(m for m, _ in fields)
-        helps = (
-            next(iter(texts))
-            if len(texts) == 1
-            else "; ".join(f"{m}: {f.metadata['help']}" for m, f in fields)
+        if len(texts) == 1:  # one meaning: "q-learning/sd-tree: ..."
+            text = "/".join(m for m, _ in fields) + ": " + texts.pop()
+        else:  # the guides mean different things by it: each says its own
+            text = "; ".join(f"{m}: {f.metadata['help']}" for m, f in fields)
+        defaults = ", ".join(f"{m} {f.default}" for m, f in fields)
+        kind = type(next((f.default for _, f in fields if f.default is not None), 0.0))
+        how = {"action": argparse.BooleanOptionalAction} if kind is bool else {"type": kind}
+        p.add_argument(
+            "--guide-" + name.replace("_", "-"), default=None, help=f"{text} (default: {defaults})", **how
         )
-        if kind is bool:
-            p.add_argument(
-                flag,
-                action=argparse.BooleanOptionalAction,
-                default=None,
-                help=f"{helps if len(texts) > 1 else who + ': ' + helps} (default: {defaults})",
-            )
-        else:
-            p.add_argument(
-                flag,
-                type=kind,
-                default=None,
-                help=f"{helps if len(texts) > 1 else who + ': ' + helps} (default: {defaults})",
-            )
 
 
 def _guide_options(args, method: str, strict: bool = True) -> dict:
