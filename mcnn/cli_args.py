@@ -47,30 +47,26 @@ def add_default_argument(
     p.add_argument(flag, default=default, help=f"{help} (default {shown})".strip(), **kw)
 
 
-def int_tuple(text: str) -> tuple[int, ...]:
-    """Comma-separated integers, e.g. ``784,300,10``."""
+def _number_tuple(text: str, cast, what: str, example: str) -> tuple:
     try:
-        values = tuple(int(v) for v in text.split(",") if v.strip())
+        values = tuple(cast(v) for v in text.split(",") if v.strip())
     except ValueError:
         raise argparse.ArgumentTypeError(
-            f"{text!r}: expected comma-separated integers, e.g. 784,300,10"
+            f"{text!r}: expected comma-separated {what}s, e.g. {example}"
         ) from None
     if not values:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected at least one integer")
+        raise argparse.ArgumentTypeError(f"{text!r}: expected at least one {what}")
     return values
+
+
+def int_tuple(text: str) -> tuple[int, ...]:
+    """Comma-separated integers, e.g. ``784,300,10``."""
+    return _number_tuple(text, int, "integer", "784,300,10")
 
 
 def float_tuple(text: str) -> tuple[float, ...]:
     """Comma-separated numbers, e.g. ``5,15,45``."""
-    try:
-        values = tuple(float(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"{text!r}: expected comma-separated numbers, e.g. 5,15,45"
-        ) from None
-    if not values:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected at least one number")
-    return values
+    return _number_tuple(text, float, "number", "5,15,45")
 
 
 def seed_arg(text: str) -> int:

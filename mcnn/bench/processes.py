@@ -67,6 +67,24 @@ def bar_plot(best: dict, key: str, unit: str, title: str, path: Path) -> None:
     atomic_save_figure(fig, path)
 
 
+def write_results(out_dir, stem: str, rows, best: dict, summary: dict, csv: list, extra: dict, command: str):
+    """``STEM.json`` (command, machine, ``extra``, every row, the best of each configuration,
+    the summary) and ``STEM.csv`` (``csv``) in ``out_dir``; returns the JSON's dict."""
+    result = {
+        "command": command,
+        "machine": machine_info(),
+        **extra,
+        "rows": rows,
+        "best": list(best.values()),
+        "summary": summary,
+    }
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(result, out_dir / f"{stem}.json")
+    atomic_write_csv(csv, out_dir / f"{stem}.csv")
+    return result
+
+
 def train_throughput(procs: int, threads: int, train_args: list[str], work: Path) -> dict:
     out = work / f"train-{procs}x{threads}"
     run_module(
@@ -112,28 +130,21 @@ def processes_benchmark(
         "projection_model": "T_N = T_1 / N + c (N - 1) / N with c fitted at N = 2 (ring all-reduce volume)",
         "projection": {str(n): {"train_speedup": t1 / (t1 / n + comm * (n - 1) / n)} for n in (2, 4, 8, 16)},
     }
-    result = {
-        "command": command,
-        "machine": machine_info(),
-        "train_args": train_args,
-        "rows": rows,
-        "best": list(best.values()),
-        "summary": summary,
-    }
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(result, out_dir / "processes.json")
     csv = [
         {
-            "processes": r["processes"],
-            "threads_per_process": r["threads_per_process"],
-            "epoch_seconds": r["epoch_seconds"],
-            "examples_per_second": r["examples_per_second"],
-            "allreduce_bytes_per_step": r["allreduce_bytes_per_step"],
+            k: r[k]
+            for k in (
+                "processes",
+                "threads_per_process",
+                "epoch_seconds",
+                "examples_per_second",
+                "allreduce_bytes_per_step",
+            )
         }
         for r in best.values()
     ]
-    atomic_write_csv(csv, out_dir / "processes.csv")
     title = f"mcnn train: {summary['train_speedup_vs_1x1']:.2f}x over 1 process x 1 thread"
-    bar_plot(best, "examples_per_second", "training examples / s", title, out_dir / "processes.png")
+    extra = {"train_args": train_args}
+    result = write_results(out_dir, "processes", rows, best, summary, csv, extra, command)
+    bar_plot(best, "examples_per_second", "training examples / s", title, Path(out_dir) / "processes.png")
     return result

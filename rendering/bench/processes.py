@@ -13,9 +13,7 @@ import json
 import os
 from pathlib import Path
 
-from mcnn.bench.common import machine_info
-from mcnn.bench.processes import bar_plot, measure_configs, run_module
-from mcnn.files import atomic_write_csv, atomic_write_json
+from mcnn.bench.processes import bar_plot, measure_configs, run_module, write_results
 
 DEFAULT_RENDER_ARGS = ["--scene", "cornell-box", "--width", "128", "--height", "128", "--spp", "32"]
 
@@ -61,20 +59,10 @@ def render_processes_benchmark(
         "projection_model": "S(N) = S(2) N / 2 (one film reduction per render)",
         "projection": {str(n): {"render_speedup": rn / r1 * n / nproc} for n in (2, 4, 8, 16)},
     }
-    result = {
-        "command": command,
-        "machine": machine_info(),
-        "render_args": render_args,
-        "rows": rows,
-        "best": list(best.values()),
-        "summary": summary,
-    }
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(result, out_dir / "render_processes.json")
-    atomic_write_csv(
-        [{k: v for k, v in r.items() if k != "task"} for r in best.values()], out_dir / "render_processes.csv"
+    csv = [{k: v for k, v in r.items() if k != "task"} for r in best.values()]
+    result = write_results(
+        out_dir, "render_processes", rows, best, summary, csv, {"render_args": render_args}, command
     )
     title = f"mcnn-render render: {summary['render_speedup_vs_1x1']:.2f}x over 1 process x 1 thread"
-    bar_plot(best, "samples_per_second", "camera samples / s", title, out_dir / "render_processes.png")
+    bar_plot(best, "samples_per_second", "camera samples / s", title, Path(out_dir) / "render_processes.png")
     return result

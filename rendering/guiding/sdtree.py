@@ -271,13 +271,7 @@ class SDTreeGuide:
             "kind": self.kind,
             "learning": self.learning,
             "sd": (
-                self.s_child,
-                self.s_axis,
-                self.s_dtree,
-                self.box,
-                self.d_child,
-                self.d_energy,
-                self.d_start,
+                *self._lookup_arrays(),
                 np.asarray(self.d_beta, dtype=np.float64),
                 bool(self.product),
                 bool(self.direct),
@@ -388,44 +382,24 @@ class SDTreeGuide:
             setattr(self, name, start + delta.numpy())
 
     # -- sampling and density, for tests and users ---------------------------------------
+    def _lookup_arrays(self) -> tuple:
+        """The spatial and directional trees ``sdtree_numba``'s lookups read, in their order."""
+        return self.s_child, self.s_axis, self.s_dtree, self.box, self.d_child, self.d_energy, self.d_start
+
     def sample(self, points: np.ndarray, normals: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World directions (N, 3) drawn from the guide at surface ``points`` (N, 3, packed
         frame) with shading ``normals`` (N, 3) from uniforms u (N, 2), and their solid-angle
         pdf (uniform 1 / (4 pi) where the tree holds no data)."""
         points, normals, u = (np.ascontiguousarray(a, np.float64) for a in (points, normals, u))
         w = np.empty((points.shape[0], 3))
-        _sample_many(
-            self.s_child,
-            self.s_axis,
-            self.s_dtree,
-            self.box,
-            self.d_child,
-            self.d_energy,
-            self.d_start,
-            points,
-            normals,
-            u,
-            w,
-        )
+        _sample_many(*self._lookup_arrays(), points, normals, u, w)
         return w, self.pdf(points, normals, w)
 
     def pdf(self, points: np.ndarray, normals: np.ndarray, w: np.ndarray) -> np.ndarray:
         """The guide's solid-angle pdf of unit directions ``w`` (N, 3) at ``points``."""
         out = np.empty(points.shape[0])
         points, normals, w = (np.ascontiguousarray(a, np.float64) for a in (points, normals, w))
-        _pdf_many(
-            self.s_child,
-            self.s_axis,
-            self.s_dtree,
-            self.box,
-            self.d_child,
-            self.d_energy,
-            self.d_start,
-            points,
-            normals,
-            w,
-            out,
-        )
+        _pdf_many(*self._lookup_arrays(), points, normals, w, out)
         return out
 
     def stats(self) -> dict:
