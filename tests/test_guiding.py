@@ -265,3 +265,25 @@ def test_a_hemisphere_of_too_many_patches_is_refused():
         ValueError, match=r"rows=100000, cols=16: patches per hemisphere side must be in \[1, 64\]"
     ):
         QGuide(cell_size=1.0, rows=100000)
+
+
+def test_the_kernels_cell_lookup_is_the_guides():
+    """The compiled core's O(1) slot grid gives every key the slot QGuide.cells gives it
+    (-1 for keys the guide does not hold, inside and outside the grid's box), and the
+    binary-search fallback (a box too large to tabulate) agrees."""
+    from rendering.guiding import qlearning_numba as qk
+
+    guide = _trained_guide(spp=4)
+    grid, box = guide.slot_grid, guide.slot_grid_box
+    assert grid.size == int(np.prod(box[3:])) * 6 and (grid >= 0).sum() == guide.stats()["cells"]
+    rng = np.random.default_rng(0)
+    p = torch.from_numpy(rng.uniform(-1.5, 1.5, (4000, 3)))
+    n = torch.from_numpy(rng.normal(size=(4000, 3)))
+    keys = torch.cat([guide._keys(p, n), guide.keys])  # random points, then every held cell
+    guide.learning = False  # QGuide's own lookup, allocating nothing
+    want = guide._slots_of_keys(keys)
+    empty = np.zeros(0, np.int32)
+    for k, w in zip(keys.tolist(), want.tolist()):
+        assert qk.grid_slot(grid, box, guide.keys.numpy(), guide.slots.numpy(), k) == w
+        assert qk.grid_slot(empty, box, guide.keys.numpy(), guide.slots.numpy(), k) == w
+    assert (want[:4000] == -1).any() and (want[:4000] >= 0).any()

@@ -25,11 +25,18 @@ class QLearningOptions:
         default=None, metadata={"help": "constant learning rate (None: 1 / (1 + visits), the running mean)"}
     )
     product: bool = field(
-        default=False,
+        default=True,
         metadata={"help": "sample patches ~ Q_k C_k (the Lambertian integrand) instead of ~ Q_k"},
     )
     prior_visits: float = field(
         default=4.0, metadata={"help": "visits of the cell mean a patch is shrunk towards"}
+    )
+    decay: float = field(
+        default=1.0,
+        metadata={
+            "help": "share of its visits a patch keeps after each training iteration (1: the running "
+            "mean of every target; < 1 forgets the early, darker bootstrapped targets)"
+        },
     )
 
 

@@ -27,14 +27,17 @@ next-event estimation does not already find, and the direct part of the target i
 a low-variance estimate instead of a rare hit on an emitter. With the ``bsdf``
 strategy (no NEE) the integrator passes E_nee = 0 and adds Le(y, -w) instead.
 
-Sampling: patch k with probability P_k ~ Q_k (``product=True``: Q_k C_k), then
+Sampling: patch k with probability P_k ~ Q_k C_k (``product``, the default: the
+Lambertian integrand L cos integrated over the patch; ``product=False``: ~ Q_k, which
+sends as many samples towards a bright patch at the horizon as at the zenith), then
 uniformly inside it, so p_guide(w) = n P_k / (2 pi); a cell whose Q is all zero
 falls back to the uniform hemisphere, 1 / (2 pi). The integrator mixes it with
 cosine sampling, p = beta p_guide + (1 - beta) cos / pi, which is never zero on the
 hemisphere, and uses that p in the estimator and in MIS with NEE, so the estimate is
 unbiased given the Q it sampled with. The patch probabilities of all cells are kept
 as one flat cumulative table, cell c occupying (c, c + 1], so drawing a patch for N
-points in any cells is a single binary search and a pdf is a single gather.
+points in any cells is a binary search (within the cell's row) and a pdf is a single
+gather.
 
 ``prior_visits`` v0 shrinks each patch towards its cell's mean target before the
 probabilities are formed, P_k ~ (v_k Q_k + v0 Q_cell) / (v_k + v0), so a patch with
@@ -51,11 +54,13 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import numpy as np
 import torch
 
 from .options import GUIDE_Q_LEARNING, QLearningOptions
 
 MAX_PATCH_SIDE = 64  # rows and cols: 4096 patches a cell at most (32 kB of Q per cell)
+MAX_SLOT_GRID = 1 << 22  # entries of the kernel's dense cell lookup (16 MB of int32)
 
 
 def square_to_hemisphere(uv: torch.Tensor) -> torch.Tensor:
@@ -106,9 +111,10 @@ class QGuide:
         cols: int = 16,
         beta: float = 0.5,
         constant_alpha: float | None = None,
-        product: bool = False,
+        product: bool = True,
         learning: bool = True,
         prior_visits: float = 4.0,
+        decay: float = 1.0,
     ):
         if not (isinstance(cell_size, (int, float)) and math.isfinite(cell_size) and cell_size > 0):
             raise ValueError(f"cell_size={cell_size}: must be a finite number > 0 (scene units)")
@@ -128,6 +134,9 @@ class QGuide:
             raise ValueError(f"prior_visits={prior_visits}: must be a finite number >= 0")
         self.constant_alpha, self.product, self.learning = constant_alpha, product, learning
         self.prior_visits = float(prior_visits)
+        if not (isinstance(decay, (int, float)) and 0 < decay <= 1):
+            raise ValueError(f"decay={decay}: the share of visits kept per iteration must be in (0, 1]")
+        self.decay = float(decay)
         self.n = self.rows * self.cols
         self.options = QLearningOptions(
             beta=beta,
@@ -137,6 +146,7 @@ class QGuide:
             alpha=constant_alpha,
             product=product,
             prior_visits=self.prior_visits,
+            decay=self.decay,
         )
         self.cos_integral = self._cos_integrals()  # (n,) C_k
         self.keys = torch.zeros(0, dtype=torch.int64)  # sorted cell keys
@@ -163,6 +173,7 @@ class QGuide:
             constant_alpha=options.alpha,
             product=options.product,
             prior_visits=options.prior_visits,
+            decay=options.decay,
         )
         guide.options = options
         return guide
@@ -240,6 +251,24 @@ class QGuide:
         cdf[:, -1] = 1.0
         self.cdf_flat = (cdf + torch.arange(self.Q.shape[0], dtype=torch.float64)[:, None]).flatten()
         self.irradiance = self.Q @ self.cos_integral  # (cells,) sum_k Q_k C_k
+        self.slot_grid, self.slot_grid_box = self._slot_grid()
+
+    def _slot_grid(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every cell's slot in a dense table over the box of grid coordinates the cells
+        span (6 normal classes per grid point, -1 where the guide holds no cell): the
+        compiled core's O(1) lookup (``qlearning_numba.grid_slot``), for a box of at most
+        ``MAX_SLOT_GRID`` entries (else empty: the kernel binary-searches the keys)."""
+        keys = self.keys.numpy()
+        if keys.size == 0:
+            return np.zeros(0, np.int32), np.zeros(6, np.int64)
+        ijk = np.stack([keys >> 43, (keys >> 23) & 0xFFFFF, (keys >> 3) & 0xFFFFF], 1)
+        lo, extent = ijk.min(0), ijk.max(0) - ijk.min(0) + 1
+        if int(np.prod(extent)) * 6 > MAX_SLOT_GRID:
+            return np.zeros(0, np.int32), np.zeros(6, np.int64)
+        grid = np.full(int(np.prod(extent)) * 6, -1, np.int32)
+        rel = ijk - lo
+        grid[((rel[:, 0] * extent[1] + rel[:, 1]) * extent[2] + rel[:, 2]) * 6 + (keys & 7)] = self.slots.numpy()
+        return grid, np.concatenate([lo, extent]).astype(np.int64)
 
     def pdf_of_patch(self, cell: torch.Tensor, patch: torch.Tensor) -> torch.Tensor:
         """Solid-angle pdf n P_k / (2 pi) of the guide anywhere inside patch k of each cell
@@ -302,13 +331,15 @@ class QGuide:
         """The numpy tables the compiled core (``rendering.tracer.pathtracer_numba``) samples
         from: views, valid until the next ``update`` (the kernel reads them and never writes;
         the records of a call are applied after it returns). ``q``: (keys, slots, flat CDF,
-        P, each cell's sum_k Q_k C_k, rows, cols, cell size, beta)."""
+        the slot grid and its box, P, each cell's sum_k Q_k C_k, rows, cols, cell size, beta)."""
         return {
             "kind": self.kind,
             "learning": self.learning,
             "q": (
                 self.keys.numpy(),
                 self.slots.numpy(),
+                self.slot_grid,
+                self.slot_grid_box,
                 self.cdf_flat.numpy(),
                 self.P.reshape(-1).numpy(),
                 self.irradiance.numpy(),
@@ -336,8 +367,14 @@ class QGuide:
         self.update_keys(*(torch.from_numpy(a) for a in out["records"]))
 
     def build(self, passes: int) -> None:
-        """The guide interface's build after a training iteration: nothing to do, Q learns
-        online (the next iteration samples from the Q its records left)."""
+        """The guide interface's build after a training iteration: Q learns online (the next
+        iteration samples from the Q its records left); every patch keeps ``decay`` of its
+        visits, so later (brighter, better bootstrapped) targets weigh more in the running
+        mean: after k iterations a target of iteration j counts decay^(k - j) visits (the
+        decayed statistics OpenPGL keeps across iterations)."""
+        if self.learning and self.decay < 1:
+            self.visits *= self.decay
+            self._refresh()
 
     # -- across ranks --------------------------------------------------------------
     def snapshot(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -48,6 +48,21 @@ def cell_slot(keys, slots, key):
 
 
 @njit(**JIT)
+def grid_slot(grid, box, keys, slots, key):
+    """``cell_slot`` in O(1): ``grid`` (``QGuide.slot_grid``) holds the slot of every cell
+    key in the grid box ``box`` (lowest i, j, k, then the box's extent along each) and -1
+    elsewhere; an empty grid (a box too large to tabulate) falls back to the search."""
+    if grid.shape[0] == 0:
+        return cell_slot(keys, slots, key)
+    i = (key >> 43) - box[0]
+    j = ((key >> 23) & 0xFFFFF) - box[1]
+    k = ((key >> 3) & 0xFFFFF) - box[2]
+    if i < 0 or j < 0 or k < 0 or i >= box[3] or j >= box[4] or k >= box[5]:
+        return -1
+    return grid[((i * box[4] + j) * box[5] + k) * 6 + (key & 7)]
+
+
+@njit(**JIT)
 def square_to_hemisphere(u, v):
     """guiding.square_to_hemisphere: concentric square-to-disk map, then z = 1 - r^2."""
     a, b = 2 * u - 1, 2 * v - 1
@@ -97,13 +112,20 @@ def patch_pdf(P, n_cells, n, cell, patch):
 @njit(**JIT)
 def sample_patch_direction(cdf, n_cells, n, rows, cols, cell, u0, u1, u2):
     """QGuide.sample_local: patch k from the flat cumulative table (cell c on (c, c + 1]), or
-    uniform in an unknown cell, then the point (u1, u2) inside it; a local direction."""
+    uniform in an unknown cell, then the point (u1, u2) inside it: (x, y, z, k)."""
     k = min(int(math.floor(u0 * n)), n - 1)
-    if n_cells > 0 and cell >= 0:
-        flat = np.searchsorted(cdf, cell + u0, side="right")
-        k = min(max(flat - cell * n, 0), n - 1)
+    if n_cells > 0 and cell >= 0:  # searchsorted(cdf, cell + u0, side="right") within the cell's row
+        target, lo, hi = cell + u0, cell * n, cell * n + n - 1
+        while lo < hi:
+            mid = (lo + hi) >> 1
+            if cdf[mid] <= target:
+                lo = mid + 1
+            else:
+                hi = mid
+        k = lo - cell * n
     row, col = k // cols, k % cols
-    return square_to_hemisphere((col + u1) / cols, (row + u2) / rows)
+    x, y, z = square_to_hemisphere((col + u1) / cols, (row + u2) / rows)
+    return x, y, z, k
 
 
 @njit(**JIT)
@@ -118,13 +140,13 @@ def mixture_direction(cdf, P, n_cells, rows, cols, beta, cell, u0, u1, u_inside)
     (u0 < beta picks the guide, rescaled; else cosine sampling), its patch and the mixed
     pdf: (x, y, z, patch, pdf)."""
     n = rows * cols
-    if u0 < beta:
-        x, y, z = sample_patch_direction(
+    if u0 < beta:  # drawn inside patch k: its density there, without mapping it back
+        x, y, z, patch = sample_patch_direction(
             cdf, n_cells, n, rows, cols, cell, min(u0 / beta, 1 - 1e-12), u1, u_inside
         )
     else:
         u0c = min(max((u0 - beta) / max(1 - beta, 1e-12), 0.0), 1 - 1e-12)
         r, phi = math.sqrt(u0c), 2 * PI * u1
         x, y, z = r * math.cos(phi), r * math.sin(phi), math.sqrt(max(1 - u0c, 0.0))
-    patch = patch_of(x, y, z, rows, cols)
+        patch = patch_of(x, y, z, rows, cols)
     return x, y, z, patch, beta * patch_pdf(P, n_cells, n, cell, patch) + (1 - beta) * z / PI

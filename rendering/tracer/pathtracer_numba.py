@@ -74,7 +74,7 @@ def _make_path_loop(guide_kind: int):
         emitters, emitter_cdf, quad_p0, quad_u, quad_v, emitter_area = lights
         max_depth, rr_depth, strategy, sampler, seed, eps, tables = settings
         learning, q_tables, sd_tables = guide
-        g_keys, g_slots, g_cdf, g_P, g_irradiance, g_rows, g_cols, g_cell_size, g_beta = q_tables
+        g_keys, g_slots, g_grid, g_grid_box, g_cdf, g_P, g_irradiance, g_rows, g_cols, g_cell_size, g_beta = q_tables
         s_child, s_axis, s_dtree, s_box, d_child, d_energy, d_start, d_beta, sd_product, sd_direct = sd_tables
         out_L, out_L2, out_albedo, out_normal, out_zero, out_segments = out
         rec_key, rec_patch, rec_target, rec_sd = records
@@ -171,7 +171,7 @@ def _make_path_loop(guide_kind: int):
                     root, g_share, has_data, sd_pg = 0, 0.0, False, 0.0
                     if guide_kind == GUIDE_Q_LEARNING:
                         key = qk.cell_key(px, py, pz, nx, ny, nz, g_cell_size)
-                        cell = qk.cell_slot(g_keys, g_slots, key)
+                        cell = qk.grid_slot(g_grid, g_grid_box, g_keys, g_slots, key)
                         # Q learns what NEE does not find: reflected light, or all of it for "bsdf"
                         irradiance = g_irradiance[cell] if cell >= 0 else 0.0
                         target = (r0 + r1 + r2) / 3 / math.pi * irradiance
@@ -371,6 +371,8 @@ def cache_dir(loop=None) -> Path:
 NO_Q_TABLES = (
     np.zeros(0, dtype=np.int64),
     np.zeros(0, dtype=np.int64),
+    np.zeros(0, dtype=np.int32),
+    np.zeros(6, dtype=np.int64),
     np.zeros(0),
     np.zeros(0),
     np.zeros(0),
