@@ -330,8 +330,8 @@ class QGuide:
     def tables(self) -> dict:
         """The numpy tables the compiled core (``rendering.tracer.pathtracer_numba``) samples
         from: views, valid until the next ``update`` (the kernel reads them and never writes;
-        the records of a call are applied after it returns). ``q``: (keys, slots, flat CDF,
-        the slot grid and its box, P, each cell's sum_k Q_k C_k, rows, cols, cell size, beta)."""
+        the records of a call are applied after it returns). ``q``: (keys, slots, the slot
+        grid and its box, flat CDF, P, each cell's sum_k Q_k C_k, rows, cols, cell size, beta)."""
         return {
             "kind": self.kind,
             "learning": self.learning,
@@ -353,18 +353,28 @@ class QGuide:
     def warm_up(self) -> None:
         """Nothing to compile: ``record`` and ``build`` are torch code."""
 
-    def update_keys(self, keys: torch.Tensor, patch: torch.Tensor, target: torch.Tensor) -> None:
+    def update_keys(
+        self, keys: torch.Tensor, patch: torch.Tensor, target: torch.Tensor, slots: torch.Tensor | None = None
+    ) -> None:
         """``update`` from cell keys (the kernel's records): cells not held yet are
-        allocated first, as ``cells`` does while learning."""
+        allocated first, as ``cells`` does while learning. ``slots``: the keys' slots where
+        already known (the kernel looked them up; -1 elsewhere), so only the others are
+        searched."""
         if not self.learning or keys.numel() == 0:
             return
-        slot = self._slots_of_keys(keys)
+        if slots is None:
+            slot = self._slots_of_keys(keys)
+        else:
+            slot, unknown = slots.clone(), slots < 0
+            if unknown.any():
+                slot[unknown] = self._slots_of_keys(keys[unknown])
         self.update(slot, patch, target)
 
     def record(self, out: dict) -> None:
         """The guide interface's record (``rendering.guiding.sdtree``): apply a kernel call's
-        records (``update_keys``)."""
-        self.update_keys(*(torch.from_numpy(a) for a in out["records"]))
+        records (keys, their slots or -1, patches, targets; ``update_keys``)."""
+        keys, slots, patch, target = (torch.from_numpy(a) for a in out["records"])
+        self.update_keys(keys, patch, target, slots)
 
     def build(self, passes: int) -> None:
         """The guide interface's build after a training iteration: Q learns online (the next

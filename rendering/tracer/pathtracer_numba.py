@@ -63,8 +63,8 @@ def _make_path_loop(guide_kind: int):
         ``SDTreeGuide.tables``) and that pdf is used in the estimator and both MIS weights,
         as ``pathtracer.trace``; an SD-tree leaf without data has beta = 0 (cosine
         sampling). While a guide learns, segment j of path i * len(samples) + s records in
-        records[...][path, j] (key -1: no record): the Q-guide's (x's cell key, patch,
-        target), the SD-tree's (x's tree; the direction's square point u, v, L(x, w), cos,
+        records[...][path, j] (key -1: no record): the Q-guide's (x's cell key, its slot in
+        the guide the call samples from or -1, patch, target), the SD-tree's (x's tree; the direction's square point u, v, L(x, w), cos,
         the mixture's pdf and the tree's pdf of w; L holds the emitter hit through w in
         full with ``direct`` or the ``bsdf`` strategy). ``L2`` sums the square of each
         path's mean-of-RGB radiance (the variance of an iteration)."""
@@ -77,7 +77,7 @@ def _make_path_loop(guide_kind: int):
         g_keys, g_slots, g_grid, g_grid_box, g_cdf, g_P, g_irradiance, g_rows, g_cols, g_cell_size, g_beta = q_tables
         s_child, s_axis, s_dtree, s_box, d_child, d_energy, d_start, d_beta, sd_product, sd_direct = sd_tables
         out_L, out_L2, out_albedo, out_normal, out_zero, out_segments = out
-        rec_key, rec_patch, rec_target, rec_sd = records
+        rec_key, rec_cell, rec_patch, rec_target, rec_sd = records
         n_emitters = emitters.shape[0]
         n_cells = g_irradiance.shape[0]
         aspect = width / height
@@ -95,7 +95,7 @@ def _make_path_loop(guide_kind: int):
             for si in range(samples.shape[0]):
                 sample = samples[si]
                 path = i * samples.shape[0] + si
-                pending_key, pending_patch = -1, 0  # the Q entry the last segment updates
+                pending_key, pending_cell, pending_patch = -1, -1, 0  # the Q entry the last segment updates
                 # -- the camera ray through a jittered point of the pixel
                 c0, c1, _, _ = dimension_set(sampler, seed, pixel, sample, 0, 2, tables)
                 x = (2 * (col + c0) / width - 1) * camera[12] * aspect
@@ -120,7 +120,7 @@ def _make_path_loop(guide_kind: int):
                     if prim < 0:
                         if guide_kind == GUIDE_Q_LEARNING and learning and depth > 0:  # leaves: target 0
                             rec_key[path, depth - 1], rec_patch[path, depth - 1] = pending_key, pending_patch
-                            rec_target[path, depth - 1] = 0.0
+                            rec_cell[path, depth - 1], rec_target[path, depth - 1] = pending_cell, 0.0
                         escaped = depth > 0
                         break
                     if depth > 0:
@@ -242,6 +242,7 @@ def _make_path_loop(guide_kind: int):
                                 L2 += b2 * r2 * emission[lm, 2] * g
                     if guide_kind == GUIDE_Q_LEARNING and learning and depth > 0:  # the segment that
                         rec_key[path, depth - 1], rec_patch[path, depth - 1] = pending_key, pending_patch
+                        rec_cell[path, depth - 1] = pending_cell
                         rec_target[path, depth - 1] = target  # arrived here: its target is known
                     # -- the next direction: cosine-weighted about n, or the guide mixture
                     if guide_kind == GUIDE_Q_LEARNING:  # pathtracer._sample_guided
@@ -252,7 +253,7 @@ def _make_path_loop(guide_kind: int):
                         weight = z / math.pi / max(pdf, 1e-300)
                         b0, b1, b2 = b0 * r0 * weight, b1 * r1 * weight, b2 * r2 * weight
                         g_weight *= weight
-                        pending_key, pending_patch = key, patch
+                        pending_key, pending_cell, pending_patch = key, cell, patch
                         dx, dy, dz = local_to_world(cx, cy, z, t0, t1, t2, s0, s1, s2, nx, ny, nz)
                     elif guide_kind == GUIDE_SD_TREE and g_share > 0:  # beta p_tree + (1 - beta) cos / pi
                         if u0 < g_share:  # the tree's share
@@ -436,7 +437,7 @@ def trace_pixels(
     albedo, normal (P, 3) float64, L2 (the squared mean-of-RGB radiance), zero-contribution
     paths and segments (P,) int64. ``guide``: a guide's ``tables()`` (``QGuide``,
     ``SDTreeGuide``); while it learns, ``records`` holds the kernel's records for the
-    guide's ``record``: (keys, patches, targets) of a Q-guide, (trees, (N, 6) u, v, L,
+    guide's ``record``: (keys, their slots or -1, patches, targets) of a Q-guide, (trees, (N, 6) u, v, L,
     cos, pdf, tree pdf) of an SD-tree."""
     n = pixels.shape[0]
     kind = GUIDE_NONE if guide is None else int(guide["kind"])
@@ -454,6 +455,7 @@ def trace_pixels(
     }
     records = (
         _record_buffer("key", shape, np.int64, fill=-1),
+        np.zeros(q_shape, dtype=np.int64),  # the key's slot in the guide the call sampled (-1: none)
         np.zeros(q_shape, dtype=np.int64),
         np.zeros(q_shape),
         _record_buffer("sd", (*sd_shape, 6), np.float64),  # read only where the key is >= 0
@@ -479,7 +481,7 @@ def trace_pixels(
     t0 = time.perf_counter()
     numba_cache.call(
         lambda fresh=False: path_loop(kind, fresh),
-        cache_dir(),
+        cache_dir(path_loop(kind)),
         np.ascontiguousarray(pixels, dtype=np.int64),
         np.ascontiguousarray(samples, dtype=np.int64),
         view,
@@ -493,9 +495,9 @@ def trace_pixels(
     if learning:
         if kind == GUIDE_Q_LEARNING:
             keep = records[0] >= 0
-            out["records"] = (records[0][keep], records[1][keep], records[2][keep])
+            out["records"] = tuple(r[keep] for r in records[:4])
         else:
-            out["records"] = _compact(records[0], records[3])
+            out["records"] = _compact(records[0], records[4])
     return out
 
 
