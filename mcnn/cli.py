@@ -162,6 +162,17 @@ def build_parser() -> argparse.ArgumentParser:
         help="how ORT computes the sparse format (default densify)",
     )
     ex.add_argument("--out", required=True, help="the .onnx file to write")
+    ex.add_argument(
+        "--calibration-images",
+        type=nonnegative_int,
+        default=1000,
+        metavar="N",
+        help="int8: fix each hidden layer's activation range on the first N training images of the "
+        "checkpoint's dataset (batch-independent, ORT's fused kernels; 0: per-sample scales) "
+        "(default 1000)",
+    )
+    ex.add_argument("--data-dir", default=None, help="directory searched first for the dataset files")
+    ex.add_argument("--no-download", action="store_true", help="fail instead of downloading missing files")
 
     bench = sub.add_parser("bench", help="run a benchmark").add_subparsers(dest="bench", required=True)
     b = bench.add_parser("paths", help="accuracy against paths per input")
@@ -218,6 +229,13 @@ def build_parser() -> argparse.ArgumentParser:
     i.set_defaults(func=cmd_bench_inference)
     _add_data_args(i)
     i.add_argument("--epochs", type=int, default=10)
+    i.add_argument(
+        "--wide-epochs",
+        type=nonnegative_int,
+        default=1,
+        help="training epochs of the dense 784-4096-4096-10 also timed against ORT's quantizers "
+        "(0: leave it out) (default 1)",
+    )
     i.add_argument("--batches", type=_int_list, default=[1, 64, 256])
     i.add_argument("--seed", type=seed_arg, default=0)
     i.add_argument("--out", default="benchmarks")
@@ -518,7 +536,7 @@ def cmd_bench_sampling(args) -> int:
 
 
 def cmd_export(args) -> int:
-    from .export import export_onnx, integer_kernels
+    from .export import export_onnx, integer_kernels, resolve_format
     from .train import load_checkpoint
 
     model, checkpoint = load_checkpoint(args.checkpoint)
@@ -537,7 +555,19 @@ def cmd_export(args) -> int:
         }.items()
         if v is not None
     }
-    path = export_onnx(model, args.out, args.format, args.sparse_compute, metadata)
+    calibration = None
+    if args.calibration_images and resolve_format(model, args.format) == "int8":
+        from .data import load_dataset
+
+        dataset = checkpoint.get("dataset") or "fashion-mnist"
+        train_set, _ = load_dataset(dataset, args.data_dir, download_missing=not args.no_download)
+        if args.calibration_images > len(train_set.images):
+            raise ValueError(
+                f"--calibration-images {args.calibration_images}: {dataset} has "
+                f"{len(train_set.images)} training images; pass at most that (or 0 for per-sample scales)"
+            )
+        calibration = train_set.images[: args.calibration_images]
+    path = export_onnx(model, args.out, args.format, args.sparse_compute, metadata, calibration=calibration)
     line = f"wrote {path} ({path.stat().st_size} bytes, format {args.format})"
     if args.format == "int8":
         line += f"; ORT integer kernels: {', '.join(integer_kernels(path))}"
@@ -554,6 +584,7 @@ def cmd_bench_inference(args) -> int:
         test_set,
         dataset=args.dataset,
         epochs=args.epochs,
+        wide_epochs=args.wide_epochs,
         batches=args.batches,
         seed=args.seed,
         out_dir=args.out,

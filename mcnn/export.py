@@ -10,14 +10,25 @@ layer, so each format says exactly which kernels ONNX Runtime runs:
   weights (and larger levels) get a symmetric per-neuron scale max|w_j| / 127.
   Activations (all non-negative: raw [0, 1] pixels, with the normalisation folded
   into the first layer's weights and bias, then ReLU outputs) are quantized to uint8:
-  - ``static`` (pixels only): Clip to the documented [0, 1], QuantizeLinear with the
-    fixed scale 1/255 (exact for 8-bit images), MatMulInteger; no statistic of the
-    batch enters, so one bad image cannot change its neighbours' logits;
+  - ``static`` (pixels only): QuantizeLinear with the fixed scale 1/255 (exact for
+    8-bit images; it saturates at 0 and 255, so values are clipped to the documented
+    [0, 1]), then ONNX Runtime's fused ``com.microsoft.MatMulIntegerToFloat`` (u8 x s8
+    with both scales and the bias applied in the kernel); no statistic of the batch
+    enters, so one bad image cannot change its neighbours' logits;
+  - ``calibrated`` (hidden layers): the same graph with each layer's range [0, a]
+    measured on calibration images (``calibration=``; a = the largest activation the
+    layer's input reached there, ORT ``quantize_static``'s MinMax rule), quantized
+    with the constant scale a / 255 (so clipped to [0, a]; ORT folds the ReLU before
+    it); batch-independent;
+  Both use ORT's contrib operator domain, so these files run in ONNX Runtime (the
+  runtime mcnn targets), not in runtimes without it; ``per-sample`` and ``per-tensor``
+  use ONNX's own operators only:
   - ``per-tensor``: DynamicQuantizeLinear (one scale per batch), a pattern ORT fuses
     into one DynamicQuantizeMatMul kernel; a sample's result depends on its batch;
   - ``per-sample``: one scale per sample (max / 255) by ReduceMax/Mul/Round/Cast,
     then MatMulInteger; a sample's logits never depend on its batch;
-  - ``auto`` (default): static for the pixels, per-sample for hidden layers.
+  - ``auto`` (default): static for the pixels; calibrated hidden layers when
+    calibration images are given, per-sample ones otherwise.
   The logits layer (about 1 % of the weights) stays fp32: quantizing it flipped
   0.1 % of the test set's argmaxes. ``integer_kernels`` lists the integer ops that
   ORT's optimised graph runs.
@@ -36,6 +47,7 @@ The classifier takes what users have: ``images`` float32 (batch, in_features) in
 from __future__ import annotations
 
 import json
+import math
 import tempfile
 from pathlib import Path
 
@@ -50,14 +62,14 @@ from .layers import dense_weight_of
 from .mlp import MLP
 from .models import LeNet5
 from .onnx_feature_major import feature_major_mlp
-from .onnx_graph import GraphBuilder, finish_model, open_session, save_model
-from .quantize import QuantizedLinear, fc_layers
+from .onnx_graph import ORT_DOMAIN, GraphBuilder, finish_model, open_session, save_model
+from .quantize import QuantizedLinear, fc_layers, fc_stack
 
 INPUT_NAME = "images"
 OUTPUT_NAME = "logits"
 FORMATS = ("fp32", "int8", "sparse", "block", "auto")
 SPARSE_COMPUTE = ("densify", "gather")
-INT8_ACTIVATIONS = ("auto", "static", "per-sample", "per-tensor")
+INT8_ACTIVATIONS = ("auto", "static", "calibrated", "per-sample", "per-tensor")
 # ``auto`` takes the block form when it saves this many dense multiply-adds per sample
 # over this many dense weights (measured crossover, see resolve_format)
 BLOCK_MIN_SPEEDUP = 10.0
@@ -104,12 +116,19 @@ def int8_weights(layer: nn.Module) -> tuple[np.ndarray, np.ndarray, bool]:
 
 
 def _linear(
-    layer, g: GraphBuilder, h: str, fmt: str, sparse_compute: str, int8_activations: str = "per-sample"
+    layer,
+    g: GraphBuilder,
+    h: str,
+    fmt: str,
+    sparse_compute: str,
+    int8_activations: str = "per-sample",
+    a_max: float = 1.0,
 ) -> str:
     if fmt == "fp32":
         return _bias(layer, g, g.op("MatMul", [h, g.const("weight", dense_weight_of(layer).T)]))
     if fmt == "int8":
-        return _bias(layer, g, _matmul_int8(g, h, *int8_weights(layer)[:2], int8_activations))
+        bias = None if layer.bias is None else layer.bias.detach().double().numpy()
+        return _matmul_int8(g, h, *int8_weights(layer)[:2], int8_activations, a_max, bias)
     w = dense_weight_of(layer)  # (out, in)
     rows, cols = np.nonzero(w)
     if sparse_compute == "densify":
@@ -144,34 +163,54 @@ def _quantize_rows(g: GraphBuilder, h: str) -> tuple[str, str]:
 
 
 def _matmul_int8(
-    g: GraphBuilder, h: str, q: np.ndarray, w_scale: np.ndarray, activations: str = "per-sample"
+    g: GraphBuilder,
+    h: str,
+    q: np.ndarray,
+    w_scale: np.ndarray,
+    activations: str = "per-sample",
+    a_max: float = 1.0,
+    bias: np.ndarray | None = None,
 ) -> str:
-    """(B, K) non-negative floats times int8 levels q (out, K) with per-neuron scales."""
-    if activations == "static":
-        # inputs documented in [0, 1]: Clip, then one fixed scale 1/255 (exact for 8-bit
-        # pixels); no statistic of the batch enters, so samples never affect each other
-        clipped = g.op(
-            "Clip", [h, g.const("lo", np.array(0, np.float32)), g.const("hi", np.array(1, np.float32))]
-        )
+    """(B, K) non-negative floats times int8 levels q (out, K) with per-neuron scales, plus
+    ``bias`` (out,); ``a_max``: the fixed range [0, a_max] of ``static`` / ``calibrated``
+    activations."""
+    if activations in ("static", "calibrated"):
+        # a fixed range [0, a_max] (pixels: the documented [0, 1], 1/255 exact for 8-bit
+        # images; hidden layers: calibrated), one constant scale; QuantizeLinear saturates
+        # at 0 and 255, which clips to the range (a Clip node before it cost 25 % at batch
+        # 64); no statistic of the batch enters, so samples never affect each other
         hq = g.op(
             "QuantizeLinear",
             [
-                clipped,
-                g.const("input_scale", np.array(1 / 255, np.float32)),
+                h,
+                g.const("input_scale", np.array(a_max / 255, np.float32)),
                 g.const("input_zp", np.array(0, np.uint8)),
             ],
         )
-        acc = g.op(
-            "MatMulInteger",
-            [
-                hq,
-                g.const("weight_q", np.ascontiguousarray(q.T)),
-                g.const("input_zp", np.array(0, np.uint8)),
-                g.const("weight_zp", np.zeros(q.shape[0], np.int8)),
-            ],
-        )
-        scale = (w_scale.astype(np.float64) / 255).astype(np.float32)
-        return g.op("Mul", [g.op("Cast", [acc], to=TensorProto.FLOAT), g.const("scale", scale)])
+        # ORT's fused kernel, written directly: its MatMulIntegerToFloatFusion (MatMulInteger
+        # + Cast + Mul(a_scale, b_scale) + Add) never fires on constant scales, which are
+        # folded first, and the unfused chain was 1.8x slower (4096 x 4096, batch 64, 2
+        # threads). The per-neuron scales follow in a Mul: inside the kernel they made ORT
+        # 1.32 run batch 1 on one thread (0.19 against 0.11 ms at 4096 x 4096). So
+        # y = (acc a_s + b / w_s) w_s, the bias inside unless b / w_s overflows (zero or
+        # tiny scales: then a separate Add)
+        w_scale = w_scale.astype(np.float64)
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            inner_bias = None if bias is None else (bias / w_scale).astype(np.float32)
+        folded = inner_bias is not None and bool(np.isfinite(inner_bias).all())
+        inputs = [
+            hq,
+            g.const("weight_q", np.ascontiguousarray(q.T)),
+            g.const("input_scale", np.array(a_max / 255, np.float32)),
+            g.const("unit_scale", np.array(1.0, np.float32)),
+            g.const("input_zp", np.array(0, np.uint8)),
+            g.const("weight_zp", np.array(0, np.int8)),
+        ]
+        if folded:
+            inputs.append(g.const("bias", inner_bias))
+        acc = g.op("MatMulIntegerToFloat", inputs, domain=ORT_DOMAIN)
+        y = g.op("Mul", [acc, g.const("weight_scale", w_scale.astype(np.float32))])
+        return y if folded else _add_bias(g, y, bias)
     if activations == "per-tensor":
         # DynamicQuantizeLinear -> MatMulInteger -> Cast -> Mul(a_scale * b_scale): the
         # pattern ORT fuses into one DynamicQuantizeMatMul kernel
@@ -182,11 +221,11 @@ def _matmul_int8(
                 hq,
                 g.const("weight_q", np.ascontiguousarray(q.T)),
                 hzp,
-                g.const("weight_zp", np.zeros(q.shape[0], np.int8)),
+                g.const("weight_zp", np.array(0, np.int8)),
             ],
         )
         scale = g.op("Mul", [hs, g.const("weight_scale", w_scale.astype(np.float32))])
-        return g.op("Mul", [g.op("Cast", [acc], to=TensorProto.FLOAT), scale])
+        return _add_bias(g, g.op("Mul", [g.op("Cast", [acc], to=TensorProto.FLOAT), scale]), bias)
     hq, hs = _quantize_rows(g, h)
     acc = g.op(
         "MatMulInteger",
@@ -194,7 +233,7 @@ def _matmul_int8(
             hq,
             g.const("weight_q", np.ascontiguousarray(q.T)),
             g.const("input_zp", np.array(0, np.uint8)),
-            g.const("weight_zp", np.zeros(q.shape[0], np.int8)),
+            g.const("weight_zp", np.array(0, np.int8)),
         ],
     )
     # per-neuron weight scale first, the per-sample scale last: ORT 1.32 fuses
@@ -204,7 +243,11 @@ def _matmul_int8(
         "Mul",
         [g.op("Cast", [acc], to=TensorProto.FLOAT), g.const("weight_scale", w_scale.astype(np.float32))],
     )
-    return g.op("Mul", [y, hs])  # (B, out)
+    return _add_bias(g, g.op("Mul", [y, hs]), bias)  # (B, out)
+
+
+def _add_bias(g: GraphBuilder, h: str, bias: np.ndarray | None) -> str:
+    return h if bias is None else g.op("Add", [h, g.const("bias", bias.astype(np.float32))])
 
 
 def _first_layer_int8(
@@ -216,11 +259,10 @@ def _first_layer_int8(
     so its uint8 input is exact for 8-bit images (x = k / 255).
     """
     q, w_scale, _ = int8_weights(layer)
-    y = _matmul_int8(g, x, q, w_scale / std, int8_activations)
     bias = -(mean / std) * dense_weight_of(layer).astype(np.float64).sum(axis=1)
     if layer.bias is not None:
         bias = bias + layer.bias.detach().double().numpy()
-    return g.op("Add", [y, g.const("bias", bias.astype(np.float32))])
+    return _matmul_int8(g, x, q, w_scale / std, int8_activations, bias=bias)
 
 
 def _features(model: LeNet5, g: GraphBuilder, h: str) -> str:
@@ -309,13 +351,21 @@ def build_onnx(
     sparse_compute: str = "densify",
     metadata: dict | None = None,
     int8_activations: str = "auto",
+    calibration=None,
 ) -> onnx.ModelProto:
-    """The checked ONNX model of an mcnn classifier."""
+    """The checked ONNX model of an mcnn classifier. ``calibration``: (N, in_features)
+    images in [0, 1] that fix the int8 hidden layers' activation ranges
+    (``activation_ranges``; needed by ``int8_activations="calibrated"``, used by ``auto``)."""
     requested, fmt = fmt, resolve_format(model, fmt)
     _check_finite(model)
     if int8_activations not in INT8_ACTIVATIONS:
         raise ExportError(
             f"int8_activations={int8_activations!r}: expected one of {', '.join(INT8_ACTIVATIONS)}"
+        )
+    if int8_activations == "calibrated" and calibration is None:
+        raise ExportError(
+            "int8_activations='calibrated' needs calibration images (calibration=, or "
+            "`mcnn export --calibration-images N`); or choose 'per-sample'"
         )
     if sparse_compute not in SPARSE_COMPUTE:
         raise ExportError(f"sparse_compute={sparse_compute!r}: expected one of {', '.join(SPARSE_COMPUTE)}")
@@ -330,18 +380,23 @@ def build_onnx(
         h = g.op("Div", [h, g.const("std", np.array(std, np.float32))])
     if isinstance(model, LeNet5):
         h = _features(model, g, h)
-    hidden_activations = "per-sample" if int8_activations == "auto" else int8_activations
+    hidden_activations = int8_activations
+    if int8_activations == "auto":
+        hidden_activations = "per-sample" if calibration is None else "calibrated"
+    ranges = [1.0] * len(layers)
+    if fmt == "int8" and hidden_activations == "calibrated":
+        ranges = activation_ranges(model, calibration)
     feature_major = fmt == "block" or (fmt == "sparse" and sparse_compute == "gather")
     if feature_major:
         h = feature_major_mlp(g, layers, h, "gather" if fmt == "sparse" else "dense")
     for i, layer in enumerate([] if feature_major else layers):
         if fold and i == 0:  # raw pixels in [0, 1]: a static 1/255 scale is exact for 8-bit images
-            first = "static" if int8_activations == "auto" else int8_activations
+            first = "static" if int8_activations in ("auto", "calibrated") else int8_activations
             h = _first_layer_int8(layer, g, h, mean, std, first)
         elif fmt == "int8" and i == len(layers) - 1:
             h = _linear(layer, g, h, "fp32", sparse_compute)  # the logits layer stays fp32
         else:
-            h = _linear(layer, g, h, fmt, sparse_compute, hidden_activations)
+            h = _linear(layer, g, h, fmt, sparse_compute, hidden_activations, ranges[i])
         if i < len(layers) - 1:
             h = g.op("Relu", [h])
     meta = {
@@ -362,6 +417,10 @@ def build_onnx(
         meta["blocks"] = json.dumps([getattr(l, "block", None) for l in layers])
     if fmt == "int8":
         meta["int8_activations"] = int8_activations
+        meta["int8_hidden_activations"] = hidden_activations
+        if hidden_activations == "calibrated":
+            meta["int8_activation_ranges"] = json.dumps([float(f"{r:.6g}") for r in ranges])
+            meta["int8_calibration_images"] = str(len(calibration))
         meta["int8_exact"] = json.dumps([int8_weights(l)[2] for l in layers])
     meta.update(metadata or {})
     proto = finish_model(
@@ -381,9 +440,49 @@ def export_onnx(
     sparse_compute: str = "densify",
     metadata: dict | None = None,
     int8_activations: str = "auto",
+    calibration=None,
 ) -> Path:
-    """Write the model as ONNX to ``path`` atomically; returns the path."""
-    return save_model(build_onnx(model, fmt, sparse_compute, metadata, int8_activations), path)
+    """Write the model as ONNX to ``path`` atomically (``build_onnx``); returns the path."""
+    proto = build_onnx(model, fmt, sparse_compute, metadata, int8_activations, calibration)
+    return save_model(proto, path)
+
+
+def activation_ranges(model: nn.Module, images) -> list[float]:
+    """The largest value each FC layer's input takes over calibration ``images``
+    ((N, in_features) in [0, 1]): the range [0, a] its int8 activations are clipped to
+    (ORT ``quantize_static``'s MinMax calibration; inputs are non-negative: pixels, then
+    ReLU outputs). A layer whose input was 0 throughout gets a = 1 (nothing to resolve)."""
+    images = torch.as_tensor(np.asarray(images, dtype=np.float32))
+    if images.ndim != 2 or images.shape[0] == 0:
+        raise ExportError(
+            f"calibration images of shape {tuple(images.shape)}: expected (N >= 1, in_features)"
+        )
+    if not torch.isfinite(images).all() or images.min() < 0 or images.max() > 1:
+        raise ExportError(
+            "calibration images must be finite and in [0, 1] (as the exported model's input); "
+            "divide 8-bit images by 255"
+        )
+    layers = _fc_layers(model)
+    stack = fc_stack(model)  # the MLP of those layers (a LeNet5's classifier)
+    peaks = [0.0] * len(layers)
+    inputs = []  # what the stack is called with (the images, or a LeNet5's features)
+    handle = stack.register_forward_pre_hook(lambda module, args: inputs.append(args[0].detach()))
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.no_grad():
+            for chunk in images.split(4096):
+                inputs.clear()
+                model(chunk)
+                # layer by layer (the stack's fused block kernels would hide the layers' inputs)
+                h = stack.normalize(inputs[0])
+                for i, layer in enumerate(layers):
+                    peaks[i] = max(peaks[i], float(h.max()))
+                    h = torch.relu(layer(h)) if i < len(layers) - 1 else h
+    finally:
+        handle.remove()
+        model.train(was_training)
+    return [p if p > 0 and math.isfinite(p) else 1.0 for p in peaks]
 
 
 class OnnxClassifier:

@@ -21,6 +21,7 @@ from . import __version__
 from .files import atomic_open
 
 OPSET = 17
+ORT_DOMAIN = "com.microsoft"  # ONNX Runtime's contrib operators (version 1)
 
 
 class GraphBuilder:
@@ -28,6 +29,7 @@ class GraphBuilder:
 
     def __init__(self):
         self.nodes, self.inits, self.count = [], [], 0
+        self.domains = set()  # operator domains besides ONNX's own that the nodes use
 
     def name(self, hint: str) -> str:
         self.count += 1
@@ -38,9 +40,13 @@ class GraphBuilder:
         self.inits.append(numpy_helper.from_array(np.ascontiguousarray(array), name))
         return name
 
-    def op(self, op_type: str, inputs, hint: str | None = None, outputs: int = 1, **attrs):
+    def op(self, op_type: str, inputs, hint: str | None = None, outputs: int = 1, domain: str = "", **attrs):
+        """Append a node (``domain``: "" for ONNX's own ops, ``ORT_DOMAIN`` for ONNX
+        Runtime's contrib ops); its output name, or names if ``outputs`` > 1."""
         names = [self.name(hint or op_type.lower()) for _ in range(outputs)]
-        self.nodes.append(helper.make_node(op_type, list(inputs), names, **attrs))
+        self.nodes.append(helper.make_node(op_type, list(inputs), names, domain=domain or None, **attrs))
+        if domain:
+            self.domains.add(domain)
         return names[0] if outputs == 1 else names
 
 
@@ -67,7 +73,8 @@ def finish_model(
     )
     proto = helper.make_model(
         graph,
-        opset_imports=[helper.make_opsetid("", OPSET)],
+        opset_imports=[helper.make_opsetid("", OPSET)]
+        + [helper.make_opsetid(d, 1) for d in sorted(g.domains)],
         producer_name="mcnn",
         producer_version=__version__,
     )

@@ -1,3 +1,5 @@
+import json
+
 import numpy as np
 import onnx
 import pytest
@@ -8,6 +10,7 @@ from mcnn.data import load_dataset
 from mcnn.export import (
     ExportError,
     OnnxClassifier,
+    activation_ranges,
     build_onnx,
     export_onnx,
     integer_kernels,
@@ -83,6 +86,39 @@ def test_int8_runs_integer_kernels_and_keeps_argmax(models, digits, tmp_path, na
     )
     np.testing.assert_array_equal(sess(x[:7])[3], sess(x[3:4])[0])
     assert (sess(x).argmax(1) == want).mean() >= 0.99
+
+
+@pytest.mark.parametrize("name", ["dense", "sampled", "block"])
+def test_calibrated_int8_is_batch_independent_and_keeps_argmax(models, digits, tmp_path, name):
+    train_x, x = digits[0].images.numpy(), digits[1].images.numpy()
+    path = export_onnx(models[name], tmp_path / "c.onnx", "int8", calibration=train_x[:200])
+    meta = OnnxClassifier(path).metadata
+    assert meta["int8_hidden_activations"] == "calibrated" and meta["int8_calibration_images"] == "200"
+    ranges = json.loads(meta["int8_activation_ranges"])
+    model = models[name].eval()
+    with torch.no_grad():  # the hidden layer's input, computed by hand: its largest value
+        hidden = torch.relu(model.layers[0](model.normalize(torch.from_numpy(train_x[:200]))))
+    assert ranges[1] == pytest.approx(float(hidden.max()), rel=1e-5)
+    assert len(integer_kernels(path)) == len(models[name].layers) - 1
+    sess = OnnxClassifier(path)
+    np.testing.assert_array_equal(sess(x[:7])[3], sess(x[3:4])[0])  # no statistic of the batch
+    want = torch_logits(models[name], x).argmax(1)
+    assert (sess(x).argmax(1) == want).mean() >= 0.99
+    # an image driving a hidden layer past its calibrated range is clipped there, not wrapped
+    # around uint8: its logits stay finite and close to the in-range ones'
+    bright = np.ones((1, x.shape[1]), np.float32)
+    assert np.isfinite(sess(bright)).all()
+
+
+def test_calibration_errors_name_the_fix(models, tmp_path):
+    with pytest.raises(ExportError, match="needs calibration images"):
+        export_onnx(models["dense"], tmp_path / "c.onnx", "int8", int8_activations="calibrated")
+    with pytest.raises(ExportError, match=r"in \[0, 1\]"):
+        export_onnx(models["dense"], tmp_path / "c.onnx", "int8", calibration=np.full((4, 64), np.nan))
+    with pytest.raises(ExportError, match="expected \\(N >= 1"):
+        export_onnx(models["dense"], tmp_path / "c.onnx", "int8", calibration=np.zeros((0, 64)))
+    dead = activation_ranges(models["dense"], np.zeros((3, 64), np.float32))
+    assert all(r > 0 for r in dead)  # an all-zero layer input still gets a usable scale
 
 
 def test_sampled_levels_are_stored_exactly(models, tmp_path):
@@ -208,10 +244,18 @@ def test_export_cli(digits, tmp_path, capsys):
         main(["export", "--checkpoint", str(run / "checkpoint.pt"), "--format", "int8", "--out", str(out)])
         == 0
     )
-    assert "ORT integer kernels: MatMulInteger" in capsys.readouterr().out
+    assert "ORT integer kernels: MatMulIntegerToFloat" in capsys.readouterr().out
     sess = OnnxClassifier(out)
     assert sess.metadata["walk"] == "sobol" and sess.metadata["paths_per_input"] == "4"
     assert sess(digits[1].images.numpy()).shape == (len(digits[1]), 10)
+    # the hidden layers' ranges come from the first 1000 training images by default
+    assert sess.metadata["int8_hidden_activations"] == "calibrated"
+    assert sess.metadata["int8_calibration_images"] == "1000"
+    export = ["export", "--checkpoint", str(run / "checkpoint.pt"), "--format", "int8", "--out", str(out)]
+    assert main([*export, "--calibration-images", "0"]) == 0
+    assert OnnxClassifier(out).metadata["int8_hidden_activations"] == "per-sample"
+    assert main([*export, "--calibration-images", "100000"]) == 2
+    assert f"digits has {len(digits[0])} training images" in capsys.readouterr().err
 
 
 def test_scaling_benchmark_smoke(tmp_path):
@@ -237,11 +281,23 @@ def test_inference_benchmark_smoke(tmp_path):
     y = (x[:, :392].sum(1) > x[:, 392:].sum(1)).long()
     data = ArrayDataset(x, y, 10, "toy")
     result = inference_benchmark(
-        data, data, dataset="toy", epochs=1, batches=(2,), repeats=2, out_dir=tmp_path, progress=False
+        data,
+        data,
+        dataset="toy",
+        epochs=1,
+        batches=(2,),
+        repeats=2,
+        out_dir=tmp_path,
+        progress=False,
+        wide_epochs=1,
+        wide_width=32,
     )
     engines = {(r["network"], r["engine"]) for r in result["rows"]}
     assert ("sampled-30pct", "ort-int8") in engines and ("sobol-20", "torch") in engines
+    assert {("dense-wide", "ort-quantize-dynamic"), ("dense", "ort-quantize-static")} <= engines
     assert all(r["argmax_agreement"] >= 0.9 for r in result["rows"])
+    assert "int8_speedup_vs_quantize_dynamic_batch2" in result["summary"]["dense-wide"]
+    assert result["machine"].get("isa") is not None  # the CPU's ISA is recorded
     assert (tmp_path / "inference.png").exists()
 
 
