@@ -5,7 +5,8 @@ about the same nnz) for one epoch, samples a dense net to integer levels, export
 each in every format it has (fp32, int8, sparse, block for block nets, and auto,
 which picks the fastest by a measured rule) and times one batch of 64 in ONNX
 Runtime against torch. The logits of every format agree with torch (fp32 to 1e-5;
-int8 in argmax).
+int8, whose hidden layers are calibrated on 1000 training images as ``mcnn export``
+does, in argmax on the test set).
 
 Takes about 10 seconds on 2 cores (measured); ``--small`` about 4 seconds.
 
@@ -44,16 +45,18 @@ sampled = sample_model(dense, paths_for_fraction(dense, 0.3, "walk", "stratified
 
 out = Path(args.out or tempfile.mkdtemp(prefix="mcnn-export-"))
 x = test_set.images[:64].numpy()
+test_x = test_set.images.numpy()
+calibration = train_set.images[:1000].numpy()  # int8 activation ranges, as `mcnn export` takes them
 nets = [("path-sobol-20", path_net.eval()), ("block-16", block_net.eval()), ("sampled-30pct", sampled.eval())]
 for name, model in nets:
     with torch.no_grad():
-        reference = model(torch.from_numpy(x)).numpy()
+        reference = model(torch.from_numpy(test_x)).numpy()
         t_torch = timing(lambda: model(torch.from_numpy(x)), 50, warmup=5).median_ms
     print(f"{name}: torch {t_torch:.3f} ms per batch of 64")
     for fmt in [f for f in FORMATS if f != "block" or name.startswith("block")]:
-        path = export_onnx(model, out / f"{name}-{fmt}.onnx", fmt)
+        path = export_onnx(model, out / f"{name}-{fmt}.onnx", fmt, calibration=calibration)
         session = OnnxClassifier(path)
-        logits = session(x)
+        logits = session(test_x)
         agree = float((logits.argmax(1) == reference.argmax(1)).mean())
         error = float(np.abs(logits - reference).max())
         t = timing(lambda: session(x), 50, warmup=5).median_ms

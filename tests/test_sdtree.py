@@ -147,6 +147,26 @@ def test_records_with_zero_huge_or_non_finite_radiance():
         guide.record(_records([1.0, float("nan"), 1.0]))
 
 
+def test_clamped_records_keep_one_lucky_record_from_holding_the_tree():
+    """With clamp = c a record's L is at most c times its call's mean nonzero L: among
+    1000 records of L = 1 (one quadrant) one of L = 1e6 (another) holds 99.9 % of an
+    unclamped tree's energy and only cap / (cap + 1000) of a clamped one's."""
+    n = 1000
+    sd = np.tile([0.9, 0.9, 1.0, 0.5, 0.3, 0.0], (n + 1, 1))
+    sd[0, :3] = 0.1, 0.1, 1e6
+    shares = {}
+    for clamp in (0.0, 2.0):
+        guide = SDTreeGuide.for_scene(CORNELL, clamp=clamp)
+        guide.record({"records": (np.zeros(n + 1, dtype=np.int64), sd.copy())})
+        energy = guide.b_energy[guide.b_start[0]]
+        shares[clamp] = energy[0] / energy.sum()
+    assert shares[0.0] > 0.999
+    cap = 2.0 * (1e6 + n) / (n + 1)
+    assert shares[2.0] == pytest.approx(cap / (cap + n))
+    with pytest.raises(ValueError, match="clamp"):
+        SDTreeGuide.for_scene(CORNELL, clamp=-1.0)
+
+
 def test_a_tree_stops_guiding_where_its_records_say_it_does_not_pay():
     # records drawn by cosine sampling (p = cos / pi) where the tree's pdf is far below the
     # cosine's: the mixture's second moment is above cosine sampling's, so beta becomes 0

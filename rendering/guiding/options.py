@@ -63,6 +63,13 @@ class SDTreeOptions:
         default=1.2,
         metadata={"help": "a tree guides while its records say it cuts the variance this much"},
     )
+    clamp: float = field(
+        default=0.0,
+        metadata={
+            "help": "records' radiance clamped at this many times the mean of a kernel call's nonzero "
+            "records (the trees only; the image stays unbiased; 0: no clamping)"
+        },
+    )
 
 
 GUIDE_OPTIONS = {"q-learning": QLearningOptions, "sd-tree": SDTreeOptions}

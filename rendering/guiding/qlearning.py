@@ -267,7 +267,9 @@ class QGuide:
             return np.zeros(0, np.int32), np.zeros(6, np.int64)
         grid = np.full(int(np.prod(extent)) * 6, -1, np.int32)
         rel = ijk - lo
-        grid[((rel[:, 0] * extent[1] + rel[:, 1]) * extent[2] + rel[:, 2]) * 6 + (keys & 7)] = self.slots.numpy()
+        grid[((rel[:, 0] * extent[1] + rel[:, 1]) * extent[2] + rel[:, 2]) * 6 + (keys & 7)] = (
+            self.slots.numpy()
+        )
         return grid, np.concatenate([lo, extent]).astype(np.int64)
 
     def pdf_of_patch(self, cell: torch.Tensor, patch: torch.Tensor) -> torch.Tensor:

@@ -188,7 +188,8 @@ class SDTreeGuide:
     L(x, w) cos(theta), the Lambertian integrand (records L cos / p), instead of Mueller
     et al.'s L(x, w) (records L / p); ``direct``: L holds the light of an emitter hit
     straight through w also with NEE on (as Mueller et al.), instead of only what NEE
-    does not find.
+    does not find; ``clamp``: records' L clamped at clamp times the mean nonzero L of
+    their kernel call before they train the trees (0: off).
     """
 
     kind = GUIDE_SD_TREE  # the compiled core's specialisation for this guide
@@ -204,6 +205,7 @@ class SDTreeGuide:
         product: bool = True,
         direct: bool = False,
         min_gain: float = 1.2,
+        clamp: float = 0.0,
     ):
         lo, hi = (np.asarray(b, dtype=np.float64).reshape(3) for b in box)
         if not (np.isfinite(lo).all() and np.isfinite(hi).all() and (hi > lo).all()):
@@ -219,6 +221,9 @@ class SDTreeGuide:
         if not (math.isfinite(min_gain) and min_gain > 0):
             raise ValueError(f"min_gain={min_gain}: must be a finite number > 0 (1: guide wherever it helps)")
         self.min_gain = float(min_gain)
+        if not (math.isfinite(clamp) and clamp >= 0):
+            raise ValueError(f"clamp={clamp}: must be a finite multiple of the mean record >= 0 (0: off)")
+        self.clamp = float(clamp)
         self.options = SDTreeOptions(
             beta=beta,
             spatial_threshold=spatial_threshold,
@@ -227,6 +232,7 @@ class SDTreeGuide:
             product=bool(product),
             direct=bool(direct),
             min_gain=self.min_gain,
+            clamp=self.clamp,
         )
         self.box = np.concatenate([lo, hi])
         self.beta, self.spatial_threshold, self.rho, self.max_depth = (
@@ -301,6 +307,10 @@ class SDTreeGuide:
             raise RuntimeError("non-finite radiance record: the scene produced NaN/Inf radiance")
         sd = np.ascontiguousarray(sd)
         sd[:, 2] = np.maximum(sd[:, 2], 0.0)
+        if self.clamp > 0:  # one lucky record must not hold a leaf's energy (OpenPGL clamps too)
+            positive = sd[:, 2] > 0
+            if positive.any():
+                np.minimum(sd[:, 2], self.clamp * sd[positive, 2].mean(), out=sd[:, 2])
         _splat(
             self.b_child,
             self.b_energy,

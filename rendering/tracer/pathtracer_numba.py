@@ -57,16 +57,17 @@ def _make_path_loop(guide_kind: int):
         view: (camera (13,), width, height); scene: ``CompiledScene``'s (shapes, bvh,
         materials, lights); settings: (max_depth, rr_depth, strategy, sampler, seed, eps,
         tables); guide: (learning, the Q-guide's tables, the SD-tree's tables);
-        out: (L, L2, albedo, normal, zero, segments); records: (key, patch, target, sd).
+        out: (L, L2, albedo, normal, zero, segments); records: (key, cell, patch, target, sd).
 
         A guide samples directions from beta p_guide + (1 - beta) cos / pi (``QGuide.tables``,
         ``SDTreeGuide.tables``) and that pdf is used in the estimator and both MIS weights,
         as ``pathtracer.trace``; an SD-tree leaf without data has beta = 0 (cosine
         sampling). While a guide learns, segment j of path i * len(samples) + s records in
         records[...][path, j] (key -1: no record): the Q-guide's (x's cell key, its slot in
-        the guide the call samples from or -1, patch, target), the SD-tree's (x's tree; the direction's square point u, v, L(x, w), cos,
-        the mixture's pdf and the tree's pdf of w; L holds the emitter hit through w in
-        full with ``direct`` or the ``bsdf`` strategy). ``L2`` sums the square of each
+        the guide the call samples from or -1, patch, target), the SD-tree's (x's tree; the
+        direction's square point u, v, L(x, w), cos, the mixture's pdf and the tree's pdf
+        of w; L holds the emitter hit through w in full with ``direct`` or the ``bsdf``
+        strategy). ``L2`` sums the square of each
         path's mean-of-RGB radiance (the variance of an iteration)."""
         camera, width, height = view
         (quads, n_quads, spheres), bvh, materials, lights = scene
@@ -74,7 +75,9 @@ def _make_path_loop(guide_kind: int):
         emitters, emitter_cdf, quad_p0, quad_u, quad_v, emitter_area = lights
         max_depth, rr_depth, strategy, sampler, seed, eps, tables = settings
         learning, q_tables, sd_tables = guide
-        g_keys, g_slots, g_grid, g_grid_box, g_cdf, g_P, g_irradiance, g_rows, g_cols, g_cell_size, g_beta = q_tables
+        g_keys, g_slots, g_grid, g_grid_box, g_cdf, g_P, g_irradiance, g_rows, g_cols, g_cell_size, g_beta = (
+            q_tables
+        )
         s_child, s_axis, s_dtree, s_box, d_child, d_energy, d_start, d_beta, sd_product, sd_direct = sd_tables
         out_L, out_L2, out_albedo, out_normal, out_zero, out_segments = out
         rec_key, rec_cell, rec_patch, rec_target, rec_sd = records
