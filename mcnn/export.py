@@ -488,18 +488,21 @@ def activation_ranges(model: nn.Module, images) -> list[float]:
 class OnnxClassifier:
     """An ONNX Runtime session over an mcnn .onnx file that validates its input.
 
-    ``threads`` sets intra-op threads; by default int8 models get one thread (measured
-    on 2 cores at batch 64: 0.075 ms with one thread, 0.117 ms with two, where fp32
-    runs faster with ORT's default of one per core) and other formats ORT's default.
+    ``threads`` sets intra-op threads; by default ORT's one per core, except int8 files
+    whose hidden layers quantize per sample or per tensor (unfused ``MatMulInteger``),
+    which get one thread (measured on 2 cores at batch 64: 0.075 ms with one thread,
+    0.117 ms with two); calibrated int8 runs ORT's fused kernel, which uses both cores
+    (784-4096-4096-10, batch 64: 1.86 ms on two threads, 3.70 ms on one).
     Graph optimisations
     are fully enabled (that is what folds ``sparse``/densify and fuses ``int8``).
     """
 
     def __init__(self, path, threads: int | None = None, optimized_model_path=None):
-        if threads is None:  # one thread for int8, ORT's default otherwise
+        if threads is None:  # one thread for unfused int8, ORT's default otherwise
 
             def threads(meta):
-                return 1 if meta.get("format") == "int8" else None
+                unfused = meta.get("int8_hidden_activations", "per-sample") != "calibrated"
+                return 1 if meta.get("format") == "int8" and unfused else None
 
         self.session, self.metadata = open_session(
             path, "classifier", "export one with `mcnn export`", threads, optimized_model_path

@@ -270,6 +270,7 @@ def test_scaling_benchmark_smoke(tmp_path):
     assert set(rows[(128, "dense")]["ort"]) == {"fp32", "int8"}
     assert "ort_speedup_vs_dense_int8_batch64" in result["dense_over_path"]["128/block"]
     assert (tmp_path / "scaling.png").exists() and (tmp_path / "scaling.json").exists()
+    assert "| 128 | block |" in (tmp_path / "scaling.md").read_text()
 
 
 def test_inference_benchmark_smoke(tmp_path):

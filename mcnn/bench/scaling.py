@@ -32,7 +32,7 @@ from tqdm.auto import tqdm
 
 from ..blocks import block_widths
 from ..export import OnnxClassifier, export_onnx
-from ..files import atomic_save_figure, atomic_write_json
+from ..files import atomic_open, atomic_save_figure, atomic_write_json
 from ..mlp import PathMLP
 from ..train import TrainConfig, train
 from .common import loglog_slope, machine_info, pyplot, timing
@@ -104,7 +104,8 @@ def _measure(model, kind: str, batch: int, repeats: int, tmp: Path) -> dict:
     out["torch_inference_ms"] = out["torch_inference_ms_batch64"]
     out["ort"] = {}
     for label, fmt, compute in ORT_FORMS[kind]:
-        path = export_onnx(model, tmp / "model.onnx", fmt, compute)
+        # int8 calibrated as `mcnn export` does (on the timing batch: values do not change the speed)
+        path = export_onnx(model, tmp / "model.onnx", fmt, compute, calibration=x.numpy())
         session = OnnxClassifier(path)
         form = {"format": session.metadata["format"], "bytes": path.stat().st_size}
         for b in (1, 64):
@@ -182,8 +183,33 @@ def scaling_benchmark(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(result, out_dir / "scaling.json")
+    with atomic_open(out_dir / "scaling.md", "w") as f:  # the results page's table
+        f.write(markdown_table(result))
     _plot(rows, result["slopes_width_ge_1024"], out_dir / "scaling.png")
     return result
+
+
+def markdown_table(result: dict) -> str:
+    """The results page's table: per width and kind nnz, training step, memory, torch and
+    every ORT form's latency at batch 1 / 64 (``auto=F``: the form auto chose), accuracy."""
+    lines = [
+        "| w | kind | nnz (%) | train step (ms) | memory (MB) | torch b1 / b64 (ms) | "
+        "ORT forms b1 / b64 (ms) | accuracy (%) |\n",
+        "|---|---|---|---|---|---|---|---|\n",
+    ]
+    for r in result["rows"]:
+        forms = "; ".join(
+            f"{label}{'=' + f['format'] if label == 'auto' else ''} "
+            f"{f['batch1_ms']:.3f} / {f['batch64_ms']:.2f}"
+            for label, f in r["ort"].items()
+        )
+        accuracy = f"{100 * r['test_accuracy']:.2f}" if "test_accuracy" in r else "-"
+        lines.append(
+            f"| {r['width']} | {r['kind']} | {100 * r['density']:.2f} | {r['train_step_ms']:.1f} | "
+            f"{r['total_bytes'] / 1e6:.1f} | {r['torch_inference_ms_batch1']:.3f} / "
+            f"{r['torch_inference_ms_batch64']:.2f} | {forms} | {accuracy} |\n"
+        )
+    return "".join(lines)
 
 
 def summarise(rows: list[dict], widths) -> dict:
