@@ -13,8 +13,9 @@ layer, so each format says exactly which kernels ONNX Runtime runs:
   - ``static`` (pixels only): QuantizeLinear with the fixed scale 1/255 (exact for
     8-bit images; it saturates at 0 and 255, so values are clipped to the documented
     [0, 1]), then ONNX Runtime's fused ``com.microsoft.MatMulIntegerToFloat`` (u8 x s8
-    with both scales and the bias applied in the kernel); no statistic of the batch
-    enters, so one bad image cannot change its neighbours' logits;
+    with the activation scale and the bias applied in the kernel), then a Mul by the
+    per-neuron weight scales; no statistic of the batch enters, so one bad image cannot
+    change its neighbours' logits;
   - ``calibrated`` (hidden layers): the same graph with each layer's range [0, a]
     measured on calibration images (``calibration=``; a = the largest activation the
     layer's input reached there, ORT ``quantize_static``'s MinMax rule), quantized
