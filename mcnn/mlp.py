@@ -120,10 +120,13 @@ class MLP(nn.Module):
         return h
 
     def _feature_major_chain(self, batch: int) -> bool:
-        """Whether every layer is a block layer of one block size running its block kernel."""
+        """Whether every layer is a block layer of one block size running its block kernel
+        and none has forward hooks (the fused chain never calls the layers, so hooks such
+        as ``mcnn.compress``'s calibration would not see their inputs)."""
         layers = list(self.layers)
         return (
-            all(getattr(l, "feature_major", False) for l in layers)
+            not any(l._forward_pre_hooks or l._forward_hooks for l in layers)
+            and all(getattr(l, "feature_major", False) for l in layers)
             and len({l.block for l in layers}) == 1
             and all(l.call_kernel(batch) == "block" for l in layers)
             and batch > 0

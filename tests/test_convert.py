@@ -150,6 +150,22 @@ def test_sparsify_blocks_keeps_bias_and_dtype():
     )  # same seed, same layers
 
 
+def test_compress_calibrates_a_block_net_whose_forward_fuses_its_layers():
+    """A block PathMLP's forward runs one fused feature-major chain that never calls its
+    layers; calibration hooks make it call them (same logits either way), so compress
+    sees every layer's input instead of refusing the batch."""
+    torch.manual_seed(0)
+    model = mcnn.PathMLP((64, 48, 10), walk="sobol", num_paths=16, block=8).eval()
+    x = torch.rand(200, 64)
+    assert model._feature_major_chain(200)  # the fused chain this test is about
+    rms = mcnn.convert.input_rms(model, list(model.layers), x)
+    with torch.no_grad():
+        want = model.layers[0](x).clamp(min=0)  # layer 1's input, by hand
+    torch.testing.assert_close(rms[1], (want.double() ** 2).mean(0).sqrt(), rtol=1e-4, atol=1e-6)
+    compressed = mcnn.compress(model, fraction=0.3, calibration=x)
+    assert compressed(x).shape == (200, 10)
+
+
 def test_compress_rejects_calibration_that_skips_layers():
     model = nn.Sequential(nn.Linear(8, 8), nn.ReLU(), nn.Linear(8, 2))
     model.forward = lambda x: model[0](x)  # the last layer never runs
