@@ -251,7 +251,12 @@ def test_views_are_cached_deterministic_and_costed(tiny_views):
     assert {"albedo", "normal", "clean"} <= set(train[0])
     cost = generation_cost(train, spec)
     assert cost["clean_over_noisy_time"] > 1
-    assert cost["clean_over_one_noisy_target"]["2"] > cost["clean_over_one_noisy_target"]["8"] > 1
+    # from the recorded per-render times (their order between 2 and 8 spp is left to the
+    # clock: at 16x16 a render's fixed cost dominates and a loaded machine reorders them)
+    for spp in ("2", "8"):
+        times = [t for v in train for t in v["meta"]["noisy_seconds_by_spp"][spp]]
+        want = cost["clean_seconds"] / len(train) / (sum(times) / len(times))
+        assert cost["clean_over_one_noisy_target"][spp] == pytest.approx(want) and want > 1
     no_clean = [{k: v for k, v in view.items() if k != "clean"} for view in train]
     with pytest.raises(ValueError, match="clean targets"):
         train_denoiser(
