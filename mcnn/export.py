@@ -64,7 +64,7 @@ from .mlp import MLP
 from .models import LeNet5
 from .onnx_feature_major import feature_major_mlp
 from .onnx_graph import ORT_DOMAIN, GraphBuilder, finish_model, open_session, save_model
-from .quantize import QuantizedLinear, fc_layers, fc_stack
+from .quantize import QuantizedLinear, fc_layers
 
 INPUT_NAME = "images"
 OUTPUT_NAME = "logits"
@@ -464,24 +464,25 @@ def activation_ranges(model: nn.Module, images) -> list[float]:
             "divide 8-bit images by 255"
         )
     layers = _fc_layers(model)
-    stack = fc_stack(model)  # the MLP of those layers (a LeNet5's classifier)
     peaks = [0.0] * len(layers)
-    inputs = []  # what the stack is called with (the images, or a LeNet5's features)
-    handle = stack.register_forward_pre_hook(lambda module, args: inputs.append(args[0].detach()))
+
+    def hook(i):
+        def record(_module, args):
+            peaks[i] = max(peaks[i], float(args[0].detach().max()))
+
+        return record
+
+    # hooked layers are called one by one (MLP turns its fused block chain off for them)
+    handles = [layer.register_forward_pre_hook(hook(i)) for i, layer in enumerate(layers)]
     was_training = model.training
     model.eval()
     try:
         with torch.no_grad():
             for chunk in images.split(4096):
-                inputs.clear()
                 model(chunk)
-                # layer by layer (the stack's fused block kernels would hide the layers' inputs)
-                h = stack.normalize(inputs[0])
-                for i, layer in enumerate(layers):
-                    peaks[i] = max(peaks[i], float(h.max()))
-                    h = torch.relu(layer(h)) if i < len(layers) - 1 else h
     finally:
-        handle.remove()
+        for handle in handles:
+            handle.remove()
         model.train(was_training)
     return [p if p > 0 and math.isfinite(p) else 1.0 for p in peaks]
 

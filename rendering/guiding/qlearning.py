@@ -149,8 +149,8 @@ class QGuide:
             decay=self.decay,
         )
         self.cos_integral = self._cos_integrals()  # (n,) C_k
-        self.keys = torch.zeros(0, dtype=torch.int64)  # sorted cell keys
-        self.slots = torch.zeros(0, dtype=torch.int64)  # slot of each sorted key
+        # sorted cell keys, the slot of each (and the kernel's slot grid made of both)
+        self._set_cells(torch.zeros(0, dtype=torch.int64), torch.zeros(0, dtype=torch.int64))
         self.Q = torch.zeros(0, self.n, dtype=torch.float64)  # (cells, patches)
         self.visits = torch.zeros(0, self.n, dtype=torch.float64)
         self._refresh()
@@ -211,7 +211,7 @@ class QGuide:
         all_keys = torch.cat([self.keys, new])
         all_slots = torch.cat([self.slots, first + torch.arange(new.numel())])
         order = torch.argsort(all_keys)
-        self.keys, self.slots = all_keys[order], all_slots[order]
+        self._set_cells(all_keys[order], all_slots[order])
         self._refresh()
         return self.slots[torch.searchsorted(self.keys, keys)]
 
@@ -251,6 +251,11 @@ class QGuide:
         cdf[:, -1] = 1.0
         self.cdf_flat = (cdf + torch.arange(self.Q.shape[0], dtype=torch.float64)[:, None]).flatten()
         self.irradiance = self.Q @ self.cos_integral  # (cells,) sum_k Q_k C_k
+
+    def _set_cells(self, keys: torch.Tensor, slots: torch.Tensor) -> None:
+        """The sorted cell keys and their slots, and the slot grid derived from them (rebuilt
+        only when the cells change, not after every update)."""
+        self.keys, self.slots = keys, slots
         self.slot_grid, self.slot_grid_box = self._slot_grid()
 
     def _slot_grid(self) -> tuple[np.ndarray, np.ndarray]:
@@ -422,7 +427,7 @@ class QGuide:
             at = torch.searchsorted(union, k[:, 0])
             S.index_add_(0, at, d[:, : self.n])
             V.index_add_(0, at, d[:, self.n :])
-        self.keys, self.slots = union, torch.arange(union.numel())
+        self._set_cells(union, torch.arange(union.numel()))
         self.Q = torch.where(V > 0, S / V.clamp(min=1e-300), 0.0) if additive else S
         self.visits = V
         self._refresh()
