@@ -190,6 +190,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="block sizes B (comma-separated) whose Sobol' block walks get rows at the nnz of each "
         "--paths-per-input (P = k * sizes[0] / B^2 block paths); default none",
     )
+    b.add_argument(
+        "--peers",
+        type=_str_list,
+        default=[],
+        help="sparse-training libraries (comma-separated: sparselab, rigl) whose rows are trained beside "
+        "each Sobol' row at its per-layer nnz (pip install -e '.[peers]'; a missing one is skipped); "
+        "default none",
+    )
     b.add_argument("--out", default="benchmarks", help="directory for the JSON, CSV and PNG")
     b.add_argument(
         "--resume",
@@ -255,9 +263,19 @@ def build_parser() -> argparse.ArgumentParser:
     _add_data_args(sc)
     sc.add_argument("--widths", type=_int_list, default=[256, 512, 1024, 2048, 4096, 8192])
     sc.add_argument("--paths-per-neuron", type=int, default=32)
+    sc.add_argument(
+        "--peers",
+        type=_str_list,
+        default=[],
+        help="sparse-training libraries timed beside each width's path net at its per-layer nnz "
+        "(sparselab; pip install -e '.[peers]'; a missing one is skipped); default none",
+    )
     sc.add_argument("--block", type=int, default=16, help="block size B of the block path nets")
     sc.add_argument(
         "--block-paths-per-block", type=int, default=4, help="block paths per hidden block (P = c w / B)"
+    )
+    sc.add_argument(
+        "--repeats", type=int, default=10, help="timed calls per measurement (the median is kept)"
     )
     sc.add_argument("--accuracy-epochs", type=int, default=1)
     sc.add_argument(
@@ -380,11 +398,14 @@ def cmd_bench_paths(args) -> int:
         progress=not args.no_progress,
         command=args.command_line,
         resume=args.resume,
+        peers=args.peers,
     )
+    for line in result["peers_skipped"]:
+        print(line)
     for row in result["summary"]:
         k = row["paths_per_input"]
         print(
-            f"{row['walk']:>13} k={'-' if k is None else k:>5}: "
+            f"{row['walk']:>16} k={'-' if k is None else k:>5}: "
             f"{100 * row['accuracy_mean']:.2f} +- {100 * row['accuracy_std']:.2f} %, "
             f"density {100 * row['density']:.1f} %, {row['seconds_per_epoch']:.2f} s/epoch"
         )
@@ -624,18 +645,18 @@ def cmd_bench_scaling(args) -> int:
         paths_per_neuron=args.paths_per_neuron,
         block=args.block,
         block_paths_per_block=args.block_paths_per_block,
+        repeats=args.repeats,
         accuracy_epochs=args.accuracy_epochs,
         accuracy_max_width=args.accuracy_max_width,
         out_dir=args.out,
         progress=not args.no_progress,
         command=args.command_line,
+        peers=args.peers,
     )
-    print(
-        json.dumps(
-            {k: result[k] for k in ("slopes_width_ge_1024", "dense_over_path", "train_step_crossover_width")},
-            indent=1,
-        )
-    )
+    for line in result["peers_skipped"]:
+        print(line)
+    keys = ("slopes_width_ge_1024", "dense_over_path", "train_step_crossover_width", "path_over_peer")
+    print(json.dumps({k: result[k] for k in keys}, indent=1))
     print(f"wrote {args.out}/scaling.{{json,png}}")
     return 0
 

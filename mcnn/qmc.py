@@ -23,6 +23,7 @@ INV_2_32 = 1.0 / 4294967296.0
 # Salts: one named stream key per use of the hash, so no two uses draw the same numbers.
 SALT_STRATIFIED_SHIFT = 0x5EED  # sampling: the per-row shift of systematic sampling
 SALT_EPOCH_SHUFFLE = 0x5F1E  # train: the order of the training set in each epoch
+SALT_PEER_MASK = 0x9EE5  # bench.peers: a peer library's masks and topology updates
 
 
 def hash32(x: torch.Tensor) -> torch.Tensor:

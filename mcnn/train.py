@@ -209,10 +209,21 @@ def evaluate(
 
 
 def model_summary(model: nn.Module) -> dict:
-    """nnz, density and per-layer fan statistics of the fully connected layers."""
+    """nnz, density and per-layer fan statistics of the fully connected layers (a model
+    with ``layer_live_weights()``, such as a peer library's net, counts its own)."""
     layers = []
-    for layer in model.layers:
-        if isinstance(layer, SparseLinear):
+    live = model.layer_live_weights() if hasattr(model, "layer_live_weights") else None
+    for l, layer in enumerate(model.layers):
+        if live is not None:
+            nnz = live[l]
+            stats = {
+                "in_features": layer.in_features,
+                "out_features": layer.out_features,
+                "nnz": nnz,
+                "density": nnz / (layer.in_features * layer.out_features),
+                "kernel": type(layer).__module__.partition(".")[0],
+            }
+        elif isinstance(layer, SparseLinear):
             stats = fan_statistics(layer.edge_set())
             stats["kernel"] = layer.kernel
             if getattr(layer, "block", None):
@@ -235,7 +246,7 @@ def model_summary(model: nn.Module) -> dict:
     }
 
 
-def _train_epoch(model, optimizer, scheduler, dataset, config, epoch, progress, world: World):
+def _train_epoch(model, optimizer, scheduler, dataset, config, epoch, progress, world: World, step=None):
     """One pass; returns (mean training loss, examples this rank processed)."""
     model.train()
     order = torch.randperm(
@@ -261,7 +272,7 @@ def _train_epoch(model, optimizer, scheduler, dataset, config, epoch, progress, 
             )
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        optimizer.step()
+        (step or optimizer.step)()
         scheduler.step()
         total += float(shard_sum.detach())
         seen += idx.numel()
@@ -280,6 +291,7 @@ def train(
     dataset: str | None = None,
     overwrite: bool = False,
     world: World | None = None,
+    sparse_step=None,
 ) -> dict:
     """Train ``model``; with ``out_dir`` write checkpoint.pt and metrics.json after every epoch.
 
@@ -288,15 +300,19 @@ def train(
     checkpoint is refused unless ``resume`` or ``overwrite``, and is locked while the
     run writes into it. Returns the metrics dict (also written as metrics.json).
     ``world`` (default: the initialised process group, if any) trains data-parallel.
+    ``sparse_step(optimizer, total_steps)``, if given, returns the callable that takes
+    the place of ``optimizer.step()`` (a dynamic-sparsity algorithm that rewires the
+    net between steps, such as the peers of ``mcnn.bench.peers``).
     """
     world = world or current_world()
+    args = (model, train_set, test_set, config, out_dir, resume, model_config, dataset, world, sparse_step)
     if out_dir is None:
-        return _train(model, train_set, test_set, config, None, resume, model_config, dataset, world)
+        return _train(*args)
     check_output_dir(out_dir, "checkpoint.pt", resume=resume, overwrite=overwrite)
     if not world.is_main:  # rank 0 holds the lock and writes
-        return _train(model, train_set, test_set, config, out_dir, resume, model_config, dataset, world)
+        return _train(*args)
     with locked_output_dir(out_dir):
-        return _train(model, train_set, test_set, config, out_dir, resume, model_config, dataset, world)
+        return _train(*args)
 
 
 def _data_parallel(model: nn.Module, world: World):
@@ -323,11 +339,15 @@ def _data_parallel(model: nn.Module, world: World):
     return ddp, counter
 
 
-def _train(model, train_set, test_set, config, out_dir, resume, model_config, dataset, world) -> dict:
+def _train(
+    model, train_set, test_set, config, out_dir, resume, model_config, dataset, world, sparse_step
+) -> dict:
     check_finite(train_set, "training")
     check_finite(test_set, "test")
     optimizer = make_optimizer(model, config)
-    scheduler = make_scheduler(optimizer, config, math.ceil(len(train_set) / config.batch_size))
+    steps_per_epoch = math.ceil(len(train_set) / config.batch_size)
+    scheduler = make_scheduler(optimizer, config, steps_per_epoch)
+    step = sparse_step(optimizer, config.epochs * steps_per_epoch) if sparse_step is not None else None
     out_dir = Path(out_dir) if out_dir is not None else None
     ckpt_path = out_dir / "checkpoint.pt" if out_dir else None
     history, start_epoch = [], 0
@@ -351,7 +371,7 @@ def _train(model, train_set, test_set, config, out_dir, resume, model_config, da
     for epoch in range(start_epoch, config.epochs):
         t0 = time.perf_counter()
         train_loss, examples = _train_epoch(
-            net, optimizer, scheduler, train_set, config, epoch, config.progress, world
+            net, optimizer, scheduler, train_set, config, epoch, config.progress, world, step
         )
         seconds = time.perf_counter() - t0
         rates = world.all_gather_floats(examples / seconds)

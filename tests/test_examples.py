@@ -92,7 +92,27 @@ def test_render_guide_denoise(tmp_path):
     assert shown["denoised"] > shown["noisy"] + 1
 
 
+def test_gpt(tmp_path):
+    import json
+    import math
+
+    out = run_example("gpt.py", "--out", str(tmp_path))
+    result = json.loads((tmp_path / "gpt.json").read_text())
+    rows = {r["row"]: r for r in result["rows"]}
+    assert {"dense", "paths", "block-paths", "compressed"} <= set(rows)
+    assert result["corpus"]["bytes"] > 500_000 and len(result["corpus"]["sha256"]) == 64
+    for name, r in rows.items():
+        assert r["val_loss"] < math.log(256), name  # below a uniform guess over the 256 byte values
+        if name != "dense":  # sparse at the asked share (the block walk's coarsest cover may exceed it)
+            assert 0.19 < r["projection_density"] < (0.5 if name == "block-paths" else 0.21), name
+    assert rows["dense"]["curve"][-1]["val_loss"] < rows["dense"]["curve"][0]["val_loss"] - 0.5  # it learns
+    assert rows["paths"]["peak_rss_bytes"] > rows["paths"]["rss_before_model_bytes"] > 0
+    assert out.count("nats/char") == len(rows)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["gpt.csv", "gpt.json", "gpt.png"]
+
+
 TESTED = {
+    "gpt.py",
     "paths_vs_dense.py",
     "compress_by_sampling.py",
     "export_onnx.py",

@@ -261,7 +261,9 @@ def test_export_cli(digits, tmp_path, capsys):
 def test_scaling_benchmark_smoke(tmp_path):
     from mcnn.bench.scaling import scaling_benchmark
 
-    result = scaling_benchmark(widths=(64, 128), repeats=2, out_dir=tmp_path, progress=False)
+    result = scaling_benchmark(
+        widths=(64, 128), repeats=2, out_dir=tmp_path, progress=False, training_memory=False
+    )
     rows = {(r["width"], r["kind"]): r for r in result["rows"]}
     assert rows[(128, "path")]["nnz"] < rows[(128, "dense")]["nnz"]
     assert rows[(128, "path")]["total_bytes"] < rows[(128, "dense")]["total_bytes"]

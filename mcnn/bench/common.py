@@ -108,3 +108,35 @@ def pyplot():
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def reset_peak_rss() -> int:
+    """This process's resident set now (bytes), after resetting its peak to it (Linux's
+    ``/proc/self/clear_refs`` "5", since 4.0), so ``peak_rss()`` then measures what comes after;
+    elsewhere the peak is not reset (``ru_maxrss`` keeps the process's whole history)."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return _proc_status_kb("VmRSS") * 1024
+    except OSError:
+        import resource
+
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+def peak_rss() -> int:
+    """This process's peak resident set (bytes) since start or the last ``reset_peak_rss``."""
+    try:
+        return _proc_status_kb("VmHWM") * 1024
+    except OSError:
+        import resource
+
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+def _proc_status_kb(key: str) -> int:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(key + ":"):
+                return int(line.split()[1])
+    raise OSError(f"/proc/self/status has no {key}")

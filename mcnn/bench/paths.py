@@ -7,6 +7,12 @@ B, rows ``sobol-block{B}``) run at the nnz of each neuron row: k paths per input
 for P = k n_0 / B^2 block paths (at least the widest layer's block count), each edge
 a dense B x B block, so a block row and the neuron row of the same k hold about the
 same number of weights (the rows report the exact nnz).
+
+Peers (``peers``: packages of ``mcnn.bench.peers``, e.g. ``("sparselab", "rigl")``)
+get rows beside each Sobol' row (paths per input k, seed s): SparseLab Static / SET /
+RigL and rigl-torch RigL with the per-layer nnz of that Sobol' net, trained on the same
+data, epochs, optimizer, schedule and shuffling seed. A peer whose package does not
+import is left out; the result's ``peers_skipped`` says why.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ from ..files import atomic_save_figure, atomic_write_csv, atomic_write_json
 from ..models import build_model
 from ..train import TrainConfig, train
 from .common import inference_latency, machine_info, pyplot
+from .peers import available_peers, peer_model
 
 
 def accuracy_vs_paths(
@@ -38,6 +45,7 @@ def accuracy_vs_paths(
     progress: bool = True,
     command: str = "",
     resume: bool = False,
+    peers=(),
 ) -> dict:
     """Train every (walk, paths per input, seed) and write accuracy_vs_paths.{json,csv,png}.
 
@@ -58,6 +66,9 @@ def accuracy_vs_paths(
         for k in ([None] if walk == "dense" else paths_per_input)
     ]
     jobs += [("sobol", k, seed, b) for seed in range(seeds) for b in blocks for k in paths_per_input]
+    peer_rows, skipped = available_peers(peers)
+    jobs += [(peer, k, seed, None) for seed in range(seeds) for peer in peer_rows for k in paths_per_input]
+    jobs.sort(key=lambda job: job[2])  # seed by seed: a run stopped early has every row's first seeds
     out_dir = Path(out_dir)
     runs = _finished_runs(out_dir, dataset, sizes, config) if resume else []
     done = {(r["walk"], r["paths_per_input"], r["seed"]) for r in runs}
@@ -66,26 +77,36 @@ def accuracy_vs_paths(
             continue
         model_config = {
             "sizes": list(sizes),
-            "walk": walk,
+            "walk": "sobol" if walk in peer_rows else walk,
             "seed": seed,
             "input_mean": mean,
             "input_std": std,
         }
-        if block is None:
+        if walk in peer_rows:  # at the per-layer nnz of the Sobol' net of the same k and seed
+            model_config["paths_per_input"] = k
+            reference = build_model(model_config)
+            layer_nnz = [layer.nnz for layer in reference.layers]
+            model = peer_model(walk, sizes, layer_nnz, seed, mean, std)
+            model_config = None
+        elif block is None:
             model_config["paths_per_input"] = k
         else:  # the nnz of k neuron paths per input: P = k n_0 / B^2 block paths
             widest = max(block_widths(sizes, block))
             model_config.update(block=block, num_paths=max(round(k * sizes[0] / block**2), widest))
-        model = build_model(model_config)
+        if model_config is not None:
+            model = build_model(model_config)
         cfg = TrainConfig(**{**config.__dict__, "seed": seed, "progress": False})
-        metrics = train(model, train_set, test_set, cfg, model_config=model_config, dataset=dataset)
+        metrics = train(
+            model, train_set, test_set, cfg, model_config=model_config, dataset=dataset,
+            sparse_step=getattr(model, "sparse_step", None),
+        )  # fmt: skip
         runs.append(
             {
                 "walk": walk if block is None else f"{walk}-block{block}",
                 "block": block,
                 "paths_per_input": k,
                 "seed": seed,
-                "num_paths": model.paths.num_paths if model.paths is not None else None,
+                "num_paths": model.paths.num_paths if getattr(model, "paths", None) is not None else None,
                 "test_accuracy": metrics["test_accuracy"],
                 "nnz": metrics["nnz"],
                 "density": metrics["density"],
@@ -95,8 +116,8 @@ def accuracy_vs_paths(
                 "kernels": [layer["kernel"] for layer in metrics["layers"]],
             }
         )
-        _write(runs, False, dataset, sizes, seeds, config, command, out_dir)
-    return _write(runs, True, dataset, sizes, seeds, config, command, out_dir)
+        _write(runs, False, dataset, sizes, seeds, config, command, out_dir, skipped)
+    return _write(runs, True, dataset, sizes, seeds, config, command, out_dir, skipped)
 
 
 def _finished_runs(out_dir: Path, dataset: str, sizes, config: TrainConfig) -> list[dict]:
@@ -118,7 +139,7 @@ def _finished_runs(out_dir: Path, dataset: str, sizes, config: TrainConfig) -> l
     return list(earlier.get("runs", []))
 
 
-def _write(runs, complete: bool, dataset, sizes, seeds, config, command, out_dir: Path) -> dict:
+def _write(runs, complete: bool, dataset, sizes, seeds, config, command, out_dir: Path, skipped=()) -> dict:
     summary = _summarise(runs)
     result = {
         "benchmark": "accuracy_vs_paths",
@@ -129,6 +150,7 @@ def _write(runs, complete: bool, dataset, sizes, seeds, config, command, out_dir
         "train_config": config.__dict__,
         "machine": machine_info(),
         "complete": complete,
+        "peers_skipped": list(skipped),
         "summary": summary,
         "runs": runs,
     }

@@ -18,12 +18,23 @@ the *dense net's fastest export* (int8) measured in the same run. Log-log slopes
 against width come from the widths >= 1024; the crossover is the first width where
 the path net's training step is faster. Accuracy after ``accuracy_epochs`` on
 Fashion-MNIST for the widths up to ``accuracy_max_width``.
+
+Training memory: every row's peak resident set of a fresh process that builds the net
+and runs ``RSS_STEPS`` training steps (the peak reset just before the net is built,
+``common.reset_peak_rss``), next to that process's RSS at that moment (torch and the
+interpreter), so ``train_rss_bytes`` (their difference) is what the net's training takes.
+With ``peers=("sparselab",)``, SparseLab rows (``mcnn.bench.peers``: Static, SET,
+RigL) stand beside each width's path net at its per-layer nnz: the same training step
+(median), plus for SET and RigL one topology update timed alone and spread over its
+update interval (``train_step_amortized_ms``).
 """
 
 from __future__ import annotations
 
 import gc
+import multiprocessing
 import tempfile
+import time
 from pathlib import Path
 
 import torch
@@ -35,9 +46,11 @@ from ..export import OnnxClassifier, export_onnx
 from ..files import atomic_open, atomic_save_figure, atomic_write_json
 from ..mlp import PathMLP
 from ..train import TrainConfig, train
-from .common import loglog_slope, machine_info, pyplot, timing
+from .common import loglog_slope, machine_info, peak_rss, pyplot, reset_peak_rss, timing
+from .peers import PEERS, available_peers, peer_model
 
 KINDS = ("dense", "path", "block")
+RSS_STEPS = 3  # training steps of the peak-RSS process
 # ONNX forms timed per kind: (label, format, sparse_compute)
 ORT_FORMS = {
     "dense": (("fp32", "fp32", "densify"), ("int8", "int8", "densify")),
@@ -83,17 +96,73 @@ def build(kind: str, width: int, paths_per_neuron: int, block: int, block_paths_
     )
 
 
+def _train_step(model, x, y):
+    """One Adam training step of ``model`` as a callable (a peer's sparse step included)."""
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    step = model.sparse_step(optimizer, 10**9) if hasattr(model, "sparse_step") else optimizer.step
+
+    def train_step():
+        optimizer.zero_grad(set_to_none=True)
+        F.cross_entropy(model(x), y).backward()
+        step()
+
+    return train_step, optimizer
+
+
+def _rss_child(build_args: tuple, batch: int) -> tuple[int, int]:
+    """(peak RSS, RSS before the net) in bytes of this fresh process training one net."""
+    before = reset_peak_rss()
+    model = _build_any(*build_args)
+    g = torch.Generator().manual_seed(0)
+    x, y = torch.rand(batch, 784, generator=g), torch.randint(0, 10, (batch,), generator=g)
+    train_step, _ = _train_step(model, x, y)
+    for _ in range(RSS_STEPS):
+        train_step()
+    return peak_rss(), before
+
+
+def _build_any(kind, width, args, layer_nnz=None):
+    if kind in PEERS:
+        _, _, _, mean, std = args
+        return peer_model(kind, (784, width, width, 10), layer_nnz, 0, mean, std)
+    return build(kind, width, *args)
+
+
+def training_rss(build_args: tuple, batch: int) -> dict:
+    """Peak RSS of training the net of ``build_args`` in a fresh (spawned) process."""
+    with multiprocessing.get_context("spawn").Pool(1, maxtasksperchild=1) as pool:
+        peak, before = pool.apply(_rss_child, (build_args, batch))
+    return {"train_peak_rss_bytes": peak, "rss_before_model_bytes": before, "train_rss_bytes": peak - before}
+
+
+def _measure_peer(model, batch: int, repeats: int) -> dict:
+    """A peer's training step (median), its topology update's share, memory, torch latency."""
+    g = torch.Generator().manual_seed(0)
+    x, y = torch.rand(batch, 784, generator=g), torch.randint(0, 10, (batch,), generator=g)
+    train_step, optimizer = _train_step(model, x, y)
+    out = {"train_step_ms": timing(train_step, repeats, warmup=2).median_ms}
+    algorithm = model.algorithm
+    out["train_step_amortized_ms"] = out["train_step_ms"]
+    if hasattr(algorithm, "update_freq"):  # SET / RigL: one update every update_freq steps
+        t0 = time.perf_counter()
+        algorithm.update()
+        out["update_ms"] = 1e3 * (time.perf_counter() - t0)
+        out["train_step_amortized_ms"] += out["update_ms"] / algorithm.update_freq
+    out.update(model_bytes(model, optimizer))
+    model.eval()
+    with torch.no_grad():
+        for b in (1, 64):
+            xb = x[:b]
+            out[f"torch_inference_ms_batch{b}"] = timing(lambda: model(xb), 5 * repeats, warmup=3).median_ms
+    out["torch_inference_ms"] = out["torch_inference_ms_batch64"]
+    return out
+
+
 def _measure(model, kind: str, batch: int, repeats: int, tmp: Path) -> dict:
     g = torch.Generator().manual_seed(0)
     x = torch.rand(batch, 784, generator=g)
     y = torch.randint(0, 10, (batch,), generator=g)
-    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
-
-    def step():
-        optimizer.zero_grad(set_to_none=True)
-        F.cross_entropy(model(x), y).backward()
-        optimizer.step()
-
+    step, optimizer = _train_step(model, x, y)
     out = {"train_step_ms": timing(step, repeats, warmup=2).median_ms}
     out.update(model_bytes(model, optimizer))
     model.eval()
@@ -135,8 +204,11 @@ def scaling_benchmark(
     out_dir="benchmarks",
     progress: bool = True,
     command: str = "",
+    peers=(),
+    training_memory: bool = True,
 ) -> dict:
-    """Measure dense, path and block nets at every width; write scaling.{json,png}."""
+    """Measure dense, path and block nets (and ``peers``' rows) at every width; write
+    scaling.{json,md,png}. ``training_memory=False`` leaves the peak-RSS processes out."""
     if not widths or min(widths) < 16:
         raise ValueError(f"widths={list(widths)}: expected hidden widths >= 16")
     if paths_per_neuron < 1 or block < 1 or block_paths_per_block < 1 or repeats < 1:
@@ -148,10 +220,24 @@ def scaling_benchmark(
     mean = float(train_set.images.mean()) if train_set is not None else 0.0
     std = float(train_set.images.std()) if train_set is not None else 1.0
     args = (paths_per_neuron, block, block_paths_per_block, mean, std)
+    peer_rows, skipped = available_peers([p for p in peers if p == "sparselab"])
+    skipped += [f"peer {p} skipped: bench scaling times SparseLab only (rigl-torch trains dense masked "
+                "weights: the dense row's cost)" for p in peers if p != "sparselab"]  # fmt: skip
     with tempfile.TemporaryDirectory() as tmp:
-        jobs = [(w, kind) for w in widths for kind in KINDS]
+        jobs = [(w, kind) for w in widths for kind in (*KINDS, *peer_rows)]
+        path_nnz = {}
         for width, kind in tqdm(jobs, desc="bench scaling", disable=not progress):
+            if kind in PEERS:  # at the per-layer nnz of this width's path net
+                build_args = (kind, width, args, path_nnz[width])
+                model = _build_any(*build_args)
+                row = {"width": width, "kind": kind, "nnz": model.nnz, "density": model.nnz / model.dense_nnz}
+                row.update(_measure_peer(model, batch, repeats))
+                row.update(training_rss(build_args, batch) if training_memory else {})
+                rows.append(row)
+                continue
             model = build(kind, width, *args)
+            if kind == "path":
+                path_nnz[width] = [layer.nnz for layer in model.layers]
             row = {
                 "width": width,
                 "kind": kind,
@@ -160,6 +246,7 @@ def scaling_benchmark(
                 "kernels": [getattr(l, "kernel", "dense") for l in model.layers],
             }
             row.update(_measure(model, kind, batch, repeats, Path(tmp)))
+            row.update(training_rss((kind, width, args), batch) if training_memory else {})
             if train_set is not None and width <= accuracy_max_width:
                 fresh = build(kind, width, *args)
                 metrics = train(fresh, train_set, test_set, TrainConfig(epochs=accuracy_epochs))
@@ -177,6 +264,7 @@ def scaling_benchmark(
         "batch": batch,
         "accuracy_epochs": accuracy_epochs,
         "machine": machine_info(),
+        "peers_skipped": skipped,
         **summarise(rows, widths),
         "rows": rows,
     }
@@ -193,21 +281,25 @@ def markdown_table(result: dict) -> str:
     """The results page's table: per width and kind nnz, training step, memory, torch and
     every ORT form's latency at batch 1 / 64 (``auto=F``: the form auto chose), accuracy."""
     lines = [
-        "| w | kind | nnz (%) | train step (ms) | memory (MB) | torch b1 / b64 (ms) | "
+        "| w | kind | nnz (%) | train step (ms) | memory (MB) | training RSS (MB) | torch b1 / b64 (ms) | "
         "ORT forms b1 / b64 (ms) | accuracy (%) |\n",
-        "|---|---|---|---|---|---|---|---|\n",
+        "|---|---|---|---|---|---|---|---|---|\n",
     ]
     for r in result["rows"]:
         forms = "; ".join(
             f"{label}{'=' + f['format'] if label == 'auto' else ''} "
             f"{f['batch1_ms']:.3f} / {f['batch64_ms']:.2f}"
-            for label, f in r["ort"].items()
+            for label, f in r.get("ort", {}).items()
         )
         accuracy = f"{100 * r['test_accuracy']:.2f}" if "test_accuracy" in r else "-"
+        step = f"{r['train_step_ms']:.1f}"
+        if r.get("train_step_amortized_ms", r["train_step_ms"]) != r["train_step_ms"]:
+            step += f" ({r['train_step_amortized_ms']:.1f} with updates)"
+        rss = f"{r['train_rss_bytes'] / 2**20:.0f}" if "train_rss_bytes" in r else "-"
         lines.append(
-            f"| {r['width']} | {r['kind']} | {100 * r['density']:.2f} | {r['train_step_ms']:.1f} | "
-            f"{r['total_bytes'] / 1e6:.1f} | {r['torch_inference_ms_batch1']:.3f} / "
-            f"{r['torch_inference_ms_batch64']:.2f} | {forms} | {accuracy} |\n"
+            f"| {r['width']} | {r['kind']} | {100 * r['density']:.2f} | {step} | "
+            f"{r['total_bytes'] / 1e6:.1f} | {rss} | {r['torch_inference_ms_batch1']:.3f} / "
+            f"{r['torch_inference_ms_batch64']:.2f} | {forms or '-'} | {accuracy} |\n"
         )
     return "".join(lines)
 
@@ -244,10 +336,23 @@ def summarise(rows: list[dict], widths) -> dict:
                 ),
             }
     crossover = next((w for w in widths if ratios[str(w)]["train_step_speedup"] > 1), None)
+    path_vs_peers = {}  # per width and peer: the path net's step time and training memory over the peer's
+    for (w, kind), r in by.items():
+        if kind in PEERS:
+            p = by[(w, "path")]
+            path_vs_peers[f"{w}/{kind}"] = {
+                "train_step_ratio": p["train_step_ms"] / r["train_step_ms"],
+                "train_step_ratio_amortized": p["train_step_ms"] / r["train_step_amortized_ms"],
+                "train_rss_ratio": p["train_rss_bytes"] / max(r["train_rss_bytes"], 1)
+                if "train_rss_bytes" in r
+                else None,
+                "memory_ratio": p["total_bytes"] / r["total_bytes"],
+            }
     return {
         "slopes_width_ge_1024": slopes,
         "dense_over_path": ratios,
         "train_step_crossover_width": crossover,
+        "path_over_peer": path_vs_peers,
     }
 
 
@@ -261,9 +366,19 @@ def _plot(rows, slopes, path: Path) -> None:
     )
     fig, axes = plt.subplots(1, len(keys), figsize=(4.6 * len(keys), 4), squeeze=False)
     for ax, (key, label) in zip(axes[0], keys):
-        for kind, marker in (("dense", "s"), ("path", "o"), ("block", "^")):
-            mine = sorted((r for r in rows if r["kind"] == kind), key=lambda r: r["width"])
-            s = slopes[kind][key]
+        peers = [(kind, "x") for kind in dict.fromkeys(r["kind"] for r in rows) if kind in PEERS]
+        for kind, marker in (("dense", "s"), ("path", "o"), ("block", "^"), *peers):
+            mine = sorted((r for r in rows if r["kind"] == kind and key in r), key=lambda r: r["width"])
+            if not mine:
+                continue
+            s = (
+                slopes[kind][key]
+                if kind in slopes
+                else loglog_slope(
+                    [r["width"] for r in mine if r["width"] >= 1024],
+                    [r[key] for r in mine if r["width"] >= 1024],
+                )
+            )
             ax.plot(
                 [r["width"] for r in mine],
                 [r[key] for r in mine],
