@@ -171,6 +171,13 @@ def build_parser() -> argparse.ArgumentParser:
         "checkpoint's dataset (batch-independent, ORT's fused kernels; 0: per-sample scales) "
         "(default 1000)",
     )
+    ex.add_argument(
+        "--int8-weight-bits",
+        default="auto",
+        choices=("auto", "7", "8"),
+        help="int8: weight levels of 8 bits, or 7 for x86 CPUs without VNNI, whose ONNX Runtime "
+        "kernels saturate 8-bit weights (auto: 7 exactly when this CPU is one) (default auto)",
+    )
     ex.add_argument("--data-dir", default=None, help="directory searched first for the dataset files")
     ex.add_argument("--no-download", action="store_true", help="fail instead of downloading missing files")
 
@@ -588,7 +595,10 @@ def cmd_export(args) -> int:
                 f"{len(train_set.images)} training images; pass at most that (or 0 for per-sample scales)"
             )
         calibration = train_set.images[: args.calibration_images]
-    path = export_onnx(model, args.out, args.format, args.sparse_compute, metadata, calibration=calibration)
+    path = export_onnx(
+        model, args.out, args.format, args.sparse_compute, metadata, calibration=calibration,
+        int8_weight_bits=args.int8_weight_bits,
+    )  # fmt: skip
     line = f"wrote {path} ({path.stat().st_size} bytes, format {args.format})"
     if args.format == "int8":
         line += f"; ORT integer kernels: {', '.join(integer_kernels(path))}"

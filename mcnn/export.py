@@ -8,6 +8,11 @@ layer, so each format says exactly which kernels ONNX Runtime runs:
   kernels against int8 weights with one float scale per neuron. Sampled
   integer/ternary levels are stored exactly when every |level| <= 127; float
   weights (and larger levels) get a symmetric per-neuron scale max|w_j| / 127.
+  ``int8_weight_bits=7`` halves that range (|level| <= 63, scale max|w_j| / 63): on
+  x86 CPUs without VNNI, ORT's u8 x s8 kernels add two products in a saturating int16
+  (``mcnn.cpu``), which 8-bit weights overflow against large activations; 7-bit
+  weights cannot (ORT's ``reduce_range``). ``"auto"`` (default) takes 7 bits when the
+  exporting CPU is such a CPU, and a session on one warns about an 8-bit file.
   Activations (all non-negative: raw [0, 1] pixels, with the normalisation folded
   into the first layer's weights and bias, then ReLU outputs) are quantized to uint8:
   - ``static`` (pixels only): QuantizeLinear with the fixed scale 1/255 (exact for
@@ -48,6 +53,7 @@ The classifier takes what users have: ``images`` float32 (batch, in_features) in
 from __future__ import annotations
 
 import json
+import logging
 import math
 import tempfile
 from pathlib import Path
@@ -59,6 +65,7 @@ from onnx import TensorProto, helper
 from torch import nn
 
 from .blocks import BlockPathLinear
+from .cpu import int8_saturates
 from .layers import dense_weight_of
 from .mlp import MLP
 from .models import LeNet5
@@ -102,17 +109,30 @@ def _bias(layer: nn.Module, g: GraphBuilder, h: str) -> str:
     return g.op("Add", [h, g.const("bias", layer.bias.detach().float().numpy())])
 
 
-def int8_weights(layer: nn.Module) -> tuple[np.ndarray, np.ndarray, bool]:
-    """(levels (out, in) int8, per-neuron scale (out,) float32, exact?) of a layer."""
+def resolve_weight_bits(bits) -> int:
+    """``"auto"``: 7 on an x86 CPU without VNNI (where ORT's u8 x s8 kernels saturate
+    8-bit weights, ``mcnn.cpu``), else 8; or the 7 / 8 given."""
+    if bits == "auto":
+        return 7 if int8_saturates() else 8
+    if bits not in (7, 8, "7", "8"):
+        raise ExportError(f"int8_weight_bits={bits!r}: expected 7, 8 or 'auto'")
+    return int(bits)
+
+
+def int8_weights(layer: nn.Module, bits: int = 8) -> tuple[np.ndarray, np.ndarray, bool]:
+    """(levels (out, in) int8 within +-(2^(bits-1) - 1), per-neuron scale (out,) float32,
+    exact?) of a layer: sampled levels as they are when they fit, else a symmetric
+    per-neuron scale max|w_j| / (2^(bits-1) - 1)."""
+    limit = 2 ** (bits - 1) - 1
     if isinstance(layer, QuantizedLinear) and layer.input_scale is None:
         levels = torch.zeros(layer.out_features, layer.in_features, dtype=torch.int64)
         levels[layer.rows, layer.cols.long()] = layer.levels.long()
-        if layer.nnz == 0 or int(layer.levels.abs().max()) <= 127:
+        if layer.nnz == 0 or int(layer.levels.abs().max()) <= limit:
             return levels.to(torch.int8).numpy(), layer.scale.detach().float().numpy(), True
     w = dense_weight_of(layer).astype(np.float64)
     peak = np.abs(w).max(axis=1)
-    scale = np.where(peak > 0, peak / 127.0, 1.0)
-    q = np.clip(np.rint(w / scale[:, None]), -127, 127).astype(np.int8)
+    scale = np.where(peak > 0, peak / limit, 1.0)
+    q = np.clip(np.rint(w / scale[:, None]), -limit, limit).astype(np.int8)
     return q, scale.astype(np.float32), False
 
 
@@ -124,12 +144,13 @@ def _linear(
     sparse_compute: str,
     int8_activations: str = "per-sample",
     a_max: float = 1.0,
+    weight_bits: int = 8,
 ) -> str:
     if fmt == "fp32":
         return _bias(layer, g, g.op("MatMul", [h, g.const("weight", dense_weight_of(layer).T)]))
     if fmt == "int8":
         bias = None if layer.bias is None else layer.bias.detach().double().numpy()
-        return _matmul_int8(g, h, *int8_weights(layer)[:2], int8_activations, a_max, bias)
+        return _matmul_int8(g, h, *int8_weights(layer, weight_bits)[:2], int8_activations, a_max, bias)
     w = dense_weight_of(layer)  # (out, in)
     rows, cols = np.nonzero(w)
     if sparse_compute == "densify":
@@ -252,14 +273,15 @@ def _add_bias(g: GraphBuilder, h: str, bias: np.ndarray | None) -> str:
 
 
 def _first_layer_int8(
-    layer, g: GraphBuilder, x: str, mean: float, std: float, int8_activations: str = "per-sample"
-) -> str:
+    layer, g: GraphBuilder, x: str, mean: float, std: float, int8_activations: str = "per-sample",
+    weight_bits: int = 8,
+) -> str:  # fmt: skip
     """The first FC layer on raw [0, 1] pixels with the normalisation folded in:
 
     W ((x - mean) / std) + b = (W / std) x + (b - (mean / std) W 1),
     so its uint8 input is exact for 8-bit images (x = k / 255).
     """
-    q, w_scale, _ = int8_weights(layer)
+    q, w_scale, _ = int8_weights(layer, weight_bits)
     bias = -(mean / std) * dense_weight_of(layer).astype(np.float64).sum(axis=1)
     if layer.bias is not None:
         bias = bias + layer.bias.detach().double().numpy()
@@ -353,11 +375,15 @@ def build_onnx(
     metadata: dict | None = None,
     int8_activations: str = "auto",
     calibration=None,
+    int8_weight_bits="auto",
 ) -> onnx.ModelProto:
     """The checked ONNX model of an mcnn classifier. ``calibration``: (N, in_features)
     images in [0, 1] that fix the int8 hidden layers' activation ranges
-    (``activation_ranges``; needed by ``int8_activations="calibrated"``, used by ``auto``)."""
+    (``activation_ranges``; needed by ``int8_activations="calibrated"``, used by ``auto``).
+    ``int8_weight_bits``: 8, or 7 for CPUs whose integer kernels saturate 8-bit weights
+    (``"auto"``: 7 when this CPU is one of them, ``resolve_weight_bits``)."""
     requested, fmt = fmt, resolve_format(model, fmt)
+    weight_bits = resolve_weight_bits(int8_weight_bits)
     _check_finite(model)
     if int8_activations not in INT8_ACTIVATIONS:
         raise ExportError(
@@ -393,11 +419,11 @@ def build_onnx(
     for i, layer in enumerate([] if feature_major else layers):
         if fold and i == 0:  # raw pixels in [0, 1]: a static 1/255 scale is exact for 8-bit images
             first = "static" if int8_activations in ("auto", "calibrated") else int8_activations
-            h = _first_layer_int8(layer, g, h, mean, std, first)
+            h = _first_layer_int8(layer, g, h, mean, std, first, weight_bits)
         elif fmt == "int8" and i == len(layers) - 1:
             h = _linear(layer, g, h, "fp32", sparse_compute)  # the logits layer stays fp32
         else:
-            h = _linear(layer, g, h, fmt, sparse_compute, hidden_activations, ranges[i])
+            h = _linear(layer, g, h, fmt, sparse_compute, hidden_activations, ranges[i], weight_bits)
         if i < len(layers) - 1:
             h = g.op("Relu", [h])
     meta = {
@@ -422,7 +448,8 @@ def build_onnx(
         if hidden_activations == "calibrated":
             meta["int8_activation_ranges"] = json.dumps([float(f"{r:.6g}") for r in ranges])
             meta["int8_calibration_images"] = str(len(calibration))
-        meta["int8_exact"] = json.dumps([int8_weights(l)[2] for l in layers])
+        meta["int8_exact"] = json.dumps([int8_weights(l, weight_bits)[2] for l in layers])
+        meta["int8_weight_bits"] = str(weight_bits)
     meta.update(metadata or {})
     proto = finish_model(
         g,
@@ -442,9 +469,10 @@ def export_onnx(
     metadata: dict | None = None,
     int8_activations: str = "auto",
     calibration=None,
+    int8_weight_bits="auto",
 ) -> Path:
     """Write the model as ONNX to ``path`` atomically (``build_onnx``); returns the path."""
-    proto = build_onnx(model, fmt, sparse_compute, metadata, int8_activations, calibration)
+    proto = build_onnx(model, fmt, sparse_compute, metadata, int8_activations, calibration, int8_weight_bits)
     return save_model(proto, path)
 
 
@@ -509,6 +537,14 @@ class OnnxClassifier:
         self.session, self.metadata = open_session(
             path, "classifier", "export one with `mcnn export`", threads, optimized_model_path
         )
+        meta = self.metadata
+        if meta.get("format") == "int8" and meta.get("int8_weight_bits", "8") == "8" and int8_saturates():
+            logging.getLogger(__name__).warning(
+                "%s: 8-bit int8 weights on a CPU without VNNI, where ONNX Runtime's u8 x s8 kernels "
+                "saturate (wrong logits for large activations); re-export it here with "
+                "`mcnn export --int8-weight-bits auto` (7-bit weights)",
+                path,
+            )
         inp = self.session.get_inputs()[0]
         self.input_name, self.in_features = inp.name, inp.shape[1]
 

@@ -345,3 +345,46 @@ def test_export_refuses_non_finite_weights(models, tmp_path):
     with pytest.raises(ExportError, match=r"layers.1.weight holds NaN/Inf \(flat index 151\)"):
         export_onnx(bad, tmp_path / "bad.onnx", "fp32")
     assert not (tmp_path / "bad.onnx").exists()
+
+
+@pytest.mark.parametrize("bits", [7, 8])
+def test_int8_logits_equal_exact_integer_arithmetic_on_full_range_levels(bits, tmp_path):
+    """ORT's u8 x s8 kernels against exact int64 arithmetic on the same levels, with weights
+    that use the whole +-(2^(bits-1) - 1) range and 8-bit images (no VNNI: 8 bits saturate)."""
+    import mcnn.export as export
+
+    if bits == 8 and export.int8_saturates():
+        pytest.skip("8-bit weights saturate in ORT's kernels on this CPU without VNNI: what 7 bits are for")
+    model = PathMLP((784, 96, 10), walk="dense", seed=0)
+    path = export_onnx(model, tmp_path / "m.onnx", "int8", int8_weight_bits=bits)
+    session = OnnxClassifier(path)
+    assert session.metadata["int8_weight_bits"] == str(bits)
+    first, last = model.layers
+    q, w_scale, _ = export.int8_weights(first, bits)
+    assert int(np.abs(q.astype(np.int64)).max()) == 2 ** (bits - 1) - 1  # the full range is used
+    pixels = np.random.default_rng(0).integers(0, 256, (256, 784))
+    acc = pixels @ q.astype(np.int64).T  # exact
+    h = np.maximum(acc / 255.0 * w_scale.astype(np.float64) + first.bias.detach().double().numpy(), 0.0)
+    exact = h @ last.weight.detach().double().numpy().T + last.bias.detach().double().numpy()
+    got = session((pixels / 255.0).astype(np.float32))
+    assert np.abs(got - exact).max() <= 1e-4 * np.abs(exact).max()
+
+
+def test_int8_weight_bits_follow_the_cpu_and_a_saturating_cpu_warns_about_8_bit_files(
+    tmp_path, monkeypatch, caplog
+):
+    import mcnn.export as export
+
+    model = PathMLP((64, 32, 10), walk="dense", seed=0)
+    for saturates, bits in ((True, "7"), (False, "8")):
+        monkeypatch.setattr(export, "int8_saturates", lambda s=saturates: s)
+        path = export_onnx(model, tmp_path / f"{bits}.onnx", "int8")
+        assert OnnxClassifier(path).metadata["int8_weight_bits"] == bits
+    q, _, _ = export.int8_weights(model.layers[0], 7)
+    assert int(np.abs(q).max()) == 63
+    monkeypatch.setattr(export, "int8_saturates", lambda: True)
+    with caplog.at_level("WARNING", logger="mcnn.export"):
+        OnnxClassifier(tmp_path / "8.onnx")
+    assert "without VNNI" in caplog.text and "--int8-weight-bits auto" in caplog.text
+    with pytest.raises(ExportError, match="expected 7, 8 or 'auto'"):
+        export_onnx(model, tmp_path / "bad.onnx", "int8", int8_weight_bits=6)

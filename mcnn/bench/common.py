@@ -8,34 +8,12 @@ import platform
 import statistics
 import time
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-ISA_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_int8")
-
-
-def cpu_isa() -> dict:
-    """The CPU's model name and which of ``ISA_FLAGS`` it has, from /proc/cpuinfo (int8
-    speed depends on VNNI: ORT's u8 x s8 kernels are about 4x faster with it); empty
-    where /proc/cpuinfo is missing."""
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return {}
-    model = next(
-        (line.split(":", 1)[1].strip() for line in text.splitlines() if line.startswith("model name")), ""
-    )
-    flags = set(
-        next((line.split(":", 1)[1].split() for line in text.splitlines() if line.startswith("flags")), [])
-    )
-    return {
-        "cpu_model": model,
-        "isa": [f for f in ISA_FLAGS if f in flags],
-        "vnni": bool(flags & {"avx512_vnni", "avx_vnni"}),
-    }
+from ..cpu import cpu_isa
 
 
 def machine_info() -> dict:
