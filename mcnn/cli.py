@@ -69,6 +69,7 @@ def build_parser() -> argparse.ArgumentParser:
     from .export import FORMATS
     from .layers import INITS, KERNELS
     from .mlp import PathMLP
+    from .paths import WALKS
     from .train import TrainConfig
 
     parser = argparse.ArgumentParser(prog="mcnn", description="Sparse Monte Carlo neural networks")
@@ -85,7 +86,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=_int_list(DEFAULT_SIZES),
         help=f"layer widths, default {DEFAULT_SIZES}",
     )
-    add_default_argument(t, "--walk", PathMLP, choices=("sobol", "uniform", "bidirectional", "dense"))
+    add_default_argument(t, "--walk", PathMLP, choices=(*WALKS, "dense"))
     t.add_argument(
         "--paths-per-input",
         type=float,

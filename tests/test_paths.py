@@ -120,3 +120,17 @@ def test_bad_input(kwargs, match):
 def test_too_few_paths_opt_out():
     p = generate_paths((100, 50, 10), 30, allow_uncovered=True, walk="uniform")
     assert p.num_paths == 30 and p.coverage()[0] < 1.0
+
+
+def test_padded_walk_keeps_the_sobol_neurons_per_layer_and_pairs_them_at_random():
+    widths = (784, 300, 300, 10)
+    sobol = generate_paths(widths, paths_per_input=10, walk="sobol", seed=5)
+    padded = generate_paths(widths, paths_per_input=10, walk="padded", seed=5)
+    assert padded.num_repaired == sobol.num_repaired == 0
+    assert torch.equal(padded.indices[:, 0], sobol.indices[:, 0])
+    for l in range(len(widths)):  # each layer: the same multiset of neurons (coverage, path fan-in)
+        assert torch.equal(padded.indices[:, l].sort().values, sobol.indices[:, l].sort().values)
+    # consecutive layers paired at random: the 300 -> 300 edges the two walks share are
+    # about as many as chance gives (the padded layer's density), 8.3 % against 8.4 % here
+    mine, theirs = (set(map(tuple, p.indices[:, 1:3].tolist())) for p in (padded, sobol))
+    assert len(mine & theirs) / len(theirs) < 1.3 * len(mine) / (300 * 300)

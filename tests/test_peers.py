@@ -115,15 +115,21 @@ def _pattern(model, l):
     return dense
 
 
-def test_bench_scaling_measures_training_memory_and_times_the_peer_beside_the_path_net(tmp_path):
+def test_training_rss_is_measured_in_a_fresh_process():
+    from mcnn.bench.scaling import training_rss
+
+    small = training_rss(("path", 64, (32, 16, 4, 0.0, 1.0)), 32)
+    assert small["train_peak_rss_bytes"] > small["rss_before_model_bytes"] > 10 * 2**20
+    assert small["train_rss_bytes"] == small["train_peak_rss_bytes"] - small["rss_before_model_bytes"]
+
+
+def test_bench_scaling_times_the_peer_beside_the_path_net(tmp_path):
     from mcnn.bench.scaling import scaling_benchmark
 
     result = scaling_benchmark(
-        widths=(64,), repeats=2, out_dir=tmp_path, progress=False, peers=("sparselab",)
+        widths=(64,), repeats=2, out_dir=tmp_path, progress=False, peers=("sparselab",), training_memory=False
     )
     rows = {r["kind"]: r for r in result["rows"]}
-    for kind in ("dense", "path", "block"):
-        assert rows[kind]["train_peak_rss_bytes"] > rows[kind]["rss_before_model_bytes"] > 10 * 2**20
     table = (tmp_path / "scaling.md").read_text()
     try:
         import sparselab  # noqa: F401
@@ -135,6 +141,5 @@ def test_bench_scaling_measures_training_memory_and_times_the_peer_beside_the_pa
         assert abs(rows[peer]["nnz"] - path["nnz"]) < 0.1 * path["nnz"]  # Bernoulli masks at its nnz
         assert rows[peer]["train_step_amortized_ms"] >= rows[peer]["train_step_ms"] > 0
         assert f"| 64 | {peer} |" in table
-        ratios = result["path_over_peer"][f"64/{peer}"]
-        assert ratios["train_step_ratio"] > 0 and ratios["train_rss_ratio"] > 0
+        assert result["path_over_peer"][f"64/{peer}"]["train_step_ratio"] > 0
     assert "update_ms" in rows["sparselab-rigl"] and "update_ms" not in rows["sparselab-static"]

@@ -129,7 +129,9 @@ def _build_any(kind, width, args, layer_nnz=None):
 
 
 def training_rss(build_args: tuple, batch: int) -> dict:
-    """Peak RSS of training the net of ``build_args`` in a fresh (spawned) process."""
+    """Peak RSS of training the net of ``build_args`` in a fresh (spawned) process. (A
+    forkserver child starts 4x faster but measured 16 MB more for the same net, w = 4096:
+    154 against 138 MB; the committed figures are spawn's.)"""
     with multiprocessing.get_context("spawn").Pool(1, maxtasksperchild=1) as pool:
         peak, before = pool.apply(_rss_child, (build_args, batch))
     return {"train_peak_rss_bytes": peak, "rss_before_model_bytes": before, "train_rss_bytes": peak - before}
