@@ -14,6 +14,8 @@ every block are what gets sparse; embeddings, norms and the head stay dense):
 * ``dense``: the GPT as written;
 * ``paths``: ``mcnn.sparsify(gpt, walk="sobol", num_paths=P)`` on the projections, P
   picked so they keep ``--density`` of their weights;
+* ``padded-paths``: the same with ``walk="padded"`` (the Sobol' walk's neurons per layer,
+  consecutive layers paired at random; ``mcnn.paths``);
 * ``block-paths``: the same with ``block=16`` (dense 16 x 16 blocks on a walk over blocks);
 * ``sparselab-static`` / ``-set`` / ``-rigl`` (if SparseLab is installed,
   ``pip install -e '.[peers]'``): ``sparselab.SparseLinear`` at the path net's
@@ -28,10 +30,10 @@ is reset once the corpus is read, ``mcnn.bench.common.reset_peak_rss``). Written
 (one line per row) and ``gpt.png`` (validation loss in nats per character against
 steps and against wall time).
 
-Takes about 25 minutes on 2 cores at the defaults (4 layers, d_model 256, 4 heads,
-context 128, batch 16, 600 steps, 6 rows); ``--small`` (2 layers, d_model 64, context
+Takes about 30 minutes on 2 cores at the defaults (4 layers, d_model 256, 4 heads,
+context 128, batch 16, 600 steps, 7 rows); ``--small`` (2 layers, d_model 64, context
 32, 40 steps, dense / paths / block-paths / compressed and SparseLab Static if
-installed) about 40 seconds.
+installed) about 25 seconds.
 
     python examples/gpt.py [--small] [--steps N] [--density 0.2] [--out benchmarks]
 """
@@ -197,7 +199,9 @@ def projection_density(model: nn.Module, names) -> float:
     return sum(projection_nnz(model, names).values()) / dense
 
 
-def sparsify_to(gpt: GPT, density: float, block: int | None, seed: int) -> tuple[nn.Module, int]:
+def sparsify_to(
+    gpt: GPT, density: float, block: int | None, seed: int, walk: str = "sobol"
+) -> tuple[nn.Module, int]:
     """``mcnn.sparsify`` of the projections with the fewest paths P (per chain) that keep
     at least ``density`` of their weights (bisection: the kept share grows with P)."""
     names = projections(gpt)
@@ -206,7 +210,7 @@ def sparsify_to(gpt: GPT, density: float, block: int | None, seed: int) -> tuple
 
     def kept(paths: int) -> float:
         return projection_density(
-            mcnn.sparsify(gpt, num_paths=paths, block=block, seed=seed, layers=names), names
+            mcnn.sparsify(gpt, walk, num_paths=paths, block=block, seed=seed, layers=names), names
         )
 
     while kept(high) < density:
@@ -214,7 +218,7 @@ def sparsify_to(gpt: GPT, density: float, block: int | None, seed: int) -> tuple
     while low < high:
         mid = (low + high) // 2
         low, high = (mid + 1, high) if kept(mid) < density else (low, mid)
-    return mcnn.sparsify(gpt, num_paths=high, block=block, seed=seed, layers=names), high
+    return mcnn.sparsify(gpt, walk, num_paths=high, block=block, seed=seed, layers=names), high
 
 
 # -- one row, in its own process ----------------------------------------------------------
@@ -249,8 +253,12 @@ def build_row(row: str, s: Settings, train_data: torch.Tensor):
     after_step = None
     if row == "dense":
         model = gpt
-    elif row in ("paths", "block-paths"):
-        model, paths = sparsify_to(gpt, s.density, BLOCK if row == "block-paths" else None, s.seed)
+    elif row in ("paths", "padded-paths", "block-paths"):
+        block, walk = (
+            (BLOCK if row == "block-paths" else None),
+            ("padded" if row == "padded-paths" else "sobol"),
+        )
+        model, paths = sparsify_to(gpt, s.density, block, s.seed, walk)
         facts["num_paths_per_chain"] = paths
     elif row.startswith("sparselab-"):
         from mcnn.bench.peers import sparselab_sparsify
@@ -260,7 +268,9 @@ def build_row(row: str, s: Settings, train_data: torch.Tensor):
         model, algo = sparselab_sparsify(gpt, projection_nnz(reference, names), algorithm, s.seed)
         after_step = algo.step
     else:
-        raise ValueError(f"row {row!r}: expected dense, paths, block-paths or sparselab-static/set/rigl")
+        raise ValueError(
+            f"row {row!r}: expected dense, paths, padded-paths, block-paths or sparselab-static/set/rigl"
+        )
     per_layer = projection_nnz(model, names)
     facts["layer_density"] = {  # per projection of the first block (every block has the same)
         n.split(".", 2)[2]: k / (gpt.get_submodule(n).in_features * gpt.get_submodule(n).out_features)
@@ -411,7 +421,9 @@ def main(argv=None) -> int:
     peer_rows, skipped = available_peers(["sparselab"])
     for line in skipped:
         print(line)
-    rows = ["dense", "paths", "block-paths"]
+    rows = (
+        ["dense", "paths", "block-paths"] if args.small else ["dense", "paths", "padded-paths", "block-paths"]
+    )
     if peer_rows:
         rows += (
             ["sparselab-static"] if args.small else ["sparselab-static", "sparselab-set", "sparselab-rigl"]

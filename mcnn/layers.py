@@ -337,8 +337,13 @@ class EdgeLinear(SparseLinear):
         return torch.bincount(self.rows, minlength=self.out_features)
 
     def dense_weight(self) -> torch.Tensor:
-        """(out, in) dense W, differentiable in the edge values."""
+        """(out, in) dense W, differentiable in the edge values. A complete pattern (every
+        weight stored) is W itself in CSR order, so it is a view, with no scatter and no
+        gather in the backward pass (a walk's narrow last layer is usually complete)."""
         values = self.edge_values()
+        if values.numel() == self.out_features * self.in_features:
+            W = values.view(self.out_features, self.in_features)
+            return W if torch.is_grad_enabled() else W.clone()  # callers may write into it
         W = values.new_zeros(self.out_features, self.in_features)
         return W.index_put((self.rows, self.cols), values)
 

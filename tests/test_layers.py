@@ -209,3 +209,22 @@ def test_levels_of_a_quantized_layer_are_checked_and_whole_models_pickle(tmp_pat
         torch.save(model, tmp_path / "m.pt")  # whole-model save, as for any torch module
         back = torch.load(tmp_path / "m.pt", weights_only=False)
         assert torch.equal(back(x), model(x))
+
+
+def test_a_complete_pattern_is_its_dense_weight_as_a_view_and_trains_like_nn_linear():
+    """Every weight stored (a walk's narrow last layer): W is the values in CSR order."""
+    rows = torch.arange(4).repeat_interleave(6)
+    cols = torch.arange(6).repeat(4)
+    layer = PathLinear(6, 4, EdgeSet(6, 4, rows, cols, torch.ones(24, dtype=torch.int64)), kernel="dense")
+    reference = nn.Linear(6, 4)
+    with torch.no_grad():
+        reference.weight.copy_(layer.weight.view(4, 6))
+        reference.bias.copy_(layer.bias)
+    x = torch.randn(5, 6)
+    layer(x).square().sum().backward()
+    reference(x).square().sum().backward()
+    assert torch.allclose(layer.weight.grad.view(4, 6), reference.weight.grad)
+    with torch.no_grad():
+        w = layer.dense_weight()
+        w.zero_()  # a caller writing into it under no_grad does not touch the parameter
+    assert torch.equal(layer.weight.view(4, 6), reference.weight)
