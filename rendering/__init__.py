@@ -8,6 +8,8 @@ denoiser), ``image`` (EXR/PNG, metrics), ``bench/`` and ``cli`` (``mcnn-render``
 ARCHITECTURE.md is the map.
 """
 
+import mcnn  # noqa: F401  (first: it picks OpenMP's wait policy before torch loads, mcnn.threads)
+
 from .driver import RenderResult, RenderSettings, render, train_guide
 from .guiding import GUIDES, make_guide
 from .scene import builtin_scene, load_scene

@@ -23,6 +23,7 @@ def machine_info() -> dict:
         **cpu_isa(),
         "cpu_count": os.cpu_count(),
         "torch_threads": torch.get_num_threads(),
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "default"),  # mcnn.threads
         "torch": torch.__version__,
         "python": platform.python_version(),
     }
