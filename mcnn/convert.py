@@ -171,11 +171,23 @@ def input_rms(model: nn.Module, layers: list[nn.Module], calibration) -> list[to
 
         return record
 
+    inputs = tuple(calibration) if isinstance(calibration, (tuple, list)) else (calibration,)
+    for x in inputs:
+        if torch.is_tensor(x) and x.is_meta:
+            raise ValueError("calibration is on the meta device (shapes without data): pass real inputs")
+        if torch.is_tensor(x) and x.numel() == 0:
+            raise ValueError(f"calibration batch of shape {tuple(x.shape)} is empty: pass at least one input")
     handles = [layer.register_forward_pre_hook(hook(i)) for i, layer in enumerate(layers)]
     was_training = model.training
     try:
         model.eval()
-        model(*calibration) if isinstance(calibration, (tuple, list)) else model(calibration)
+        model(*inputs)
+    except (RuntimeError, IndexError, TypeError) as error:  # wrong width, dtype or kind of input
+        shapes = [tuple(x.shape) if torch.is_tensor(x) else type(x).__name__ for x in inputs]
+        raise ValueError(
+            f"calibration: the model's forward pass failed on the calibration batch {shapes} ({error}); "
+            "pass a batch of the model's own inputs"
+        ) from error
     finally:
         for h in handles:
             h.remove()
@@ -189,6 +201,11 @@ def input_rms(model: nn.Module, layers: list[nn.Module], calibration) -> list[to
     for i, s in enumerate(sums):
         if not bool(torch.isfinite(s).all()):
             raise ValueError(f"calibration: the inputs of layer {i} are not finite (NaN/Inf in the batch?)")
+        if not bool((s > 0).any()):
+            raise ValueError(
+                f"calibration: every input of layer {i} is zero on this batch (an all-zero batch?), so "
+                "nothing weights the sampling; pass real inputs, or compress without calibration"
+            )
     return [(s / max(n, 1)).sqrt() for s, n in zip(sums, counts)]
 
 

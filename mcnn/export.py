@@ -481,17 +481,22 @@ def activation_ranges(model: nn.Module, images) -> list[float]:
     ((N, in_features) in [0, 1]): the range [0, a] its int8 activations are clipped to
     (ORT ``quantize_static``'s MinMax calibration; inputs are non-negative: pixels, then
     ReLU outputs). A layer whose input was 0 throughout gets a = 1 (nothing to resolve)."""
+    if torch.is_tensor(images) and images.is_meta:
+        raise ExportError("calibration images are on the meta device (shapes without data): pass real images")
+    images = images.detach().cpu() if torch.is_tensor(images) else images
     images = torch.as_tensor(np.asarray(images, dtype=np.float32))
-    if images.ndim != 2 or images.shape[0] == 0:
+    layers = _fc_layers(model)
+    in_features = 784 if isinstance(model, LeNet5) else layers[0].in_features
+    if images.ndim != 2 or images.shape[0] == 0 or images.shape[1] != in_features:
         raise ExportError(
-            f"calibration images of shape {tuple(images.shape)}: expected (N >= 1, in_features)"
+            f"calibration images of shape {tuple(images.shape)}: expected (N >= 1, {in_features}), "
+            "images of the model's input"
         )
     if not torch.isfinite(images).all() or images.min() < 0 or images.max() > 1:
         raise ExportError(
             "calibration images must be finite and in [0, 1] (as the exported model's input); "
             "divide 8-bit images by 255"
         )
-    layers = _fc_layers(model)
     peaks = [0.0] * len(layers)
 
     def hook(i):

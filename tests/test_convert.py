@@ -290,3 +290,18 @@ def test_a_layer_used_twice_stays_one_layer_and_tied_weights_are_refused():
     for convert in (lambda m: mcnn.sparsify(m, paths_per_input=2), lambda m: mcnn.compress(m, fraction=0.5)):
         with pytest.raises(ValueError, match="layer 'head': its weight is tied to 'emb'"):
             convert(Tied())
+
+
+@pytest.mark.parametrize(
+    "batch, message",
+    [
+        (torch.zeros(0, 64), "is empty"),
+        (torch.zeros(8, 64), "every input of layer 0 is zero"),
+        (torch.rand(8, 63), "forward pass failed on the calibration batch \\[\\(8, 63\\)\\]"),
+        (torch.rand(8, 64, device="meta"), "meta device"),
+    ],
+)
+def test_compress_names_what_is_wrong_with_a_calibration_batch(batch, message):
+    model = mcnn.PathMLP((64, 32, 10), walk="dense")
+    with pytest.raises(ValueError, match=message):
+        mcnn.compress(model, fraction=0.3, calibration=batch)

@@ -388,3 +388,17 @@ def test_int8_weight_bits_follow_the_cpu_and_a_saturating_cpu_warns_about_8_bit_
     assert "without VNNI" in caplog.text and "--int8-weight-bits auto" in caplog.text
     with pytest.raises(ExportError, match="expected 7, 8 or 'auto'"):
         export_onnx(model, tmp_path / "bad.onnx", "int8", int8_weight_bits=6)
+
+
+@pytest.mark.parametrize(
+    "images, message",
+    [
+        (torch.zeros(0, 64), "expected \\(N >= 1, 64\\)"),
+        (torch.rand(8, 63), "shape \\(8, 63\\): expected \\(N >= 1, 64\\)"),
+        (torch.rand(8, 64, device="meta"), "meta device"),
+    ],
+)
+def test_int8_calibration_images_of_the_wrong_kind_are_named(images, message, tmp_path):
+    with pytest.raises(ExportError, match=message):
+        export_onnx(PathMLP((64, 32, 10), walk="dense"), tmp_path / "m.onnx", "int8", calibration=images)
+    assert not (tmp_path / "m.onnx").exists()
