@@ -130,11 +130,11 @@ def run_ranks(args, argv, main) -> int | None:
     already; returns the exit status then, or None to go on in this process."""
     import os
 
-    from mcnn.distributed import spawn
+    from mcnn.distributed import env_int, spawn
 
     inside = os.environ.get("WORLD_SIZE")
     if inside is not None:
-        if args.nproc not in (1, int(inside)):
+        if args.nproc not in (1, env_int("WORLD_SIZE", 1)):  # names a value that is no integer
             raise ValueError(
                 f"--nproc {args.nproc} inside a world of {inside} ranks (torchrun already started "
                 "them): leave --nproc out under torchrun"

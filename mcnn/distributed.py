@@ -82,7 +82,8 @@ class World:
 MAX_TIMEOUT = 7 * 24 * 3600.0  # a week: gloo's timeout is a timedelta of milliseconds
 
 
-def _env_int(name: str, default: int) -> int:
+def env_int(name: str, default: int) -> int:
+    """The integer environment variable ``name`` (``default`` when unset), or a ValueError naming it."""
     value = os.environ.get(name)
     if value is None:
         return default
@@ -107,7 +108,7 @@ def process_group(timeout: float = DEFAULT_TIMEOUT, threads: int | None = None):
     ``threads``: torch threads of this rank (default: the cores shared evenly by the ranks
     on this machine, LOCAL_WORLD_SIZE of them).
     """
-    size = _env_int("WORLD_SIZE", 1)
+    size = env_int("WORLD_SIZE", 1)
     if threads is not None:
         torch.set_num_threads(int(threads))
     if size <= 1 or (dist.is_initialized()):
@@ -117,10 +118,10 @@ def process_group(timeout: float = DEFAULT_TIMEOUT, threads: int | None = None):
         raise ValueError(
             f"timeout={timeout}: a collective needs a number of seconds to wait in (0, {MAX_TIMEOUT:g}]"
         )
-    rank = _env_int("RANK", 0)
+    rank = env_int("RANK", 0)
     if not 0 <= rank < size:
         raise ValueError(f"environment variable RANK={rank}: expected 0 <= RANK < WORLD_SIZE={size}")
-    local = max(_env_int("LOCAL_WORLD_SIZE", size), 1)
+    local = max(env_int("LOCAL_WORLD_SIZE", size), 1)
     torch.set_num_threads(threads or max(1, (os.cpu_count() or 1) // local))
     dist.init_process_group("gloo", timeout=timedelta(seconds=timeout))
     try:

@@ -344,3 +344,11 @@ def test_a_full_disk_is_an_exit_2_message_and_the_last_checkpoint_stays(tmp_path
     assert main([*resume, "--out", str(out)]) == 2
     assert "No space left on device" in capsys.readouterr().err
     assert (out / "checkpoint.pt").read_bytes() == before
+
+
+def test_a_world_size_that_is_no_integer_is_named(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("WORLD_SIZE", "abc")
+    argv = ["train", "--dataset", "digits", "--sizes", "64,32,10", "--epochs", "1"]
+    assert main([*argv, "--out", str(tmp_path / "r"), "--no-progress"]) == 2
+    assert "WORLD_SIZE='abc': expected an integer" in capsys.readouterr().err
+    assert not (tmp_path / "r" / "checkpoint.pt").exists()
