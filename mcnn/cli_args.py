@@ -175,11 +175,15 @@ def _refuse_unknown(parser: argparse.ArgumentParser, argv: list[str], unknown: l
     sub.error(f"unrecognized arguments: {' '.join(hints)}")
 
 
+INTERRUPTED = 130  # exit status after Ctrl-C, as a shell reports a SIGINT
+
+
 def run_main(prog: str, parser: argparse.ArgumentParser, argv, main) -> int:
     """The body of both console scripts' ``main``: parse ``argv``, start the ranks of a
     distributed command (``run_ranks``), run the subcommand; bad input, a full disk or a
     failed run (ValueError, OSError, RuntimeError) is one line on stderr naming the
-    subcommand (and rank) and exit status 2; programming errors propagate."""
+    subcommand (and rank) and exit status 2; Ctrl-C is one line and status 130 (128 +
+    SIGINT); programming errors propagate."""
     argv = sys.argv[1:] if argv is None else list(argv)
     args, unknown = parser.parse_known_args(argv)
     if unknown:
@@ -194,3 +198,10 @@ def run_main(prog: str, parser: argparse.ArgumentParser, argv, main) -> int:
         where = f" (rank {rank})" if rank is not None and os.environ.get("WORLD_SIZE", "1") != "1" else ""
         print(f"{prog} {args.command}: error{where}: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # Ctrl-C: one line, no traceback, the shell's status for SIGINT
+        print(
+            f"\n{prog} {args.command}: interrupted; what was finished is kept (every output is written "
+            "whole or not at all), rerun with --resume where the command has it",
+            file=sys.stderr,
+        )
+        return INTERRUPTED

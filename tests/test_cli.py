@@ -102,7 +102,7 @@ def test_bench_paths_cli_writes_json_csv_png(tmp_path):
     assert result["complete"] is True
 
 
-def test_bench_paths_writes_each_configuration_and_resumes(tmp_path, monkeypatch):
+def test_bench_paths_writes_each_configuration_and_resumes(tmp_path, monkeypatch, capsys):
     """An interrupted bench keeps what it finished (``complete`` false) and --resume runs
     only the rest, ending with the results of an uninterrupted run."""
     import mcnn.bench.paths as bench_paths
@@ -128,8 +128,8 @@ def test_bench_paths_writes_each_configuration_and_resumes(tmp_path, monkeypatch
         return real_train(*args, **kw)
 
     monkeypatch.setattr(bench_paths, "train", train_then_stop)
-    with pytest.raises(KeyboardInterrupt):
-        main(argv)
+    assert main(argv) == 130  # Ctrl-C: one line, no traceback
+    assert "mcnn bench: interrupted; what was finished is kept" in capsys.readouterr().err
     partial = json.loads((tmp_path / "accuracy_vs_paths.json").read_text())
     assert partial["complete"] is False and len(partial["runs"]) == 2
     monkeypatch.setattr(bench_paths, "train", lambda *a, **kw: calls.append(2) or real_train(*a, **kw))
