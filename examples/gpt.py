@@ -117,6 +117,16 @@ def stdlib_corpus() -> tuple[torch.Tensor, dict]:
     return torch.frombuffer(bytearray(data), dtype=torch.uint8).long(), record
 
 
+def splits(s: Settings) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(training bytes, validation bytes, the fixed starts of the validation windows)."""
+    data, _ = stdlib_corpus()
+    split = int(len(data) * (1 - VALIDATION_SHARE))
+    train_data, val_data = data[:split], data[split:]
+    g = torch.Generator().manual_seed(s.seed)
+    val_starts = torch.randint(0, len(val_data) - s.context - 1, (s.eval_windows,), generator=g)
+    return train_data, val_data, val_starts
+
+
 def windows(data: torch.Tensor, starts: torch.Tensor, context: int) -> tuple[torch.Tensor, torch.Tensor]:
     """(inputs, next-character targets) of the windows starting at ``starts``."""
     index = starts[:, None] + torch.arange(context + 1)
@@ -244,7 +254,7 @@ def validation_loss(model: nn.Module, data: torch.Tensor, starts: torch.Tensor, 
     return total / (starts.numel() * s.context)
 
 
-def build_row(row: str, s: Settings, train_data: torch.Tensor):
+def build_row(row: str, s: Settings):
     """(model, the step after optimizer.step() or None, row facts)."""
     torch.manual_seed(s.seed)
     gpt = GPT(s)
@@ -287,13 +297,9 @@ def run_row(row: str, s: Settings, checkpoint: str | None) -> dict:
     """Train one row from scratch; its curve, step times and peak RSS (this process)."""
     if s.threads:
         torch.set_num_threads(s.threads)
-    data, _ = stdlib_corpus()
-    split = int(len(data) * (1 - VALIDATION_SHARE))
-    train_data, val_data = data[:split], data[split:]
-    g = torch.Generator().manual_seed(s.seed)
-    val_starts = torch.randint(0, len(val_data) - s.context - 1, (s.eval_windows,), generator=g)
+    train_data, val_data, val_starts = splits(s)
     rss_before = reset_peak_rss()
-    model, after_step, facts = build_row(row, s, train_data)
+    model, after_step, facts = build_row(row, s)
     optimizer = torch.optim.AdamW(model.parameters(), lr=s.lr, betas=(0.9, 0.99), weight_decay=0.1)
     batches = torch.Generator().manual_seed(s.seed + 1)  # the same batches for every row
     curve, step_seconds, wall = [], [], 0.0
@@ -340,16 +346,12 @@ def run_row(row: str, s: Settings, checkpoint: str | None) -> dict:
 
 def compressed_row(s: Settings, checkpoint: str) -> dict:
     """``mcnn.compress`` of the trained dense GPT's projections, evaluated as is."""
-    data, _ = stdlib_corpus()
-    split = int(len(data) * (1 - VALIDATION_SHARE))
-    train_data, val_data = data[:split], data[split:]
-    g = torch.Generator().manual_seed(s.seed)
-    val_starts = torch.randint(0, len(val_data) - s.context - 1, (s.eval_windows,), generator=g)
+    train_data, val_data, val_starts = splits(s)
     gpt = GPT(s)
     gpt.load_state_dict(torch.load(checkpoint, weights_only=True))
     names = projections(gpt)
     starts = torch.randint(
-        0, split - s.context - 1, (32,), generator=torch.Generator().manual_seed(s.seed + 2)
+        0, len(train_data) - s.context - 1, (32,), generator=torch.Generator().manual_seed(s.seed + 2)
     )
     calibration, _ = windows(train_data, starts, s.context)
     t0 = time.perf_counter()

@@ -137,35 +137,16 @@ def training_rss(build_args: tuple, batch: int) -> dict:
     return {"train_peak_rss_bytes": peak, "rss_before_model_bytes": before, "train_rss_bytes": peak - before}
 
 
-def _measure_peer(model, batch: int, repeats: int) -> dict:
-    """A peer's training step (median), its topology update's share, memory, torch latency."""
-    g = torch.Generator().manual_seed(0)
-    x, y = torch.rand(batch, 784, generator=g), torch.randint(0, 10, (batch,), generator=g)
-    train_step, optimizer = _train_step(model, x, y)
-    out = {"train_step_ms": timing(train_step, repeats, warmup=2).median_ms}
-    algorithm = model.algorithm
-    out["train_step_amortized_ms"] = out["train_step_ms"]
-    if hasattr(algorithm, "update_freq"):  # SET / RigL: one update every update_freq steps
-        t0 = time.perf_counter()
-        algorithm.update()
-        out["update_ms"] = 1e3 * (time.perf_counter() - t0)
-        out["train_step_amortized_ms"] += out["update_ms"] / algorithm.update_freq
-    out.update(model_bytes(model, optimizer))
-    model.eval()
-    with torch.no_grad():
-        for b in (1, 64):
-            xb = x[:b]
-            out[f"torch_inference_ms_batch{b}"] = timing(lambda: model(xb), 5 * repeats, warmup=3).median_ms
-    out["torch_inference_ms"] = out["torch_inference_ms_batch64"]
-    return out
-
-
-def _measure(model, kind: str, batch: int, repeats: int, tmp: Path) -> dict:
+def _torch_costs(model, batch: int, repeats: int, after_steps=None) -> tuple[dict, torch.Tensor]:
+    """(training step (median), memory and torch latency at batch 1 and 64, the timing
+    batch); ``after_steps(out)`` adds its figures while the net is still in training mode."""
     g = torch.Generator().manual_seed(0)
     x = torch.rand(batch, 784, generator=g)
     y = torch.randint(0, 10, (batch,), generator=g)
     step, optimizer = _train_step(model, x, y)
     out = {"train_step_ms": timing(step, repeats, warmup=2).median_ms}
+    if after_steps is not None:
+        after_steps(out)
     out.update(model_bytes(model, optimizer))
     model.eval()
     with torch.no_grad():
@@ -173,6 +154,26 @@ def _measure(model, kind: str, batch: int, repeats: int, tmp: Path) -> dict:
             xb = x[:b]
             out[f"torch_inference_ms_batch{b}"] = timing(lambda: model(xb), 5 * repeats, warmup=3).median_ms
     out["torch_inference_ms"] = out["torch_inference_ms_batch64"]
+    return out, x
+
+
+def _measure_peer(model, batch: int, repeats: int) -> dict:
+    """A peer's training step, its topology update's share, memory and torch latency."""
+
+    def topology_update(out):
+        algorithm = model.algorithm
+        out["train_step_amortized_ms"] = out["train_step_ms"]
+        if hasattr(algorithm, "update_freq"):  # SET / RigL: one update every update_freq steps
+            t0 = time.perf_counter()
+            algorithm.update()
+            out["update_ms"] = 1e3 * (time.perf_counter() - t0)
+            out["train_step_amortized_ms"] += out["update_ms"] / algorithm.update_freq
+
+    return _torch_costs(model, batch, repeats, topology_update)[0]
+
+
+def _measure(model, kind: str, batch: int, repeats: int, tmp: Path) -> dict:
+    out, x = _torch_costs(model, batch, repeats)
     out["ort"] = {}
     for label, fmt, compute in ORT_FORMS[kind]:
         # int8 calibrated as `mcnn export` does (on the timing batch: values do not change the speed)
