@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from ..cpu import int8_saturates
 from ..export import OnnxClassifier, export_onnx, integer_kernels
 from ..files import atomic_open, atomic_save_figure, atomic_write_json
 from ..mlp import PathMLP
@@ -66,22 +67,26 @@ def ort_quantized(fp32_path: Path, out: Path, quantizer: str, calibration: np.nd
     """ONNX Runtime's own quantization of an fp32 export: ``quantize_dynamic`` (int8
     weights, per-batch dynamic uint8 activations) or ``quantize_static`` (QOperator
     QLinearMatMul, per-channel int8 weights, uint8 activations calibrated by MinMax on
-    ``calibration``), as an ORT user would call them."""
+    ``calibration``), as an ORT user would call them: with ``reduce_range`` (7-bit
+    weights) on a CPU whose u8 x s8 products saturate (no VNNI, ``mcnn.cpu``), as ORT's
+    documentation advises there and as ``mcnn export``'s "auto" weight bits do."""
     from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    reduce_range = int8_saturates()
 
     previous = logging.root.manager.disable
     logging.disable(logging.WARNING)  # its advice to run onnxruntime's pre-processing script first
     try:
         if quantizer == "quantize_dynamic":
-            quantize_dynamic(str(fp32_path), str(out), weight_type=QuantType.QInt8)
+            quantize_dynamic(str(fp32_path), str(out), weight_type=QuantType.QInt8, reduce_range=reduce_range)
             return out
-        _quantize_static(fp32_path, out, calibration)
+        _quantize_static(fp32_path, out, calibration, reduce_range)
         return out
     finally:
         logging.disable(previous)
 
 
-def _quantize_static(fp32_path: Path, out: Path, calibration: np.ndarray) -> None:
+def _quantize_static(fp32_path: Path, out: Path, calibration: np.ndarray, reduce_range: bool) -> None:
     from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
 
     class Reader(CalibrationDataReader):
@@ -101,6 +106,7 @@ def _quantize_static(fp32_path: Path, out: Path, calibration: np.ndarray) -> Non
         activation_type=QuantType.QUInt8,
         weight_type=QuantType.QInt8,
         per_channel=True,
+        reduce_range=reduce_range,
     )
 
 
@@ -121,6 +127,7 @@ def _engine(model, net_name, engine, fmt, compute, mode, threads, tmp, calibrati
     if mode in ("quantize_dynamic", "quantize_static"):
         fp32 = export_onnx(model, Path(tmp) / f"{net_name}-fp32-for-peer.onnx", "fp32")
         path = ort_quantized(fp32, path, mode, calibration)
+        row["reduce_range"] = int8_saturates()  # the peer's 7-bit weights (no VNNI)
     else:
         int8_activations = mode or "auto"
         path = export_onnx(
