@@ -55,6 +55,85 @@ def version() -> str | None:
     return None if mi is None else mi.__version__
 
 
+SAMPLERS = ("independent", "stratified", "multijitter", "ldsampler", "orthogonal")
+
+
+def scene_dict(scene, size: int, spp: int, max_depth: int, sampler: str = "independent", rr_depth=None) -> dict:
+    """Mitsuba's description of one of our scenes (``rendering.scene.description.Scene``):
+    each quad a ``rectangle`` whose ``to_world`` has columns u / 2, v / 2, the unit
+    normal and the centre (so Mitsuba's normal, the inverse transpose's image of +z, is
+    ours), spheres, two-sided diffuse BSDFs (ours reflect on both sides; Mitsuba's
+    diffuse alone is black from behind), one-sided area emitters, the pinhole camera
+    (``look_at``, vertical field of view), a box pixel filter (ours averages the samples
+    of a pixel) and ``max_depth`` in our convention (+1 for Mitsuba's). ``rr_depth``: in
+    our convention too (bounces before the roulette; Mitsuba's default, None, is 5 of
+    its own)."""
+    mi = _load()
+    if mi is None:
+        raise RuntimeError(
+            "mitsuba (LLVM variant) is not available: pip install mitsuba, apt-get install libllvm19"
+        )
+    if sampler not in SAMPLERS:
+        raise ValueError(f"sampler={sampler!r}: expected one of {', '.join(SAMPLERS)}")
+
+    def material(name):
+        m = scene.materials[name]
+        diffuse = {"type": "diffuse", "reflectance": {"type": "rgb", "value": list(m.reflectance)}}
+        shape = {"bsdf": {"type": "twosided", "bsdf": diffuse}}  # ours reflect on both sides
+        if m.emits:
+            shape["emitter"] = {"type": "area", "radiance": {"type": "rgb", "value": list(m.emission)}}
+        return shape
+
+    out = {"type": "scene"}
+    for i, q in enumerate(scene.quads):
+        u, v, n, p0 = (np.array(x, dtype=np.float64) for x in (q.u, q.v, q.normal, q.p0))
+        m = np.eye(4)
+        m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = u / 2, v / 2, n, p0 + (u + v) / 2
+        out[f"quad{i}"] = {"type": "rectangle", "to_world": mi.ScalarTransform4f(m.tolist()), **material(q.material)}
+    for i, sp in enumerate(scene.spheres):
+        out[f"sphere{i}"] = {
+            "type": "sphere",
+            "center": list(sp.center),
+            "radius": float(sp.radius),
+            **material(sp.material),
+        }
+    cam = scene.camera
+    integrator = {"type": "path", "max_depth": max_depth + 1}
+    if rr_depth is not None:
+        integrator["rr_depth"] = rr_depth + 1
+    out["integrator"] = integrator
+    out["sensor"] = {
+        "type": "perspective",
+        "fov_axis": "y",
+        "fov": float(cam.vfov_degrees),
+        "to_world": mi.ScalarTransform4f().look_at(
+            origin=list(cam.origin), target=list(cam.target), up=list(cam.up)
+        ),
+        "film": {
+            "type": "hdrfilm",
+            "width": size,
+            "height": size,
+            "rfilter": {"type": "box"},
+            "pixel_format": "rgb",
+        },
+        "sampler": {"type": sampler, "sample_count": spp},
+    }
+    return out
+
+
+def render_scene(scene, size: int, spp: int, max_depth: int, seed: int = 0, sampler: str = "independent", rr_depth=None):
+    """(image (size, size, 3) float32, seconds) of Mitsuba's render of ``scene`` (ours,
+    ``scene_dict``); the scene is loaded before the clock starts; the render (kernel
+    compilation included unless cached by an earlier call of the same spp) is timed to
+    completion."""
+    mi = _load()
+    loaded = mi.load_dict(scene_dict(scene, size, spp, max_depth, sampler, rr_depth))
+    t0 = time.perf_counter()
+    image = mi.render(loaded, spp=spp, seed=seed)
+    array = np.array(image, dtype=np.float32)  # forces the evaluation
+    return array[..., :3], time.perf_counter() - t0
+
+
 def render_cornell_box(size: int, spp: int, max_depth: int, seed: int = 0, sampler: str = "independent"):
     """(image (size, size, 3) float32, seconds) of Mitsuba's Cornell box; ``max_depth`` in
     our convention (bounces after the camera ray). The scene is loaded before the clock

@@ -28,7 +28,7 @@ class CompiledScene:
     the path loop (``rendering.tracer.pathtracer_numba``)."""
 
     camera: np.ndarray  # (13,) origin, forward, right, up (3 each), tan(vfov / 2)
-    shapes: tuple  # quads (Q, 12) p0 n u* v*, n_quads, spheres (S, 4) centre radius
+    shapes: tuple  # quads (12, Q) p0 n u* v* (a column per quad), n_quads, spheres (S, 4) centre radius
     bvh: tuple  # lo (M, 3), hi (M, 3), second, start, count (M,), order (Q + S,): scene.bvh.BVH
     materials: tuple  # quad normals (Q, 3), material per primitive (Q + S,), reflectance, emission (K, 3)
     lights: tuple  # emitter quads (E,), their area CDF (E,), quad p0 / u / v (Q, 3), emitting area
@@ -102,7 +102,7 @@ def _compiled(scene, t: dict) -> CompiledScene:
 
     p0, n, u, v = (t[k].numpy() for k in ("quad_p0", "quad_n", "quad_u", "quad_v"))
     ustar, vstar = (d.numpy() for d in quad_duals(t))
-    quads = array(np.concatenate([p0, n, ustar, vstar], axis=1).reshape(-1, 12))
+    quads = array(np.concatenate([p0, n, ustar, vstar], axis=1).reshape(-1, 12).T)  # (12, Q): columns
     spheres = array(np.concatenate([t["sphere_center"].numpy(), t["sphere_radius"].numpy()[:, None]], 1))
     em = t["emitters"].numpy()
     area = t["quad_area"].numpy()[em]

@@ -28,6 +28,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import numba
 from numba import njit, prange
 
 from ..guiding import qlearning_numba as qk
@@ -37,11 +38,24 @@ from ..salts import SALT_GUIDE_PATCH, SALT_ROULETTE
 from . import numba_cache
 from .directions_numba import cosine_local, local_to_world, orthonormal_basis
 from .intersect_numba import intersect, occluded
-from .sampler_numba import INDEPENDENT, INV_2_32, SOBOL, TABLES, dimension_set, vertex_hash
+from .sampler_numba import (
+    INDEPENDENT,
+    INV_2_32,
+    SOBOL,
+    TABLES,
+    hash_combine,
+    path_hash,
+    pixel_dimension_set,
+    pixel_key,
+)
 
 STRATEGY_MIS, STRATEGY_NEE, STRATEGY_BSDF = 0, 1, 2
 STRATEGY_CODES = {"mis": STRATEGY_MIS, "nee": STRATEGY_NEE, "bsdf": STRATEGY_BSDF}
 SAMPLER_CODES = {"sobol": SOBOL, "independent": INDEPENDENT}
+# pixels a thread takes at a time (numba's dynamic chunks; 0, its default, splits the
+# pixels into one static range per thread): a thread that is slowed down (a shared
+# machine, a scene whose halves differ in cost) takes fewer chunks
+PIXELS_PER_CHUNK = 64
 _compile_seconds: dict = {}  # guide kind -> seconds of its first call in this process
 
 
@@ -88,6 +102,7 @@ def _make_path_loop(guide_kind: int):
         for i in prange(pixels.shape[0]):
             pixel = pixels[i]
             col, row = pixel % width, pixel // width
+            key_pixel = pixel_key(seed, pixel)  # the hash prefix of every number of this pixel
             stack = np.empty(128, dtype=np.int64)
             # the SD-tree's records of one path: vertex j's tree, direction (u, v) and pdf; the
             # radiance sum and throughput sum on arrival at vertex j (after its emission)
@@ -98,9 +113,10 @@ def _make_path_loop(guide_kind: int):
             for si in range(samples.shape[0]):
                 sample = samples[si]
                 path = i * samples.shape[0] + si
+                key_path = hash_combine(key_pixel, sample)  # of this path's own streams
                 pending_key, pending_cell, pending_patch = -1, -1, 0  # the Q entry the last segment updates
                 # -- the camera ray through a jittered point of the pixel
-                c0, c1, _, _ = dimension_set(sampler, seed, pixel, sample, 0, 2, tables)
+                c0, c1, _, _ = pixel_dimension_set(sampler, key_pixel, sample, 0, 2, tables)
                 x = (2 * (col + c0) / width - 1) * camera[12] * aspect
                 y = (1 - 2 * (row + c1) / height) * camera[12]
                 ox, oy, oz = camera[0], camera[1], camera[2]
@@ -190,7 +206,7 @@ def _make_path_loop(guide_kind: int):
                         v_tree[depth] = tree
                     if depth == max_depth:  # y's NEE is not traced: no target for the last segment
                         break
-                    u0, u1, u2, u3 = dimension_set(sampler, seed, pixel, sample, depth + 1, 4, tables)
+                    u0, u1, u2, u3 = pixel_dimension_set(sampler, key_pixel, sample, depth + 1, 4, tables)
                     qx, qy, qz = px + eps * nx, py + eps * ny, pz + eps * nz  # the origin off the surface
                     t0, t1, t2, s0, s1, s2 = orthonormal_basis(nx, ny, nz)
                     # -- next-event estimation: a point on the emitters, chosen by area
@@ -249,7 +265,7 @@ def _make_path_loop(guide_kind: int):
                         rec_target[path, depth - 1] = target  # arrived here: its target is known
                     # -- the next direction: cosine-weighted about n, or the guide mixture
                     if guide_kind == GUIDE_Q_LEARNING:  # pathtracer._sample_guided
-                        h = vertex_hash(seed, pixel, sample, SALT_GUIDE_PATCH, depth)
+                        h = path_hash(key_path, SALT_GUIDE_PATCH, depth)
                         cx, cy, z, patch, pdf = qk.mixture_direction(
                             g_cdf, g_P, n_cells, g_rows, g_cols, g_beta, cell, u0, u1, h * INV_2_32
                         )
@@ -301,7 +317,7 @@ def _make_path_loop(guide_kind: int):
                         v_q[depth] = 1.0
                     if depth + 1 >= rr_depth:
                         qrr = min(max(b0, b1, b2) / g_weight, 0.95) if g_weight > 0 else 0.0
-                        if not vertex_hash(seed, pixel, sample, SALT_ROULETTE, depth) * INV_2_32 < qrr:
+                        if not path_hash(key_path, SALT_ROULETTE, depth) * INV_2_32 < qrr:
                             break
                         qrr = max(qrr, 1e-12)
                         b0, b1, b2 = b0 / qrr, b1 / qrr, b2 / qrr
@@ -482,18 +498,19 @@ def trace_pixels(
     scene = (compiled.shapes, compiled.bvh, compiled.materials, compiled.lights)
     outs = (out["L"], out["L2"], out["albedo"], out["normal"], out["zero"], out["segments"])
     t0 = time.perf_counter()
-    numba_cache.call(
-        lambda fresh=False: path_loop(kind, fresh),
-        cache_dir(path_loop(kind)),
-        np.ascontiguousarray(pixels, dtype=np.int64),
-        np.ascontiguousarray(samples, dtype=np.int64),
-        view,
-        scene,
-        loop_settings,
-        tables,
-        outs,
-        records,
-    )
+    with numba.parallel_chunksize(PIXELS_PER_CHUNK):
+        numba_cache.call(
+            lambda fresh=False: path_loop(kind, fresh),
+            cache_dir(path_loop(kind)),
+            np.ascontiguousarray(pixels, dtype=np.int64),
+            np.ascontiguousarray(samples, dtype=np.int64),
+            view,
+            scene,
+            loop_settings,
+            tables,
+            outs,
+            records,
+        )
     _compile_seconds.setdefault(kind, time.perf_counter() - t0)
     if learning:
         if kind == GUIDE_Q_LEARNING:
