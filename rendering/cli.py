@@ -160,6 +160,18 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--peer-reference-spp", type=int, default=2048)
     c.add_argument("--memory-size", type=int, default=1024, help="image side of the memory check (0: skip)")
     c.add_argument("--memory-spp", type=int, default=256)
+    c.add_argument(
+        "--sampler-scenes",
+        default="cornell-box,door,boxes",
+        help="scenes of the every-sampler comparison with Mitsuba (empty: skip it)",
+    )
+    c.add_argument("--sampler-size", type=int, default=256)
+    c.add_argument("--sampler-spp", type=int_tuple, default=(16, 64, 256, 1024))
+    c.add_argument("--sampler-reference-spp", type=int, default=2048, help="spp of each reference half")
+    c.add_argument(
+        "--budgets", type=float_tuple, default=(1.0, 4.0, 16.0), help="equal-time budgets in seconds"
+    )
+    c.add_argument("--profile-scenes", default="cornell-box,boxes", help="scenes of the per-stage profile")
     c.add_argument("--out", default="benchmarks")
     c.add_argument("--no-progress", action="store_true")
     g = b.add_parser("guiding", help="each guide vs unguided tracing: equal-time relMSE (or equal spp)")
@@ -429,10 +441,18 @@ def cmd_bench_convergence(args) -> int:
         peer_reference_spp=args.peer_reference_spp,
         memory_size=args.memory_size,
         memory_spp=args.memory_spp,
+        sampler_scenes=[s for s in args.sampler_scenes.split(",") if s],
+        sampler_size=args.sampler_size,
+        sampler_spps=list(args.sampler_spp),
+        sampler_reference_spp=args.sampler_reference_spp,
+        budgets=list(args.budgets),
+        profile_scenes=[s for s in args.profile_scenes.split(",") if s],
     )
     print(json.dumps({k: result.get(k) for k in ("summary", "bvh", "guiding_overhead", "memory")}, indent=1))
     if "peer" in result:
         print(json.dumps(result["peer"]["summary"], indent=1))
+    if "samplers" in result:
+        print(json.dumps(result["samplers"]["summary"], indent=1))
     print(f"wrote {args.out}/render_convergence.{{json,png}}")
     return 0
 

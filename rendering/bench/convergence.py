@@ -29,11 +29,23 @@ def convergence_benchmark(
     peer_reference_spp: int = 2048,
     memory_size: int = 1024,
     memory_spp: int = 256,
+    sampler_scenes=("cornell-box", "door", "boxes"),
+    sampler_size: int = 256,
+    sampler_spps=(16, 64, 256, 1024),
+    sampler_reference_spp: int = 2048,
+    budgets=(1.0, 4.0, 16.0),
+    profile_scenes=("cornell-box", "boxes"),
 ) -> dict:
     """RMSE against spp and time per sampler and strategy; with ``peer``, the tracer
-    against Mitsuba 3 (when installed), its BVH, guiding overhead and peak memory
-    (``rendering.bench.tracer``)."""
+    against Mitsuba 3 (when installed): on the Cornell box, and every sampler of both at
+    equal spp and equal time on ``sampler_scenes`` (``rendering.bench.samplers``; none:
+    skipped), its BVH, the per-stage profile of the compiled core on ``profile_scenes``,
+    guiding overhead and peak memory (``rendering.bench.tracer``)."""
     check_benchmark_args(scenes, size, spps, reference_spp)
+    if sampler_scenes:
+        check_benchmark_args(sampler_scenes, sampler_size, sampler_spps, sampler_reference_spp)
+    if not budgets or min(budgets) <= 0:
+        raise ValueError(f"budgets={list(budgets)}: need at least one time budget > 0 seconds")
     rows = []
     for scene in scenes:
         ref = reference_image(scene, size, reference_spp, progress)
@@ -100,6 +112,20 @@ def convergence_benchmark(
             peer_size, peer_spps, peer_reference_spp, progress=progress
         )
         result["peer"] = {"rows": peer_rows, "summary": peer_summary}
+        if sampler_scenes:
+            from . import samplers
+
+            sampler_rows, sampler_summary = samplers.sampler_comparison(
+                sampler_scenes,
+                sampler_size,
+                sampler_spps,
+                sampler_reference_spp,
+                budgets=budgets,
+                progress=progress,
+            )
+            result["samplers"] = {"rows": sampler_rows, "summary": sampler_summary}
+            samplers.plot(sampler_rows, out_dir / "render_samplers.png")
+        result["profile"] = [tracer.stage_profile(scene) for scene in profile_scenes]
         result["bvh"] = tracer.bvh_scaling(peer_size)
         result["guiding_overhead"] = tracer.guiding_overhead()
         if memory_size:

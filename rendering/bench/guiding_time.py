@@ -38,14 +38,27 @@ LABELS = {"none": "unguided", "q-learning": "Q-learning guide", "sd-tree": "SD-t
 COLORS = {"none": "C2", "q-learning": "C3", "sd-tree": "C0"}
 
 
-def reference_halves(scene: str, size: int, spp: int, strategy: str = "mis", progress: bool = False):
+def reference_halves(
+    scene: str,
+    size: int,
+    spp: int,
+    strategy: str = "mis",
+    progress: bool = False,
+    max_depth: int | None = None,
+):
     """Two independent renders (A, B) of ``spp`` spp each, independent sampler, seeds 12345
-    and 54321, cached in $XDG_CACHE_HOME/mcnn/render."""
+    and 54321, cached in $XDG_CACHE_HOME/mcnn/render (``max_depth``: RenderSettings'
+    default unless given)."""
     halves = []
+    depth = {} if max_depth is None else {"max_depth": max_depth}
+    suffix = "" if max_depth is None else f"-depth{max_depth}"
     for seed in (12345, 54321):
-        path = Path(cache_dir()) / "render" / f"{scene}-{size}x{size}-{spp}spp-{strategy}-seed{seed}.exr"
+        name = f"{scene}-{size}x{size}-{spp}spp-{strategy}-seed{seed}{suffix}.exr"
+        path = Path(cache_dir()) / "render" / name
         if not path.is_file():
-            settings = RenderSettings(width=size, height=size, spp=spp, sampler="independent", seed=seed)
+            settings = RenderSettings(
+                width=size, height=size, spp=spp, sampler="independent", seed=seed, strategy=strategy, **depth
+            )
             write_exr(path, render(builtin_scene(scene), settings, progress=progress).image)
         halves.append(read_exr(path).astype(np.float64))
     return halves

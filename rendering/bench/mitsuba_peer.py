@@ -55,10 +55,13 @@ def version() -> str | None:
     return None if mi is None else mi.__version__
 
 
+WARM_SAMPLES = 1 << 24  # renders up to this many samples are run once untimed first (render_scene)
 SAMPLERS = ("independent", "stratified", "multijitter", "ldsampler", "orthogonal")
 
 
-def scene_dict(scene, size: int, spp: int, max_depth: int, sampler: str = "independent", rr_depth=None) -> dict:
+def scene_dict(
+    scene, size: int, spp: int, max_depth: int, sampler: str = "independent", rr_depth=None
+) -> dict:
     """Mitsuba's description of one of our scenes (``rendering.scene.description.Scene``):
     each quad a ``rectangle`` whose ``to_world`` has columns u / 2, v / 2, the unit
     normal and the centre (so Mitsuba's normal, the inverse transpose's image of +z, is
@@ -89,7 +92,11 @@ def scene_dict(scene, size: int, spp: int, max_depth: int, sampler: str = "indep
         u, v, n, p0 = (np.array(x, dtype=np.float64) for x in (q.u, q.v, q.normal, q.p0))
         m = np.eye(4)
         m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = u / 2, v / 2, n, p0 + (u + v) / 2
-        out[f"quad{i}"] = {"type": "rectangle", "to_world": mi.ScalarTransform4f(m.tolist()), **material(q.material)}
+        out[f"quad{i}"] = {
+            "type": "rectangle",
+            "to_world": mi.ScalarTransform4f(m.tolist()),
+            **material(q.material),
+        }
     for i, sp in enumerate(scene.spheres):
         out[f"sphere{i}"] = {
             "type": "sphere",
@@ -121,17 +128,28 @@ def scene_dict(scene, size: int, spp: int, max_depth: int, sampler: str = "indep
     return out
 
 
-def render_scene(scene, size: int, spp: int, max_depth: int, seed: int = 0, sampler: str = "independent", rr_depth=None):
-    """(image (size, size, 3) float32, seconds) of Mitsuba's render of ``scene`` (ours,
-    ``scene_dict``); the scene is loaded before the clock starts; the render (kernel
-    compilation included unless cached by an earlier call of the same spp) is timed to
-    completion."""
+def render_scene(
+    scene, size: int, spp: int, max_depth: int, seed: int = 0, sampler: str = "independent", rr_depth=None
+):
+    """(image (size, size, 3) float32, seconds, spp, warmed) of Mitsuba's render of
+    ``scene`` (ours, ``scene_dict``), timed to completion after the scene is loaded.
+    Mitsuba compiles kernels per image size, spp and sampler (about 0.3-0.5 s, measured;
+    a warm-up at another size or spp did not spare it), so up to ``WARM_SAMPLES``
+    samples the same render runs once untimed first (``warmed``); above that its
+    compile is a few per cent of the timed render and is left in. ``spp``: what the
+    sampler took (``stratified``, ``multijitter`` and ``orthogonal`` round the count up);
+    it is passed on every call (``mi.render(spp=)`` sets the sampler's count for later
+    calls too)."""
     mi = _load()
     loaded = mi.load_dict(scene_dict(scene, size, spp, max_depth, sampler, rr_depth))
+    taken = int(loaded.sensors()[0].sampler().sample_count())
+    warmed = size * size * taken <= WARM_SAMPLES
+    if warmed:
+        np.array(mi.render(loaded, seed=seed + 1, spp=taken))
     t0 = time.perf_counter()
-    image = mi.render(loaded, spp=spp, seed=seed)
+    image = mi.render(loaded, seed=seed, spp=taken)
     array = np.array(image, dtype=np.float32)  # forces the evaluation
-    return array[..., :3], time.perf_counter() - t0
+    return array[..., :3], time.perf_counter() - t0, taken, warmed
 
 
 def render_cornell_box(size: int, spp: int, max_depth: int, seed: int = 0, sampler: str = "independent"):

@@ -144,3 +144,119 @@ def peak_memory(size=1024, spp=256) -> dict:
         )
         peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     return {"size": size, "spp": spp, "peak_rss_mb": max(peak, before) / 1024}
+
+
+def stage_profile(
+    scene: str = "cornell-box", size: int = 256, spp: int = 16, max_depth: int = 7, repeats: int = 5
+):
+    """Where a sample's time goes in the compiled core, on one thread (the least noisy
+    measurement here), by subtraction and by microbenchmarks; nanoseconds per sample,
+    the fastest of ``repeats`` interleaved runs of every variant over a quarter of the
+    pixels:
+
+    * ``camera_first_hit``: ``max_depth`` 0 (camera ray, its sample values, the first
+      hit, emission, first-hit AOVs, film);
+    * ``bounces``: BSDF-only tracing less ``camera_first_hit`` (the bounce rays, their
+      sample values, shading, roulette), also per segment;
+    * ``nee``: MIS less BSDF-only (light sampling, shadow rays, MIS weights);
+    * ``sobol_over_independent``: the Sobol' sampler's cost over the hash sampler's;
+    * microbenchmarks: a nearest-hit and an any-hit query on random rays from inside the
+      scene's bounds, one 4-value Sobol' dimension set; ``traversal_estimate`` is the
+      nearest-hit cost times the camera and bounce rays per sample (shadow rays are in
+      ``nee``).
+    """
+    import time
+
+    import numba
+    from numba import njit
+
+    from ..scene.packed import pack
+    from ..tracer.intersect_numba import nearest_hits
+    from ..tracer.pathtracer_numba import trace_pixels
+    from ..tracer.sampler_numba import TABLES, pixel_dimension_set, pixel_key
+
+    packed = pack(builtin_scene(scene))
+    compiled = packed.compiled
+    pixels = np.arange(0, size * size, 4)
+    samples = np.arange(spp)
+    variants = {
+        "mis": {},
+        "bsdf": {"strategy": "bsdf"},
+        "camera_first_hit": {"max_depth": 0},
+        "independent": {"sampler": "independent"},
+    }
+    settings = {
+        k: RenderSettings(**{"width": size, "height": size, "max_depth": max_depth, **v})
+        for k, v in variants.items()
+    }
+    threads = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        for s in settings.values():
+            trace_pixels(compiled, s, pixels[:2], samples)  # compiled before any clock
+        times = {k: [] for k in variants}
+        segments = 0.0
+        for _ in range(repeats):
+            for k, s in settings.items():
+                t0 = time.perf_counter()
+                out = trace_pixels(compiled, s, pixels, samples)
+                times[k].append((time.perf_counter() - t0) / (pixels.size * spp) * 1e9)
+                if k == "mis":
+                    segments = float(out["segments"].sum()) / (pixels.size * spp)
+        ns = {k: min(v) for k, v in times.items()}
+        rng = np.random.default_rng(0)
+        n = 1 << 18
+        description = builtin_scene(scene)  # the compiled scene's positions are relative to its centre
+        lo, hi = ((b - description.center()).numpy() for b in description.bounds())
+        origins = rng.uniform(lo + 0.25 * (hi - lo), hi - 0.25 * (hi - lo), (n, 3))
+        directions = rng.normal(size=(n, 3))
+        directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+        ray_ns = {}
+        for any_hit in (False, True):
+            nearest_hits(compiled, origins[:4], directions[:4], any_hit=any_hit)
+            best = math.inf
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                reach = np.full(n, 0.5 * float(np.max(hi - lo)))
+                nearest_hits(compiled, origins, directions, t_max=reach, any_hit=any_hit)
+                best = min(best, time.perf_counter() - t0)
+            ray_ns["any_hit" if any_hit else "nearest_hit"] = best / n * 1e9
+
+        @njit
+        def _sets(count, tables):
+            total = 0.0
+            key = pixel_key(1, 7)
+            for i in range(count):
+                a, b, c, d = pixel_dimension_set(0, key, i, 1 + (i & 7), 4, tables)
+                total += a + b + c + d
+            return total
+
+        _sets(4, TABLES)
+        best = math.inf
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            _sets(1 << 20, TABLES)
+            best = min(best, time.perf_counter() - t0)
+        set_ns = best / (1 << 20) * 1e9
+    finally:
+        numba.set_num_threads(threads)
+    bounces = ns["bsdf"] - ns["camera_first_hit"]
+    return {
+        "scene": scene,
+        "size": size,
+        "spp": spp,
+        "max_depth": max_depth,
+        "threads": 1,
+        "ns_per_sample": ns,
+        "segments_per_sample": segments,
+        "stages_ns_per_sample": {
+            "camera_first_hit": ns["camera_first_hit"],
+            "bounces": bounces,
+            "nee": ns["mis"] - ns["bsdf"],
+        },
+        "bounce_ns_per_segment": bounces / segments if segments else None,
+        "sobol_over_independent_ns_per_sample": ns["mis"] - ns["independent"],
+        "microbenchmarks_ns": {**ray_ns, "sobol_dimension_set_4": set_ns},
+        "traversal_estimate_ns_per_sample": ray_ns["nearest_hit"] * (1 + segments),
+        "sampler_estimate_ns_per_sample": set_ns * (0.5 + min(segments + 1, max_depth)),
+    }

@@ -168,14 +168,32 @@ def occluded(ox, oy, oz, dx, dy, dz, t_max, bvh, quads, n_quads, spheres, stack)
     return intersect(ox, oy, oz, dx, dy, dz, 0.0, t_max, True, bvh, quads, n_quads, spheres, stack)[1] >= 0
 
 
+RAYS_PER_BLOCK = 256
+
+
 @njit(cache=True, parallel=True, error_model="numpy")
 def _hits(origins, directions, t_max, any_hit, bvh, quads, n_quads, spheres, out_t, out_prim):
-    for i in prange(origins.shape[0]):
-        stack = np.empty(128, dtype=np.int64)
-        o, d = origins[i], directions[i]
-        out_t[i], out_prim[i] = intersect(
-            o[0], o[1], o[2], d[0], d[1], d[2], 0.0, t_max[i], any_hit, bvh, quads, n_quads, spheres, stack
-        )
+    n = origins.shape[0]
+    for block in prange((n + RAYS_PER_BLOCK - 1) // RAYS_PER_BLOCK):
+        stack = np.empty(128, dtype=np.int64)  # one scratch per block of rays, not per ray
+        for i in range(block * RAYS_PER_BLOCK, min((block + 1) * RAYS_PER_BLOCK, n)):
+            o, d = origins[i], directions[i]
+            out_t[i], out_prim[i] = intersect(
+                o[0],
+                o[1],
+                o[2],
+                d[0],
+                d[1],
+                d[2],
+                0.0,
+                t_max[i],
+                any_hit,
+                bvh,
+                quads,
+                n_quads,
+                spheres,
+                stack,
+            )
 
 
 def nearest_hits(compiled, origins: np.ndarray, directions: np.ndarray, t_max=None, any_hit=False):

@@ -27,8 +27,8 @@ import math
 import time
 from pathlib import Path
 
-import numpy as np
 import numba
+import numpy as np
 from numba import njit, prange
 
 from ..guiding import qlearning_numba as qk

@@ -17,6 +17,8 @@ MASK32 = 0xFFFFFFFF
 INV_2_32 = 1.0 / 4294967296.0
 GOLDEN = 0x9E3779B9
 SOBOL, INDEPENDENT = 0, 1  # the sampler codes of dimension_set
+
+
 def _reversed_tables(tables: np.ndarray) -> np.ndarray:
     """reverse32(t << 2) of every entry: bit reversal distributes over XOR, so the XOR of
     these entries is the bit-reversed, 2-shifted Sobol' integer that Owen scrambling
