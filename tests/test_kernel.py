@@ -175,3 +175,18 @@ def test_bvh_of_coincident_and_of_many_quads_builds_without_recursion():
     )
     assert time.perf_counter() - t0 < 30
     assert sorted(many.order.tolist()) == list(range(n)) and many.depth() <= MAX_DEPTH + 1
+
+
+def test_stage_profile_measures_the_render_paths():
+    """The profile times the same paths a render traces (its segments per sample are the
+    render's) and reports every stage and microbenchmark as a positive time."""
+    from rendering.bench.tracer import stage_profile
+
+    profile = stage_profile("cornell-box", size=32, spp=4, repeats=1)
+    result = render(builtin_scene("cornell-box"), RenderSettings(width=32, height=32, spp=4, max_depth=7))
+    assert profile["threads"] == 1
+    assert profile["segments_per_sample"] > 0.5
+    assert all(v > 0 for v in profile["ns_per_sample"].values())
+    assert all(v > 0 for v in profile["microbenchmarks_ns"].values())
+    assert set(profile["stages_ns_per_sample"]) == {"camera_first_hit", "bounces", "nee"}
+    assert abs(profile["segments_per_sample"] - result.stats["mean_path_length"]) < 0.15

@@ -34,3 +34,17 @@ def test_exported_scene_matches_our_render(name):
 def test_unknown_sampler_is_refused():
     with pytest.raises(ValueError, match="sampler='sobol'"):
         mitsuba_peer.scene_dict(builtin_scene("cornell-box"), 8, 4, 5, sampler="sobol")
+
+
+def test_sampler_comparison_rows_and_summary():
+    from rendering.bench.samplers import OURS, sampler_comparison
+
+    rows, summary = sampler_comparison(
+        ("cornell-box",), size=16, spps=(4, 16), reference_spp=64, budgets=(0.5,)
+    )
+    names = {r["renderer"] for r in rows}
+    assert set(OURS) <= names and {f"mitsuba {s}" for s in mitsuba_peer.SAMPLERS} <= names
+    assert all(r["rmse"] >= 0 and r["seconds"] > 0 for r in rows)
+    entry = summary["cornell-box"]
+    assert entry["mitsuba_best_at_budget"]["0.5"].startswith("mitsuba ")
+    assert set(entry["sobol_over_mitsuba_equal_spp"]["mitsuba independent"]) == {"4", "16"}

@@ -102,17 +102,26 @@ def sampler_comparison(
         entry = {"equal_time_rmse": at}
         peers_here = [n for n in names if n.startswith("mitsuba")]
         if peers_here:
-            best = {str(b): min(peers_here, key=lambda n: at[n][str(b)]) for b in budgets}
+            # (a renderer without two positive errors has no line: None, left out of the best)
+            best = {
+                str(b): min(
+                    (n for n in peers_here if at[n][str(b)] is not None),
+                    key=lambda n: at[n][str(b)],
+                    default=None,
+                )
+                for b in budgets
+            }
             entry["mitsuba_best_at_budget"] = best
             entry["sobol_over_mitsuba_best_at_budget"] = {
-                b: at["mcnn sobol"][b] / at[best[b]][b] for b in best
+                b: at["mcnn sobol"][b] / at[n][b] if n and at["mcnn sobol"][b] is not None else None
+                for b, n in best.items()
             }
             by = {(r["renderer"], r["spp"]): r for r in mine}
             entry["sobol_over_mitsuba_equal_spp"] = {
                 n: {
                     str(spp): by[("mcnn sobol", spp)]["rmse"] / by[(n, spp)]["rmse"]
                     for spp in spps
-                    if (n, spp) in by
+                    if (n, spp) in by and by[(n, spp)]["rmse"] > 0
                 }
                 for n in peers_here
             }
