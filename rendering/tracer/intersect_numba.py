@@ -69,8 +69,8 @@ def _quad_t(quads, q, ox, oy, oz, dx, dy, dz, t_min, t_max):
 def _quad_distances(quads, n_quads, ox, oy, oz, dx, dy, dz, t_min, t_max, out):
     """out[q] = the hit distance of quad q in (t_min, t_max), else inf, for every quad,
     without a branch. Testing one quad at a time with early exits mispredicted on most
-    quads of a flat scene: 251 against 65 ns a ray over the Cornell box's 18 quads
-    (random rays, measured); keeping the nearest in the same loop (selects on a running
+    quads of a flat scene: 251 against 85 ns a ray over the Cornell box's 18 quads
+    (random rays, one thread, AVX2 EPYC); keeping the nearest in the same loop (selects on a running
     minimum) measured 230 ns, and 1-d rows that LLVM vectorises 108 ns."""
     for q in range(n_quads):
         dn = dx * quads[3, q] + dy * quads[4, q] + dz * quads[5, q]
@@ -110,7 +110,7 @@ def intersect(ox, oy, oz, dx, dy, dz, t_min, t_max, any_hit, bvh, quads, n_quads
     bvh_lo, bvh_hi, second, start, count, order = bvh
     best, prim_best = t_max, -1
     if second.shape[0] == 1:  # a flat scene (bvh.FLAT_SCENE): every primitive, in two plain loops
-        distances = stack.view(np.float64)  # the walk's scratch, unused in a flat scene
+        distances = stack.view(np.float64)  # the walk's 128-entry scratch (flat: <= 32 quads)
         _quad_distances(quads, n_quads, ox, oy, oz, dx, dy, dz, t_min, best, distances)
         for q in range(n_quads):
             if distances[q] < best:
