@@ -46,23 +46,19 @@ def _inverse(x):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _quad_t(quads, q, ox, oy, oz, dx, dy, dz, t_min, t_max):
-    """Hit distance of quad q in (t_min, t_max), else inf; quads[:, q] = p0, n, u*, v* (3 each)."""
+def _quad_hit(quads, q, ox, oy, oz, dx, dy, dz, t_min, t_max):
+    """Hit distance of quad q in (t_min, t_max), else inf; quads[:, q] = p0, n, u*, v*
+    (3 each). Without a branch: the early exits of a test that returns as soon as one
+    condition fails mispredict on most quads a ray passes (flat scenes: see
+    ``_quad_distances``; in the BVH's leaves 4-5 % per sample on ``boxes``, measured)."""
     dn = dx * quads[3, q] + dy * quads[4, q] + dz * quads[5, q]
-    if dn == 0.0:
-        return np.inf
     px, py, pz = quads[0, q] - ox, quads[1, q] - oy, quads[2, q] - oz
     t = (px * quads[3, q] + py * quads[4, q] + pz * quads[5, q]) / dn
-    if not (t > t_min and t < t_max):
-        return np.inf
-    px, py, pz = t * dx - px, t * dy - py, t * dz - pz  # hit point - p0
-    a = px * quads[6, q] + py * quads[7, q] + pz * quads[8, q]
-    if a < 0.0 or a > 1.0:
-        return np.inf
-    b = px * quads[9, q] + py * quads[10, q] + pz * quads[11, q]
-    if b < 0.0 or b > 1.0:
-        return np.inf
-    return t
+    hx, hy, hz = t * dx - px, t * dy - py, t * dz - pz  # hit point - p0
+    a = hx * quads[6, q] + hy * quads[7, q] + hz * quads[8, q]
+    b = hx * quads[9, q] + hy * quads[10, q] + hz * quads[11, q]
+    hit = (t > t_min) & (t < t_max) & (a >= 0.0) & (a <= 1.0) & (b >= 0.0) & (b <= 1.0)
+    return t if hit else np.inf  # dn = 0: t is +-inf or NaN, which fails the interval
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -70,17 +66,10 @@ def _quad_distances(quads, n_quads, ox, oy, oz, dx, dy, dz, t_min, t_max, out):
     """out[q] = the hit distance of quad q in (t_min, t_max), else inf, for every quad,
     without a branch. Testing one quad at a time with early exits mispredicted on most
     quads of a flat scene: 251 against 85 ns a ray over the Cornell box's 18 quads
-    (random rays, one thread, AVX2 EPYC); keeping the nearest in the same loop (selects on a running
-    minimum) measured 230 ns, and 1-d rows that LLVM vectorises 108 ns."""
+    (random rays, one thread, AVX2 EPYC); keeping the nearest in the same loop (selects
+    on a running minimum) measured 230 ns, and 1-d rows that LLVM vectorises 108 ns."""
     for q in range(n_quads):
-        dn = dx * quads[3, q] + dy * quads[4, q] + dz * quads[5, q]
-        px, py, pz = quads[0, q] - ox, quads[1, q] - oy, quads[2, q] - oz
-        t = (px * quads[3, q] + py * quads[4, q] + pz * quads[5, q]) / dn
-        hx, hy, hz = t * dx - px, t * dy - py, t * dz - pz  # hit point - p0
-        a = hx * quads[6, q] + hy * quads[7, q] + hz * quads[8, q]
-        b = hx * quads[9, q] + hy * quads[10, q] + hz * quads[11, q]
-        hit = (t > t_min) & (t < t_max) & (a >= 0.0) & (a <= 1.0) & (b >= 0.0) & (b <= 1.0)
-        out[q] = t if hit else np.inf  # dn = 0: t is +-inf or NaN, which fails the interval
+        out[q] = _quad_hit(quads, q, ox, oy, oz, dx, dy, dz, t_min, t_max)
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -136,7 +125,7 @@ def intersect(ox, oy, oz, dx, dy, dz, t_min, t_max, any_hit, bvh, quads, n_quads
             for e in range(start[node], start[node] + count[node]):
                 prim = order[e]
                 if prim < n_quads:
-                    t = _quad_t(quads, prim, ox, oy, oz, dx, dy, dz, t_min, best)
+                    t = _quad_hit(quads, prim, ox, oy, oz, dx, dy, dz, t_min, best)
                 else:
                     t = _sphere_t(spheres, prim - n_quads, ox, oy, oz, dx, dy, dz, t_min, best)
                 if t < best:
