@@ -69,8 +69,9 @@ def peer_comparison(
             if mitsuba_sampler is None:
                 image, seconds = _ours(name.split("-")[1], size, spp, max_depth, seed=1)
             else:
-                mitsuba_peer.render_cornell_box(size, spp, max_depth, seed=0, sampler=mitsuba_sampler)  # warm
-                image, seconds = mitsuba_peer.render_cornell_box(size, spp, max_depth, 1, mitsuba_sampler)
+                image, seconds, _, _ = mitsuba_peer.render_scene(  # warmed at its own spp
+                    builtin_scene("cornell-box"), size, spp, max_depth, 1, mitsuba_sampler
+                )
             rows.append(
                 {
                     "renderer": name,
