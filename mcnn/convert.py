@@ -42,8 +42,8 @@ from torch import nn
 from .layers import SparseLinear
 from .mlp import path_layers
 from .qmc import derive_seed
-from .quantize import QuantizedLinear, paths_for_weights
-from .sampling import sample_network
+from .quantize import QuantizedLinear, paths_for_weights, stored_weight
+from .sampling import sample_network, scale_inputs
 
 Chain = list[tuple[str, nn.Module]]
 CALIBRATION_FLOOR = 1.0  # r_i + CALIBRATION_FLOOR * r_mean: measured best of 0.25, 1, 4 (see above)
@@ -152,7 +152,9 @@ def sparsify(
 
 
 def _weight(layer: nn.Module) -> torch.Tensor:
-    return (layer.dense_weight() if isinstance(layer, SparseLinear) else layer.weight).detach().float().cpu()
+    """The weight sampling reads: an mcnn layer's stored entries only (sparse CSR), so a
+    layer too large to hold densely compresses in O(nnz) memory."""
+    return stored_weight(layer).float().cpu()
 
 
 @torch.no_grad()
@@ -243,7 +245,7 @@ def compress(
         input_scales = [None] * len(chain)
         if rms is not None:
             r = [(ri + CALIBRATION_FLOOR * ri.mean()).float() for ri in (next(rms) for _ in chain)]
-            weights = [w * ri[None, :] for w, ri in zip(weights, r)]  # importance |w_ji| (r_i + r_mean)
+            weights = [scale_inputs(w, ri) for w, ri in zip(weights, r)]  # importance |w_ji| (r_i + r_mean)
             input_scales = [torch.where(ri > 0, 1.0 / ri.clamp(min=1e-30), torch.zeros_like(ri)) for ri in r]
         chain_seed = derive_seed(seed, c)
         count = (

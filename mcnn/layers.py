@@ -125,6 +125,11 @@ class SparseLinear(nn.Module):
         """(out, in) dense W, differentiable in the stored values."""
         raise NotImplementedError
 
+    def sparse_weight(self) -> torch.Tensor:
+        """(out, in) W as a sparse CSR tensor of the stored weights only (detached): what
+        sampling reads, in O(nnz) memory however large out * in is."""
+        raise NotImplementedError
+
     @property
     def nnz(self) -> int:
         """Stored weights (structural nonzeros of W)."""
@@ -323,6 +328,13 @@ class EdgeLinear(SparseLinear):
     @property
     def nnz(self) -> int:
         return int(self.rows.numel())
+
+    def sparse_weight(self) -> torch.Tensor:
+        values = self.edge_values().detach()
+        size = (self.out_features, self.in_features)
+        return torch.sparse_csr_tensor(
+            self.crow.long(), self.cols.long(), values, size, check_invariants=False
+        )
 
     def edge_multiplicity(self) -> torch.Tensor:
         """(nnz,) paths through each edge (ones where the layer has no path counts)."""

@@ -19,7 +19,7 @@ from torch import nn
 
 from .layers import EdgeLinear, SparseLinear
 from .mlp import MLP
-from .sampling import DEFAULT_CHUNK, SampledLayer, sample_network
+from .sampling import DEFAULT_CHUNK, SampledLayer, sample_network, stored_values
 from .topology import EdgeSet
 
 
@@ -89,12 +89,11 @@ class QuantizedLinear(EdgeLinear):
         kernel: str = "auto",
         input_scale: torch.Tensor | None = None,
     ):
-        levels = sampled.levels  # (out, in) signed counts
-        rows, cols = torch.nonzero(levels, as_tuple=True)
-        edges = EdgeSet(levels.shape[1], levels.shape[0], rows, cols, levels[rows, cols].abs())
+        rows, cols = sampled.rows, sampled.cols
+        edges = EdgeSet(sampled.in_features, sampled.out_features, rows, cols, sampled.levels.abs())
         scale = sampled.scale.clamp(max=torch.finfo(torch.float32).max)
         return cls(
-            levels.shape[1], levels.shape[0], edges, levels[rows, cols], scale, bias, kernel, input_scale
+            sampled.in_features, sampled.out_features, edges, sampled.levels, scale, bias, kernel, input_scale
         )
 
     @classmethod
@@ -197,6 +196,12 @@ def dense_weights(model: nn.Module) -> tuple[list[torch.Tensor], list[torch.Tens
     return weights, biases
 
 
+def stored_weight(layer: nn.Module) -> torch.Tensor:
+    """A linear layer's (out, in) weight as sampling reads it, detached: an nn.Linear's
+    dense weight, an mcnn layer's stored entries only (``sparse_weight``, CSR)."""
+    return (layer.sparse_weight() if isinstance(layer, SparseLinear) else layer.weight).detach()
+
+
 def with_fc_layers(model: nn.Module, layers: list[nn.Module]) -> nn.Module:
     """A copy of ``model`` whose FC stack is a QuantizedMLP/MLP of ``layers``."""
     stack = fc_stack(model)
@@ -233,7 +238,9 @@ def sample_model(
     chunk_size: int = DEFAULT_CHUNK,
 ) -> nn.Module:
     """The sampled integer/ternary version of a trained model (biases kept)."""
-    weights, biases = dense_weights(model)
+    layers = fc_layers(model)
+    weights = [stored_weight(layer) for layer in layers]
+    biases = [None if layer.bias is None else layer.bias.detach() for layer in layers]
     sampled = sample_network(weights, num_paths, method, sampler, seed, chunk_size)
     layers = [QuantizedLinear.from_sampled(s, b) for s, b in zip(sampled, biases)]
     return with_fc_layers(model, layers)
@@ -256,7 +263,9 @@ def paths_for_fraction(
     tolerance: float = 0.002,
 ) -> int:
     """Smallest number of paths whose sampled model keeps at least ``fraction`` of the FC weights."""
-    return paths_for_weights(dense_weights(model)[0], fraction, method, sampler, seed, tolerance)
+    return paths_for_weights(
+        [stored_weight(l) for l in fc_layers(model)], fraction, method, sampler, seed, tolerance
+    )
 
 
 def paths_for_weights(
@@ -268,11 +277,12 @@ def paths_for_weights(
     tolerance: float = 0.002,
 ) -> int:
     """Smallest number of paths whose sampling of the chain ``weights`` keeps at least
-    ``fraction`` of its weights (doubling, then bisection to ``tolerance`` of the count)."""
+    ``fraction`` of its weights (doubling, then bisection to ``tolerance`` of the count).
+    ``weights`` are dense or sparse (the share is of the dense out * in weights)."""
     if not 0 < fraction <= 1:
         raise ValueError(f"fraction={fraction}: expected a share of the weights in (0, 1]")
-    dense = sum(w.numel() for w in weights)
-    nonzero = sum(int((w != 0).sum()) for w in weights)
+    dense = sum(w.shape[0] * w.shape[1] for w in weights)
+    nonzero = sum(int((stored_values(w) != 0).sum()) for w in weights)
     if fraction > nonzero / dense:
         raise ValueError(
             f"fraction={fraction}: the model has only {nonzero / dense:.4f} of its "

@@ -166,6 +166,67 @@ def test_compress_calibrates_a_block_net_whose_forward_fuses_its_layers():
     assert compressed(x).shape == (200, 10)
 
 
+def _dense_twin(model: nn.Module) -> nn.Sequential:
+    """nn.Linear layers holding a path MLP's dense weights (zeros off its pattern)."""
+    layers = []
+    for layer in model.layers:
+        twin = nn.Linear(layer.in_features, layer.out_features)
+        with torch.no_grad():
+            twin.weight.copy_(layer.dense_weight())
+            twin.bias.copy_(layer.bias)
+        layers += [twin, nn.ReLU()]
+    return nn.Sequential(*layers[:-1])
+
+
+@pytest.mark.parametrize("block", [None, 4])
+@pytest.mark.parametrize("calibrate", [False, True])
+def test_compress_reads_the_stored_weights_only_and_matches_the_dense_twin(block, calibrate, monkeypatch):
+    """Sampling an mcnn layer reads its stored entries (a sparse CSR tensor), never its
+    dense weight, and draws exactly what sampling its dense form draws."""
+    torch.manual_seed(0)
+    model = mcnn.PathMLP((30, 22, 5), walk="sobol", num_paths=40, block=block).eval()
+    twin = _dense_twin(model)
+    x = torch.rand(64, 30)
+    calibration = x if calibrate else None
+    want = mcnn.compress(twin, paths=3000, calibration=calibration, seed=4)
+    for cls in (mcnn.PathLinear, BlockPathLinear):
+        if not calibrate:  # (a calibration forward pass of these small layers may use it)
+            monkeypatch.setattr(
+                cls, "dense_weight", lambda self: pytest.fail("compress built a dense weight")
+            )
+    got = mcnn.compress(model, paths=3000, calibration=calibration, seed=4)
+    monkeypatch.undo()
+    for a, b in zip([m for m in want if isinstance(m, QuantizedLinear)], got.layers):
+        assert torch.equal(a.rows, b.rows) and torch.equal(a.cols, b.cols)
+        assert torch.equal(a.levels, b.levels) and torch.equal(a.scale, b.scale)
+    torch.testing.assert_close(got(x), want(x), rtol=1e-5, atol=1e-6)
+
+
+def test_compress_of_a_huge_sparse_layer_runs_in_its_nnz_memory(tmp_path):
+    """A 100000 x 100000 PathLinear (200 k weights; its dense weight is 40 GB) compresses
+    under a 4 GiB address-space limit (the dense path failed to allocate 40 GB)."""
+    script = tmp_path / "huge.py"
+    script.write_text(
+        "import resource\n"
+        "resource.setrlimit(resource.RLIMIT_AS, (4 << 30, 4 << 30))\n"
+        "import torch, mcnn\n"
+        "from mcnn.topology import EdgeSet\n"
+        "n, g = 100_000, torch.Generator().manual_seed(0)\n"
+        "flat = torch.unique(torch.randint(0, n * n, (200_000,), generator=g))\n"
+        "edges = EdgeSet(n, n, flat // n, flat % n, torch.ones(flat.numel(), dtype=torch.int64))\n"
+        "model = torch.nn.Sequential(mcnn.PathLinear(n, n, edges, generator=g))\n"
+        "small = mcnn.compress(model, paths=50_000)\n"
+        "assert 0 < small[0].nnz <= flat.numel(), small[0].nnz\n"
+        "x = torch.zeros(1, n); x[0, :100] = 1\n"
+        "print(small[0].nnz, float(small(x).abs().sum()))\n"
+    )
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+
+
 def test_compress_rejects_calibration_that_skips_layers():
     model = nn.Sequential(nn.Linear(8, 8), nn.ReLU(), nn.Linear(8, 2))
     model.forward = lambda x: model[0](x)  # the last layer never runs
