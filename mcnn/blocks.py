@@ -213,16 +213,12 @@ class BlockPathLinear(SparseLinear):
     def sparse_weight(self) -> torch.Tensor:
         """The stored block entries inside the layer's widths as a CSR tensor, never dense
         (entry (i, j) of block e is W[block_rows[e] B + i, block_cols[e] B + j])."""
-        edges = self.edge_set()
-        b = self.block
-        rows = (self.block_rows.long()[:, None, None] * b + torch.arange(b)[None, :, None]).expand(-1, b, b)
-        cols = (self.block_cols.long()[:, None, None] * b + torch.arange(b)[None, None, :]).expand(-1, b, b)
+        b, r = self.block, torch.arange(self.block)
+        rows = (self.block_rows.long()[:, None, None] * b + r[None, :, None]).expand(-1, b, b)
+        cols = (self.block_cols.long()[:, None, None] * b + r[None, None, :]).expand(-1, b, b)
         keep = (rows < self.out_features) & (cols < self.in_features)
-        coo = torch.sparse_coo_tensor(
-            torch.stack([edges.rows, edges.cols]),
-            self.weight.detach()[keep],
-            (self.out_features, self.in_features),
-        )
+        size = (self.out_features, self.in_features)
+        coo = torch.sparse_coo_tensor(torch.stack([rows[keep], cols[keep]]), self.weight.detach()[keep], size)
         return coo.coalesce().to_sparse_csr()
 
     def edge_set(self) -> EdgeSet:
