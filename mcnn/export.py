@@ -70,7 +70,7 @@ from .layers import dense_weight_of
 from .mlp import MLP
 from .models import LeNet5
 from .onnx_feature_major import feature_major_mlp
-from .onnx_graph import ORT_DOMAIN, GraphBuilder, finish_model, open_session, save_model
+from .onnx_graph import ORT_DOMAIN, GraphBuilder, finish_model, open_session, run_session, save_model
 from .quantize import QuantizedLinear, fc_layers
 
 INPUT_NAME = "images"
@@ -539,8 +539,9 @@ class OnnxClassifier:
                 unfused = meta.get("int8_hidden_activations", "per-sample") != "calibrated"
                 return 1 if meta.get("format") == "int8" and unfused else None
 
+        self.path, self.hint = path, "export one with `mcnn export`"
         self.session, self.metadata = open_session(
-            path, "classifier", "export one with `mcnn export`", threads, optimized_model_path
+            path, "classifier", self.hint, threads, optimized_model_path
         )
         meta = self.metadata
         if meta.get("format") == "int8" and meta.get("int8_weight_bits", "8") == "8" and int8_saturates():
@@ -581,7 +582,9 @@ class OnnxClassifier:
                 f"{self.input_name}: values must lie in [0, 1] (found {float(images.min()):.4g} .. "
                 f"{float(images.max()):.4g}, first bad row {int(rows[0])}); divide 8-bit images by 255"
             )
-        return self.session.run(None, {self.input_name: np.ascontiguousarray(images)})[0]
+        return run_session(
+            self.session, {self.input_name: np.ascontiguousarray(images)}, self.path, self.hint
+        )[0]
 
 
 def integer_kernels(path) -> list[str]:

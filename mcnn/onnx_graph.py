@@ -141,5 +141,22 @@ def open_session(path, kind: str, hint: str, threads=None, optimized_model_path=
         options.intra_op_num_threads = threads
     if optimized_model_path:
         options.optimized_model_filepath = str(optimized_model_path)
-    session = ort.InferenceSession(proto.SerializeToString(), options, providers=["CPUExecutionProvider"])
+    try:
+        session = ort.InferenceSession(proto.SerializeToString(), options, providers=["CPUExecutionProvider"])
+    except Exception as err:  # ORT's Fail / InvalidGraph / ... on a damaged graph that onnx accepts
+        raise ValueError(
+            f"{path}: ONNX Runtime cannot load this model ({type(err).__name__}: {err}); {hint}"
+        ) from None
     return session, metadata
+
+
+def run_session(session, feeds: dict, path, hint: str) -> list:
+    """``session.run(None, feeds)``; a graph that fails on valid inputs (a damaged file
+    whose shapes do not fit: ORT's Fail or RuntimeException) is a ValueError naming it."""
+    try:
+        return session.run(None, feeds)
+    except Exception as err:
+        raise ValueError(
+            f"{path}: the model fails on valid inputs ({type(err).__name__}: {str(err)[:300]}); a damaged "
+            f"file? {hint}"
+        ) from None

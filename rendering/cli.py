@@ -64,7 +64,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="tracer core: numba (compiled; unguided and both guides), torch (the reference; "
         "unguided and q-learning), auto (numba when installed)",
     )
-    r.add_argument("--aovs", action="store_true", help="also write OUT.albedo.exr and OUT.normal.exr")
+    r.add_argument(
+        "--aovs",
+        action="store_true",
+        help="also write OUT.albedo.exr, OUT.normal.exr and OUT.emission.exr (the emission seen "
+        "directly), the inputs of mcnn-render denoise",
+    )
     r.add_argument(
         "--guiding",
         default="none",
@@ -95,8 +100,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument(
         "--out",
         default=None,
-        help="the .exr file; the .png and .json (and with --aovs the albedo and normal) go beside it "
-        "(default: out/SCENE.exr)",
+        help="the .exr file; the .png and .json (and with --aovs the albedo, normal and emission) go "
+        "beside it (default: out/SCENE.exr)",
     )
     r.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     add_distributed_arguments(r)
@@ -106,6 +111,13 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--in", dest="input", required=True, help="noisy radiance .exr")
     d.add_argument("--albedo", required=True, help="albedo AOV .exr (mcnn-render render --aovs)")
     d.add_argument("--normal", required=True, help="normal AOV .exr")
+    d.add_argument(
+        "--emission",
+        default=None,
+        help="emission AOV .exr (OUT.emission.exr of render --aovs): lights seen directly are kept out "
+        "of the filter and added back, so they do not bloom into their neighbours; give it whenever the "
+        "image shows a light",
+    )
     d.add_argument("--out", required=True, help="denoised .exr; a .png preview goes beside it")
     d.add_argument("--threads", type=int, default=None, help="ONNX Runtime intra-op threads")
     d.add_argument(
@@ -412,6 +424,7 @@ def _render(args, world, scene) -> int:
     if args.aovs:
         write_exr(out.with_suffix(".albedo.exr"), result.albedo)
         write_exr(out.with_suffix(".normal.exr"), result.normal)
+        write_exr(out.with_suffix(".emission.exr"), result.emission)
     stats = {**result.stats, "scene": args.scene}
     with atomic_open(out.with_suffix(".json"), "w") as f:
         json.dump(stats, f, indent=2, sort_keys=True)
@@ -533,7 +546,8 @@ def cmd_denoise(args) -> int:
     t0 = time.perf_counter()
     if args.tile < 0:
         raise ValueError(f"--tile {args.tile}: expected a tile side in pixels, or 0 for the whole image")
-    image = denoiser(color, albedo, normal, tile=args.tile or None)
+    emission = None if args.emission is None else read_exr(args.emission, finite=False)
+    image = denoiser(color, albedo, normal, tile=args.tile or None, emission=emission)
     seconds = time.perf_counter() - t0
     write_exr(out, image, alpha)
     write_png(out.with_suffix(".png"), image)

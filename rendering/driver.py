@@ -87,6 +87,7 @@ class RenderResult:
     albedo: torch.Tensor  # (H, W, 3) first-hit reflectance
     normal: torch.Tensor  # (H, W, 3) first-hit shading normal
     stats: dict
+    emission: torch.Tensor | None = None  # (H, W, 3) the emission seen directly (part of image)
 
 
 def render(
@@ -141,7 +142,8 @@ def render(
     pixels = settings.width * settings.height
     albedo = torch.zeros(pixels, 3, dtype=torch.float64)
     normal = torch.zeros(pixels, 3, dtype=torch.float64)
-    run.aovs = (albedo, normal)
+    emission = torch.zeros(pixels, 3, dtype=torch.float64)
+    run.aovs = (albedo, normal, emission)
     run.t0 = time.perf_counter()
     trains = guide is not None and guide.learning
     try:
@@ -157,7 +159,7 @@ def render(
     done = sum(it["passes"] for it in iterations)
     zero, segments = run.counts
     if world.active:
-        for film in (albedo, normal):
+        for film in (albedo, normal, emission):
             world.all_reduce(film)
         zero, segments = (int(v) for v in world.all_reduce(torch.tensor([zero, segments], dtype=torch.int64)))
     seconds = time.perf_counter() - run.t0
@@ -192,7 +194,13 @@ def render(
         ],
         "guiding": None if guide is None else guide.stats(),
     }
-    return RenderResult(image.reshape(shape), (albedo / done).reshape(shape), normal.reshape(shape), stats)
+    return RenderResult(
+        image.reshape(shape),
+        (albedo / done).reshape(shape),
+        normal.reshape(shape),
+        stats,
+        (emission / done).reshape(shape),
+    )
 
 
 @dataclass
@@ -374,6 +382,9 @@ def _rounds(first: int, passes, per_chunk: int, world: World, time_budget: float
         k += 1
 
 
+FILMS = ("L", "L2", "albedo", "normal", "emission")  # what each pass adds up, per pixel
+
+
 def _trace_torch(packed, settings, start, stop, ids, sampler, guide, films) -> tuple[int, int]:
     """Pixels [start, stop) x samples ``ids`` on the torch core (one wavefront), into ``films``."""
     pixel = torch.arange(start, stop).repeat(ids.numel())
@@ -387,7 +398,7 @@ def _trace_torch(packed, settings, start, stop, ids, sampler, guide, films) -> t
             f"non-finite radiance at pixel {bad} (row {bad // settings.width}, "
             f"column {bad % settings.width}), sample {int(sample[~finite][0])}"
         )
-    for film, key in zip(films, ("L", "L2", "albedo", "normal")):
+    for film, key in zip(films, FILMS):
         film.index_add_(0, pixel, out[key])
     return int((out["L"].max(dim=1).values <= 0).sum()), int(out["length"].sum())
 
@@ -407,7 +418,7 @@ def _trace_compiled(compiled, settings, start, stop, ids, films, guide=None) -> 
         raise RuntimeError(
             f"non-finite radiance at pixel {bad} (row {bad // settings.width}, column {bad % settings.width})"
         )
-    for film, key in zip(films, ("L", "L2", "albedo", "normal")):
+    for film, key in zip(films, FILMS):
         film[start:stop] += torch.from_numpy(out[key])
     return int(out["zero"].sum()), int(out["segments"].sum())
 

@@ -320,6 +320,27 @@ def test_bad_checkpoint_and_model_files(tmp_path):
         DenoiserConfig(target="other")
 
 
+def test_a_light_seen_directly_is_kept_out_of_the_filter(small_model, tmp_path):
+    """denoise(c + E, emission=E) = denoise(c) + E: a light's own radiance (the emission
+    AOV) is added back unfiltered, so it neither blooms into its neighbours nor darkens;
+    without the AOV the same light changes pixels far outside it."""
+    color, albedo, normal = _images(32, 40, scale=0.5)
+    light = np.zeros_like(color)
+    light[4:9, 10:20] = [18.4, 14.0, 6.8]
+    path = export_denoiser(small_model, tmp_path / "d.onnx")
+    onnx_denoiser = OnnxDenoiser(path)
+    for denoise in (lambda *a, **k: denoise_torch(small_model, *a, **k), onnx_denoiser):
+        plain = denoise(color, albedo, normal)
+        kept = denoise(color + light, albedo, normal, emission=light)
+        np.testing.assert_allclose(kept, plain + light, rtol=1e-4, atol=1e-4)
+        bloomed = denoise(color + light, albedo, normal)
+        assert np.abs(bloomed - plain)[20:].max() > 1e-3  # rows 11 and more below the light
+    tiled = onnx_denoiser(color + light, albedo, normal, tile=16, emission=light)
+    np.testing.assert_allclose(tiled, kept, rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match=r"emission: shape \(32, 39, 3\), expected the color's"):
+        onnx_denoiser(color, albedo, normal, emission=light[:, :39])
+
+
 def test_shipped_model_and_denoise_cli(tmp_path, capsys):
     from rendering.cli import main
 
@@ -368,6 +389,15 @@ def test_shipped_model_and_denoise_cli(tmp_path, capsys):
     rgb, kept = read_exr(tmp_path / "c3.exr", with_alpha=True)
     np.testing.assert_array_equal(rgb, out)
     np.testing.assert_array_equal(kept, alpha)
+    # --emission: the light seen directly is added back, not filtered
+    light = np.zeros_like(color)
+    light[2:6, 3:9] = 20.0
+    write_exr(tmp_path / "lit.exr", color + light)
+    write_exr(tmp_path / "emission.exr", light)
+    args = ["denoise", "--in", str(tmp_path / "lit.exr"), "--albedo", str(tmp_path / "albedo.exr")]
+    args += ["--normal", str(tmp_path / "normal.exr"), "--emission", str(tmp_path / "emission.exr")]
+    assert main([*args, "--out", str(tmp_path / "c4.exr")]) == 0
+    np.testing.assert_allclose(read_exr(tmp_path / "c4.exr"), out + light, rtol=1e-3, atol=1e-3)
 
 
 def test_train_denoiser_and_bench_denoise_cli(tmp_path, monkeypatch):

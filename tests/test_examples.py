@@ -87,9 +87,11 @@ def test_render_guide_denoise(tmp_path):
         k: float(v.split("PSNR (sRGB) ")[1].split(" dB")[0]) for k, v in scores.items() if k != "reference"
     }
     assert rmse["guided"] < 1.5 * rmse["noisy"]  # a guide of 32 passes: not much worse, unbiased
-    # denoising helps what is seen (sRGB); in linear radiance the light still blooms into its
-    # neighbours (the shipped model's known defect, stated in the README)
-    assert shown["denoised"] > shown["noisy"] + 1
+    # denoising helps, in what is seen (sRGB) and in linear radiance: the light seen directly
+    # is kept out of the filter (the emission AOV), so it does not bloom (0.058 against 0.025
+    # without it)
+    assert shown["denoised"] > shown["noisy"] + 5
+    assert rmse["denoised"] < 0.8 * rmse["noisy"]
 
 
 def test_gpt(tmp_path):

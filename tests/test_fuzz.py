@@ -203,3 +203,110 @@ def test_unloadable_checkpoints_never_advise_running_their_code(tmp_path):
         with pytest.raises(ValueError) as err:
             load(path)
         assert "not a readable" in str(err.value) and "weights_only" not in str(err.value)
+
+
+# -- the rendering client's files: denoiser checkpoints and ONNX models, cached views --
+@pytest.fixture(scope="module")
+def denoiser_files(tmp_path_factory):
+    from rendering.denoise.export import export_denoiser
+    from rendering.denoise.model import Denoiser
+    from rendering.denoise.train import DenoiserConfig
+    from rendering.denoise.train import save_checkpoint as save_denoiser
+
+    folder = tmp_path_factory.mktemp("denoiser")
+    model = Denoiser(widths=(4, 6), density=0.5, seed=0)
+    save_denoiser(model, DenoiserConfig(steps=1, widths=(4, 6)), 1, [0.5], folder / "ck.pt", 0.1)
+    export_denoiser(model, folder / "d.onnx")
+    return (folder / "ck.pt").read_bytes(), (folder / "d.onnx").read_bytes()
+
+
+@FUZZ
+@given(corrupt=corruption())
+def test_corrupt_denoiser_checkpoints(tmp_path, denoiser_files, corrupt):
+    from rendering.denoise.model import denoise_torch
+    from rendering.denoise.train import DenoiserConfig, finished_checkpoint, load_checkpoint
+
+    path = tmp_path / "ck.pt"
+    path.write_bytes(corrupt(denoiser_files[0]))
+    try:
+        finished_checkpoint(path, DenoiserConfig(steps=1, widths=(4, 6)))  # what --resume reads first
+        model = load_checkpoint(path)
+    except ValueError:
+        return
+    image = np.full((4, 4, 3), 0.5, np.float32)
+    out = denoise_torch(model, image, image, image)
+    assert out.shape == (4, 4, 3) and np.isfinite(out).all()
+
+
+@FUZZ
+@given(corrupt=corruption())
+def test_corrupt_denoiser_onnx_files(tmp_path, denoiser_files, corrupt):
+    from rendering.denoise.export import OnnxDenoiser
+
+    path = tmp_path / "d.onnx"
+    path.write_bytes(corrupt(denoiser_files[1]))
+    image = np.full((4, 4, 3), 0.5, np.float32)
+    try:
+        out = OnnxDenoiser(path)(image, image, image)
+    except ValueError:
+        return
+    assert out.shape == (4, 4, 3) and np.isfinite(out).all()
+
+
+@pytest.fixture(scope="module")
+def cached_view(tmp_path_factory):
+    from rendering.denoise.data import DataSpec, load_views
+
+    patch = pytest.MonkeyPatch()
+    patch.setenv("XDG_CACHE_HOME", str(tmp_path_factory.mktemp("cache")))
+    spec = DataSpec(name="fuzz", views=1, size=8, input_spp=(2,), clean_spp=8)
+    (view,) = load_views(spec, progress=False)
+    path = spec.folder() / "view_00000.npz"
+    yield spec, path, path.read_bytes(), view
+    patch.undo()
+
+
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(corrupt=corruption())
+def test_a_damaged_cached_view_is_rendered_again(cached_view, corrupt):
+    """A view cache damaged on disk (a crash mid-copy, a full disk) is noticed, named in a
+    warning and rendered again: the same view as before, never a traceback."""
+    import warnings
+
+    from rendering.denoise.data import load_views
+
+    spec, path, good, view = cached_view
+    damaged = corrupt(good)
+    path.write_bytes(damaged)
+    with warnings.catch_warnings(record=True):
+        warnings.simplefilter("always")
+        (again,) = load_views(spec, progress=False)
+    assert set(again) == set(view)
+    for key in view:
+        if key != "meta":
+            np.testing.assert_array_equal(again[key], view[key])
+
+
+@FUZZ
+@given(corrupt=corruption())
+def test_corrupt_partial_benchmark_results(tmp_path, corrupt):
+    """`mcnn bench paths --resume` reads the partial accuracy_vs_paths.json of an earlier run:
+    damaged, it is a clear error naming the file, never a traceback."""
+    from mcnn.bench.paths import _finished_runs
+    from mcnn.train import TrainConfig
+
+    config = TrainConfig(epochs=1)
+    run = {"walk": "sobol", "paths_per_input": 2, "seed": 0, "test_accuracy": 0.5, "nnz": 8, "density": 1.0}
+    run.update(seconds_per_epoch=0.1, latency_ms_batch1=0.01, latency_ms_batch256=0.1)
+    good = json.dumps(
+        {"dataset": "toy", "sizes": [4, 2], "train_config": config.__dict__, "runs": [run]}
+    ).encode()
+    (tmp_path / "accuracy_vs_paths.json").write_bytes(corrupt(good))
+    try:
+        runs = _finished_runs(tmp_path, "toy", (4, 2), config)
+    except ValueError:
+        return
+    from mcnn.bench.paths import _summarise
+
+    assert isinstance(runs, list) and all(isinstance(r, dict) for r in runs)
+    _summarise(runs)  # what the benchmark does with them

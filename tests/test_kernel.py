@@ -100,6 +100,7 @@ def test_compiled_core_renders_the_torch_image(strategy, sampler):
     torch.testing.assert_close(fast.image, slow.image, atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(fast.albedo, slow.albedo)
     torch.testing.assert_close(fast.normal, slow.normal)
+    torch.testing.assert_close(fast.emission, slow.emission)
     for key in ("zero_contribution_fraction", "mean_path_length"):
         assert fast.stats[key] == pytest.approx(slow.stats[key], abs=2e-3)
 

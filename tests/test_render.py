@@ -270,6 +270,7 @@ def test_exr_png_and_cli(tmp_path, capsys):
     )
     assert read_exr(out).shape == (12, 16, 3)
     assert (tmp_path / "out" / "cornell.albedo.exr").exists() and (tmp_path / "out" / "cornell.png").exists()
+    assert read_exr(tmp_path / "out" / "cornell.emission.exr").shape == (12, 16, 3)
     meta = json.loads((tmp_path / "out" / "cornell.json").read_text())
     for key in (
         "seconds",
@@ -282,6 +283,23 @@ def test_exr_png_and_cli(tmp_path, capsys):
         assert key in meta
     assert main(["render", "--scene", "nowhere", "--out", str(out)]) == 2
     assert "expected one of" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("core", ["numba", "torch"])
+def test_emission_aov_is_the_light_seen_directly(core):
+    """The emission AOV is Le where every camera sample hits the light's front, 0 where none
+    does, the coverage-weighted Le on the light's edge; and it is part of the image (the
+    image is that plus reflected light, so image - emission >= 0)."""
+    scene = builtin_scene("cornell-box")
+    result = render(scene, RenderSettings(width=48, height=48, spp=8, seed=0, core=core))
+    e, image = result.emission.numpy(), result.image.numpy()
+    (le,) = [np.array(m.emission) for m in scene.materials.values() if max(m.emission) > 0]
+    on = np.isclose(e, le, rtol=1e-6, atol=0).all(-1)  # (Le is float32 in the compiled scene)
+    off = (e == 0).all(-1)
+    assert on.sum() >= 4 and off.sum() > 48 * 48 * 0.8
+    edge = ~on & ~off  # partly covered: a multiple of Le / 8
+    np.testing.assert_allclose(e[edge] / le, np.round(e[edge] / le * 8) / 8, atol=1e-6)
+    assert (image - e >= -1e-9).all()
 
 
 def test_sobol_points_match_torch_sobol_engine():

@@ -128,7 +128,24 @@ def _finished_runs(out_dir: Path, dataset: str, sizes, config: TrainConfig) -> l
     path = out_dir / "accuracy_vs_paths.json"
     if not path.is_file():
         return []
-    earlier = json.loads(path.read_text())
+    fix = "delete it to start over, or give another --out"
+    try:
+        earlier = json.loads(path.read_text())
+    except (UnicodeDecodeError, ValueError) as err:
+        raise ValueError(
+            f"--resume: {path} is not readable JSON ({type(err).__name__}; damaged?): {fix}"
+        ) from None
+    runs = earlier.get("runs", []) if isinstance(earlier, dict) else None
+    numbers = {k: (int, float) for k in RUN_NUMBERS}
+    if not isinstance(runs, list) or not all(
+        isinstance(r, dict)
+        and isinstance(r.get("walk"), str)
+        and isinstance(r.get("seed"), int)
+        and (r.get("paths_per_input") is None or isinstance(r.get("paths_per_input"), (int, float)))
+        and all(isinstance(r.get(k), t) and not isinstance(r.get(k), bool) for k, t in numbers.items())
+        for r in runs
+    ):
+        raise ValueError(f"--resume: {path} does not hold a list of benchmark runs (damaged?): {fix}")
     mine = {"dataset": dataset, "sizes": list(sizes), "train_config": config.__dict__}
     for key, value in mine.items():
         if json.loads(json.dumps(earlier.get(key))) != json.loads(json.dumps(value)):
@@ -136,7 +153,18 @@ def _finished_runs(out_dir: Path, dataset: str, sizes, config: TrainConfig) -> l
                 f"--resume: {path} was run with {key}={earlier.get(key)!r}, this run has {value!r}; "
                 "give the same settings or another --out"
             )
-    return list(earlier.get("runs", []))
+    return list(runs)
+
+
+# the numbers every finished run records (what the summary averages)
+RUN_NUMBERS = (
+    "test_accuracy",
+    "nnz",
+    "density",
+    "seconds_per_epoch",
+    "latency_ms_batch1",
+    "latency_ms_batch256",
+)
 
 
 def _write(runs, complete: bool, dataset, sizes, seeds, config, command, out_dir: Path, skipped=()) -> dict:

@@ -23,6 +23,7 @@ import hashlib
 import json
 import random
 import time
+import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -130,15 +131,35 @@ def load_views(spec: DataSpec, progress: bool = True) -> list[dict]:
     views = []
     for i in tqdm(range(spec.views), desc=f"views ({spec.name})", disable=not progress):
         path = folder / f"view_{i:05d}.npz"
-        if not path.is_file():
+        view = _read_view(path) if path.is_file() else None
+        if view is None:
             arrays = generate_view(spec, i)
             with atomic_open(path, "wb") as f:
                 np.savez_compressed(f, **arrays)
-        with np.load(path) as z:
-            view = {k: z[k] for k in z.files}
-        view["meta"] = json.loads(str(view["meta"]))
+            view = _read_view(path)
         views.append(view)
     return views
+
+
+def _read_view(path: Path) -> dict | None:
+    """A cached view, or None (named in a warning) when the file is damaged: the caller
+    renders it again. A view holds float arrays of one (H, W, 3) shape and its JSON meta."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            view = {k: z[k] for k in z.files}
+        view["meta"] = json.loads(str(view["meta"]))
+        images = [a for k, a in view.items() if k != "meta"]
+        shapes = {a.shape for a in images}
+        if not isinstance(view["meta"], dict) or len(shapes) != 1 or len(next(iter(shapes))) != 3:
+            raise ValueError("arrays of different shapes, or no meta")
+        if not all(a.dtype.kind == "f" and np.isfinite(a).all() for a in images):
+            raise ValueError("non-float or non-finite pixels")
+    except Exception as err:  # zipfile, zlib, numpy and json each raise their own types
+        warnings.warn(
+            f"{path}: a damaged cached view ({type(err).__name__}); rendering it again", stacklevel=3
+        )
+        return None
+    return view
 
 
 def generation_cost(views: list[dict], spec: DataSpec) -> dict:

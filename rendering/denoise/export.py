@@ -17,7 +17,7 @@ import onnx
 from torch import nn
 
 from mcnn.layers import dense_weight_of
-from mcnn.onnx_graph import GraphBuilder, finish_model, open_session, save_model
+from mcnn.onnx_graph import GraphBuilder, finish_model, open_session, run_session, save_model
 from mcnn.quantize import QuantizedLinear
 
 from .model import (
@@ -31,6 +31,7 @@ from .model import (
     check_images,
     default_model_path,
     sanitize,
+    split_emission,
 )
 
 
@@ -215,22 +216,25 @@ class OnnxDenoiser:
     """ONNX Runtime session over an exported denoiser; (H, W, 3) arrays in and out."""
 
     def __init__(self, path=None, threads: int | None = None):
-        hint = "train one with `mcnn-render train-denoiser`, or omit --model for the shipped one"
-        path = Path(path) if path else default_model_path()
-        self.session, self.metadata = open_session(path, "denoiser", hint, threads)
+        self.hint = "train one with `mcnn-render train-denoiser`, or omit --model for the shipped one"
+        self.path = Path(path) if path else default_model_path()
+        self.session, self.metadata = open_session(self.path, "denoiser", self.hint, threads)
         self.stride = int(self.metadata["stride"])
 
-    def __call__(self, color, albedo, normal, tile: int | None = DEFAULT_TILE) -> np.ndarray:
+    def __call__(self, color, albedo, normal, tile: int | None = DEFAULT_TILE, emission=None) -> np.ndarray:
         """The denoised (H, W, 3) image. Images larger than ``tile`` x ``tile`` are denoised
         in tiles of that size, each read with a margin of ``HALO`` pixels on every side
         and cropped back, so memory stays that of one tile for any image size; tile
         origins are multiples of the stride, so the pooling grid is the whole image's
         (tiled and whole-image outputs agree to float rounding, tested). ``tile=None``:
-        the whole image at once."""
+        the whole image at once. ``emission``: the render's directly seen emission (the
+        ``emission`` AOV), filtered out and added back (``split_emission``: lights do not
+        bloom); give it whenever the image shows a light."""
         arrays = [sanitize(a, name) for name, a in zip(INPUTS, check_images(color, albedo, normal))]
+        arrays[0], emitted = split_emission(arrays[0], emission)
         h, w = arrays[0].shape[:2]
         if tile is None or (h <= tile and w <= tile):
-            return self._run(arrays)
+            return self._run(arrays) + emitted
         if tile < self.stride or tile % self.stride:
             raise ValueError(f"tile={tile}: expected a positive multiple of the model's stride {self.stride}")
         halo = -(-HALO // self.stride) * self.stride
@@ -242,7 +246,7 @@ class OnnxDenoiser:
                 part = self._run([a[ya:yb, xa:xb] for a in arrays])
                 y1, x1 = min(y0 + tile, h), min(x0 + tile, w)
                 out[y0:y1, x0:x1] = part[y0 - ya : y1 - ya, x0 - xa : x1 - xa]
-        return out
+        return out + emitted
 
     def _run(self, arrays) -> np.ndarray:
         """One session call on sanitized (h, w, 3) arrays, padded to the stride and cropped."""
@@ -254,5 +258,5 @@ class OnnxDenoiser:
                 mode = "reflect" if ph < h and pw < w else "edge"
                 a = np.pad(a, ((0, ph), (0, pw), (0, 0)), mode=mode)
             feeds[name] = np.ascontiguousarray(a.transpose(2, 0, 1)[None])
-        out = self.session.run(None, feeds)[0]
+        out = run_session(self.session, feeds, self.path, self.hint)[0]
         return out[0, :, :h, :w].transpose(1, 2, 0)

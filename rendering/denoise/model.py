@@ -380,16 +380,41 @@ def check_images(color, albedo, normal) -> tuple[np.ndarray, np.ndarray, np.ndar
     return tuple(arrays)
 
 
+def split_emission(color: np.ndarray, emission) -> tuple[np.ndarray, np.ndarray]:
+    """(color without the emission seen directly, that emission), both (H, W, 3) float32.
+
+    A light seen directly is exact in every sample (no noise to remove) and hundreds of
+    times brighter than what it lights: filtered with its neighbours, its radiance
+    blooms into them and its own pixels darken (the shipped model made the Cornell box's
+    linear RMSE 2.3x worse so, 0.0248 -> 0.0581 at 512x512, 16 spp, the light's 1538
+    pixels 0.125 -> 0.736). So the denoiser filters color - emission (the
+    ``emission`` AOV of ``mcnn-render render --aovs``) and adds the emission back
+    unfiltered, as production renderers keep emission passes out of their denoisers.
+    ``emission=None``: zero (the image is filtered whole)."""
+    if emission is None:
+        return color, np.zeros_like(color)
+    e = emission.detach().cpu().numpy() if isinstance(emission, torch.Tensor) else np.asarray(emission)
+    if e.shape != color.shape:
+        raise ValueError(
+            f"emission: shape {e.shape}, expected the color's {color.shape}: the emission AOV of the same "
+            "render (mcnn-render render --aovs writes OUT.emission.exr)"
+        )
+    e = sanitize(repair_nonfinite(e.astype(np.float32, copy=False), "emission"), "color")
+    return np.maximum(color - e, 0.0), e
+
+
 @torch.no_grad()
-def denoise_torch(model: Denoiser, color, albedo, normal) -> np.ndarray:
-    """Denoise (H, W, 3) images with the torch model (the reference for ONNX parity)."""
+def denoise_torch(model: Denoiser, color, albedo, normal, emission=None) -> np.ndarray:
+    """Denoise (H, W, 3) images with the torch model (the reference for ONNX parity);
+    ``emission``: the directly seen emission, kept out of the filter (``split_emission``)."""
     model.eval()
+    color, albedo, normal = check_images(color, albedo, normal)
+    color, emitted = split_emission(sanitize(color, "color"), emission)
     c, a, n = (
-        torch.from_numpy(np.ascontiguousarray(x)).permute(2, 0, 1)[None]
-        for x in check_images(color, albedo, normal)
+        torch.from_numpy(np.ascontiguousarray(x)).permute(2, 0, 1)[None] for x in (color, albedo, normal)
     )
     feat, (h, w) = pad_to_stride(features(c, a, n), model.stride)
-    return model.radiance(feat)[0, :, :h, :w].permute(1, 2, 0).numpy()
+    return model.radiance(feat)[0, :, :h, :w].permute(1, 2, 0).numpy() + emitted
 
 
 def sample_weights(

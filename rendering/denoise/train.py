@@ -218,26 +218,45 @@ def finished_checkpoint(path, config: DenoiserConfig) -> dict | None:
     path = Path(path)
     if not path.is_file():
         return None
-    ck = load_torch_file(path, "denoiser checkpoint")
+    ck = _denoiser_checkpoint(path)
     train = {**asdict(config), "widths": list(config.widths)}
-    saved = {**ck.get("train", {}), "widths": list(ck.get("train", {}).get("widths", []))}
-    if saved != train or ck.get("step") != config.steps or "seconds" not in ck:
+    saved_train = ck.get("train") if isinstance(ck.get("train"), dict) else {}
+    saved = {**saved_train, "widths": list(saved_train.get("widths") or [])}
+    if saved != train or ck.get("step") != config.steps or "seconds" not in ck or "losses" not in ck:
         return None
     return {"losses": ck["losses"], "seconds": ck["seconds"], "steps": ck["step"]}
+
+
+def _denoiser_checkpoint(path: Path) -> dict:
+    hint = "train one with `mcnn-render train-denoiser`"
+    ck = load_torch_file(path, "denoiser checkpoint", hint)
+    if not isinstance(ck, dict) or ck.get("kind") != "mcnn-denoiser":
+        raise ValueError(f"{path}: not an mcnn denoiser checkpoint ({hint})")
+    return ck
 
 
 def load_checkpoint(path) -> Denoiser:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such denoiser checkpoint")
-    ck = load_torch_file(path, "denoiser checkpoint", "train one with `mcnn-render train-denoiser`")
-    if not isinstance(ck, dict) or ck.get("kind") != "mcnn-denoiser":
+    ck = _denoiser_checkpoint(path)
+    try:
+        model = Denoiser(**{"scales": 1, "guided": False, **ck["model"]})  # older checkpoints: one, none
+        state = {
+            k.replace("head.", "heads.0.", 1) if k.startswith("head.") else k: v
+            for k, v in ck["state"].items()
+        }
+        model.load_state_dict(state)
+    except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as err:
         raise ValueError(
-            f"{path}: not an mcnn denoiser checkpoint (train one with `mcnn-render train-denoiser`)"
-        )
-    model = Denoiser(**{"scales": 1, "guided": False, **ck["model"]})  # older checkpoints: one, none
-    state = {
-        k.replace("head.", "heads.0.", 1) if k.startswith("head.") else k: v for k, v in ck["state"].items()
-    }
-    model.load_state_dict(state)
+            f"{path}: a damaged denoiser checkpoint ({type(err).__name__}: {str(err)[:200]}); train one "
+            "with `mcnn-render train-denoiser`"
+        ) from None
+    bad = [
+        name
+        for name, p in model.state_dict().items()
+        if p.is_floating_point() and not torch.isfinite(p).all()
+    ]
+    if bad:
+        raise ValueError(f"{path}: non-finite values in {bad[0]} (a damaged denoiser checkpoint)")
     return model

@@ -77,6 +77,7 @@ def trace(packed_scene, settings, pixel: torch.Tensor, sample: torch.Tensor, sam
     length = torch.zeros(n, dtype=torch.int64)
     albedo = torch.zeros(n, 3, dtype=torch.float64)
     normal = torch.zeros(n, 3, dtype=torch.float64)
+    emission = torch.zeros(n, 3, dtype=torch.float64)  # the emission seen directly
     pending_cell = torch.full((n,), -1, dtype=torch.int64)  # guide entry the last segment updates
     pending_patch = torch.zeros(n, dtype=torch.int64)
     g_weight = torch.ones(n, dtype=torch.float64)  # product of the guide's cos / (pi p_mix)
@@ -113,7 +114,7 @@ def trace(packed_scene, settings, pixel: torch.Tensor, sample: torch.Tensor, sam
             w = pdf_bsdf[idx] ** 2 / (pdf_bsdf[idx] ** 2 + p_light**2)
         L[idx] += beta[idx] * le * w[:, None]
         if depth == 0:
-            albedo[idx], normal[idx] = rho, ns
+            albedo[idx], normal[idx], emission[idx] = rho, ns, le
         if guide is not None:
             cell = guide.cells(p, ns)
             if depth > 0:  # Q learns what NEE does not find: reflected light, or all of it for "bsdf"
@@ -179,7 +180,7 @@ def trace(packed_scene, settings, pixel: torch.Tensor, sample: torch.Tensor, sam
         idx, b, wo, pdf, origin = idx[keep], b[keep], wo[keep], pdf[keep], origin[keep]
         beta[idx], o[idx], d[idx], pdf_bsdf[idx] = b, origin, wo, pdf
         active[idx] = True
-    return {"L": L, "length": length, "albedo": albedo, "normal": normal}
+    return {"L": L, "length": length, "albedo": albedo, "normal": normal, "emission": emission}
 
 
 def _sample_guided(guide, cell, ns, u, pixel, sample, seed, depth):

@@ -66,12 +66,12 @@ def _make_path_loop(guide_kind: int):
     @njit(cache=True, parallel=True, error_model="numpy")
     def render_pixels(pixels, samples, view, scene, settings, guide, out, records):
         """Trace every sample of ``samples`` at every pixel of ``pixels``; add each path's
-        radiance, first-hit albedo and normal into row i of the outputs (pixel pixels[i]).
+        radiance, first-hit albedo, normal and emission into row i of the outputs (pixel pixels[i]).
 
         view: (camera (13,), width, height); scene: ``CompiledScene``'s (shapes, bvh,
         materials, lights); settings: (max_depth, rr_depth, strategy, sampler, seed, eps,
         tables); guide: (learning, the Q-guide's tables, the SD-tree's tables);
-        out: (L, L2, albedo, normal, zero, segments); records: (key, cell, patch, target, sd).
+        out: (L, L2, albedo, normal, zero, segments, emission); records: (key, cell, patch, target, sd).
 
         A guide samples directions from beta p_guide + (1 - beta) cos / pi (``QGuide.tables``,
         ``SDTreeGuide.tables``) and that pdf is used in the estimator and both MIS weights,
@@ -93,7 +93,7 @@ def _make_path_loop(guide_kind: int):
             q_tables
         )
         s_child, s_axis, s_dtree, s_box, d_child, d_energy, d_start, d_beta, sd_product, sd_direct = sd_tables
-        out_L, out_L2, out_albedo, out_normal, out_zero, out_segments = out
+        out_L, out_L2, out_albedo, out_normal, out_zero, out_segments, out_emission = out
         rec_key, rec_cell, rec_patch, rec_target, rec_sd = records
         n_emitters = emitters.shape[0]
         n_cells = g_irradiance.shape[0]
@@ -179,6 +179,10 @@ def _make_path_loop(guide_kind: int):
                                 b0 * emission[mat, 0] + b1 * emission[mat, 1] + b2 * emission[mat, 2]
                             )
                     if depth == 0:
+                        if cos_in > 0:  # the emission seen directly (the denoiser keeps it apart)
+                            out_emission[i, 0] += emission[mat, 0]
+                            out_emission[i, 1] += emission[mat, 1]
+                            out_emission[i, 2] += emission[mat, 2]
                         out_albedo[i, 0] += r0
                         out_albedo[i, 1] += r1
                         out_albedo[i, 2] += r2
@@ -453,11 +457,11 @@ def trace_pixels(
     compiled, settings, pixels: np.ndarray, samples: np.ndarray, guide: dict | None = None
 ) -> dict:
     """Sums over ``samples`` of every path at each of ``pixels`` of a ``CompiledScene``: L,
-    albedo, normal (P, 3) float64, L2 (the squared mean-of-RGB radiance), zero-contribution
-    paths and segments (P,) int64. ``guide``: a guide's ``tables()`` (``QGuide``,
-    ``SDTreeGuide``); while it learns, ``records`` holds the kernel's records for the
-    guide's ``record``: (keys, their slots or -1, patches, targets) of a Q-guide, (trees, (N, 6) u, v, L,
-    cos, pdf, tree pdf) of an SD-tree."""
+    albedo, normal, emission (the emission seen directly) (P, 3) float64, L2 (the squared
+    mean-of-RGB radiance), zero-contribution paths and segments (P,) int64. ``guide``: a
+    guide's ``tables()`` (``QGuide``, ``SDTreeGuide``); while it learns, ``records`` holds
+    the kernel's records for the guide's ``record``: (keys, their slots or -1, patches,
+    targets) of a Q-guide, (trees, (N, 6) u, v, L, cos, pdf, tree pdf) of an SD-tree."""
     n = pixels.shape[0]
     kind = GUIDE_NONE if guide is None else int(guide["kind"])
     learning = kind != GUIDE_NONE and bool(guide["learning"])
@@ -469,6 +473,7 @@ def trace_pixels(
         "L2": np.zeros(n),
         "albedo": np.zeros((n, 3)),
         "normal": np.zeros((n, 3)),
+        "emission": np.zeros((n, 3)),
         "zero": np.zeros(n, dtype=np.int64),
         "segments": np.zeros(n, dtype=np.int64),
     }
@@ -496,7 +501,7 @@ def trace_pixels(
         guide["sd"] if kind == GUIDE_SD_TREE else NO_SD_TABLES,
     )
     scene = (compiled.shapes, compiled.bvh, compiled.materials, compiled.lights)
-    outs = (out["L"], out["L2"], out["albedo"], out["normal"], out["zero"], out["segments"])
+    outs = tuple(out[k] for k in ("L", "L2", "albedo", "normal", "zero", "segments", "emission"))
     t0 = time.perf_counter()
     with numba.parallel_chunksize(PIXELS_PER_CHUNK):
         numba_cache.call(
