@@ -431,7 +431,7 @@ def sample_weights(
     for index, module in enumerate(m for m in out.modules() if isinstance(m, Pointwise)):
         if isinstance(module.layer, EdgeLinear):
             layer = module.layer
-            weight = layer.dense_weight().detach()
+            weight = layer.sparse_weight()  # the stored weights only
             n = samples_per_neuron or layer.in_features
             budget = torch.full((weight.shape[0],), int(n), dtype=torch.int64)
             sampled = sample_layer(weight, budget, sampler, seed, index)
