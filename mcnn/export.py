@@ -82,9 +82,14 @@ INT8_ACTIVATIONS = ("auto", "static", "calibrated", "per-sample", "per-tensor")
 # over this many dense weights (measured crossover, see resolve_format)
 BLOCK_MIN_SPEEDUP = 10.0
 BLOCK_MIN_WEIGHTS = 1 << 20
+# ``auto`` keeps int8 only where it agrees with torch's argmax on at least this share of
+# the calibration images (measured at export time in ONNX Runtime); else it exports fp32
+AUTO_INT8_MIN_AGREEMENT = 0.999
 AUTO_RULE = (
     "int8 for sampled or dense-compute models; block when the block form saves >= "
-    f"{BLOCK_MIN_SPEEDUP:g}x the dense multiply-adds over >= {BLOCK_MIN_WEIGHTS} weights"
+    f"{BLOCK_MIN_SPEEDUP:g}x the dense multiply-adds over >= {BLOCK_MIN_WEIGHTS} weights; "
+    f"block (block nets) or fp32 where int8 agrees with torch's argmax on < "
+    f"{100 * AUTO_INT8_MIN_AGREEMENT:g} % of the calibration images"
 )
 
 
@@ -381,7 +386,63 @@ def build_onnx(
     images in [0, 1] that fix the int8 hidden layers' activation ranges
     (``activation_ranges``; needed by ``int8_activations="calibrated"``, used by ``auto``).
     ``int8_weight_bits``: 8, or 7 for CPUs whose integer kernels saturate 8-bit weights
-    (``"auto"``: 7 when this CPU is one of them, ``resolve_weight_bits``)."""
+    (``"auto"``: 7 when this CPU is one of them, ``resolve_weight_bits``).
+
+    ``fmt="auto"`` with calibration images: when the rule picks int8, the int8 model is
+    run in ONNX Runtime on the calibration images and kept only if its argmax agrees with
+    torch's on at least ``AUTO_INT8_MIN_AGREEMENT`` of them; else the export takes an exact
+    form, ``block`` for a block net and ``fp32`` otherwise (a block net's int8 agreed on
+    99.81 % of the Fashion-MNIST test set). The metadata records the measured
+    ``auto_int8_agreement``."""
+    proto = _build_onnx(model, fmt, sparse_compute, metadata, int8_activations, calibration, int8_weight_bits)
+    if fmt != "auto" or calibration is None or _meta(proto)["format"] != "int8":
+        return proto
+    agreement = f"{int8_agreement(model, proto, calibration):.6f}"
+    if float(agreement) >= AUTO_INT8_MIN_AGREEMENT:
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = "auto_int8_agreement", agreement
+        return proto
+    # an exact form instead: a block net's own (faster than dense fp32: 0.38 against 0.50 ms,
+    # batch 64, examples/export_onnx.py --small on the AVX2 machine), else fp32
+    exact = "block" if any(isinstance(l, BlockPathLinear) for l in _fc_layers(model)) else "fp32"
+    fallback = {"auto_int8_agreement": agreement, "requested_format": "auto", **(metadata or {})}
+    return _build_onnx(model, exact, sparse_compute, fallback, "auto", None, "auto")
+
+
+def _meta(proto: onnx.ModelProto) -> dict:
+    return {p.key: p.value for p in proto.metadata_props}
+
+
+def int8_agreement(model: nn.Module, proto: onnx.ModelProto, images) -> float:
+    """Share of ``images`` on which the model ``proto`` (run in ONNX Runtime) and ``model``
+    (torch) pick the same class."""
+    import onnxruntime as ort
+
+    x = np.ascontiguousarray(
+        np.asarray(images.detach().cpu() if torch.is_tensor(images) else images, np.float32)
+    )
+    options = ort.SessionOptions()
+    options.log_severity_level = 3
+    session = ort.InferenceSession(proto.SerializeToString(), options, providers=["CPUExecutionProvider"])
+    got = session.run(None, {INPUT_NAME: x})[0].argmax(1)
+    was_training = model.training
+    try:
+        with torch.no_grad():
+            want = model.eval()(torch.from_numpy(x)).argmax(1).numpy()
+    finally:
+        model.train(was_training)
+    return float((got == want).mean())
+
+
+def _build_onnx(
+    model: nn.Module,
+    fmt: str,
+    sparse_compute: str,
+    metadata: dict | None,
+    int8_activations: str,
+    calibration,
+    int8_weight_bits,
+) -> onnx.ModelProto:
     requested, fmt = fmt, resolve_format(model, fmt)
     weight_bits = resolve_weight_bits(int8_weight_bits)
     _check_finite(model)
@@ -435,9 +496,9 @@ def build_onnx(
         "output_name": OUTPUT_NAME,
         "nnz": str(sum(int((dense_weight_of(l) != 0).sum()) for l in layers)),
     }
-    if requested == "auto":
-        meta["auto_rule"] = AUTO_RULE
     meta["requested_format"] = requested
+    if requested == "auto" or (metadata or {}).get("requested_format") == "auto":
+        meta["auto_rule"] = AUTO_RULE
     if fmt == "sparse":
         meta["sparse_compute"] = sparse_compute
     if fmt == "block":

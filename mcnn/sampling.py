@@ -159,7 +159,7 @@ def _stored_counts(
     seed: int,
     layer: int,
     chunk_size: int,
-) -> torch.Tensor:
+) -> tuple[torch.Tensor, torch.Tensor]:
     """((nnz,) int64 counts of N_j = budget[j] draws per row over the stored ``values``,
     (out,) float64 row L1 norms)."""
     out = crow.numel() - 1

@@ -159,6 +159,33 @@ def test_auto_format_follows_the_measured_rule(models, tmp_path):
     assert meta["format"] == "int8" and meta["requested_format"] == "auto" and "auto_rule" in meta
 
 
+@pytest.mark.parametrize("name", ["block", "sobol"])
+def test_auto_keeps_int8_only_where_it_agrees_with_torch_on_the_calibration_images(
+    models, digits, tmp_path, name
+):
+    """Issue 32 item 4: `auto` measures int8's argmax agreement with torch on the calibration
+    images in ORT at export time, records it, and exports fp32 where it is below 99.9 %."""
+    import mcnn.export as export
+
+    images = digits[0].images[:500].numpy()
+    path = export_onnx(models[name], tmp_path / "auto.onnx", "auto", calibration=images)
+    session = OnnxClassifier(path)
+    measured = float(session.metadata["auto_int8_agreement"])
+    want = torch_logits(models[name], images).argmax(1)
+    int8 = OnnxClassifier(export_onnx(models[name], tmp_path / "int8.onnx", "int8", calibration=images))
+    assert measured == pytest.approx(float((int8(images).argmax(1) == want).mean()), abs=1e-6)
+    exact = "block" if name == "block" else "fp32"
+    assert session.metadata["format"] == ("int8" if measured >= 0.999 else exact)
+    # where int8 disagrees more, auto takes an exact form (and says why in the metadata)
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(export, "int8_agreement", lambda *args: 0.995)
+        fallback = OnnxClassifier(export_onnx(models[name], tmp_path / "fb.onnx", "auto", calibration=images))
+    meta = fallback.metadata
+    assert meta["format"] == exact and meta["requested_format"] == "auto"
+    assert meta["auto_int8_agreement"] == "0.995000" and "auto_rule" in meta
+    np.testing.assert_allclose(fallback(images), torch_logits(models[name], images), rtol=1e-4, atol=1e-4)
+
+
 def test_lenet5_exports(tmp_path):
     net = LeNet5(PathMLP((400, 120, 84, 10), walk="sobol", paths_per_input=2), input_mean=0.3, input_std=0.4)
     x = np.random.default_rng(0).random((5, 784), dtype=np.float32)
