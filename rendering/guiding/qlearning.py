@@ -246,10 +246,16 @@ class QGuide:
             q = (self.visits * self.Q + v0 * cell_mean) / (self.visits + v0)
         q = q * self.cos_integral if self.product else q
         total = q.sum(dim=1, keepdim=True)
-        self.P = torch.where(total > 0, q / torch.where(total > 0, total, 1.0), 1.0 / self.n)
-        cdf = torch.cumsum(self.P, dim=1)
+        probs = torch.where(total > 0, q / torch.where(total > 0, total, 1.0), 1.0 / self.n)
+        # one float32 table of each cell's cumulative probabilities (the compiled core's: 512
+        # bytes a cell of 128 patches, a quarter of a float64 CDF and P, so more cells stay in
+        # cache); P is that table's own differences, so sampling and pdf agree exactly
+        cdf = torch.cumsum(probs, dim=1)
         cdf[:, -1] = 1.0
-        self.cdf_flat = (cdf + torch.arange(self.Q.shape[0], dtype=torch.float64)[:, None]).flatten()
+        self.cdf32 = cdf.float().contiguous()
+        exact = self.cdf32.double()
+        self.P = torch.diff(exact, dim=1, prepend=torch.zeros(exact.shape[0], 1, dtype=torch.float64))
+        self.cdf_flat = (exact + torch.arange(self.Q.shape[0], dtype=torch.float64)[:, None]).flatten()
         self.irradiance = self.Q @ self.cos_integral  # (cells,) sum_k Q_k C_k
 
     def _set_cells(self, keys: torch.Tensor, slots: torch.Tensor) -> None:
@@ -338,7 +344,8 @@ class QGuide:
         """The numpy tables the compiled core (``rendering.tracer.pathtracer_numba``) samples
         from: views, valid until the next ``update`` (the kernel reads them and never writes;
         the records of a call are applied after it returns). ``q``: (keys, slots, the slot
-        grid and its box, flat CDF, P, each cell's sum_k Q_k C_k, rows, cols, cell size, beta)."""
+        grid and its box, the float32 cumulative table (cells x n, each row ending at 1), each
+        cell's sum_k Q_k C_k, rows, cols, cell size, beta)."""
         return {
             "kind": self.kind,
             "learning": self.learning,
@@ -347,8 +354,7 @@ class QGuide:
                 self.slots.numpy(),
                 self.slot_grid,
                 self.slot_grid_box,
-                self.cdf_flat.numpy(),
-                self.P.reshape(-1).numpy(),
+                self.cdf32.reshape(-1).numpy(),
                 self.irradiance.numpy(),
                 int(self.rows),
                 int(self.cols),
@@ -439,8 +445,7 @@ class QGuide:
             "patches_per_cell": self.n,
             "bytes": int(
                 self.Q.numel() * 8 * 2
-                + self.P.numel() * 8
-                + self.cdf_flat.numel() * 8
+                + self.cdf32.numel() * 4
                 + self.keys.numel() * 16
                 + self.irradiance.numel() * 8
             ),

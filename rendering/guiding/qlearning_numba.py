@@ -100,42 +100,49 @@ def patch_of(x, y, z, rows, cols):
 
 
 @njit(**JIT)
-def patch_pdf(P, n_cells, n, cell, patch):
-    """QGuide.pdf_of_patch: solid-angle pdf n P_k / (2 pi); uniform 1 / (2 pi) in a cell the
-    guide does not hold (cell -1) or when it holds none."""
+def patch_pdf(cdf, n_cells, n, cell, patch):
+    """QGuide.pdf_of_patch: solid-angle pdf n P_k / (2 pi), P_k the difference of the cell's
+    float32 cumulative table at k (so exactly the probability ``sample_patch_direction``
+    draws k with); uniform 1 / (2 pi) in a cell the guide does not hold (cell -1) or when it
+    holds none."""
     if n_cells == 0:
         return 1 / (2 * PI)
-    p = P[cell * n + patch] if cell >= 0 else 1.0 / n
+    if cell < 0:
+        return 1 / (2 * PI)
+    at = cell * n + patch
+    p = np.float64(cdf[at]) - (np.float64(cdf[at - 1]) if patch > 0 else 0.0)
     return p * n / (2 * PI)
 
 
 @njit(**JIT)
 def sample_patch_direction(cdf, n_cells, n, rows, cols, cell, u0, u1, u2):
-    """QGuide.sample_local: patch k from the flat cumulative table (cell c on (c, c + 1]), or
-    uniform in an unknown cell, then the point (u1, u2) inside it: (x, y, z, k)."""
+    """QGuide.sample_local: patch k from the cell's row of the float32 cumulative table (the
+    first entry above u0, compared as QGuide does: cell + cdf against cell + u0 in float64),
+    or uniform in an unknown cell, then the point (u1, u2) inside it: (x, y, z, k)."""
     k = min(int(math.floor(u0 * n)), n - 1)
-    if n_cells > 0 and cell >= 0:  # searchsorted(cdf, cell + u0, side="right") within the cell's row
-        target, lo, hi = cell + u0, cell * n, cell * n + n - 1
-        while lo < hi:
-            mid = (lo + hi) >> 1
-            if cdf[mid] <= target:
-                lo = mid + 1
-            else:
-                hi = mid
-        k = lo - cell * n
+    if n_cells > 0 and cell >= 0:  # searchsorted(cdf_flat, cell + u0, side="right") in the row:
+        # the number of entries <= the target (the last one, 1, never is), counted by halving
+        # steps whose only branch is a select, so no step is mispredicted
+        target, base, first, size = cell + u0, cell * n, cell * n, n
+        while size > 1:
+            half = size >> 1
+            base = base + half if cell + np.float64(cdf[base + half - 1]) <= target else base
+            size -= half
+        k = base - first + (1 if cell + np.float64(cdf[base]) <= target else 0)
+        k = min(k, n - 1)
     row, col = k // cols, k % cols
     x, y, z = square_to_hemisphere((col + u1) / cols, (row + u2) / rows)
     return x, y, z, k
 
 
 @njit(**JIT)
-def direction_pdf(P, n_cells, rows, cols, cell, x, y, z):
+def direction_pdf(cdf, n_cells, rows, cols, cell, x, y, z):
     """QGuide.pdf of a local direction with z > 0."""
-    return patch_pdf(P, n_cells, rows * cols, cell, patch_of(x, y, z, rows, cols))
+    return patch_pdf(cdf, n_cells, rows * cols, cell, patch_of(x, y, z, rows, cols))
 
 
 @njit(**JIT)
-def mixture_direction(cdf, P, n_cells, rows, cols, beta, cell, u0, u1, u_inside):
+def mixture_direction(cdf, n_cells, rows, cols, beta, cell, u0, u1, u_inside):
     """wavefront._sample_guided: a local direction from beta p_guide + (1 - beta) cos / pi
     (u0 < beta picks the guide, rescaled; else cosine sampling), its patch and the mixed
     pdf: (x, y, z, patch, pdf)."""
@@ -149,4 +156,4 @@ def mixture_direction(cdf, P, n_cells, rows, cols, beta, cell, u0, u1, u_inside)
         r, phi = math.sqrt(u0c), 2 * PI * u1
         x, y, z = r * math.cos(phi), r * math.sin(phi), math.sqrt(max(1 - u0c, 0.0))
         patch = patch_of(x, y, z, rows, cols)
-    return x, y, z, patch, beta * patch_pdf(P, n_cells, n, cell, patch) + (1 - beta) * z / PI
+    return x, y, z, patch, beta * patch_pdf(cdf, n_cells, n, cell, patch) + (1 - beta) * z / PI

@@ -89,7 +89,7 @@ def _make_path_loop(guide_kind: int):
         emitters, emitter_cdf, quad_p0, quad_u, quad_v, emitter_area = lights
         max_depth, rr_depth, strategy, sampler, seed, eps, tables = settings
         learning, q_tables, sd_tables = guide
-        g_keys, g_slots, g_grid, g_grid_box, g_cdf, g_P, g_irradiance, g_rows, g_cols, g_cell_size, g_beta = (
+        g_keys, g_slots, g_grid, g_grid_box, g_cdf, g_irradiance, g_rows, g_cols, g_cell_size, g_beta = (
             q_tables
         )
         s_child, s_axis, s_dtree, s_box, d_child, d_energy, d_start, d_beta, sd_product, sd_direct = sd_tables
@@ -246,7 +246,7 @@ def _make_path_loop(guide_kind: int):
                                     p_b = cos_x / math.pi
                                     if guide_kind == GUIDE_Q_LEARNING:
                                         p_g = qk.direction_pdf(
-                                            g_P,
+                                            g_cdf,
                                             n_cells,
                                             g_rows,
                                             g_cols,
@@ -271,7 +271,7 @@ def _make_path_loop(guide_kind: int):
                     if guide_kind == GUIDE_Q_LEARNING:  # pathtracer._sample_guided
                         h = path_hash(key_path, SALT_GUIDE_PATCH, depth)
                         cx, cy, z, patch, pdf = qk.mixture_direction(
-                            g_cdf, g_P, n_cells, g_rows, g_cols, g_beta, cell, u0, u1, h * INV_2_32
+                            g_cdf, n_cells, g_rows, g_cols, g_beta, cell, u0, u1, h * INV_2_32
                         )
                         weight = z / math.pi / max(pdf, 1e-300)
                         b0, b1, b2 = b0 * r0 * weight, b1 * r1 * weight, b2 * r2 * weight
@@ -397,8 +397,7 @@ NO_Q_TABLES = (
     np.zeros(0, dtype=np.int64),
     np.zeros(0, dtype=np.int32),
     np.zeros(6, dtype=np.int64),
-    np.zeros(0),
-    np.zeros(0),
+    np.zeros(0, dtype=np.float32),
     np.zeros(0),
     1,
     1,
