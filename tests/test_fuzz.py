@@ -7,6 +7,7 @@ a few dozen examples each so the suite stays short.
 """
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -310,3 +311,72 @@ def test_corrupt_partial_benchmark_results(tmp_path, corrupt):
 
     assert isinstance(runs, list) and all(isinstance(r, dict) for r in runs)
     _summarise(runs)  # what the benchmark does with them
+
+
+# -- the new arguments: random values for the render and denoise options ---------------
+ARGUMENT_VALUES = st.one_of(
+    st.integers(-3, 40).map(str),
+    st.sampled_from(["0", "-1", "1e9", "inf", "-inf", "nan", "abc", "", "1.5", "0x10", "1e-300"]),
+    st.text(alphabet="0123456789.-e", min_size=1, max_size=6),
+)
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(
+    option=st.sampled_from(
+        ["--spp", "--width", "--height", "--max-depth", "--rr-depth", "--seed", "--time-budget", "--sampler"]
+    ),
+    value=ARGUMENT_VALUES,
+)
+def test_random_render_arguments_end_in_a_render_or_a_clear_error(tmp_path, capsys, option, value):
+    """Any value of a render option either renders (exit 0) or is refused with exit 2 and a
+    message naming the option, never a traceback, and a refused run writes nothing."""
+    from rendering.cli import main
+
+    out = tmp_path / "r.exr"
+    out.unlink(missing_ok=True)  # (tmp_path is shared by the examples)
+    argv = ["render", "--scene", "door", "--width", "4", "--height", "4", "--spp", "1", "--no-progress"]
+    argv += ["--max-depth", "2", "--out", str(out), "--overwrite", option, value]
+    try:
+        number = float(value)
+    except ValueError:
+        number = None
+    limit = 2.0 if option == "--time-budget" else 16  # valid and merely long: not this test's business
+    if number is not None and option != "--seed" and math.isfinite(number) and number > limit:
+        return
+    try:
+        code = main(argv)
+    except SystemExit as stop:  # argparse's own refusals
+        code = stop.code
+    err = capsys.readouterr().err
+    assert code in (0, 2), err
+    assert "Traceback" not in err
+    if code == 2:
+        assert option.lstrip("-").split("-")[0] in err or "argument" in err, err
+        assert not out.exists()
+    else:
+        assert out.is_file()
+
+
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(tile=ARGUMENT_VALUES, threads=st.sampled_from(["1", "0", "-2", "x", "64"]))
+def test_random_denoise_arguments_end_in_an_image_or_a_clear_error(tmp_path, capsys, tile, threads):
+    """`mcnn-render denoise --tile / --threads` with random values (and an emission AOV):
+    exit 0 with a finite image, or exit 2 naming the problem; never a traceback."""
+    from rendering.cli import main
+
+    rng = np.random.default_rng(0)
+    for name in ("c", "a", "n", "e"):
+        write_exr(tmp_path / f"{name}.exr", rng.random((8, 8, 3), dtype=np.float32))
+    out = tmp_path / "d.exr"
+    argv = ["denoise", "--in", str(tmp_path / "c.exr"), "--albedo", str(tmp_path / "a.exr")]
+    argv += ["--normal", str(tmp_path / "n.exr"), "--emission", str(tmp_path / "e.exr")]
+    argv += ["--out", str(out), "--tile", tile, "--threads", threads]
+    try:
+        code = main(argv)
+    except SystemExit as stop:
+        code = stop.code
+    err = capsys.readouterr().err
+    assert code in (0, 2) and "Traceback" not in err, err
+    if code == 0:
+        assert np.isfinite(read_exr(out)).all()
