@@ -180,13 +180,19 @@ def _stored_counts(
     return counts, norms
 
 
-def _check_budget(budget, out: int, chunk_size: int) -> torch.Tensor:
+def _draw(weight, budget, sampler, seed, layer, chunk_size):
+    """The checked weight's CSR parts and the draws over them: (crow, cols or None,
+    values, counts (nnz,), row norms (out,))."""
+    check_weight(weight)
+    out = weight.shape[0]
     budget = torch.as_tensor(budget, dtype=torch.int64).flatten()
     if budget.shape != (out,) or (budget < 0).any():
         raise ValueError(f"budget: expected {out} non-negative sample counts, got {tuple(budget.shape)}")
     if chunk_size < 1:
         raise ValueError(f"chunk_size={chunk_size}: need at least 1")
-    return budget
+    crow, cols, values = _stored(weight)
+    counts, norms = _stored_counts(values, crow, budget, sampler, seed, layer, chunk_size)
+    return crow, cols, values, counts, norms
 
 
 def sample_counts(
@@ -200,10 +206,7 @@ def sample_counts(
     """Counts m_ji of N_j = budget[j] weight-proportional draws per row, in the weight's
     layout: (out, in) int64 for a dense weight, a sparse CSR tensor on the stored
     entries for a sparse one (the same counts as its dense form's)."""
-    check_weight(weight)
-    budget = _check_budget(budget, weight.shape[0], chunk_size)
-    crow, cols, values = _stored(weight)
-    counts, _ = _stored_counts(values, crow, budget, sampler, seed, layer, chunk_size)
+    crow, cols, _, counts, _ = _draw(weight, budget, sampler, seed, layer, chunk_size)
     if cols is None:
         return counts.view(weight.shape)
     return torch.sparse_csr_tensor(crow, cols, counts, tuple(weight.shape), check_invariants=False)
@@ -255,11 +258,8 @@ def sample_layer(
 ) -> SampledLayer:
     """Sample one (out, in) weight, dense or sparse (COO / CSR: only its stored entries
     are read, so the cost is O(nnz + draws), never O(out * in))."""
-    check_weight(weight)
     out, n_in = weight.shape
-    budget = _check_budget(budget, out, chunk_size)
-    crow, cols, values = _stored(weight)
-    counts, norms = _stored_counts(values, crow, budget, sampler, seed, layer, chunk_size)
+    crow, cols, values, counts, norms = _draw(weight, budget, sampler, seed, layer, chunk_size)
     kept = torch.nonzero(counts).flatten()
     row = torch.searchsorted(crow, kept, right=True) - 1
     used = torch.zeros(out, dtype=torch.int64).index_add_(0, row, counts[kept])  # = budget but zero rows
