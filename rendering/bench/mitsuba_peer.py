@@ -66,8 +66,9 @@ def scene_dict(
     """Mitsuba's description of one of our scenes (``rendering.scene.description.Scene``):
     each quad a ``rectangle`` whose ``to_world`` has columns u / 2, v / 2, the unit
     normal and the centre (so Mitsuba's normal, the inverse transpose's image of +z, is
-    ours), spheres, two-sided diffuse BSDFs (ours reflect on both sides; Mitsuba's
-    diffuse alone is black from behind), one-sided area emitters, the pinhole camera
+    ours), spheres, two-sided BSDFs (ours reflect on both sides; Mitsuba's
+    diffuse alone is black from behind): ``diffuse``, or ``roughconductor`` with
+    ``material="none"`` (a Fresnel factor of 1, as ours) and GGX, one-sided area emitters, the pinhole camera
     (``look_at``, vertical field of view), a box pixel filter (ours averages the samples
     of a pixel) and ``max_depth`` in our convention (+1 for Mitsuba's). ``rr_depth``: in
     our convention too (bounces before the roulette; Mitsuba's default, None, is 5 of
@@ -82,8 +83,19 @@ def scene_dict(
 
     def material(name):
         m = scene.materials[name]
-        diffuse = {"type": "diffuse", "reflectance": {"type": "rgb", "value": list(m.reflectance)}}
-        shape = {"bsdf": {"type": "twosided", "bsdf": diffuse}}  # ours reflect on both sides
+        reflectance = {"type": "rgb", "value": list(m.reflectance)}
+        if m.bsdf == "roughconductor":  # Fresnel factor 1 ("none"), GGX, visible normals
+            bsdf = {
+                "type": "roughconductor",
+                "material": "none",
+                "distribution": "ggx",
+                "alpha": float(m.alpha),
+                "sample_visible": True,
+                "specular_reflectance": reflectance,
+            }
+        else:
+            bsdf = {"type": "diffuse", "reflectance": reflectance}
+        shape = {"bsdf": {"type": "twosided", "bsdf": bsdf}}  # ours reflect on both sides
         if m.emits:
             shape["emitter"] = {"type": "area", "radiance": {"type": "rgb", "value": list(m.emission)}}
         return shape

@@ -102,10 +102,11 @@ def sampler_comparison(
         entry = {"equal_time_rmse": at}
         peers_here = [n for n in names if n.startswith("mitsuba")]
         if peers_here:
-            # (a renderer without two positive errors has no line: None, left out of the best)
+            # (a renderer without two positive errors has no line: None, left out of the best;
+            # an error of 0, below the reference's noise, cannot be divided by: left out too)
             best = {
                 str(b): min(
-                    (n for n in peers_here if at[n][str(b)] is not None),
+                    (n for n in peers_here if at[n][str(b)] is not None and at[n][str(b)] > 0),
                     key=lambda n: at[n][str(b)],
                     default=None,
                 )

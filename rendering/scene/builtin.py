@@ -21,6 +21,8 @@
   wall (x = 1) has a door 0.3 wide and 1.4 high, opened onto a closed side room
   (x in [1, 2]) that holds the light on its ceiling near its far wall; light reaches
   the main room only through the door.
+* ``door-glossy``: the ``door`` scene whose floor is a rough conductor (GGX, alpha 0.2,
+  reflectance 0.9): light through the door reaches the walls by a glossy reflection.
 * ``boxes``: the Cornell box's room and light with its two boxes replaced by a 10 x 10
   grid of white boxes on the floor (half-width 0.07, heights 0.05-0.32 by a fixed
   pattern): 606 quads, the scene that shows the BVH (time per sample against the
@@ -173,6 +175,16 @@ def _door(name: str = "door", door_z: float = 0.15, light_scale: float = 4.0) ->
     return d
 
 
+def _door_glossy() -> dict:
+    """The door scene whose floor is rough metal (a GGX conductor, alpha 0.2): the light
+    that falls through the door onto the floor is reflected in a glossy lobe towards the
+    walls, a path NEE cannot find from them (the light hides in the side room)."""
+    d = _door("door-glossy")
+    d["materials"]["metal"] = {"reflectance": [0.9, 0.9, 0.9], "bsdf": "roughconductor", "alpha": 0.2}
+    d["shapes"][0] = dict(d["shapes"][0], material="metal")  # the floor
+    return d
+
+
 def _window() -> dict:
     """The Cornell box without its ceiling light, lit only through a small window in its
     left wall (y in [0.2, 0.6], z in [-0.2, 0.2]) by a large emitter outside: a 2 x 2
@@ -247,6 +259,7 @@ BUILTIN = {
     # the door ajar: a gap of 0.05 instead of 0.3, the light 6x brighter (about the same flux)
     "door-ajar": lambda: _door("door-ajar", door_z=0.025, light_scale=24.0),
     "window": _window,
+    "door-glossy": _door_glossy,
 }
 
 

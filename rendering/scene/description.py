@@ -1,5 +1,6 @@
-"""Scenes as plain data: analytic quads, boxes and spheres, Lambertian materials,
-one-sided area emitters and a pinhole camera; only what a scene needs.
+"""Scenes as plain data: analytic quads, boxes and spheres, Lambertian and rough
+conductor (GGX) materials, one-sided area emitters and a pinhole camera; only what a
+scene needs.
 
 Conventions follow Mitsuba 3: a ``rectangle`` is the square [-1, 1]^2 in the xy-plane
 (normal +z) mapped by a row-major 4x4 ``to_world``; a ``cube`` is [-1, 1]^3 mapped the
@@ -57,17 +58,47 @@ def _matrix(value, what: str) -> torch.Tensor:
 FLOAT32_MAX = 3.4028234663852886e38
 
 
+BSDFS = ("diffuse", "roughconductor")
+ALPHA_RANGE = (1e-2, 1.0)  # GGX roughness a rough conductor accepts (below 0.01: a mirror)
+
+
 @dataclass(frozen=True)
 class Material:
-    """Lambertian reflectance rho in [0, 1]^3 and emitted radiance Le >= 0 (front side)."""
+    """Reflectance rho in [0, 1]^3, emitted radiance Le >= 0 (front side) and the BSDF:
+    ``diffuse`` (Lambertian, rho / pi) or ``roughconductor`` (GGX with roughness
+    ``alpha``, Fresnel factor 1, scaled by rho: ``rendering.tracer.microfacet``); both
+    reflect on both sides of a surface."""
 
     name: str
     reflectance: tuple[float, float, float]
     emission: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    bsdf: str = "diffuse"
+    alpha: float = 0.0
 
     def __post_init__(self):
         rho = _vec3(self.reflectance, f"material {self.name!r} reflectance")
         le = _vec3(self.emission, f"material {self.name!r} emission")
+        if self.bsdf not in BSDFS:
+            raise SceneError(
+                f"material {self.name!r}: bsdf {self.bsdf!r}: expected one of {', '.join(BSDFS)}"
+            )
+        lo, hi = ALPHA_RANGE
+        if self.bsdf == "roughconductor":
+            if (
+                isinstance(self.alpha, bool)
+                or not isinstance(self.alpha, (int, float))
+                or not lo <= self.alpha <= hi
+            ):
+                raise SceneError(
+                    f"material {self.name!r}: alpha {self.alpha!r}: a roughconductor needs a GGX "
+                    f"roughness in [{lo}, {hi}] (0.1: polished metal, 0.3: brushed)"
+                )
+            object.__setattr__(self, "alpha", float(self.alpha))
+        elif self.alpha != 0.0:
+            raise SceneError(
+                f"material {self.name!r}: alpha {self.alpha!r} is a roughconductor's roughness; "
+                'add "bsdf": "roughconductor" or remove alpha'
+            )
         if any(not 0.0 <= r <= 1.0 for r in rho):
             raise SceneError(f"material {self.name!r}: reflectance {rho} must lie in [0, 1]")
         if any(not 0 <= e <= FLOAT32_MAX for e in le):
@@ -272,7 +303,7 @@ SHAPE_KEYS = {
     "sphere": {"center", "radius", "material"},
 }
 SCENE_KEYS = {"name", "materials", "shapes", "camera"}
-MATERIAL_KEYS = {"reflectance", "emission"}
+MATERIAL_KEYS = {"reflectance", "emission", "bsdf", "alpha"}
 CAMERA_KEYS = {"origin", "target", "up", "vfov_degrees"}
 
 

@@ -30,7 +30,8 @@ class CompiledScene:
     camera: np.ndarray  # (13,) origin, forward, right, up (3 each), tan(vfov / 2)
     shapes: tuple  # quads (12, Q) p0 n u* v* (a column per quad), n_quads, spheres (S, 4) centre radius
     bvh: tuple  # lo (M, 3), hi (M, 3), second, start, count (M,), order (Q + S,): scene.bvh.BVH
-    materials: tuple  # quad normals (Q, 3), material per primitive (Q + S,), reflectance, emission (K, 3)
+    materials: tuple  # quad normals (Q, 3), material per primitive (Q + S,), reflectance, emission
+    # (K, 3), GGX roughness alpha (K,) (0: diffuse)
     lights: tuple  # emitter quads (E,), their area CDF (E,), quad p0 / u / v (Q, 3), emitting area
     scale: float  # half the scene's largest side: ray offsets are 1e-4 of it
 
@@ -84,6 +85,7 @@ def _tensors(scene) -> dict:
         "sphere_material": torch.tensor([mat[s.material] for s in scene.spheres], dtype=torch.int64),
         "reflectance": rows([scene.materials[n].reflectance for n in names], 3),
         "emission": rows([scene.materials[n].emission for n in names], 3),
+        "alpha": rows([scene.materials[n].alpha for n in names], 1).flatten(),  # 0: diffuse
         "emitters": torch.tensor(emitters, dtype=torch.int64),
         "scale": scene.extent(),
         "origin_offset": center,
@@ -119,6 +121,7 @@ def _compiled(scene, t: dict) -> CompiledScene:
             array(material, np.int64),
             array(t["reflectance"].numpy()),
             array(t["emission"].numpy()),
+            array(t["alpha"].numpy()),
         ),
         lights=(
             array(em, np.int64),

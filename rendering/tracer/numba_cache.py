@@ -26,6 +26,7 @@ COMPILED_MODULES = (
     _HERE / "sampler_numba.py",
     _HERE / "sampler.py",  # the Sobol' tables
     _HERE / "directions_numba.py",
+    _HERE / "microfacet_numba.py",
     _HERE.parent / "guiding" / "options.py",  # the guide kinds
     _HERE.parent / "guiding" / "qlearning_numba.py",
     _HERE.parent / "guiding" / "sdtree_numba.py",

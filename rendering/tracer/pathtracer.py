@@ -39,6 +39,7 @@ from .directions import (
     to_world,
 )
 from .intersect import intersect, occluded
+from .microfacet import conductor_eval, conductor_sample
 
 
 def camera_rays(camera, settings, pixel: torch.Tensor, u: torch.Tensor, offset=None):
@@ -67,6 +68,7 @@ def trace(packed_scene, settings, pixel: torch.Tensor, sample: torch.Tensor, sam
     packed = packed_scene.tensors
     eps = 1e-4 * packed["scale"]
     rho_of, le_of = packed["reflectance"].double(), packed["emission"].double()
+    alpha_of = packed["alpha"].double()
     has_lights = packed["emitters"].numel() > 0
     u = sampler.get(pixel, sample, 0, 2)
     o, d = camera_rays(packed_scene.scene.camera, settings, pixel, u, packed["origin_offset"])
@@ -103,6 +105,8 @@ def trace(packed_scene, settings, pixel: torch.Tensor, sample: torch.Tensor, sam
         ns = torch.where((cos_in > 0)[:, None], ng, -ng)  # shading normal on the ray's side
         p = o[idx] + t[:, None] * di
         rho = rho_of[mat]
+        alpha = alpha_of[mat]
+        glossy = alpha > 0  # a rough conductor: sampled by its lobe, never by the guide
         # -- emission on the front side of an emitter, seen through the last direction
         le = le_of[mat] * (cos_in > 0)[:, None]
         if depth == 0 or settings.strategy == "bsdf":
@@ -125,6 +129,8 @@ def trace(packed_scene, settings, pixel: torch.Tensor, sample: torch.Tensor, sam
             break
         u = sampler.get(pixel[idx], sample[idx], depth + 1, 4)
         origin = p + eps * ns
+        tan, bit = orthonormal_basis(ns)
+        wi = -torch.stack([(di * tan).sum(1), (di * bit).sum(1), -cos_in.abs()], 1)  # local, towards x's past
         direct = torch.zeros(idx.numel(), dtype=torch.float64)  # (rho / pi) E_direct, mean of RGB
         # -- next-event estimation
         if settings.strategy != "bsdf" and has_lights:
@@ -136,15 +142,16 @@ def trace(packed_scene, settings, pixel: torch.Tensor, sample: torch.Tensor, sam
             wl = to / dist[:, None]
             cos_x = (wl * ns).sum(1)
             cos_y = -(wl * ny).sum(1)
-            if guide is not None:
-                tan, bit = orthonormal_basis(ns)
             ok = (cos_x > 0) & (cos_y > 0)
             if ok.any():
                 k = torch.nonzero(ok).flatten()
                 blocked = occluded(packed, origin[k], wl[k], dist[k], eps)
                 k = k[~blocked]
-                geometry = cos_x[k] * cos_y[k] / dist[k] ** 2
-                reflected = rho[k] / math.pi * le_of[lmat[k]] * (geometry / p_area)[:, None]
+                local = torch.stack([(wl[k] * tan[k]).sum(1), (wl[k] * bit[k]).sum(1), cos_x[k]], 1)
+                f_cos, p_glossy = conductor_eval(wi[k], local, alpha[k].clamp(min=1e-2))
+                f_cos = torch.where(glossy[k], f_cos, cos_x[k] / math.pi)  # f cos_x / rho
+                geometry = f_cos * cos_y[k] / dist[k] ** 2
+                reflected = rho[k] * le_of[lmat[k]] * (geometry / p_area)[:, None]
                 contrib = beta[idx[k]] * reflected
                 if guide is not None:
                     direct[k] = reflected.mean(1)
@@ -152,8 +159,8 @@ def trace(packed_scene, settings, pixel: torch.Tensor, sample: torch.Tensor, sam
                     p_light = emitter_pdf(packed, dist[k], cos_y[k])
                     p_b = cos_x[k] / math.pi
                     if guide is not None:
-                        local = torch.stack([(wl[k] * tan[k]).sum(1), (wl[k] * bit[k]).sum(1), cos_x[k]], 1)
                         p_b = guide.beta * guide.pdf(cell[k], local) + (1 - guide.beta) * p_b
+                    p_b = torch.where(glossy[k], p_glossy, p_b)
                     contrib = contrib * (p_light**2 / (p_light**2 + p_b**2))[:, None]
                 L[idx[k]] += contrib
         # -- the next direction: cosine sampling, or the guide mixture
@@ -163,13 +170,17 @@ def trace(packed_scene, settings, pixel: torch.Tensor, sample: torch.Tensor, sam
         else:
             wo, pdf, patch = _sample_guided(guide, cell, ns, u, pixel[idx], sample[idx], settings.seed, depth)
             cos_o = (wo * ns).sum(1)
-            weight = cos_o / math.pi / pdf.clamp(min=1e-300)
+            weight = torch.where(glossy, 1.0, cos_o / math.pi / pdf.clamp(min=1e-300))
             b = beta[idx] * rho * weight[:, None]
             g_weight[idx] *= weight
-            pending_cell[idx], pending_patch[idx] = cell, patch
+            pending_cell[idx], pending_patch[idx] = torch.where(glossy, -1, cell), patch
             if depth > 0:  # after this vertex's pdfs are taken, so both MIS weights see one Q
                 seg_target[alive] += direct
                 guide.update(seg_cell, seg_patch, seg_target)
+        if glossy.any():  # the conductor's visible normals, weight f cos / p = rho G1(wo)
+            wo_g, pdf_g, weight_g = conductor_sample(wi[glossy], alpha[glossy], u[glossy, 0], u[glossy, 1])
+            wo[glossy], pdf[glossy] = to_world(wo_g, ns[glossy]), pdf_g
+            b[glossy] = beta[idx[glossy]] * rho[glossy] * weight_g[:, None]
         keep = pdf > 0
         if depth + 1 >= settings.rr_depth:  # from the unguided throughput: the guide's weights divided out
             gw = g_weight[idx]

@@ -35,6 +35,7 @@ from ..guiding import qlearning_numba as qk
 from ..guiding import sdtree_numba as sk
 from ..guiding.options import GUIDE_NONE, GUIDE_Q_LEARNING, GUIDE_SD_TREE
 from ..salts import SALT_GUIDE_PATCH, SALT_ROULETTE
+from . import microfacet_numba as mk
 from . import numba_cache
 from .directions_numba import cosine_local, local_to_world, orthonormal_basis
 from .intersect_numba import intersect, occluded
@@ -85,7 +86,7 @@ def _make_path_loop(guide_kind: int):
         path's mean-of-RGB radiance (the variance of an iteration)."""
         camera, width, height = view
         (quads, n_quads, spheres), bvh, materials, lights = scene
-        quad_normal, prim_material, reflectance, emission = materials
+        quad_normal, prim_material, reflectance, emission, alpha_of = materials
         emitters, emitter_cdf, quad_p0, quad_u, quad_v, emitter_area = lights
         max_depth, rr_depth, strategy, sampler, seed, eps, tables = settings
         learning, q_tables, sd_tables = guide
@@ -160,6 +161,7 @@ def _make_path_loop(guide_kind: int):
                         nx, ny, nz = -nx, -ny, -nz
                     mat = prim_material[prim]
                     r0, r1, r2 = reflectance[mat, 0], reflectance[mat, 1], reflectance[mat, 2]
+                    alpha = alpha_of[mat]  # > 0: a rough conductor (sampled by its lobe, unguided)
                     # -- emission, MIS-weighted against NEE (power heuristic)
                     if cos_in > 0:
                         if depth == 0 or strategy == STRATEGY_BSDF:
@@ -206,13 +208,15 @@ def _make_path_loop(guide_kind: int):
                         ]
                         root = d_start[tree]
                         has_data = sk.tree_energy(d_energy, root) > 0
-                        g_share = d_beta[tree] if has_data else 0.0
+                        g_share = d_beta[tree] if has_data and alpha == 0 else 0.0
                         v_tree[depth] = tree
                     if depth == max_depth:  # y's NEE is not traced: no target for the last segment
                         break
                     u0, u1, u2, u3 = pixel_dimension_set(sampler, key_pixel, sample, depth + 1, 4, tables)
                     qx, qy, qz = px + eps * nx, py + eps * ny, pz + eps * nz  # the origin off the surface
                     t0, t1, t2, s0, s1, s2 = orthonormal_basis(nx, ny, nz)
+                    # wi, towards the previous vertex, in the local frame (t, s, n)
+                    ix, iy, iz = -(dx * t0 + dy * t1 + dz * t2), -(dx * s0 + dy * s1 + dz * s2), abs(cos_in)
                     # -- next-event estimation: a point on the emitters, chosen by area
                     if strategy != STRATEGY_BSDF and n_emitters > 0:
                         pick = 0  # the emitter whose interval of the area CDF holds u2 (searchsorted, right)
@@ -233,7 +237,13 @@ def _make_path_loop(guide_kind: int):
                                 qx, qy, qz, wx, wy, wz, dist - eps, bvh, quads, n_quads, spheres, stack
                             )
                             if not blocked:
-                                g = cos_x * cos_y / (dist * dist) * emitter_area / math.pi
+                                if alpha > 0:  # f cos_x / rho: D G1(wi) G1(wl) / (4 cos_i)
+                                    lx, ly = wx * t0 + wy * t1 + wz * t2, wx * s0 + wy * s1 + wz * s2
+                                    p_b = mk.conductor_pdf(ix, iy, iz, lx, ly, cos_x, alpha)
+                                    f_cos = p_b * mk.smith_g1(lx, ly, cos_x, alpha)
+                                else:
+                                    p_b, f_cos = cos_x / math.pi, cos_x / math.pi
+                                g = f_cos * cos_y / (dist * dist) * emitter_area
                                 lm = prim_material[q]
                                 if guide_kind == GUIDE_Q_LEARNING:  # (rho / pi) E_direct, mean of RGB
                                     target += (
@@ -243,8 +253,7 @@ def _make_path_loop(guide_kind: int):
                                     )
                                 if strategy == STRATEGY_MIS:
                                     p_light = dist * dist / (max(abs(cos_y), 1e-12) * emitter_area)
-                                    p_b = cos_x / math.pi
-                                    if guide_kind == GUIDE_Q_LEARNING:
+                                    if guide_kind == GUIDE_Q_LEARNING and alpha == 0:
                                         p_g = qk.direction_pdf(
                                             g_cdf,
                                             n_cells,
@@ -267,8 +276,13 @@ def _make_path_loop(guide_kind: int):
                         rec_key[path, depth - 1], rec_patch[path, depth - 1] = pending_key, pending_patch
                         rec_cell[path, depth - 1] = pending_cell
                         rec_target[path, depth - 1] = target  # arrived here: its target is known
-                    # -- the next direction: cosine-weighted about n, or the guide mixture
-                    if guide_kind == GUIDE_Q_LEARNING:  # pathtracer._sample_guided
+                    # -- the next direction: the conductor's lobe, cosine about n, or the guide mixture
+                    if alpha > 0:  # visible normals; no guide (a Q record of this segment is dropped)
+                        cx, cy, z, pdf, weight = mk.conductor_sample(ix, iy, iz, alpha, u0, u1)
+                        b0, b1, b2 = b0 * r0 * weight, b1 * r1 * weight, b2 * r2 * weight
+                        pending_key, pending_cell, pending_patch = -1, -1, 0
+                        dx, dy, dz = local_to_world(cx, cy, z, t0, t1, t2, s0, s1, s2, nx, ny, nz)
+                    elif guide_kind == GUIDE_Q_LEARNING:  # pathtracer._sample_guided
                         h = path_hash(key_path, SALT_GUIDE_PATCH, depth)
                         cx, cy, z, patch, pdf = qk.mixture_direction(
                             g_cdf, n_cells, g_rows, g_cols, g_beta, cell, u0, u1, h * INV_2_32
