@@ -75,9 +75,10 @@ def build_parser() -> argparse.ArgumentParser:
         default="none",
         choices=("none", *GUIDES),
         help="path guiding, trained in iterations of 1, 2, 4, ... passes, the last (at least half "
-        "the passes or time) frozen: q-learning (Dahm & Keller, rendering/guiding/qlearning.py) or "
+        "the passes or time) frozen: q-learning (Dahm & Keller, rendering/guiding/qlearning.py), "
         "sd-tree (Mueller et al.'s practical path guiding, rendering/guiding/sdtree.py; compiled core "
-        "only); each guide's options are the --guide-* flags that name it",
+        "only) or neural (an mcnn path net over the Q-guide's cells, rendering/guiding/neural.py); "
+        "each guide's options are the --guide-* flags that name it",
     )
     _guide_arguments(r)
     r.add_argument(
@@ -192,7 +193,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--scenes",
         default=None,
         help="comma-separated (default: door-ajar,window,uplight,"
-        "cornell-box,door; with --spp: cornell-box,uplight,door,occluded)",
+        "cornell-box,door,door-glossy; with --spp: cornell-box,uplight,door,occluded)",
     )
     g.add_argument("--methods", default=",".join(GUIDES), help="guides to compare with unguided tracing")
     g.add_argument(

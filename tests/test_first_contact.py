@@ -97,7 +97,7 @@ def test_nothing_a_guided_render_calls_compiles_after_its_clock_starts(tmp_path)
         "assert not new, f'compiled inside the render: {new}'\n"
         "print(len(before), 'dispatchers, none compiled inside the render')\n"
     )
-    for method in ("sd-tree", "q-learning"):
+    for method in ("sd-tree", "q-learning", "neural"):
         done = subprocess.run(
             [sys.executable, str(script), method], capture_output=True, text=True, timeout=600, cwd=tmp_path
         )

@@ -204,8 +204,8 @@ def test_guiding_benchmark_and_cli(tmp_path, monkeypatch, capsys):
     )
     assert rc == 0
     result = json.loads((tmp_path / "guiding.json").read_text())
-    assert result["methods"] == ["mis", "q-learning", "sd-tree"]
-    for method in ("q-learning", "sd-tree"):
+    assert result["methods"] == ["mis", "q-learning", "sd-tree", "neural"]
+    for method in ("q-learning", "sd-tree", "neural"):
         summary = result["summary"]["cornell-box"][method]
         assert set(summary["equal_spp_rmse_ratio"]) == {"4", "8"}
         assert all(math.isfinite(v) and v > 0 for v in summary["equal_time_rmse_ratio"].values())

@@ -30,8 +30,13 @@ def _interp_rmse_at(seconds: float, curve: list[dict]) -> float:
     return float(math.exp(e[i] + (e[i + 1] - e[i]) * (x - t[i]) / (t[i + 1] - t[i])))
 
 
-LABELS = {"mis": "unguided (BSDF+NEE, MIS)", "q-learning": "Q-learning guide", "sd-tree": "SD-tree guide"}
-COLORS = {"mis": "C2", "q-learning": "C3", "sd-tree": "C0"}
+LABELS = {
+    "mis": "unguided (BSDF+NEE, MIS)",
+    "q-learning": "Q-learning guide",
+    "sd-tree": "SD-tree guide",
+    "neural": "neural guide",
+}
+COLORS = {"mis": "C2", "q-learning": "C3", "sd-tree": "C0", "neural": "C1"}
 
 
 def guiding_benchmark(

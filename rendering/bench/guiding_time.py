@@ -33,9 +33,14 @@ from ..guiding import guide_options as guide_options_of
 from ..image import read_exr, srgb, write_exr
 from ..scene.builtin import builtin_scene
 
-SCENES = ("door-ajar", "window", "uplight", "cornell-box", "door")
-LABELS = {"none": "unguided", "q-learning": "Q-learning guide", "sd-tree": "SD-tree guide"}
-COLORS = {"none": "C2", "q-learning": "C3", "sd-tree": "C0"}
+SCENES = ("door-ajar", "window", "uplight", "cornell-box", "door", "door-glossy")
+LABELS = {
+    "none": "unguided",
+    "q-learning": "Q-learning guide",
+    "sd-tree": "SD-tree guide",
+    "neural": "neural guide",
+}
+COLORS = {"none": "C2", "q-learning": "C3", "sd-tree": "C0", "neural": "C1"}
 
 
 def reference_halves(

@@ -9,10 +9,12 @@ estimator and both MIS weights, so an image is unbiased given the guide it sampl
 Unguided tracing is the path loop without tables, which is the same as an SD-tree without
 data: its leaves have beta = 0 (tested bit for bit).
 
-Two guides: ``q-learning`` (``qlearning.QGuide``, Dahm & Keller 2017: Q-values on
-hemispheres of a hash grid, learned online from bootstrapped targets) and ``sd-tree``
+Three guides: ``q-learning`` (``qlearning.QGuide``, Dahm & Keller 2017: Q-values on
+hemispheres of a hash grid, learned online from bootstrapped targets), ``sd-tree``
 (``sdtree.SDTreeGuide``, Mueller et al. 2017: a spatial binary tree of directional
-quadtrees rebuilt after each iteration from Monte Carlo radiance). Each reads its own
+quadtrees rebuilt after each iteration from Monte Carlo radiance) and ``neural``
+(``neural.NeuralGuide``: the Q-guide's records, and an mcnn path net that learns each
+cell's distribution from them, baked into the Q-guide's tables after each iteration). Each reads its own
 options dataclass with its own defaults (``options.QLearningOptions``,
 ``options.SDTreeOptions``); the command line's ``--guide-*`` flags are made from their fields.
 """
@@ -22,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Protocol
 
+from .neural import NeuralGuide
 from .options import GUIDE_OPTIONS, GUIDES
 from .qlearning import QGuide
 from .sdtree import SDTreeGuide
@@ -83,4 +86,6 @@ def make_guide(method: str, scene, options=None) -> Guide:
     """A fresh guide for ``scene``: ``method`` one of GUIDES; ``options`` its options
     dataclass or a dict of its fields (``guide_options``)."""
     opts = guide_options(method, options)
-    return {"q-learning": QGuide, "sd-tree": SDTreeGuide}[method].from_options(scene, opts)
+    return {"q-learning": QGuide, "sd-tree": SDTreeGuide, "neural": NeuralGuide}[method].from_options(
+        scene, opts
+    )

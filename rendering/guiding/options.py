@@ -72,5 +72,39 @@ class SDTreeOptions:
     )
 
 
-GUIDE_OPTIONS = {"q-learning": QLearningOptions, "sd-tree": SDTreeOptions}
+@dataclass(frozen=True)
+class NeuralOptions:
+    """``neural``'s options (``neural.NeuralGuide``): the Q-learning guide's records and
+    cells, and an mcnn path net that learns each cell's distribution from them."""
+
+    beta: float = field(
+        default=0.5, metadata={"help": "share of directions the guide draws (the rest: cosine sampling)"}
+    )
+    cell_size: float | None = field(
+        default=None, metadata={"help": "hash-grid cell edge, scene units (None: the scene's extent / 8)"}
+    )
+    rows: int = field(default=8, metadata={"help": "patch rows of each hemisphere"})
+    cols: int = field(default=16, metadata={"help": "patch columns of each hemisphere"})
+    prior_visits: float = field(
+        default=4.0,
+        metadata={
+            "help": "visits of the net's prediction a patch is shrunk towards (before the net's "
+            "first training: of the cell mean)"
+        },
+    )
+    hidden: int = field(default=128, metadata={"help": "neurons of each hidden layer of the path net"})
+    layers: int = field(default=2, metadata={"help": "hidden layers of the path net"})
+    paths: int = field(
+        default=4096, metadata={"help": "Sobol' paths through the net (its edges per layer at most)"}
+    )
+    frequencies: int = field(default=4, metadata={"help": "sin / cos octaves of the cell position encoding"})
+    steps: int = field(default=200, metadata={"help": "Adam steps of the net's first training"})
+    warm_steps: int = field(
+        default=20, metadata={"help": "Adam steps of each later training (from the last weights)"}
+    )
+    learning_rate: float = field(default=1e-2, metadata={"help": "Adam's learning rate"})
+    seed: int = field(default=0, metadata={"help": "seed of the net's paths and initial weights"})
+
+
+GUIDE_OPTIONS = {"q-learning": QLearningOptions, "sd-tree": SDTreeOptions, "neural": NeuralOptions}
 GUIDES = tuple(GUIDE_OPTIONS)

@@ -235,18 +235,31 @@ class QGuide:
                 out[row, col] = square_to_hemisphere(uv)[:, 2].mean() * 2 * math.pi / self.n
         return out.flatten()
 
+    def cell_means(self) -> torch.Tensor:
+        """(cells, 1) each cell's mean target over its visits (0 in a cell not visited)."""
+        return (self.Q * self.visits).sum(1, keepdim=True) / self.visits.sum(1, keepdim=True).clamp(min=1)
+
+    def _table_probabilities(self, prior: torch.Tensor | None = None) -> torch.Tensor:
+        """(cells, n) patch probabilities P_k ~ q_k C_k (or q_k), q_k = (v_k Q_k + v0 prior_k) /
+        (v_k + v0): each patch shrunk towards a prior by ``prior_visits`` v0 (the cell's mean
+        target unless ``prior`` (cells, n) is given); uniform in a cell whose q is all zero."""
+        q, v0 = self.Q, self.prior_visits
+        if v0 > 0:  # shrink every patch towards its prior, by visits
+            prior = self.cell_means() if prior is None else prior
+            q = (self.visits * self.Q + v0 * prior) / (self.visits + v0)
+        q = q * self.cos_integral if self.product else q
+        total = q.sum(dim=1, keepdim=True)
+        return torch.where(total > 0, q / torch.where(total > 0, total, 1.0), 1.0 / self.n)
+
+    def _sampling_prior(self) -> torch.Tensor | None:
+        """What each patch is shrunk towards when the guide samples: its cell's mean target
+        here (None); ``rendering.guiding.neural.NeuralGuide``'s network predicts it."""
+        return None
+
     def _refresh(self) -> None:
         """Rebuild the patch probabilities P (cells, n), the flat cumulative table and
         each cell's sum_k Q_k C_k from Q (after every update)."""
-        q, v0 = self.Q, self.prior_visits
-        if v0 > 0:  # shrink every patch towards its cell's mean target, by visits
-            cell_mean = (self.Q * self.visits).sum(1, keepdim=True) / self.visits.sum(1, keepdim=True).clamp(
-                min=1
-            )
-            q = (self.visits * self.Q + v0 * cell_mean) / (self.visits + v0)
-        q = q * self.cos_integral if self.product else q
-        total = q.sum(dim=1, keepdim=True)
-        probs = torch.where(total > 0, q / torch.where(total > 0, total, 1.0), 1.0 / self.n)
+        probs = self._table_probabilities(self._sampling_prior())
         # one float32 table of each cell's cumulative probabilities (the compiled core's: 512
         # bytes a cell of 128 patches, a quarter of a float64 CDF and P, so more cells stay in
         # cache); P is that table's own differences, so sampling and pdf agree exactly
