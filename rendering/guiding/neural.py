@@ -115,6 +115,12 @@ class NeuralGuide(QGuide):
         torch.manual_seed(o.seed)  # PathMLP's paths and weights draw from their own seed too
         return PathMLP(sizes, walk="sobol", num_paths=max(o.paths, max(sizes)), seed=o.seed)
 
+    def warm_up(self) -> None:
+        """Before a render's clock: the one-time imports of the net's first training
+        (torch's first optimizer imports ``torch._dynamo``: 2.4 s, measured, which the
+        first ``build`` of a process paid inside the budget)."""
+        torch.optim.Adam([torch.zeros(1, requires_grad=True)])
+
     # -- learning ----------------------------------------------------------------------
     def build(self, passes: int) -> None:
         """After a training iteration: the Q-guide's build, then the net trained on every
