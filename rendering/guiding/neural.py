@@ -64,9 +64,9 @@ class NeuralGuide(QGuide):
         scene in the packed frame, for the position encoding; ``options``: ``NeuralOptions``."""
         o = options = NeuralOptions() if options is None else options
         for name in ("hidden", "layers", "paths", "steps", "warm_steps"):
-            value = getattr(o, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < (0 if "steps" in name else 1):
-                raise ValueError(f"neural guide {name}={value!r}: expected a positive integer")
+            value, least = getattr(o, name), 0 if name.endswith("steps") else 1
+            if isinstance(value, bool) or not isinstance(value, int) or value < least:
+                raise ValueError(f"neural guide {name}={value!r}: expected an integer >= {least}")
         if not (isinstance(o.frequencies, int) and 0 <= o.frequencies <= 16):
             raise ValueError(f"neural guide frequencies={o.frequencies!r}: expected an integer in [0, 16]")
         if not (math.isfinite(o.learning_rate) and o.learning_rate > 0):
@@ -112,8 +112,9 @@ class NeuralGuide(QGuide):
     def _make_net(self, inputs: int) -> PathMLP:
         o = self.options
         sizes = (inputs, *([o.hidden] * o.layers), self.n)
-        torch.manual_seed(o.seed)  # PathMLP's paths and weights draw from their own seed too
-        return PathMLP(sizes, walk="sobol", num_paths=max(o.paths, max(sizes)), seed=o.seed)
+        return PathMLP(  # paths and initial weights from ``seed`` alone (not torch's global RNG)
+            sizes, walk="sobol", num_paths=max(o.paths, max(sizes)), seed=o.seed
+        )
 
     def warm_up(self) -> None:
         """Before a render's clock: the one-time imports of the net's first training
