@@ -16,6 +16,8 @@ from ..guiding import GUIDES, make_guide
 from ..guiding import guide_options as guide_options_of
 from ..image import rel_mse, rmse, srgb
 from ..scene.builtin import builtin_scene
+from .guiding_time import COLORS as TIME_COLORS
+from .guiding_time import LABELS as TIME_LABELS
 from .reference import check_benchmark_args, reference_image
 
 
@@ -30,13 +32,9 @@ def _interp_rmse_at(seconds: float, curve: list[dict]) -> float:
     return float(math.exp(e[i] + (e[i + 1] - e[i]) * (x - t[i]) / (t[i + 1] - t[i])))
 
 
-LABELS = {
-    "mis": "unguided (BSDF+NEE, MIS)",
-    "q-learning": "Q-learning guide",
-    "sd-tree": "SD-tree guide",
-    "neural": "neural guide",
-}
-COLORS = {"mis": "C2", "q-learning": "C3", "sd-tree": "C0", "neural": "C1"}
+# the equal-time benchmark's labels and colours, its unguided row ("none") named "mis" here
+LABELS = {"mis": "unguided (BSDF+NEE, MIS)", **{m: v for m, v in TIME_LABELS.items() if m != "none"}}
+COLORS = {"mis": TIME_COLORS["none"], **{m: v for m, v in TIME_COLORS.items() if m != "none"}}
 
 
 def guiding_benchmark(
