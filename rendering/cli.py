@@ -67,8 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument(
         "--aovs",
         action="store_true",
-        help="also write OUT.albedo.exr, OUT.normal.exr and OUT.emission.exr (the emission seen "
-        "directly), the inputs of mcnn-render denoise",
+        help="also write OUT.albedo.exr, OUT.normal.exr, OUT.emission.exr (the emission seen "
+        "directly) and OUT.variance.exr (the variance of each pixel's estimate of its mean-of-RGB "
+        "radiance, in R, G and B), the inputs of mcnn-render denoise",
     )
     r.add_argument(
         "--guiding",
@@ -101,7 +102,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument(
         "--out",
         default=None,
-        help="the .exr file; the .png and .json (and with --aovs the albedo, normal and emission) go "
+        help="the .exr file; the .png and .json (and with --aovs the albedo, normal, emission and "
+        "variance) go "
         "beside it (default: out/SCENE.exr)",
     )
     r.add_argument("--overwrite", action="store_true", help="replace an existing --out")
@@ -426,6 +428,7 @@ def _render(args, world, scene) -> int:
         write_exr(out.with_suffix(".albedo.exr"), result.albedo)
         write_exr(out.with_suffix(".normal.exr"), result.normal)
         write_exr(out.with_suffix(".emission.exr"), result.emission)
+        write_exr(out.with_suffix(".variance.exr"), result.variance)
     stats = {**result.stats, "scene": args.scene}
     with atomic_open(out.with_suffix(".json"), "w") as f:
         json.dump(stats, f, indent=2, sort_keys=True)

@@ -88,6 +88,7 @@ class RenderResult:
     normal: torch.Tensor  # (H, W, 3) first-hit shading normal
     stats: dict
     emission: torch.Tensor | None = None  # (H, W, 3) the emission seen directly (part of image)
+    variance: torch.Tensor | None = None  # (H, W, 3) variance of each pixel's estimate (``_pixel_variance``)
 
 
 def render(
@@ -165,7 +166,7 @@ def render(
     seconds = time.perf_counter() - run.t0
     if done == 0:
         raise ValueError(f"time_budget={time_budget}: no pass fits; give at least the time of one pass")
-    image, weights = _combine(iterations)
+    image, weights, variance = _combine(iterations)
     paths = pixels * done
     rays = paths + segments  # camera rays plus one ray per bounce (shadow rays not counted)
     shape = (settings.height, settings.width, 3)
@@ -200,6 +201,7 @@ def render(
         normal.reshape(shape),
         stats,
         (emission / done).reshape(shape),
+        variance[:, None].expand(-1, 3).reshape(shape),
     )
 
 
@@ -312,7 +314,7 @@ def _trace_passes(run: _Run, first: int, passes, time_budget: float | None) -> d
     return {"L": L, "L2": L2, "passes": done}
 
 
-def _combine(iterations: list[dict]) -> tuple[torch.Tensor, list[float]]:
+def _combine(iterations: list[dict]) -> tuple[torch.Tensor, list[float], torch.Tensor]:
     """The image of the iterations, weighted by the inverse of their variance (Mueller,
     "Practical Path Guiding in Production", 2019): pixel p takes iteration k with weight
     n_k / v_k, v_k the variance per pass, estimated as the mean over the *other* pixels
@@ -323,20 +325,22 @@ def _combine(iterations: list[dict]) -> tuple[torch.Tensor, list[float]]:
     (2 passes of a dark image look noiseless), so v_k is raised to the largest v_j of the
     later iterations (the guide does not get worse with training); iterations of one pass get no weight, and
     a pixel without any weight (or an image of one pixel) takes the plain mean of all
-    passes. Returns (image (pixels, 3), each iteration's weight averaged over pixels)."""
+    passes. Returns (image (pixels, 3), each iteration's weight averaged over pixels,
+    the variance of each pixel's estimate (pixels,), ``_pixel_variance``)."""
     traced = [k for k, it in enumerate(iterations) if it["passes"] > 0]  # a budget can end one empty
     if len(traced) < len(iterations):
-        image, w = _combine([iterations[k] for k in traced])
+        image, w, variance = _combine([iterations[k] for k in traced])
         weights = [0.0] * len(iterations)
         for k, wk in zip(traced, w):
             weights[k] = wk
-        return image, weights
+        return image, weights, variance
     n = torch.tensor([float(it["passes"]) for it in iterations], dtype=torch.float64)
     flat = torch.stack([it["L"] / it["passes"] for it in iterations])  # (K, P, 3) iteration images
-    plain = (flat * n[:, None, None]).sum(0) / n.sum()
     pixels = flat.shape[1]
     if len(iterations) < 2 or pixels < 2:
-        return plain, (n / n.sum()).tolist()
+        plain = (flat * n[:, None, None]).sum(0) / n.sum()
+        w = (n / n.sum())[:, None].expand(-1, pixels)
+        return plain, (n / n.sum()).tolist(), _pixel_variance(iterations, w)
     s2 = torch.stack([_sample_variance(it) for it in iterations])  # (K, P)
     v = (s2.sum(1, keepdim=True) - s2) / (pixels - 1)  # leave-one-out variance per pass
     for k in reversed(range(len(iterations) - 1)):  # v_k >= v_k+1 where v_k is known
@@ -345,7 +349,21 @@ def _combine(iterations: list[dict]) -> tuple[torch.Tensor, list[float]]:
     none = w.sum(0) <= 0
     w[:, none] = n[:, None]
     w = w / w.sum(0, keepdim=True)
-    return (w[:, :, None] * flat).sum(0), w.mean(1).tolist()
+    return (w[:, :, None] * flat).sum(0), w.mean(1).tolist(), _pixel_variance(iterations, w)
+
+
+def _pixel_variance(iterations: list[dict], w: torch.Tensor) -> torch.Tensor:
+    """(P,) the variance of each pixel's estimate sum_k w_k x_k (w (K, P), x_k iteration k's
+    mean of n_k passes), sum_k w_k^2 s_k^2 / n_k, with s_k^2 the unbiased sample variance over
+    the n_k passes of the pixel's mean-of-RGB radiance (the weights held fixed). An
+    iteration of one pass has no sample variance: its second moment stands in (an upper
+    bound, E[x^2] >= Var x), so a 1-spp render still says where it is noisy."""
+    out = torch.zeros(w.shape[1], dtype=torch.float64)
+    for k, it in enumerate(iterations):
+        m = it["passes"]
+        s2 = _sample_variance(it) if m >= 2 else it["L2"] / max(m, 1)
+        out += w[k] ** 2 * s2 / max(m, 1)
+    return out
 
 
 def _sample_variance(iteration: dict) -> torch.Tensor:

@@ -271,6 +271,8 @@ def test_exr_png_and_cli(tmp_path, capsys):
     assert read_exr(out).shape == (12, 16, 3)
     assert (tmp_path / "out" / "cornell.albedo.exr").exists() and (tmp_path / "out" / "cornell.png").exists()
     assert read_exr(tmp_path / "out" / "cornell.emission.exr").shape == (12, 16, 3)
+    variance = read_exr(tmp_path / "out" / "cornell.variance.exr")
+    assert variance.shape == (12, 16, 3) and (variance >= 0).all() and (variance[..., 0] == variance[..., 2]).all()
     meta = json.loads((tmp_path / "out" / "cornell.json").read_text())
     for key in (
         "seconds",
@@ -513,6 +515,30 @@ def _iteration(samples: torch.Tensor) -> dict:
     }
 
 
+@pytest.mark.parametrize("core", ["numba", "torch"])
+def test_variance_aov_is_the_variance_of_each_pixels_estimate(core):
+    """The variance AOV predicts how far a pixel's estimate strays: over 24 independent
+    renders (seeds) of 16 spp, its mean per pixel matches the empirical variance of the
+    renders' mean-of-RGB radiance: the median over pixels of predicted / empirical is
+    within 20 % of 1 (the median, as a sum over pixels is ruled by the rare bright paths
+    of a heavy tail: 1.33 with 24 renders, 0.92 with 96); 1 spp writes the second moment."""
+    scene = builtin_scene("cornell-box")
+    runs = [
+        render(scene, RenderSettings(width=12, height=12, spp=16, seed=s, sampler="independent", core=core))
+        for s in range(24)
+    ]
+    means = torch.stack([r.image.mean(-1) for r in runs])  # (24, H, W)
+    predicted = torch.stack([r.variance[..., 0] for r in runs]).mean(0)
+    empirical = means.var(0, unbiased=True)
+    assert all(torch.equal(r.variance[..., 0], r.variance[..., 1]) for r in runs)
+    lit = empirical > 0
+    ratio = float((predicted[lit] / empirical[lit]).median())
+    assert 0.8 < ratio < 1.2, ratio
+    one = render(scene, RenderSettings(width=12, height=12, spp=1, seed=0, core=core))
+    second_moment = one.image.mean(-1) ** 2
+    assert torch.allclose(one.variance[..., 0], second_moment, rtol=1e-6, atol=1e-12)
+
+
 def test_iterations_are_combined_by_inverse_variance_from_the_other_pixels():
     from rendering.driver import _combine
 
@@ -521,7 +547,7 @@ def test_iterations_are_combined_by_inverse_variance_from_the_other_pixels():
     noisy = 1 + 2.0 * torch.randn(4, pixels, generator=g, dtype=torch.float64)  # variance 4 per pass
     clean = 1 + 1.0 * torch.randn(16, pixels, generator=g, dtype=torch.float64)  # variance 1
     its = [_iteration(noisy), _iteration(clean)]
-    image, weights = _combine(its)
+    image, weights, _ = _combine(its)
     for p in (0, 17):
         others = [q for q in range(pixels) if q != p]
         v = [float(s[:, others].var(0, unbiased=True).mean()) for s in (noisy, clean)]
@@ -533,10 +559,10 @@ def test_iterations_are_combined_by_inverse_variance_from_the_other_pixels():
     assert abs(sum(weights) - 1) < 1e-12 and 0.05 < weights[0] < 0.12  # about 1 / 17
     # an empty iteration (a spent budget) gets no weight; one pass has no variance: no weight
     one = _iteration(noisy[:1])
-    image2, weights2 = _combine([one, *its, {**_iteration(clean[:0]), "passes": 0}])
+    image2, weights2, _ = _combine([one, *its, {**_iteration(clean[:0]), "passes": 0}])
     assert weights2[0] == 0 and weights2[-1] == 0 and torch.allclose(image2, image)
     # one pixel: no other pixels to take a variance from, the plain mean of all passes
-    image1, _ = _combine([_iteration(noisy[:, :1]), _iteration(clean[:, :1])])
+    image1, _, _ = _combine([_iteration(noisy[:, :1]), _iteration(clean[:, :1])])
     assert abs(float(image1[0, 0]) - float(torch.cat([noisy[:, 0], clean[:, 0]]).mean())) < 1e-12
 
 
