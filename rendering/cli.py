@@ -18,7 +18,13 @@ from mcnn.cli_args import (
     run_main,
     seed_arg,
 )
-from mcnn.files import atomic_open, atomic_write_json, locked_output_dir, locked_output_file
+from mcnn.files import (
+    atomic_open,
+    atomic_write_json,
+    check_output_dir,
+    locked_output_dir,
+    locked_output_file,
+)
 
 from .guiding import GUIDE_OPTIONS, GUIDES, make_guide
 
@@ -121,6 +127,12 @@ def build_parser() -> argparse.ArgumentParser:
         "of the filter and added back, so they do not bloom into their neighbours; give it whenever the "
         "image shows a light",
     )
+    d.add_argument(
+        "--variance",
+        default=None,
+        help="variance AOV .exr (OUT.variance.exr of render --aovs): needed by a model trained with "
+        "--variance, unused by one without",
+    )
     d.add_argument("--out", required=True, help="denoised .exr; a .png preview goes beside it")
     d.add_argument("--threads", type=int, default=None, help="ONNX Runtime intra-op threads")
     d.add_argument(
@@ -156,7 +168,19 @@ def build_parser() -> argparse.ArgumentParser:
         help="Noise2Noise targets: the other half's renders pooled, or the same spp (default pooled)",
     )
     t.add_argument("--no-augment", action="store_true", help="no random flips or channel permutations")
+    t.add_argument(
+        "--variance",
+        action="store_true",
+        help="the model also reads the render's variance AOV (denoise it with --variance OUT.variance.exr)",
+    )
     t.add_argument("--out", required=True, help="folder for checkpoint.pt, model.onnx, train.json")
+    t.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run in --out from its last checkpoint (the same options; Ctrl-C stops a run, "
+        "its last checkpoint stays)",
+    )
+    t.add_argument("--overwrite", action="store_true", help="replace the run already in --out")
     t.add_argument("--no-progress", action="store_true")
     b = sub.add_parser("bench", help="run a benchmark").add_subparsers(dest="bench", required=True)
     c = b.add_parser("convergence", help="RMSE against spp and time vs a cached reference")
@@ -551,7 +575,13 @@ def cmd_denoise(args) -> int:
     if args.tile < 0:
         raise ValueError(f"--tile {args.tile}: expected a tile side in pixels, or 0 for the whole image")
     emission = None if args.emission is None else read_exr(args.emission, finite=False)
-    image = denoiser(color, albedo, normal, tile=args.tile or None, emission=emission)
+    variance = None if args.variance is None else read_exr(args.variance, finite=False)
+    if variance is None and "variance" in denoiser.inputs:
+        raise ValueError(
+            f"--model {denoiser.path}: reads the render's variance AOV (trained with --variance); give "
+            "--variance OUT.variance.exr (mcnn-render render --aovs writes it)"
+        )
+    image = denoiser(color, albedo, normal, tile=args.tile or None, emission=emission, variance=variance)
     seconds = time.perf_counter() - t0
     write_exr(out, image, alpha)
     write_png(out.with_suffix(".png"), image)
@@ -584,13 +614,14 @@ def cmd_train_denoiser(args) -> int:
         scales=args.scales,
         noisy_target=args.noisy_target,
         augment=not args.no_augment,
+        variance=args.variance,
     )
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out}: is a file, not a directory; choose a directory")
+    out = check_output_dir(args.out, "checkpoint.pt", resume=args.resume, overwrite=args.overwrite)
     with locked_output_dir(out):  # a second run on the same --out stops at once, before any work
         views = load_views(spec, progress=not args.no_progress)
-        model, history = train_denoiser(views, config, out, progress=not args.no_progress)
+        model, history = train_denoiser(
+            views, config, out, progress=not args.no_progress, resume=args.resume
+        )
         export_denoiser(model, out / "model.onnx", {"target": args.target, "steps": args.steps})
         report = {
             "data": {**spec.__dict__, "folder": str(spec.folder())},

@@ -4,16 +4,22 @@ A *view* is a built-in scene with a randomised camera (origin, target, field of 
 light colour and intensity, and wall colours (``random_view``). For every view the
 generator renders, with independent seeds,
 
-* for each input spp s (default 4, 16, 64): two noisy images ``noisy_a[s]``,
-  ``noisy_b[s]`` (a Noise2Noise pair: same view, independent noise);
-* the albedo and normal AOVs of the first hit (from the 64-spp render);
+* for each input spp s (default 1, 4, 16, 64): two noisy images ``noisy_a_s``,
+  ``noisy_b_s`` (a Noise2Noise pair: same view, independent noise) and each one's
+  variance AOV ``variance_a_s``, ``variance_b_s`` (H, W, 1): the variance of each
+  pixel's estimate, ``RenderResult.variance``;
+* the albedo, normal and emission AOVs of the first hit (from the highest-spp render);
 * a high-spp ``clean`` image, used only by the clean-target baseline and for
-  evaluation (Noise2Noise never sees it).
+  evaluation (Noise2Noise never sees it); with ``reference_halves`` it is the mean of
+  two independent renders of half the spp each, kept as ``clean_a`` and ``clean_b``, so
+  the reference's own noise is measured (``reference_psnr``).
 
 Views are cached as one ``.npz`` per view under ``$XDG_CACHE_HOME/mcnn/denoise/<set>``
-(written atomically; a cached view is reused when its settings match), and the
-seconds spent on noisy and on clean renders are recorded per view, so the cost of
-noisy targets against clean ones is measured, not assumed.
+(written atomically; a cached view is reused when its settings match; one cached
+before the variance and emission AOVs is completed by rendering its noisy images again,
+the same seeds giving the same images, its clean target kept), and the seconds spent on
+noisy and on clean renders are recorded per view, so the cost of noisy targets against
+clean ones is measured, not assumed.
 """
 
 from __future__ import annotations
@@ -52,11 +58,15 @@ class DataSpec:
     scenes: tuple = SCENES  # drawn uniformly
     seed: int = 0
     max_depth: int = 8
+    reference_halves: bool = False  # clean = the mean of two independent half-spp renders
 
     def folder(self) -> Path:
         """The cache folder: a hash of every setting but ``views`` (view i depends only on
-        the others, so a set grows by rendering the views it lacks)."""
+        the others, so a set grows by rendering the views it lacks); ``reference_halves``
+        enters only when set, so the sets cached before it keep their folder."""
         key = {k: v for k, v in asdict(self).items() if k != "views"}
+        if not self.reference_halves:
+            del key["reference_halves"]
         digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:12]
         return cache_dir() / "denoise" / f"{self.name}-{digest}"
 
@@ -87,25 +97,45 @@ def _render(scene, spec: DataSpec, spp: int, seed: int):
     return render(scene, settings)
 
 
-def generate_view(spec: DataSpec, index: int) -> dict:
-    """Render one view: arrays (H, W, 3) float32 and the seconds spent."""
+def _view_scene(spec: DataSpec, index: int):
+    """(scene name, randomised scene dict, the view's base seed) of view ``index``."""
     stream = {"train": 0, "heldout": 1}.get(spec.name, 2)
     rng = random.Random(f"mcnn-denoise-{spec.seed}-{stream}-{index}")
     scene_name = rng.choice(spec.scenes)
     view = random_view(scene_name, rng)
+    return scene_name, view, (spec.seed * 1000003 + stream * 7919 + index) * 16
+
+
+def _noisy_renders(spec: DataSpec, index: int) -> tuple[dict, float, dict]:
+    """The view's noisy renders and AOVs (arrays), their seconds, and seconds per spp."""
+    _, view, base = _view_scene(spec, index)
     scene = scene_from_dict(view)
-    base = (spec.seed * 1000003 + stream * 7919 + index) * 16
-    out, noisy_seconds, by_spp = {}, 0.0, {}
+    out, seconds, by_spp = {}, 0.0, {}
     for j, spp in enumerate(spec.input_spp):
         for k, tag in enumerate("ab"):
             r = _render(scene, spec, spp, base + 2 * j + k)
             out[f"noisy_{tag}_{spp}"] = r.image.float().numpy()
-            noisy_seconds += r.stats["seconds"]
+            out[f"variance_{tag}_{spp}"] = r.variance[..., :1].float().numpy()
+            seconds += r.stats["seconds"]
             by_spp.setdefault(str(spp), []).append(r.stats["seconds"])
             if tag == "a" and spp == max(spec.input_spp):
                 out["albedo"], out["normal"] = r.albedo.float().numpy(), r.normal.float().numpy()
+                out["emission"] = r.emission.float().numpy()
+    return out, seconds, by_spp
+
+
+def generate_view(spec: DataSpec, index: int) -> dict:
+    """Render one view: arrays (H, W, 3) float32 ((H, W, 1) variances) and the seconds spent."""
+    scene_name, view, base = _view_scene(spec, index)
+    scene = scene_from_dict(view)
+    out, noisy_seconds, by_spp = _noisy_renders(spec, index)
     t0 = time.perf_counter()
-    if spec.clean_spp:  # 0: a Noise2Noise-only view, no clean target
+    if spec.clean_spp and spec.reference_halves:  # two independent halves: the reference's noise
+        half = max(spec.clean_spp // 2, 1)
+        out["clean_a"] = _render(scene, spec, half, base + 14).image.float().numpy()
+        out["clean_b"] = _render(scene, spec, half, base + 15).image.float().numpy()
+        out["clean"] = (out["clean_a"] + out["clean_b"]) / 2
+    elif spec.clean_spp:  # 0: a Noise2Noise-only view, no clean target
         out["clean"] = _render(scene, spec, spec.clean_spp, base + 15).image.float().numpy()
     clean_seconds = time.perf_counter() - t0
     out["meta"] = np.array(
@@ -132,26 +162,52 @@ def load_views(spec: DataSpec, progress: bool = True) -> list[dict]:
     for i in tqdm(range(spec.views), desc=f"views ({spec.name})", disable=not progress):
         path = folder / f"view_{i:05d}.npz"
         view = _read_view(path) if path.is_file() else None
+        if view is not None and "variance_a_" + str(spec.input_spp[0]) not in view:
+            view = _complete(view, spec, i)  # cached before the variance and emission AOVs
+            _write_view(path, view)
         if view is None:
-            arrays = generate_view(spec, i)
-            with atomic_open(path, "wb") as f:
-                np.savez_compressed(f, **arrays)
+            _write_view(path, generate_view(spec, i))
             view = _read_view(path)
         views.append(view)
     return views
 
 
+def _write_view(path: Path, arrays: dict) -> None:
+    meta = arrays["meta"]
+    arrays = {**arrays, "meta": meta if isinstance(meta, np.ndarray) else np.array(json.dumps(meta))}
+    with atomic_open(path, "wb") as f:
+        np.savez_compressed(f, **arrays)
+
+
+def _complete(view: dict, spec: DataSpec, index: int) -> dict:
+    """A view cached without the variance and emission AOVs, completed: its noisy renders
+    are made again (the same seeds: the same images, checked) and the clean target kept."""
+    arrays, _, _ = _noisy_renders(spec, index)
+    key = f"noisy_a_{spec.input_spp[0]}"
+    if not np.array_equal(arrays[key], view[key]):
+        raise RuntimeError(
+            f"{spec.folder()}: view {index}'s noisy render differs from its cache (another tracer "
+            "version?); delete the folder to render the set again"
+        )
+    return {**view, **arrays}
+
+
 def _read_view(path: Path) -> dict | None:
     """A cached view, or None (named in a warning) when the file is damaged: the caller
-    renders it again. A view holds float arrays of one (H, W, 3) shape and its JSON meta."""
+    renders it again. A view holds float arrays of one height and width ((H, W, 3) images,
+    (H, W, 1) variances) and its JSON meta."""
     try:
         with np.load(path, allow_pickle=False) as z:
             view = {k: z[k] for k in z.files}
         view["meta"] = json.loads(str(view["meta"]))
         images = [a for k, a in view.items() if k != "meta"]
-        shapes = {a.shape for a in images}
-        if not isinstance(view["meta"], dict) or len(shapes) != 1 or len(next(iter(shapes))) != 3:
-            raise ValueError("arrays of different shapes, or no meta")
+        sizes = {a.shape[:2] for a in images}
+        if (
+            not isinstance(view["meta"], dict)
+            or len(sizes) != 1
+            or any(a.ndim != 3 or a.shape[2] not in (1, 3) for a in images)
+        ):
+            raise ValueError("arrays of different sizes, or no meta")
         if not all(a.dtype.kind == "f" and np.isfinite(a).all() for a in images):
             raise ValueError("non-float or non-finite pixels")
     except Exception as err:  # zipfile, zlib, numpy and json each raise their own types

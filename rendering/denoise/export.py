@@ -1,7 +1,8 @@
 """ONNX export of the denoiser and its ONNX Runtime session.
 
 An ONNX graph (opset 17, written with mcnn.onnx_graph's GraphBuilder): inputs
-``color``, ``albedo``, ``normal`` (N, 3, H, W) float32, output ``denoised``; the
+``color``, ``albedo``, ``normal`` (N, 3, H, W) float32 and, for a model that reads it,
+``variance`` (N, 1, H, W), output ``denoised``; the
 1x1 layers become 1x1 Conv nodes with their dense (mostly zero for path-sparse
 layers) weights. ``OnnxDenoiser`` wraps an ONNX Runtime session that validates the
 images, pads them to the stride and crops the result.
@@ -25,10 +26,14 @@ from .model import (
     INPUTS,
     LOG_MAX,
     MAX_RADIANCE,
+    MAX_VARIANCE,
     OUTPUT,
+    VARIANCE,
+    VARIANCE_FLOOR,
     Denoiser,
     SeparableBlock,
     check_images,
+    check_variance,
     default_model_path,
     sanitize,
     split_emission,
@@ -159,7 +164,8 @@ def build_denoiser_onnx(model: Denoiser, metadata: dict | None = None) -> onnx.M
     log_color = g.op("Log", [g.op("Add", [color, one])])
     albedo = g.op("Min", [g.op("Max", [INPUTS[1], zero]), one])
     normal = g.op("Min", [g.op("Max", [INPUTS[2], g.const("m1", np.array(-1, np.float32))]), one])
-    feat = g.op("Concat", [log_color, albedo, normal], axis=1)
+    guides = g.op("Concat", [log_color, albedo, normal], axis=1)
+    feat = g.op("Concat", [guides, _variance_feature_onnx(g, color)], axis=1) if model.variance else guides
     skips, x = [], feat
     for lvl, seq in enumerate(model.encoder):
         if lvl:
@@ -184,23 +190,39 @@ def build_denoiser_onnx(model: Denoiser, metadata: dict | None = None) -> onnx.M
         by_level[lvl] = x
     heads = [_pointwise_onnx(g, by_level[lvl], head.layer) for lvl, head in enumerate(model.heads)]
     if model.kernel:
-        x = _reconstruct_onnx(g, model, heads, color, albedo, feat)
+        x = _reconstruct_onnx(g, model, heads, color, albedo, guides)
     else:
         x = g.op("Add", [heads[0], log_color])
         x = g.op("Min", [x, g.const("logmax", np.array(LOG_MAX, np.float32))])
         x = g.op("Max", [g.op("Sub", [g.op("Exp", [x]), one]), zero])
     shape = ["batch", 3, "height", "width"]
+    inputs = {n: shape for n in INPUTS}
+    if model.variance:
+        inputs[VARIANCE] = ["batch", 1, "height", "width"]
     meta = {
         "kind": "denoiser",
         "stride": str(model.stride),
         "config": json.dumps(model.config()),
         "stats": json.dumps(model.stats()),
-        "inputs": "color, albedo, normal: (N, 3, H, W) float32 linear radiance / [0,1] / [-1,1]; "
-        "H and W multiples of the stride",
+        "inputs": "color, albedo, normal: (N, 3, H, W) float32 linear radiance / [0,1] / [-1,1]"
+        + ("; variance: (N, 1, H, W) the variance AOV" if model.variance else "")
+        + "; H and W multiples of the stride",
         "quantized": str(any(isinstance(l, QuantizedLinear) for l in model.pointwise_layers())),
         **(metadata or {}),
     }
-    return finish_model(g, "mcnn_denoiser", {n: shape for n in INPUTS}, {OUTPUT: (x, shape)}, meta)
+    return finish_model(g, "mcnn_denoiser", inputs, {OUTPUT: (x, shape)}, meta)
+
+
+def _variance_feature_onnx(g: GraphBuilder, color: str) -> str:
+    """log10(1 + 1e4 var / (m^2 + floor)) / 4 (model.variance_feature), m the mean of the
+    clamped color's channels, var the clamped ``variance`` input."""
+    zero = g.const("zero", np.array(0, np.float32))
+    var = g.op("Min", [g.op("Max", [VARIANCE, zero]), g.const("vmax", np.array(MAX_VARIANCE, np.float32))])
+    m = g.op("ReduceMean", [color], axes=[1], keepdims=1)
+    denominator = g.op("Add", [g.op("Mul", [m, m]), g.const("floor", np.array(VARIANCE_FLOOR, np.float32))])
+    r = g.op("Mul", [g.op("Div", [var, denominator]), g.const("e4", np.array(1e4, np.float32))])
+    log = g.op("Log", [g.op("Add", [r, g.const("one", np.array(1, np.float32))])])
+    return g.op("Mul", [log, g.const("inv", np.array(1 / (4 * np.log(10.0)), np.float32))])
 
 
 def export_denoiser(model: Denoiser, path, metadata: dict | None = None) -> Path:
@@ -220,8 +242,13 @@ class OnnxDenoiser:
         self.path = Path(path) if path else default_model_path()
         self.session, self.metadata = open_session(self.path, "denoiser", self.hint, threads)
         self.stride = int(self.metadata["stride"])
+        config = json.loads(self.metadata.get("config", "{}"))
+        # the images this model reads (models exported before the variance input: three)
+        self.inputs = INPUTS + ((VARIANCE,) if config.get("variance") else ())
 
-    def __call__(self, color, albedo, normal, tile: int | None = DEFAULT_TILE, emission=None) -> np.ndarray:
+    def __call__(
+        self, color, albedo, normal, tile: int | None = DEFAULT_TILE, emission=None, variance=None
+    ) -> np.ndarray:
         """The denoised (H, W, 3) image. Images larger than ``tile`` x ``tile`` are denoised
         in tiles of that size, each read with a margin of ``HALO`` pixels on every side
         and cropped back, so memory stays that of one tile for any image size; tile
@@ -229,9 +256,13 @@ class OnnxDenoiser:
         (tiled and whole-image outputs agree to float rounding, tested). ``tile=None``:
         the whole image at once. ``emission``: the render's directly seen emission (the
         ``emission`` AOV), filtered out and added back (``split_emission``: lights do not
-        bloom); give it whenever the image shows a light."""
+        bloom); give it whenever the image shows a light. ``variance``: the render's variance
+        AOV, needed by a model that reads it (``self.inputs``), unused by one that does not."""
         arrays = [sanitize(a, name) for name, a in zip(INPUTS, check_images(color, albedo, normal))]
+        var = check_variance(variance, self.inputs, arrays[0].shape)
         arrays[0], emitted = split_emission(arrays[0], emission)
+        if var is not None:
+            arrays.append(var)
         h, w = arrays[0].shape[:2]
         if tile is None or (h <= tile and w <= tile):
             return self._run(arrays) + emitted
@@ -253,7 +284,7 @@ class OnnxDenoiser:
         h, w = arrays[0].shape[:2]
         ph, pw = (-h) % self.stride, (-w) % self.stride
         feeds = {}
-        for name, a in zip(INPUTS, arrays):
+        for name, a in zip(self.inputs, arrays):
             if ph or pw:
                 mode = "reflect" if ph < h and pw < w else "edge"
                 a = np.pad(a, ((0, ph), (0, pw), (0, 0)), mode=mode)

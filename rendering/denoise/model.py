@@ -9,7 +9,10 @@ Levels are average-pooled by 2 and upsampled (nearest) with skip connections, so
 the stride is 2^(levels - 1) and images are padded (reflect) to a multiple of it.
 
 Inputs per pixel: log(1 + radiance) of the noisy render, first-hit albedo and
-normal (9 channels). Output (default, ``kernel=5``): kernel-predicting heads (Bako et
+normal (9 channels), and with ``variance`` a tenth channel that says how noisy the pixel
+is: log10(1 + 1e4 r) / 4 of its relative variance r = var / (m^2 + 1e-4), var the
+variance AOV of the render (the variance of the pixel's estimate), m the pixel's
+mean-of-RGB radiance (``variance_feature``). Output (default, ``kernel=5``): kernel-predicting heads (Bako et
 al., SIGGRAPH 2017), one per scale (``scales``, default every level; Vogels et al.,
 SIGGRAPH 2018): per pixel, softmax weights over a 5 x 5 neighbourhood, applied to the
 noisy radiance demodulated by the albedo, c / (albedo + 0.01), at full resolution
@@ -49,9 +52,17 @@ DEMODULATE_EPS = 0.01  # radiance / (albedo + eps) is filtered, then multiplied 
 MAX_RADIANCE = 1e6  # inputs are clamped here before log(1 + x)
 LOG_MAX = math.log1p(MAX_RADIANCE)
 INPUTS = ("color", "albedo", "normal")
+VARIANCE = "variance"  # the optional fourth input: the render's variance AOV
+VARIANCE_FLOOR = 1e-4  # r = var / (m^2 + floor): a pixel darker than 0.01 counts as 0.01
+MAX_VARIANCE = 1e12
 GUIDES = ("log radiance", "albedo", "normal")  # the feature groups, in feature order
 GUIDE_WEIGHTS = (1.0, 10.0, 4.0)  # their initial cross-bilateral weights (learned)
-INPUT_RANGES = {"color": (0.0, MAX_RADIANCE), "albedo": (0.0, 1.0), "normal": (-1.0, 1.0)}
+INPUT_RANGES = {
+    "color": (0.0, MAX_RADIANCE),
+    "albedo": (0.0, 1.0),
+    "normal": (-1.0, 1.0),
+    VARIANCE: (0.0, MAX_VARIANCE),
+}
 OUTPUT = "denoised"
 
 
@@ -103,10 +114,28 @@ def sanitize(x, name: str):
     return np.clip(np.nan_to_num(x, nan=0.0, posinf=hi, neginf=lo), lo, hi)
 
 
-def features(color: torch.Tensor, albedo: torch.Tensor, normal: torch.Tensor) -> torch.Tensor:
-    """(N, 9, H, W) network input: log(1 + clamped radiance), albedo, normal."""
+def features(
+    color: torch.Tensor, albedo: torch.Tensor, normal: torch.Tensor, variance: torch.Tensor | None = None
+) -> torch.Tensor:
+    """(N, 9, H, W) network input: log(1 + clamped radiance), albedo, normal; with
+    ``variance`` (N, 1, H, W), (N, 10, H, W): the tenth channel ``variance_feature``."""
     color, albedo, normal = (sanitize(x, n) for x, n in zip((color, albedo, normal), INPUTS))
-    return torch.cat([torch.log1p(color), albedo, normal], dim=1)
+    groups = [torch.log1p(color), albedo, normal]
+    if variance is not None:
+        groups.append(variance_feature(color, sanitize(variance, VARIANCE)))
+    return torch.cat(groups, dim=1)
+
+
+def variance_feature(color: torch.Tensor, variance: torch.Tensor) -> torch.Tensor:
+    """(N, 1, H, W) log10(1 + 1e4 r) / 4, r = var / (m^2 + 1e-4) the relative variance of the
+    pixel's estimate (m its mean-of-RGB radiance): 0.075 at r = 1e-4, 0.5 at r = 0.01,
+    1 at r = 1 (a pixel whose noise is its own size); the log spreads the range from a
+    256-spp to a 1-spp render, r falling as 1 / spp, over a fixed scale. ``variance``
+    (N, 1, H, W) is the variance AOV (``RenderResult.variance``), ``color`` the sanitized
+    (N, 3, H, W) radiance it belongs to."""
+    m = color.mean(1, keepdim=True)
+    r = variance / (m * m + VARIANCE_FLOOR)
+    return torch.log1p(1e4 * r) / (4 * math.log(10.0))
 
 
 class Denoiser(nn.Module):
@@ -121,8 +150,10 @@ class Denoiser(nn.Module):
         demodulate: bool = True,
         scales: int = 0,
         guided: bool = True,
+        variance: bool = False,
     ):
         super().__init__()
+        self.variance = bool(variance)
         if kernel < 0 or kernel % 2 == 0 and kernel != 0:
             raise ValueError(f"kernel={kernel}: expected 0 (direct prediction) or an odd size >= 1")
         self.kernel = int(kernel)
@@ -143,7 +174,7 @@ class Denoiser(nn.Module):
         self.widths, self.density, self.seed = widths, float(density), int(seed)
         self._made = 0
         enc, dec = [], []
-        cin = 9
+        cin = self.in_channels
         for w in widths:
             enc.append(
                 nn.Sequential(
@@ -180,6 +211,15 @@ class Denoiser(nn.Module):
     def stride(self) -> int:
         return 2 ** (len(self.widths) - 1)
 
+    @property
+    def inputs(self) -> tuple[str, ...]:
+        """The images the model reads: color, albedo, normal [, variance]."""
+        return INPUTS + ((VARIANCE,) if self.variance else ())
+
+    @property
+    def in_channels(self) -> int:
+        return 9 + self.variance
+
     def _pointwise(self, cin: int, cout: int) -> nn.Module:
         """nn.Linear at density 1, else a PathLinear over Sobol' paths (seeded per layer)."""
         self._made += 1
@@ -197,9 +237,14 @@ class Denoiser(nn.Module):
         return PathLinear(cin, cout, edges_from_paths(paths)[0], generator=generator)
 
     def forward(self, feat: torch.Tensor) -> list[torch.Tensor]:
-        """(N, 9, H, W) features (H, W multiples of the stride) -> the heads' outputs, finest
+        """(N, 9 or 10, H, W) features (H, W multiples of the stride) -> the heads' outputs, finest
         scale first: (N, k^2 [+ 2], H / 2^l, W / 2^l) kernel logits [and the compositor's
         alpha and beta logits] per scale l, or for kernel=0 one (N, 3, H, W) log(1 + radiance)."""
+        if feat.shape[1] != self.in_channels:
+            raise ValueError(
+                f"features of {feat.shape[1]} channels; this model reads {self.in_channels} "
+                f"({', '.join(self.inputs)})"
+            )
         skips, x = [], feat
         for lvl, block in enumerate(self.encoder):
             if lvl:
@@ -242,7 +287,8 @@ class Denoiser(nn.Module):
         if not self.kernel:
             return torch.expm1(outs[0].clamp(max=LOG_MAX)).clamp(min=0)
         albedo = feat[:, 3:6] + DEMODULATE_EPS if self.demodulate else 1.0
-        colors, guides = [torch.expm1(feat[:, :3]) / albedo], [feat]  # the clamped, finite input
+        # the clamped, finite input; the cross-bilateral guides are radiance, albedo and normal
+        colors, guides = [torch.expm1(feat[:, :3]) / albedo], [feat[:, :9]]
         for _ in range(1, self.scales):
             colors.append(F.avg_pool2d(colors[-1], 2))
             guides.append(F.avg_pool2d(guides[-1], 2))
@@ -289,6 +335,7 @@ class Denoiser(nn.Module):
             "demodulate": self.demodulate,
             "scales": self.scales,
             "guided": self.guided,
+            "variance": self.variance,
         }
 
 
@@ -403,17 +450,47 @@ def split_emission(color: np.ndarray, emission) -> tuple[np.ndarray, np.ndarray]
     return np.maximum(color - e, 0.0), e
 
 
+def check_variance(variance, inputs, shape) -> np.ndarray | None:
+    """The variance AOV as an (H, W, 1) float32 array for a model that reads ``inputs``
+    (None for one that does not: it is not used), or a ValueError naming the fix. (H, W),
+    (H, W, 1) and (H, W, 3) images are taken (three channels averaged: the AOV of
+    ``mcnn-render render --aovs`` holds the same value in each)."""
+    if VARIANCE not in inputs:
+        return None
+    if variance is None:
+        raise ValueError(
+            "this denoiser reads the render's variance AOV (it was trained with it): give "
+            "OUT.variance.exr of `mcnn-render render --aovs` (--variance), or use a model without it"
+        )
+    v = variance.detach().cpu().numpy() if isinstance(variance, torch.Tensor) else np.asarray(variance)
+    v = v[..., None] if v.ndim == 2 else v
+    if v.ndim != 3 or v.shape[:2] != tuple(shape[:2]) or v.shape[2] not in (1, 3):
+        raise ValueError(
+            f"variance: shape {v.shape}, expected ({shape[0]}, {shape[1]}) with 1 or 3 channels: the "
+            "variance AOV of the same render (mcnn-render render --aovs writes OUT.variance.exr)"
+        )
+    v = v.astype(np.float32, copy=False)
+    if v.shape[2] == 3:
+        v = repair_nonfinite(v, VARIANCE).mean(-1, keepdims=True)
+    else:
+        v = repair_nonfinite(np.repeat(v, 3, -1), VARIANCE)[..., :1]
+    return sanitize(v, VARIANCE)
+
+
 @torch.no_grad()
-def denoise_torch(model: Denoiser, color, albedo, normal, emission=None) -> np.ndarray:
+def denoise_torch(model: Denoiser, color, albedo, normal, emission=None, variance=None) -> np.ndarray:
     """Denoise (H, W, 3) images with the torch model (the reference for ONNX parity);
-    ``emission``: the directly seen emission, kept out of the filter (``split_emission``)."""
+    ``emission``: the directly seen emission, kept out of the filter (``split_emission``);
+    ``variance``: the render's variance AOV, for a model that reads it (``check_variance``)."""
     model.eval()
     color, albedo, normal = check_images(color, albedo, normal)
+    var = check_variance(variance, model.inputs, color.shape)
     color, emitted = split_emission(sanitize(color, "color"), emission)
     c, a, n = (
         torch.from_numpy(np.ascontiguousarray(x)).permute(2, 0, 1)[None] for x in (color, albedo, normal)
     )
-    feat, (h, w) = pad_to_stride(features(c, a, n), model.stride)
+    v = None if var is None else torch.from_numpy(np.ascontiguousarray(var)).permute(2, 0, 1)[None]
+    feat, (h, w) = pad_to_stride(features(c, a, n, v), model.stride)
     return model.radiance(feat)[0, :, :h, :w].permute(1, 2, 0).numpy() + emitted
 
 

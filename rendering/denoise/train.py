@@ -11,12 +11,18 @@ other half's render at the input's spp, as in the paper). ``target="clean"`` tra
 same model on high-spp targets, the baseline Noise2Noise is measured against.
 Crops are flipped / transposed and their colour channels permuted (``augment``).
 
-Checkpoints (model config, state, training config, step, losses, seconds) are
-written atomically every ``checkpoint_every`` steps.
+With ``variance`` the model also reads each input render's variance AOV (its tenth
+feature, ``model.variance_feature``), so it can tell a 4-spp from a 64-spp pixel.
+
+Checkpoints (model config, state, training config, step, losses, seconds, and the
+optimizer's, schedule's and batch generator's states) are written atomically every
+``checkpoint_every`` steps; ``resume=True`` continues a stopped run from its last one,
+step for step the run that was not stopped (tested bit for bit).
 """
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -45,6 +51,7 @@ class DenoiserConfig:
     guided: bool = True  # cross-bilateral terms (radiance, albedo, normal) in the kernels
     demodulate: bool = True
     augment: bool = True  # random flips / transposes and colour-channel permutations
+    variance: bool = False  # the variance AOV as a fourth input
     seed: int = 0
     checkpoint_every: int = 250
 
@@ -135,11 +142,13 @@ def training_batch(views, config: DenoiserConfig, rng: np.random.Generator):
             "albedo": window["albedo"],
             "normal": window["normal"],
         }
+        if config.variance:
+            arrays["variance"] = window[f"variance_{mine}_{spp}"]
         crop = {k: torch.from_numpy(np.ascontiguousarray(a)).permute(2, 0, 1) for k, a in arrays.items()}
         samples.append(_augment(crop, rng) if config.augment else crop)
     batch = {k: torch.stack([s[k] for s in samples]) for k in samples[0]}
     target = sanitize(batch["target"], "color")
-    return features(batch["input"], batch["albedo"], batch["normal"]), target
+    return features(batch["input"], batch["albedo"], batch["normal"], batch.get("variance")), target
 
 
 def train_denoiser(
@@ -148,12 +157,21 @@ def train_denoiser(
     out_dir=None,
     progress: bool = True,
     model: Denoiser | None = None,
+    resume: bool = False,
 ) -> tuple[Denoiser, dict]:
-    """Train on cached views (rendering.denoise.data); checkpoints go to out_dir atomically."""
+    """Train on cached views (rendering.denoise.data); checkpoints go to out_dir atomically.
+    ``resume``: continue from ``out_dir/checkpoint.pt``, which must hold a run of exactly
+    this configuration (``steps`` included: it sets the learning-rate schedule)."""
     if not views:
         raise ValueError("no training views: generate some with rendering.denoise.data.load_views")
     if config.target == "clean" and not all("clean" in v for v in views):
         raise ValueError("target='clean' needs views with clean targets (DataSpec.clean_spp > 0)")
+    if config.variance and not all(
+        k.replace("noisy", "variance", 1) in v for v in views for k in v if k.startswith("noisy_")
+    ):
+        raise ValueError("variance=True needs views with variance AOVs (rendering.denoise.data.load_views)")
+    if resume and not out_dir:
+        raise ValueError("resume=True needs the out_dir that holds the run's checkpoint.pt")
     torch.manual_seed(config.seed)
     model = model or Denoiser(
         config.widths,
@@ -163,6 +181,7 @@ def train_denoiser(
         config.demodulate,
         config.scales,
         config.guided,
+        config.variance,
     )
     if config.crop % model.stride:
         raise ValueError(f"crop={config.crop}: must be a multiple of the model's stride {model.stride}")
@@ -172,10 +191,17 @@ def train_denoiser(
     )
     rng = np.random.default_rng(config.seed)
     out_dir = Path(out_dir) if out_dir else None
-    losses, t0 = [], time.perf_counter()
+    losses, first, before = [], 0, 0.0
+    if resume:
+        losses, first, before = _restore(out_dir / "checkpoint.pt", config, model, opt, sched, rng)
+    t0 = time.perf_counter() - before
     model.train()
     with tqdm(
-        range(config.steps), desc=f"train-denoiser ({config.target} targets)", disable=not progress
+        range(first, config.steps),
+        desc=f"train-denoiser ({config.target} targets)",
+        disable=not progress,
+        initial=first,
+        total=config.steps,
     ) as bar:
         for step in bar:
             feat, target = training_batch(views, config, rng)
@@ -190,15 +216,37 @@ def train_denoiser(
             bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}")
             if out_dir and ((step + 1) % config.checkpoint_every == 0 or step + 1 == config.steps):
                 save_checkpoint(
-                    model, config, step + 1, losses, out_dir / "checkpoint.pt", time.perf_counter() - t0
+                    model,
+                    config,
+                    step + 1,
+                    losses,
+                    out_dir / "checkpoint.pt",
+                    time.perf_counter() - t0,
+                    {"optimizer": opt.state_dict(), "schedule": sched.state_dict(), "rng": rng},
                 )
     history = {"losses": losses, "seconds": time.perf_counter() - t0, "steps": config.steps}
     return model, history
 
 
 def save_checkpoint(
-    model: Denoiser, config: DenoiserConfig, step: int, losses, path: Path, seconds: float
+    model: Denoiser,
+    config: DenoiserConfig,
+    step: int,
+    losses,
+    path: Path,
+    seconds: float,
+    training_state: dict | None = None,
 ) -> None:
+    """The run so far, atomically; ``training_state`` (optimizer, schedule, the batch
+    generator ``rng``) makes it resumable."""
+    extra = {}
+    if training_state:
+        extra = {
+            "optimizer": training_state["optimizer"],
+            "schedule": training_state["schedule"],
+            # the generator's state as JSON: its 128-bit integers are not weights-only pickles
+            "rng": json.dumps(training_state["rng"].bit_generator.state),
+        }
     atomic_save(
         {
             "kind": "mcnn-denoiser",
@@ -208,9 +256,47 @@ def save_checkpoint(
             "step": step,
             "losses": list(losses),
             "seconds": seconds,
+            **extra,
         },
         path,
     )
+
+
+def _same_config(saved, config: DenoiserConfig) -> list[str]:
+    """The training settings in which a checkpoint's ``saved`` dict differs from ``config``
+    (tuples and lists compare equal; a setting it predates counts at its default)."""
+    saved = saved if isinstance(saved, dict) else {}
+    defaults = asdict(DenoiserConfig())
+
+    def norm(v):
+        return list(v) if isinstance(v, (tuple, list)) else v
+
+    return [k for k, v in asdict(config).items() if norm(saved.get(k, defaults[k])) != norm(v)]
+
+
+def _restore(path: Path, config: DenoiserConfig, model, opt, sched, rng) -> tuple[list, int, float]:
+    """Load a stopped run's state from ``path`` into model, optimizer, schedule and
+    generator; returns (losses, step, seconds) so far."""
+    if not path.is_file():
+        raise FileNotFoundError(f"--resume: no checkpoint at {path}; train without --resume first")
+    ck = _denoiser_checkpoint(path)
+    differ = _same_config(ck.get("train"), config)
+    if differ:
+        shown = ", ".join(f"{k}={ck['train'].get(k)!r} (now {getattr(config, k)!r})" for k in differ)
+        raise ValueError(
+            f"{path}: --resume continues the run with its own settings, but {shown} differ; resume with "
+            "the original values, or train anew into another --out"
+        )
+    if "optimizer" not in ck or "rng" not in ck:
+        raise ValueError(
+            f"{path}: a checkpoint written before resumable checkpoints (no optimizer state); train "
+            "anew with --overwrite"
+        )
+    model.load_state_dict(ck["state"])
+    opt.load_state_dict(ck["optimizer"])
+    sched.load_state_dict(ck["schedule"])
+    rng.bit_generator.state = json.loads(ck["rng"])
+    return list(ck["losses"]), int(ck["step"]), float(ck["seconds"])
 
 
 def finished_checkpoint(path, config: DenoiserConfig) -> dict | None:
@@ -219,10 +305,9 @@ def finished_checkpoint(path, config: DenoiserConfig) -> dict | None:
     if not path.is_file():
         return None
     ck = _denoiser_checkpoint(path)
-    train = {**asdict(config), "widths": list(config.widths)}
-    saved_train = ck.get("train") if isinstance(ck.get("train"), dict) else {}
-    saved = {**saved_train, "widths": list(saved_train.get("widths") or [])}
-    if saved != train or ck.get("step") != config.steps or "seconds" not in ck or "losses" not in ck:
+    if _same_config(ck.get("train"), config) or ck.get("step") != config.steps:
+        return None
+    if "seconds" not in ck or "losses" not in ck:
         return None
     return {"losses": ck["losses"], "seconds": ck["seconds"], "steps": ck["step"]}
 
@@ -241,7 +326,8 @@ def load_checkpoint(path) -> Denoiser:
         raise FileNotFoundError(f"{path}: no such denoiser checkpoint")
     ck = _denoiser_checkpoint(path)
     try:
-        model = Denoiser(**{"scales": 1, "guided": False, **ck["model"]})  # older checkpoints: one, none
+        # older checkpoints: one scale, no guides, no variance input
+        model = Denoiser(**{"scales": 1, "guided": False, "variance": False, **ck["model"]})
         state = {
             k.replace("head.", "heads.0.", 1) if k.startswith("head.") else k: v
             for k, v in ck["state"].items()

@@ -1,0 +1,190 @@
+"""The denoiser's variance input, resumable training, and views that carry the AOVs."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import rendering.denoise.train as train_module
+from rendering.denoise.data import DataSpec, load_views
+from rendering.denoise.export import OnnxDenoiser, export_denoiser
+from rendering.denoise.model import Denoiser, denoise_torch, features, variance_feature
+from rendering.denoise.train import DenoiserConfig, load_checkpoint, train_denoiser, training_batch
+
+
+def _images(h, w, seed=0):
+    rng = np.random.default_rng(seed)
+    color = rng.gamma(1.0, 1.0, (h, w, 3)).astype(np.float32)
+    albedo = rng.random((h, w, 3), dtype=np.float32)
+    normal = rng.random((h, w, 3), dtype=np.float32) * 2 - 1
+    variance = (rng.random((h, w, 1), dtype=np.float32) ** 4) * color.mean(-1, keepdims=True) ** 2
+    return color, albedo, normal, variance
+
+
+def _perturbed(model):
+    """The model with every weight moved off its initial value (heads start near zero)."""
+    g = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.1 * torch.randn(p.shape, generator=g))
+    return model
+
+
+def test_the_variance_feature_is_the_log_relative_variance():
+    color = torch.tensor([[[[2.0]], [[2.0]], [[2.0]]]])  # m = 2
+    for r in (0.0, 1e-4, 1e-2, 1.0):
+        var = torch.tensor([[[[r * (4 + 1e-4)]]]])
+        assert float(variance_feature(color, var)) == pytest.approx(np.log10(1 + 1e4 * r) / 4, rel=1e-6)
+    # fireflies, NaN and Inf stay finite: the AOV is clamped like the other inputs
+    bad = torch.tensor([[[[float("nan")]]], [[[float("inf")]]], [[[1e30]]]])
+    assert torch.isfinite(features(color.expand(3, -1, -1, -1), color.expand(3, -1, -1, -1).clamp(max=1),
+                                   color.expand(3, -1, -1, -1).clamp(max=1), bad)).all()
+
+
+@pytest.mark.parametrize("h, w", [(37, 51), (8, 8), (1, 1)])
+def test_a_variance_model_matches_in_onnx_runtime(tmp_path, h, w):
+    model = _perturbed(Denoiser(widths=(8, 12, 16), density=0.5, seed=3, variance=True))
+    color, albedo, normal, variance = _images(h, w)
+    onnx = OnnxDenoiser(export_denoiser(model, tmp_path / "v.onnx"))
+    assert onnx.inputs == ("color", "albedo", "normal", "variance") == model.inputs
+    ort = onnx(color, albedo, normal, variance=variance)
+    ref = denoise_torch(model, color, albedo, normal, variance=variance)
+    np.testing.assert_allclose(ort, ref, rtol=1e-4, atol=1e-5)
+    # the AOV as written by render --aovs (three equal channels) gives the same image
+    np.testing.assert_allclose(onnx(color, albedo, normal, variance=np.repeat(variance, 3, -1)), ort, rtol=1e-6)
+
+
+def test_the_variance_changes_the_output_and_is_required_where_read(tmp_path):
+    model = _perturbed(Denoiser(widths=(8, 12), density=0.5, seed=0, variance=True))
+    color, albedo, normal, variance = _images(16, 16)
+    a = denoise_torch(model, color, albedo, normal, variance=variance)
+    b = denoise_torch(model, color, albedo, normal, variance=variance * 100)
+    assert np.abs(a - b).max() > 1e-4  # the model reads it (a random one, weakly)
+    with pytest.raises(ValueError, match="reads the render's variance AOV"):
+        denoise_torch(model, color, albedo, normal)
+    with pytest.raises(ValueError, match=r"variance: shape \(8, 8, 1\), expected \(16, 16\)"):
+        denoise_torch(model, color, albedo, normal, variance=variance[:8, :8])
+    onnx = OnnxDenoiser(export_denoiser(model, tmp_path / "v.onnx"))
+    with pytest.raises(ValueError, match="reads the render's variance AOV"):
+        onnx(color, albedo, normal)
+    # a model without the input (the shipped one, old checkpoints) ignores a variance given
+    plain = OnnxDenoiser()
+    assert plain.inputs == ("color", "albedo", "normal")
+    np.testing.assert_array_equal(plain(color, albedo, normal, variance=variance), plain(color, albedo, normal))
+
+
+def test_checkpoints_without_the_variance_input_load_and_say_so(tmp_path):
+    model = Denoiser(widths=(8, 12), seed=2)
+    config = {k: v for k, v in model.config().items() if k != "variance"}  # written before it
+    torch.save({"kind": "mcnn-denoiser", "model": config, "state": model.state_dict()}, tmp_path / "o.pt")
+    restored = load_checkpoint(tmp_path / "o.pt")
+    assert restored.inputs == ("color", "albedo", "normal") and restored.in_channels == 9
+
+
+@pytest.fixture(scope="module")
+def views(tmp_path_factory):
+    patch = pytest.MonkeyPatch()
+    patch.setenv("XDG_CACHE_HOME", str(tmp_path_factory.mktemp("cache")))
+    spec = DataSpec(name="train", views=3, size=16, input_spp=(2, 8), clean_spp=32)
+    yield spec, load_views(spec, progress=False)
+    patch.undo()
+
+
+def test_views_carry_variance_and_emission_aovs_and_old_caches_are_completed(views):
+    spec, fresh = views
+    v = fresh[0]
+    assert v["variance_a_2"].shape == (16, 16, 1) and v["emission"].shape == (16, 16, 3)
+    assert (v["variance_a_2"] >= 0).all()
+    # 8 spp: about a quarter of the 2-spp variance (the median over lit pixels)
+    lit = (v["variance_a_2"] > 0) & (v["variance_a_8"] > 0)
+    assert 0.1 < np.median(v["variance_a_8"][lit] / v["variance_a_2"][lit]) < 0.5
+    # a view cached before the AOVs: completed by rendering its noisy images again, clean kept
+    path = spec.folder() / "view_00001.npz"
+    with np.load(path) as z:
+        old = {k: z[k] for k in z.files if not k.startswith("variance") and k != "emission"}
+    old["clean"] = old["clean"] * 0 + 7.0  # marks the kept target
+    np.savez_compressed(path, **old)
+    again = load_views(spec, progress=False)[1]
+    assert (again["clean"] == 7.0).all()
+    np.testing.assert_array_equal(again["variance_b_8"], fresh[1]["variance_b_8"])
+    np.testing.assert_array_equal(again["emission"], fresh[1]["emission"])
+    with np.load(path) as z:
+        assert "variance_a_2" in z.files  # written back
+
+
+def test_reference_halves_are_two_independent_renders_and_keep_older_folders():
+    plain = DataSpec(name="heldout", views=1, size=8, input_spp=(2,), clean_spp=16)
+    halves = DataSpec(name="heldout", views=1, size=8, input_spp=(2,), clean_spp=16, reference_halves=True)
+    assert plain.folder() != halves.folder()
+    # the folder of a set cached before the option is unchanged (the hash of the old fields)
+    import hashlib
+
+    old = {k: v for k, v in plain.__dict__.items() if k not in ("views", "reference_halves")}
+    digest = hashlib.sha256(json.dumps(old, sort_keys=True).encode()).hexdigest()[:12]
+    assert plain.folder().name == f"heldout-{digest}"
+
+
+def test_reference_halves_average_to_the_clean_target(tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    spec = DataSpec(name="heldout", views=1, size=8, input_spp=(2,), clean_spp=16, reference_halves=True)
+    (v,) = load_views(spec, progress=False)
+    assert not np.array_equal(v["clean_a"], v["clean_b"])
+    np.testing.assert_allclose(v["clean"], (v["clean_a"] + v["clean_b"]) / 2)
+
+
+def test_training_batches_carry_the_inputs_variance(views):
+    _, train = views
+    config = DenoiserConfig(steps=1, crop=16, widths=(8, 16), variance=True, augment=False, batch=2)
+    feat, _ = training_batch(train, config, np.random.default_rng(0))
+    assert feat.shape == (2, 10, 16, 16)
+    no_variance = [{k: a for k, a in v.items() if not k.startswith("variance")} for v in train]
+    with pytest.raises(ValueError, match="needs views with variance AOVs"):
+        train_denoiser(no_variance, config, progress=False)
+
+
+def test_a_stopped_run_resumes_step_for_step(views, tmp_path, monkeypatch):
+    """Ctrl-C after the checkpoint at step 4, then --resume: the same weights and losses as
+    the 8 steps run at once (optimizer, schedule and batch generator restored)."""
+    _, train = views
+    config = DenoiserConfig(steps=8, crop=16, widths=(8, 16), variance=True, checkpoint_every=4, batch=2)
+    whole, history = train_denoiser(train, config, tmp_path / "whole", progress=False)
+
+    calls, real = [0], train_module.training_batch
+
+    def stops_after_four(*args):
+        calls[0] += 1
+        if calls[0] > 5:  # during step 6, after the checkpoint of step 4 (and step 5)
+            raise KeyboardInterrupt
+        return real(*args)
+
+    monkeypatch.setattr(train_module, "training_batch", stops_after_four)
+    with pytest.raises(KeyboardInterrupt):
+        train_denoiser(train, config, tmp_path / "stopped", progress=False)
+    monkeypatch.setattr(train_module, "training_batch", real)
+    assert torch.load(tmp_path / "stopped" / "checkpoint.pt", weights_only=True)["step"] == 4
+    resumed, history2 = train_denoiser(train, config, tmp_path / "stopped", progress=False, resume=True)
+    assert history2["losses"] == history["losses"]
+    for (name, a), b in zip(whole.state_dict().items(), resumed.state_dict().values()):
+        assert torch.equal(a, b), name
+    with pytest.raises(ValueError, match=r"lr=0.002 \(now 0.001\) differ"):
+        train_denoiser(
+            train, DenoiserConfig(**{**config.__dict__, "lr": 1e-3}), tmp_path / "stopped", resume=True
+        )
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        train_denoiser(train, config, tmp_path / "none", progress=False, resume=True)
+
+
+def test_train_denoiser_cli_resumes_and_keeps_an_earlier_run(tmp_path, monkeypatch, capsys):
+    from rendering.cli import main
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    args = ["train-denoiser", "--views", "1", "--size", "16", "--input-spp", "2", "--clean-spp", "0"]
+    args += ["--steps", "3", "--widths", "8,16", "--crop", "16", "--variance", "--no-progress"]
+    args += ["--out", str(tmp_path / "run")]
+    assert main(args) == 0
+    before = (tmp_path / "run" / "checkpoint.pt").read_bytes()
+    assert main(args) == 2 and "already holds checkpoint.pt" in capsys.readouterr().err
+    assert (tmp_path / "run" / "checkpoint.pt").read_bytes() == before
+    assert main([*args, "--resume"]) == 0  # finished: nothing more to train
+    assert OnnxDenoiser(tmp_path / "run" / "model.onnx").inputs[-1] == "variance"
