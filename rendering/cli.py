@@ -260,15 +260,23 @@ def build_parser() -> argparse.ArgumentParser:
     n = b.add_parser("denoise", help="denoisers on held-out views: PSNR/SSIM/relMSE and time")
     n.set_defaults(func=cmd_bench_denoise)
     _data_arguments(n)
-    n.add_argument("--heldout-views", type=int, default=6)
-    n.add_argument("--heldout-spp", type=int_tuple, default=(4, 16, 64), help="input spp scored")
-    n.add_argument("--heldout-clean-spp", type=int, default=2048, help="spp of the held-out references")
+    n.add_argument("--heldout-views", type=int, default=12, help="held-out views, two per scene family in turn")
+    n.add_argument("--heldout-size", type=int, default=256, help="held-out view width and height")
+    n.add_argument("--heldout-spp", type=int_tuple, default=(4, 16, 64, 256), help="input spp scored")
+    n.add_argument(
+        "--heldout-clean-spp",
+        type=int,
+        default=4096,
+        help="spp of the held-out references (rendered as two halves, so their own noise is measured)",
+    )
     n.add_argument(
         "--cornell-reference-spp",
         type=int,
         default=4096,
         help="reference spp of the Cornell-box check (16 spp at --size; 0: skip it)",
     )
+    n.add_argument("--no-clean-target", action="store_true", help="skip the model trained on clean targets")
+    n.add_argument("--variance", action="store_true", help="the Noise2Noise model reads the variance AOV")
     n.add_argument("--no-dense-twin", action="store_true", help="skip the dense (density 1) twin")
     n.add_argument("--tiled-size", type=int, default=2048, help="image side of the tiled memory check")
     add_default_argument(n, "--steps", DenoiserConfig, help="optimizer steps of each model")
@@ -643,10 +651,25 @@ def cmd_bench_denoise(args) -> int:
     from .bench.denoise import denoise_benchmark
     from .denoise.train import DenoiserConfig
 
+    from .bench.denoise import HELDOUT
+
+    if min(args.heldout_spp) < 1 or args.heldout_views < 1 or args.heldout_clean_spp < 2:
+        raise ValueError(
+            f"--heldout-spp {args.heldout_spp}, --heldout-views {args.heldout_views}, --heldout-clean-spp "
+            f"{args.heldout_clean_spp}: expected positive spp, >= 1 view and >= 2 reference spp (two halves)"
+        )
+    heldout = dataclasses.replace(
+        HELDOUT,
+        views=args.heldout_views,
+        size=args.heldout_size,
+        input_spp=tuple(args.heldout_spp),
+        clean_spp=args.heldout_clean_spp,
+        seed=args.seed,
+    )
     result = denoise_benchmark(
         _data_spec(args),
-        _data_spec(args, "heldout", args.heldout_views, args.heldout_clean_spp, args.heldout_spp),
-        DenoiserConfig(steps=args.steps, seed=args.seed),
+        heldout,
+        DenoiserConfig(steps=args.steps, seed=args.seed, variance=args.variance),
         out_dir=args.out,
         runs_dir=args.runs,
         progress=not args.no_progress,
@@ -654,6 +677,7 @@ def cmd_bench_denoise(args) -> int:
         dense_twin=not args.no_dense_twin,
         cornell_reference_spp=args.cornell_reference_spp,
         tiled_size=args.tiled_size,
+        clean_target=not args.no_clean_target,
     )
     print(json.dumps(result["summary"], indent=1))
     print(f"wrote {args.out}/denoise.{{json,csv,png}}")

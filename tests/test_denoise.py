@@ -439,6 +439,8 @@ def test_train_denoiser_and_bench_denoise_cli(tmp_path, monkeypatch):
             *data,
             "--heldout-views",
             "1",
+            "--heldout-size",
+            "16",
             "--heldout-clean-spp",
             "16",
             "--heldout-spp",
@@ -466,6 +468,48 @@ def test_train_denoiser_and_bench_denoise_cli(tmp_path, monkeypatch):
     assert set(result["summary"]["ort_seconds"]) == {"256", "512"}
     assert result["summary"]["tiled"]["size"] == 80 and result["summary"]["tiled"]["peak_rss_mb"] > 10
     assert (tmp_path / "bench" / "denoise.png").is_file()
+    assert result["heldout_spec"]["reference_halves"] and result["heldout_spec"]["scene_order"] == "cycle"
+    (family,) = result["summary"]["per_family"]  # one view: the first family, the Cornell box
+    assert family == "cornell-box" and set(result["summary"]["per_family"][family]["psnr"]) == {"2", "4"}
+    references = result["summary"]["references"]
+    assert np.isfinite(references["mean_reference_psnr_estimate"]) and set(references["margin_db"]) == {"2", "4"}
+    assert "shipped model (ORT, rendering/models)" in {r["method"] for r in result["rows"]}
+    # Noise2Noise-only training views (no clean targets): no clean-target model, filters tuned
+    # on views of their own; a model that reads the variance AOV
+    no_clean = [a if a != "8" else "0" for a in data]
+    rc = main(
+        [
+            "bench",
+            "denoise",
+            *no_clean,
+            "--no-clean-target",
+            "--no-dense-twin",
+            "--variance",
+            "--heldout-views",
+            "1",
+            "--heldout-size",
+            "16",
+            "--heldout-clean-spp",
+            "16",
+            "--heldout-spp",
+            "2,4",
+            "--cornell-reference-spp",
+            "0",
+            "--tiled-size",
+            "80",
+            "--steps",
+            "3",
+            "--out",
+            str(tmp_path / "bench2"),
+            "--runs",
+            str(tmp_path / "runs2"),
+            "--no-progress",
+        ]
+    )
+    assert rc == 0
+    result = json.loads((tmp_path / "bench2" / "denoise.json").read_text())
+    assert set(result["training"]) == {"noisy", "noisy-sampled"}
+    assert result["training"]["noisy"]["inputs"][-1] == "variance"
 
 
 def test_tiled_denoising_equals_the_whole_image():

@@ -120,7 +120,7 @@ def test_reference_halves_are_two_independent_renders_and_keep_older_folders():
     # the folder of a set cached before the option is unchanged (the hash of the old fields)
     import hashlib
 
-    old = {k: v for k, v in plain.__dict__.items() if k not in ("views", "reference_halves")}
+    old = {k: v for k, v in plain.__dict__.items() if k not in ("views", "reference_halves", "scene_order")}
     digest = hashlib.sha256(json.dumps(old, sort_keys=True).encode()).hexdigest()[:12]
     assert plain.folder().name == f"heldout-{digest}"
 

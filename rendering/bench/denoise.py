@@ -1,14 +1,25 @@
 """Denoising benchmark: held-out views at several spp, every method against the
 high-spp reference, with inference times.
 
-Methods: the noisy input; our Noise2Noise model (fp32, path-sparse 1x1 layers) and
-its integer version (1x1 weights drawn by |w|-proportional sampling, one scale per
-channel, no retraining), both run in ONNX Runtime; the same model trained on clean targets;
-scikit-image's non-local means, total variation and bilateral filters on the
-tonemapped image (each with its strength picked by PSNR on training views); and
-Intel Open Image Denoise through ``pyoidn`` (HDR, with albedo and normal) when it is
-installed. Metrics: PSNR and SSIM on sRGB at exposure 1 (scikit-image), relMSE on
-HDR radiance.
+Methods: the noisy input; our Noise2Noise model (fp32, path-sparse 1x1 layers; with
+``variance`` in its training config it also reads the render's variance AOV) and its
+integer version (1x1 weights drawn by |w|-proportional sampling, one scale per
+channel, no retraining), both run in ONNX Runtime; the model shipped in the package
+(``rendering/models/denoiser.onnx``), to compare a new model with it; the same model
+trained on clean targets (``clean_target``); scikit-image's non-local means, total
+variation and bilateral filters on the tonemapped image (each with its strength
+picked by PSNR on training views, or on ``tune`` views when the training views have
+no clean targets); and Intel Open Image Denoise through ``pyoidn`` (HDR, with albedo
+and normal) when it is installed. Every method gets the same inputs.
+
+Held-out views (``HELDOUT``): two of each scene family in turn, references rendered as
+two independent halves, so each reference's own noise is measured: the PSNR of one
+half against the other plus 10 log10(4) = 6.02 dB estimates the reference's PSNR
+against the truth (the mean of two halves has a quarter of the variance of their
+difference), reported beside the best method's score (the margin should be >= 6 dB
+for the scores to be the methods', not the reference's). Metrics: PSNR and SSIM on
+sRGB at exposure 1 (scikit-image), relMSE on HDR radiance, per view, per scene family
+and over all views.
 """
 
 from __future__ import annotations
@@ -22,11 +33,21 @@ from mcnn.files import atomic_save_figure, atomic_write_csv, atomic_write_json
 
 from ..denoise.data import DataSpec, generation_cost, load_views
 from ..denoise.export import OnnxDenoiser, export_denoiser
-from ..denoise.model import level_stats, sample_weights
+from ..denoise.model import default_model_path, level_stats, sample_weights
 from ..denoise.train import DenoiserConfig, finished_checkpoint, load_checkpoint, train_denoiser
 from ..denoise.train import spp_levels as spp_levels_of
 from ..image import linear_from_srgb, psnr, rel_mse, srgb, ssim
 
+HELDOUT_SCENES = ("cornell-box", "occluded", "boxes", "uplight", "door", "window")
+HELDOUT = DataSpec(
+    name="heldout",
+    views=12,
+    input_spp=(4, 16, 64, 256),
+    clean_spp=4096,
+    scenes=HELDOUT_SCENES,
+    scene_order="cycle",
+    reference_halves=True,
+)
 SKIMAGE_GRIDS = {"nl-means": (0.03, 0.06, 0.12, 0.24), "tv": (0.03, 0.1, 0.3), "bilateral": (0.05, 0.1, 0.2)}
 
 
@@ -85,7 +106,9 @@ def _pick_strengths(views, spps) -> dict:
 
 
 LABELS = {
+    "shipped": "shipped model (ORT, rendering/models)",
     "noisy": "Noise2Noise (ORT, path-sparse fp32)",
+    "noisy-emission": "Noise2Noise, emission AOV kept out (ORT)",
     "noisy-dense": "Noise2Noise, dense twin (ORT)",
     "noisy-sampled": "Noise2Noise, integer-sampled 1x1 (ORT)",
     "clean": "clean-target model (ORT)",
@@ -112,20 +135,24 @@ def denoise_benchmark(
     dense_twin: bool = True,
     cornell_reference_spp: int = 4096,
     tiled_size: int = 2048,
+    clean_target: bool = True,
 ) -> dict:
     """Train (or reuse) the models, then score every method on the held-out views and on
     the Cornell box as users render it (``cornell_reference_spp`` 0: skip that part);
     time the models at 256 and 512 pixels a side and measure the memory of one
-    ``tiled_size`` image denoised in tiles."""
+    ``tiled_size`` image denoised in tiles. ``clean_target`` False: no clean-target
+    model (the training views may then have no clean targets)."""
     train_spec = train_spec or DataSpec()
-    heldout_spec = heldout_spec or DataSpec(name="heldout", views=6, input_spp=(4, 16, 64), clean_spp=2048)
+    heldout_spec = heldout_spec or HELDOUT
     train_config = train_config or DenoiserConfig()
     runs_dir = Path(runs_dir)
     train_views = load_views(train_spec, progress)
     heldout = load_views(heldout_spec, progress)
     cost = generation_cost(train_views, train_spec)
 
-    variants = {"noisy": {}, "clean": {"target": "clean"}}
+    variants = {"noisy": {}}
+    if clean_target:
+        variants["clean"] = {"target": "clean"}
     if dense_twin:
         variants["noisy-dense"] = {"density": 1.0}
     models, training = {}, {}
@@ -146,15 +173,35 @@ def denoise_benchmark(
         path = export_denoiser(model, runs_dir / f"{name}.onnx", {"target": name})
         sessions[name] = OnnxDenoiser(path)
         training[name]["onnx_bytes"] = path.stat().st_size
+        training[name]["inputs"] = list(model.inputs)
+    sessions["shipped"] = OnnxDenoiser(default_model_path())
     spps = list(heldout_spec.input_spp)
-    strengths = _pick_strengths(train_views[:4], spps)
+    tuning = train_views[:4]
+    if not all("clean" in v for v in tuning):  # Noise2Noise-only training views: tune on views of their own
+        tune_spec = DataSpec(
+            name="tune", views=4, size=train_spec.size, input_spp=tuple(spps), clean_spp=512,
+            scenes=train_spec.scenes, seed=train_spec.seed, max_depth=train_spec.max_depth,
+        )
+        tuning = load_views(tune_spec, progress)
+    strengths = _pick_strengths(tuning, spps)
     methods = _methods(sessions, strengths)
 
-    rows, crops = [], []
+    rows, crops, references = [], [], []
     crop_spp = 16 if 16 in spps else spps[len(spps) // 2]
     for vi, view in enumerate(heldout):
+        if "clean_a" in view:
+            self_psnr = psnr(view["clean_a"], view["clean_b"])
+            references.append(
+                {
+                    "view": vi,
+                    "scene": view["meta"]["scene"],
+                    "halves_psnr": self_psnr,
+                    "reference_psnr_estimate": self_psnr + 10 * np.log10(4.0),
+                }
+            )
         for spp in spps:
-            outputs = _score(methods, view[f"noisy_a_{spp}"], view["albedo"], view["normal"])
+            aovs = (view["albedo"], view["normal"], view[f"variance_a_{spp}"], view["emission"])
+            outputs = _score(methods, view[f"noisy_a_{spp}"], *aovs)
             for method, (img, seconds) in outputs.items():
                 rows.append(
                     {
@@ -180,6 +227,9 @@ def denoise_benchmark(
                 k: float(np.mean([r[k] for r in mine])) for k in ("psnr", "ssim", "rel_mse", "seconds")
             }
     summary = _summary(table, names, spps, strengths)
+    summary["per_family"] = _per_family(rows, names, spps)
+    if references:
+        summary["references"] = _reference_noise(references, table, names, spps)
     summary["ort_seconds"] = {
         size: {name: _ort_time(session, size) for name, session in sessions.items()} for size in (256, 512)
     }
@@ -214,22 +264,70 @@ def denoise_benchmark(
 
 
 def _methods(sessions: dict, strengths: dict) -> dict:
-    """name -> f(color, albedo, normal): every denoiser of the benchmark, on equal inputs."""
-    methods = {LABELS[name]: s for name, s in sessions.items()}
+    """name -> f(color, albedo, normal, variance, emission): every denoiser of the benchmark,
+    on equal inputs (the variance AOV is read by the models trained with it, by no other;
+    the emission AOV by the Noise2Noise model's second row, as ``mcnn-render denoise
+    --emission`` uses it: lights seen directly kept out of the filter)."""
+    methods = {
+        LABELS[name]: lambda c, a, n, v, e, s=s: s(c, a, n, variance=v) for name, s in sessions.items()
+    }
+    methods[LABELS["noisy-emission"]] = lambda c, a, n, v, e, s=sessions["noisy"]: s(
+        c, a, n, variance=v, emission=e
+    )
     for method, strength in strengths.items():
-        methods[f"skimage {method}"] = lambda c, a, n, m=method, s=strength: skimage_denoise(m, c, s)
+        methods[f"skimage {method}"] = lambda c, a, n, v, e, m=method, s=strength: skimage_denoise(m, c, s)
     if oidn_denoise(*(np.zeros((8, 8, 3), np.float32),) * 3) is not None:
-        methods[OIDN_LABEL] = oidn_denoise
+        methods[OIDN_LABEL] = lambda c, a, n, v, e: oidn_denoise(c, a, n)
     return methods
 
 
-def _score(methods: dict, color, albedo, normal) -> dict:
+def _score(methods: dict, color, albedo, normal, variance, emission) -> dict:
     """method -> (image, seconds), the noisy input first."""
     outputs = {"noisy input": (color, 0.0)}
     for name, fn in methods.items():
-        t = timing(lambda f=fn: f(color, albedo, normal))
+        t = timing(lambda f=fn: f(color, albedo, normal, variance, emission))
         outputs[name] = (t.result, t.seconds)
     return outputs
+
+
+def _per_family(rows: list[dict], names, spps) -> dict:
+    """{scene family: {spp: {method: mean PSNR}, "n2n_minus_nl_means_db": {spp: dB}}}."""
+    out = {}
+    for scene in dict.fromkeys(r["scene"] for r in rows):
+        mine = [r for r in rows if r["scene"] == scene]
+        psnrs = {
+            str(s): {
+                m: float(np.mean([r["psnr"] for r in mine if r["method"] == m and r["spp"] == s]))
+                for m in names
+            }
+            for s in spps
+        }
+        out[scene] = {
+            "views": len({r["view"] for r in mine}),
+            "psnr": psnrs,
+            "n2n_minus_nl_means_db": {
+                s: p[LABELS["noisy"]] - p["skimage nl-means"] for s, p in psnrs.items()
+            },
+        }
+        if OIDN_LABEL in names:
+            out[scene]["n2n_minus_oidn_db"] = {s: p[LABELS["noisy"]] - p[OIDN_LABEL] for s, p in psnrs.items()}
+    return out
+
+
+def _reference_noise(references: list[dict], table: dict, names, spps) -> dict:
+    """The references' own PSNR (estimated from their halves) against the best method's mean
+    score per input spp: the margin should be >= 6 dB."""
+    estimate = float(np.mean([r["reference_psnr_estimate"] for r in references]))
+    best = {
+        str(s): max(table[f"{m} @ {s} spp"]["psnr"] for m in names if m != "noisy input") for s in spps
+    }
+    return {
+        "per_view": references,
+        "mean_reference_psnr_estimate": estimate,
+        "lowest_reference_psnr_estimate": float(min(r["reference_psnr_estimate"] for r in references)),
+        "best_method_psnr": best,
+        "margin_db": {s: estimate - b for s, b in best.items()},
+    }
 
 
 def _metrics(image, reference) -> dict:
@@ -250,13 +348,18 @@ def _summary(table: dict, names, spps, strengths) -> dict:
     best_skimage = {str(s): max(table[f"skimage {m} @ {s} spp"]["psnr"] for m in strengths) for s in spps}
     summary = {
         "n2n_gain_over_input_db": margin(n2n, "noisy input"),
-        "n2n_minus_clean_target_db": margin(n2n, LABELS["clean"]),
         "n2n_minus_nl_means_db": margin(n2n, "skimage nl-means"),
         "n2n_minus_best_skimage_db": {
             str(s): table[f"{n2n} @ {s} spp"]["psnr"] - best_skimage[str(s)] for s in spps
         },
         "skimage_strengths": strengths,
     }
+    if LABELS["clean"] in names:
+        summary["n2n_minus_clean_target_db"] = margin(n2n, LABELS["clean"])
+    summary["n2n_minus_shipped_db"] = margin(n2n, LABELS["shipped"])
+    summary["n2n_gain_16_to_64_db"] = (
+        table[f"{n2n} @ 64 spp"]["psnr"] - table[f"{n2n} @ 16 spp"]["psnr"] if {16, 64} <= set(spps) else None
+    )
     if LABELS["noisy-dense"] in names:
         summary["n2n_minus_dense_twin_db"] = margin(n2n, LABELS["noisy-dense"])
     if OIDN_LABEL in names:
@@ -278,7 +381,8 @@ def _cornell_box(methods: dict, size: int, reference_spp: int, max_depth: int, p
     )
     reference = reference_image("cornell-box", size, reference_spp, progress, max_depth)
     color, albedo, normal = (x.float().numpy() for x in (result.image, result.albedo, result.normal))
-    outputs = _score(methods, color, albedo, normal)
+    variance, emission = result.variance[..., :1].float().numpy(), result.emission.float().numpy()
+    outputs = _score(methods, color, albedo, normal, variance, emission)
     scores = {name: _metrics(img, reference) for name, (img, _) in outputs.items()}
     n2n = scores[LABELS["noisy"]]["psnr"]
     out = {
@@ -288,6 +392,8 @@ def _cornell_box(methods: dict, size: int, reference_spp: int, max_depth: int, p
         "psnr_ssim_rel_mse": scores,
         "n2n_gain_over_input_db": n2n - scores["noisy input"]["psnr"],
         "n2n_minus_nl_means_db": n2n - scores["skimage nl-means"]["psnr"],
+        "n2n_emission_minus_nl_means_db": scores[LABELS["noisy-emission"]]["psnr"]
+        - scores["skimage nl-means"]["psnr"],
         "images": {name: img for name, (img, _) in outputs.items()},
         "reference": reference,
     }
@@ -297,17 +403,19 @@ def _cornell_box(methods: dict, size: int, reference_spp: int, max_depth: int, p
 
 
 def _test_images(size: int):
+    """Random HDR-like (color, albedo, normal, variance) of size x size pixels."""
     rng = np.random.default_rng(0)
     color = rng.gamma(1.0, 0.5, (size, size, 3)).astype(np.float32)
     albedo = rng.random((size, size, 3), dtype=np.float32)
     normal = rng.random((size, size, 3), dtype=np.float32) * 2 - 1
-    return color, albedo, normal
+    variance = (0.1 * color.mean(-1, keepdims=True) ** 2).astype(np.float32)
+    return color, albedo, normal, variance
 
 
 def _ort_time(session, size: int, repeats: int = 7) -> float:
     """Median seconds of one size x size denoise in ORT (random HDR-like input)."""
-    images = _test_images(size)
-    return timing(lambda: session(*images), repeats, warmup=1).median_ms / 1e3
+    c, a, n, v = _test_images(size)
+    return timing(lambda: session(c, a, n, variance=v), repeats, warmup=1).median_ms / 1e3
 
 
 def tiled_run_memory(model_path, size: int, tile: int = 512) -> dict:
@@ -320,8 +428,8 @@ def tiled_run_memory(model_path, size: int, tile: int = 512) -> dict:
         "import resource, time\n"
         "from rendering.bench.denoise import _test_images\n"
         "from rendering.denoise.export import OnnxDenoiser\n"
-        f"d = OnnxDenoiser({str(model_path)!r}); images = _test_images({size})\n"
-        f"t = time.perf_counter(); d(*images, tile={tile}); t = time.perf_counter() - t\n"
+        f"d = OnnxDenoiser({str(model_path)!r}); c, a, n, v = _test_images({size})\n"
+        f"t = time.perf_counter(); d(c, a, n, tile={tile}, variance=v); t = time.perf_counter() - t\n"
         "print(t, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)\n"
     )
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
@@ -331,7 +439,7 @@ def tiled_run_memory(model_path, size: int, tile: int = 512) -> dict:
 
 def _oidn_time(size: int, repeats: int = 7) -> float | None:
     """Median seconds of one size x size OIDN denoise (None without pyoidn)."""
-    images = _test_images(size)
+    images = _test_images(size)[:3]
     if oidn_denoise(*images) is None:
         return None
     return timing(lambda: oidn_denoise(*images), repeats, warmup=1).median_ms / 1e3

@@ -55,18 +55,28 @@ class DataSpec:
     size: int = 256
     input_spp: tuple = (1, 4, 16, 64)
     clean_spp: int = 512  # 0: no clean targets (views for Noise2Noise only)
-    scenes: tuple = SCENES  # drawn uniformly
+    scenes: tuple = SCENES  # drawn uniformly (``scene_order``)
     seed: int = 0
     max_depth: int = 8
     reference_halves: bool = False  # clean = the mean of two independent half-spp renders
+    scene_order: str = "random"  # "random": drawn uniformly; "cycle": view i shows scenes[i % len]
+
+    def __post_init__(self):
+        if self.scene_order not in ("random", "cycle"):
+            raise ValueError(f"scene_order={self.scene_order!r}: expected 'random' or 'cycle'")
+        unknown = [s for s in self.scenes if s not in BUILTIN]
+        if unknown:
+            raise ValueError(f"scenes: {unknown} are not built-in scenes ({', '.join(BUILTIN)})")
 
     def folder(self) -> Path:
         """The cache folder: a hash of every setting but ``views`` (view i depends only on
         the others, so a set grows by rendering the views it lacks); ``reference_halves``
-        enters only when set, so the sets cached before it keep their folder."""
+        and ``scene_order`` enter only when not at their defaults, so the sets cached
+        before them keep their folders."""
         key = {k: v for k, v in asdict(self).items() if k != "views"}
-        if not self.reference_halves:
-            del key["reference_halves"]
+        for name, default in (("reference_halves", False), ("scene_order", "random")):
+            if key[name] == default:
+                del key[name]
         digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:12]
         return cache_dir() / "denoise" / f"{self.name}-{digest}"
 
@@ -102,6 +112,8 @@ def _view_scene(spec: DataSpec, index: int):
     stream = {"train": 0, "heldout": 1}.get(spec.name, 2)
     rng = random.Random(f"mcnn-denoise-{spec.seed}-{stream}-{index}")
     scene_name = rng.choice(spec.scenes)
+    if spec.scene_order == "cycle":  # every scene equally often, in order
+        scene_name = spec.scenes[index % len(spec.scenes)]
     view = random_view(scene_name, rng)
     return scene_name, view, (spec.seed * 1000003 + stream * 7919 + index) * 16
 
