@@ -260,7 +260,9 @@ def build_parser() -> argparse.ArgumentParser:
     n = b.add_parser("denoise", help="denoisers on held-out views: PSNR/SSIM/relMSE and time")
     n.set_defaults(func=cmd_bench_denoise)
     _data_arguments(n)
-    n.add_argument("--heldout-views", type=int, default=12, help="held-out views, two per scene family in turn")
+    n.add_argument(
+        "--heldout-views", type=int, default=12, help="held-out views, two per scene family in turn"
+    )
     n.add_argument("--heldout-size", type=int, default=256, help="held-out view width and height")
     n.add_argument("--heldout-spp", type=int_tuple, default=(4, 16, 64, 256), help="input spp scored")
     n.add_argument(
@@ -627,9 +629,7 @@ def cmd_train_denoiser(args) -> int:
     out = check_output_dir(args.out, "checkpoint.pt", resume=args.resume, overwrite=args.overwrite)
     with locked_output_dir(out):  # a second run on the same --out stops at once, before any work
         views = load_views(spec, progress=not args.no_progress)
-        model, history = train_denoiser(
-            views, config, out, progress=not args.no_progress, resume=args.resume
-        )
+        model, history = train_denoiser(views, config, out, progress=not args.no_progress, resume=args.resume)
         export_denoiser(model, out / "model.onnx", {"target": args.target, "steps": args.steps})
         report = {
             "data": {**spec.__dict__, "folder": str(spec.folder())},
@@ -648,10 +648,8 @@ def cmd_train_denoiser(args) -> int:
 
 
 def cmd_bench_denoise(args) -> int:
-    from .bench.denoise import denoise_benchmark
+    from .bench.denoise import HELDOUT, denoise_benchmark
     from .denoise.train import DenoiserConfig
-
-    from .bench.denoise import HELDOUT
 
     if min(args.heldout_spp) < 1 or args.heldout_views < 1 or args.heldout_clean_spp < 2:
         raise ValueError(

@@ -432,31 +432,11 @@ def test_train_denoiser_and_bench_denoise_cli(tmp_path, monkeypatch):
         and load_checkpoint(tmp_path / "run" / "checkpoint.pt").scales == 1
     )
     assert OnnxDenoiser(tmp_path / "run" / "model.onnx").metadata["target"] == "noisy"
+    heldout = ["--heldout-views", "1", "--heldout-size", "16", "--heldout-clean-spp", "16"]
+    heldout += ["--heldout-spp", "2,4", "--tiled-size", "80", "--steps", "3", "--no-progress"]
     rc = main(
-        [
-            "bench",
-            "denoise",
-            *data,
-            "--heldout-views",
-            "1",
-            "--heldout-size",
-            "16",
-            "--heldout-clean-spp",
-            "16",
-            "--heldout-spp",
-            "2,4",
-            "--cornell-reference-spp",
-            "32",
-            "--tiled-size",
-            "80",
-            "--steps",
-            "3",
-            "--out",
-            str(tmp_path / "bench"),
-            "--runs",
-            str(tmp_path / "runs"),
-            "--no-progress",
-        ]
+        ["bench", "denoise", *data, *heldout, "--cornell-reference-spp", "32"]
+        + ["--out", str(tmp_path / "bench"), "--runs", str(tmp_path / "runs")]
     )
     assert rc == 0
     result = json.loads((tmp_path / "bench" / "denoise.json").read_text())
@@ -472,39 +452,18 @@ def test_train_denoiser_and_bench_denoise_cli(tmp_path, monkeypatch):
     (family,) = result["summary"]["per_family"]  # one view: the first family, the Cornell box
     assert family == "cornell-box" and set(result["summary"]["per_family"][family]["psnr"]) == {"2", "4"}
     references = result["summary"]["references"]
-    assert np.isfinite(references["mean_reference_psnr_estimate"]) and set(references["margin_db"]) == {"2", "4"}
+    assert np.isfinite(references["mean_reference_psnr_estimate"]) and set(references["margin_db"]) == {
+        "2",
+        "4",
+    }
     assert "shipped model (ORT, rendering/models)" in {r["method"] for r in result["rows"]}
     # Noise2Noise-only training views (no clean targets): no clean-target model, filters tuned
     # on views of their own; a model that reads the variance AOV
     no_clean = [a if a != "8" else "0" for a in data]
     rc = main(
-        [
-            "bench",
-            "denoise",
-            *no_clean,
-            "--no-clean-target",
-            "--no-dense-twin",
-            "--variance",
-            "--heldout-views",
-            "1",
-            "--heldout-size",
-            "16",
-            "--heldout-clean-spp",
-            "16",
-            "--heldout-spp",
-            "2,4",
-            "--cornell-reference-spp",
-            "0",
-            "--tiled-size",
-            "80",
-            "--steps",
-            "3",
-            "--out",
-            str(tmp_path / "bench2"),
-            "--runs",
-            str(tmp_path / "runs2"),
-            "--no-progress",
-        ]
+        ["bench", "denoise", *no_clean, *heldout, "--cornell-reference-spp", "0"]
+        + ["--no-clean-target", "--no-dense-twin", "--variance"]
+        + ["--out", str(tmp_path / "bench2"), "--runs", str(tmp_path / "runs2")]
     )
     assert rc == 0
     result = json.loads((tmp_path / "bench2" / "denoise.json").read_text())

@@ -38,8 +38,14 @@ def test_the_variance_feature_is_the_log_relative_variance():
         assert float(variance_feature(color, var)) == pytest.approx(np.log10(1 + 1e4 * r) / 4, rel=1e-6)
     # fireflies, NaN and Inf stay finite: the AOV is clamped like the other inputs
     bad = torch.tensor([[[[float("nan")]]], [[[float("inf")]]], [[[1e30]]]])
-    assert torch.isfinite(features(color.expand(3, -1, -1, -1), color.expand(3, -1, -1, -1).clamp(max=1),
-                                   color.expand(3, -1, -1, -1).clamp(max=1), bad)).all()
+    assert torch.isfinite(
+        features(
+            color.expand(3, -1, -1, -1),
+            color.expand(3, -1, -1, -1).clamp(max=1),
+            color.expand(3, -1, -1, -1).clamp(max=1),
+            bad,
+        )
+    ).all()
 
 
 @pytest.mark.parametrize("h, w", [(37, 51), (8, 8), (1, 1)])
@@ -52,7 +58,9 @@ def test_a_variance_model_matches_in_onnx_runtime(tmp_path, h, w):
     ref = denoise_torch(model, color, albedo, normal, variance=variance)
     np.testing.assert_allclose(ort, ref, rtol=1e-4, atol=1e-5)
     # the AOV as written by render --aovs (three equal channels) gives the same image
-    np.testing.assert_allclose(onnx(color, albedo, normal, variance=np.repeat(variance, 3, -1)), ort, rtol=1e-6)
+    np.testing.assert_allclose(
+        onnx(color, albedo, normal, variance=np.repeat(variance, 3, -1)), ort, rtol=1e-6
+    )
 
 
 def test_the_variance_changes_the_output_and_is_required_where_read(tmp_path):
@@ -71,7 +79,9 @@ def test_the_variance_changes_the_output_and_is_required_where_read(tmp_path):
     # a model without the input (the shipped one, old checkpoints) ignores a variance given
     plain = OnnxDenoiser()
     assert plain.inputs == ("color", "albedo", "normal")
-    np.testing.assert_array_equal(plain(color, albedo, normal, variance=variance), plain(color, albedo, normal))
+    np.testing.assert_array_equal(
+        plain(color, albedo, normal, variance=variance), plain(color, albedo, normal)
+    )
 
 
 def test_checkpoints_without_the_variance_input_load_and_say_so(tmp_path):

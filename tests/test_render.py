@@ -272,7 +272,11 @@ def test_exr_png_and_cli(tmp_path, capsys):
     assert (tmp_path / "out" / "cornell.albedo.exr").exists() and (tmp_path / "out" / "cornell.png").exists()
     assert read_exr(tmp_path / "out" / "cornell.emission.exr").shape == (12, 16, 3)
     variance = read_exr(tmp_path / "out" / "cornell.variance.exr")
-    assert variance.shape == (12, 16, 3) and (variance >= 0).all() and (variance[..., 0] == variance[..., 2]).all()
+    assert (
+        variance.shape == (12, 16, 3)
+        and (variance >= 0).all()
+        and (variance[..., 0] == variance[..., 2]).all()
+    )
     meta = json.loads((tmp_path / "out" / "cornell.json").read_text())
     for key in (
         "seconds",

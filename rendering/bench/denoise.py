@@ -179,8 +179,14 @@ def denoise_benchmark(
     tuning = train_views[:4]
     if not all("clean" in v for v in tuning):  # Noise2Noise-only training views: tune on views of their own
         tune_spec = DataSpec(
-            name="tune", views=4, size=train_spec.size, input_spp=tuple(spps), clean_spp=512,
-            scenes=train_spec.scenes, seed=train_spec.seed, max_depth=train_spec.max_depth,
+            name="tune",
+            views=4,
+            size=train_spec.size,
+            input_spp=tuple(spps),
+            clean_spp=512,
+            scenes=train_spec.scenes,
+            seed=train_spec.seed,
+            max_depth=train_spec.max_depth,
         )
         tuning = load_views(tune_spec, progress)
     strengths = _pick_strengths(tuning, spps)
@@ -310,7 +316,9 @@ def _per_family(rows: list[dict], names, spps) -> dict:
             },
         }
         if OIDN_LABEL in names:
-            out[scene]["n2n_minus_oidn_db"] = {s: p[LABELS["noisy"]] - p[OIDN_LABEL] for s, p in psnrs.items()}
+            out[scene]["n2n_minus_oidn_db"] = {
+                s: p[LABELS["noisy"]] - p[OIDN_LABEL] for s, p in psnrs.items()
+            }
     return out
 
 
@@ -318,9 +326,7 @@ def _reference_noise(references: list[dict], table: dict, names, spps) -> dict:
     """The references' own PSNR (estimated from their halves) against the best method's mean
     score per input spp: the margin should be >= 6 dB."""
     estimate = float(np.mean([r["reference_psnr_estimate"] for r in references]))
-    best = {
-        str(s): max(table[f"{m} @ {s} spp"]["psnr"] for m in names if m != "noisy input") for s in spps
-    }
+    best = {str(s): max(table[f"{m} @ {s} spp"]["psnr"] for m in names if m != "noisy input") for s in spps}
     return {
         "per_view": references,
         "mean_reference_psnr_estimate": estimate,

@@ -12,7 +12,7 @@ generator renders, with independent seeds,
 * a high-spp ``clean`` image, used only by the clean-target baseline and for
   evaluation (Noise2Noise never sees it); with ``reference_halves`` it is the mean of
   two independent renders of half the spp each, kept as ``clean_a`` and ``clean_b``, so
-  the reference's own noise is measured (``reference_psnr``).
+  the reference's own noise is measured (``bench denoise`` reports it).
 
 Views are cached as one ``.npz`` per view under ``$XDG_CACHE_HOME/mcnn/denoise/<set>``
 (written atomically; a cached view is reused when its settings match; one cached
