@@ -595,7 +595,10 @@ def cmd_denoise(args) -> int:
     seconds = time.perf_counter() - t0
     write_exr(out, image, alpha)
     write_png(out.with_suffix(".png"), image)
-    print(f"denoised {color.shape[1]}x{color.shape[0]} in {seconds:.3f} s -> {out} (+ .png)")
+    print(
+        f"denoised {color.shape[1]}x{color.shape[0]} in {seconds:.3f} s (the model reads "
+        f"{', '.join(denoiser.inputs)}) -> {out} (+ .png)"
+    )
     return 0
 
 
@@ -637,6 +640,7 @@ def cmd_train_denoiser(args) -> int:
             "train": config.__dict__,
             "seconds": history["seconds"],
             "final_loss": sum(history["losses"][-100:]) / len(history["losses"][-100:]),
+            "inputs": list(model.inputs),
             **model.stats(),
         }
         atomic_write_json(report, out / "train.json")

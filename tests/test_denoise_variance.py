@@ -198,3 +198,15 @@ def test_train_denoiser_cli_resumes_and_keeps_an_earlier_run(tmp_path, monkeypat
     assert (tmp_path / "run" / "checkpoint.pt").read_bytes() == before
     assert main([*args, "--resume"]) == 0  # finished: nothing more to train
     assert OnnxDenoiser(tmp_path / "run" / "model.onnx").inputs[-1] == "variance"
+    # the trained model denoises a render with its variance AOV, and says it needs one
+    render = ["render", "--scene", "cornell-box", "--width", "16", "--height", "16", "--spp", "4"]
+    assert main([*render, "--aovs", "--no-progress", "--out", str(tmp_path / "r.exr")]) == 0
+    base = ["denoise", "--model", str(tmp_path / "run" / "model.onnx"), "--in", str(tmp_path / "r.exr")]
+    base += ["--albedo", str(tmp_path / "r.albedo.exr"), "--normal", str(tmp_path / "r.normal.exr")]
+    capsys.readouterr()
+    assert main([*base, "--out", str(tmp_path / "d.exr")]) == 2
+    assert "give --variance OUT.variance.exr" in capsys.readouterr().err
+    assert (
+        main([*base, "--variance", str(tmp_path / "r.variance.exr"), "--out", str(tmp_path / "d.exr")]) == 0
+    )
+    assert "reads color, albedo, normal, variance" in capsys.readouterr().out
