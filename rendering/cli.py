@@ -173,6 +173,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="the model also reads the render's variance AOV (denoise it with --variance OUT.variance.exr)",
     )
+    _loss_arguments(t)
     t.add_argument("--out", required=True, help="folder for checkpoint.pt, model.onnx, train.json")
     t.add_argument(
         "--resume",
@@ -279,6 +280,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     n.add_argument("--no-clean-target", action="store_true", help="skip the model trained on clean targets")
     n.add_argument("--variance", action="store_true", help="the Noise2Noise model reads the variance AOV")
+    _loss_arguments(n)
     n.add_argument("--no-dense-twin", action="store_true", help="skip the dense (density 1) twin")
     n.add_argument("--tiled-size", type=int, default=2048, help="image side of the tiled memory check")
     add_default_argument(n, "--steps", DenoiserConfig, help="optimizer steps of each model")
@@ -286,6 +288,21 @@ def build_parser() -> argparse.ArgumentParser:
     n.add_argument("--runs", default="runs/denoise", help="where the benchmark's models are written")
     n.add_argument("--no-progress", action="store_true")
     return parser
+
+
+def _loss_arguments(p) -> None:
+    p.add_argument(
+        "--spp-weighting",
+        default="uniform",
+        choices=("uniform", "sqrt"),
+        help="each crop's loss weight by its input spp: uniform, or sqrt(spp) (more weight on the "
+        "high-spp crops, which equal weights leave blurred; default uniform)",
+    )
+    p.add_argument(
+        "--emission",
+        action="store_true",
+        help="train on color - emission (the emission AOV kept out, as `denoise --emission` does)",
+    )
 
 
 def _data_arguments(p) -> None:
@@ -628,6 +645,8 @@ def cmd_train_denoiser(args) -> int:
         noisy_target=args.noisy_target,
         augment=not args.no_augment,
         variance=args.variance,
+        spp_weighting=args.spp_weighting,
+        emission=args.emission,
     )
     out = check_output_dir(args.out, "checkpoint.pt", resume=args.resume, overwrite=args.overwrite)
     with locked_output_dir(out):  # a second run on the same --out stops at once, before any work
@@ -671,7 +690,13 @@ def cmd_bench_denoise(args) -> int:
     result = denoise_benchmark(
         _data_spec(args),
         heldout,
-        DenoiserConfig(steps=args.steps, seed=args.seed, variance=args.variance),
+        DenoiserConfig(
+            steps=args.steps,
+            seed=args.seed,
+            variance=args.variance,
+            spp_weighting=args.spp_weighting,
+            emission=args.emission,
+        ),
         out_dir=args.out,
         runs_dir=args.runs,
         progress=not args.no_progress,

@@ -203,7 +203,7 @@ def test_pooled_targets_weight_renders_by_spp_and_come_from_the_other_half(tiny_
         pooled_render(view, "b"), (2 * view["noisy_b_2"] + 8 * view["noisy_b_8"]) / 10, rtol=1e-6
     )
     config = DenoiserConfig(batch=16, crop=16, augment=False)
-    feat, target = training_batch([view], config, np.random.default_rng(0))
+    feat, target, _ = training_batch([view], config, np.random.default_rng(0))
     halves = set()
     for f, t in zip(feat, target):
         t = t.permute(1, 2, 0).numpy()

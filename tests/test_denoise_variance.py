@@ -146,7 +146,7 @@ def test_reference_halves_average_to_the_clean_target(tmp_path, monkeypatch):
 def test_training_batches_carry_the_inputs_variance(views):
     _, train = views
     config = DenoiserConfig(steps=1, crop=16, widths=(8, 16), variance=True, augment=False, batch=2)
-    feat, _ = training_batch(train, config, np.random.default_rng(0))
+    feat, _, _ = training_batch(train, config, np.random.default_rng(0))
     assert feat.shape == (2, 10, 16, 16)
     no_variance = [{k: a for k, a in v.items() if not k.startswith("variance")} for v in train]
     with pytest.raises(ValueError, match="needs views with variance AOVs"):
@@ -210,3 +210,47 @@ def test_train_denoiser_cli_resumes_and_keeps_an_earlier_run(tmp_path, monkeypat
         main([*base, "--variance", str(tmp_path / "r.variance.exr"), "--out", str(tmp_path / "d.exr")]) == 0
     )
     assert "reads color, albedo, normal, variance" in capsys.readouterr().out
+
+
+def test_spp_weighting_and_emission_kept_out_of_training_batches(views):
+    """sqrt weighting gives each crop sqrt(spp) / mean_levels sqrt(spp); with ``emission``
+    the input and target are color - emission (clamped at 0), as split_emission makes them."""
+    _, views = views
+    # an emission AOV in every pixel (these tiny views need not show their light)
+    train = [{**v, "emission": np.full_like(v["albedo"], 0.05)} for v in views]
+    base = dict(steps=1, crop=16, widths=(8, 16), augment=False, batch=16, noisy_target="pair")
+    _, _, uniform = training_batch(train, DenoiserConfig(**base), np.random.default_rng(0))
+    assert torch.equal(uniform, torch.ones(16))
+    config = DenoiserConfig(**base, spp_weighting="sqrt", emission=True)
+    feat, target, weights = training_batch(train, config, np.random.default_rng(0))
+    levels = np.sqrt([2, 8])
+    drawn = sorted(set(weights.tolist()))  # both levels drawn in 16 crops
+    np.testing.assert_allclose(drawn, levels / levels.mean(), rtol=1e-6)
+    # replay the generator to find crop 0's view, spp and half
+    rng = np.random.default_rng(0)
+    view = train[int(rng.integers(len(train)))]
+    spp = int(rng.choice([2, 8]))
+    mine, other = ("b", "a") if rng.random() < 0.5 else ("a", "b")
+    expected = np.maximum(view[f"noisy_{mine}_{spp}"] - view["emission"], 0)
+    np.testing.assert_allclose(
+        torch.expm1(feat[0, :3]).permute(1, 2, 0).numpy(), expected, rtol=1e-5, atol=1e-6
+    )
+    np.testing.assert_allclose(
+        target[0].permute(1, 2, 0).numpy(), np.maximum(view[f"noisy_{other}_{spp}"] - view["emission"], 0)
+    )
+    assert (expected < view[f"noisy_{mine}_{spp}"]).any()
+    with pytest.raises(ValueError, match="spp_weighting='log'"):
+        DenoiserConfig(spp_weighting="log")
+
+
+def test_weighted_relative_l2_weights_each_image():
+    from rendering.denoise.train import relative_l2
+
+    pred, target = torch.ones(2, 3, 4, 4), torch.zeros(2, 3, 4, 4)
+    target[1] = 0.5
+    each = [1 / 1.01**2, 0.25 / 1.01**2]
+    assert float(relative_l2(pred, target)) == pytest.approx(sum(each) / 2)
+    weights = torch.tensor([0.5, 1.5])
+    assert float(relative_l2(pred, target, weights=weights)) == pytest.approx(
+        (0.5 * each[0] + 1.5 * each[1]) / 2
+    )

@@ -13,6 +13,14 @@ Crops are flipped / transposed and their colour channels permuted (``augment``).
 
 With ``variance`` the model also reads each input render's variance AOV (its tenth
 feature, ``model.variance_feature``), so it can tell a 4-spp from a 64-spp pixel.
+``spp_weighting="sqrt"`` weights each crop's loss by sqrt(s) / mean_levels sqrt(s) of its
+input spp s: a crop's relative L2 falls about as 1 / s, so with equal weights the 1- and
+4-spp crops rule the gradient and the model learns to blur as much at 64 spp (the
+held-out gain from 16 to 64 spp was 0.3 dB); the weights shift the balance towards the
+high-spp crops (each weight is fixed per level, independent of the crop's own target,
+so the Noise2Noise minimiser is unchanged). ``emission``: inputs and targets with the
+view's emission AOV subtracted, what the model sees at inference when it is given the
+AOV (``split_emission``), so lights seen directly are neither filtered nor learned.
 
 Checkpoints (model config, state, training config, step, losses, seconds, and the
 optimizer's, schedule's and batch generator's states) are written atomically every
@@ -52,12 +60,16 @@ class DenoiserConfig:
     demodulate: bool = True
     augment: bool = True  # random flips / transposes and colour-channel permutations
     variance: bool = False  # the variance AOV as a fourth input
+    spp_weighting: str = "uniform"  # "uniform" or "sqrt": a crop's loss weight by its input spp
+    emission: bool = False  # train on color - emission (the emission AOV kept out, as at inference)
     seed: int = 0
     checkpoint_every: int = 250
 
     def __post_init__(self):
         if self.target not in ("noisy", "clean"):
             raise ValueError(f"target={self.target!r}: expected 'noisy' (Noise2Noise) or 'clean'")
+        if self.spp_weighting not in ("uniform", "sqrt"):
+            raise ValueError(f"spp_weighting={self.spp_weighting!r}: expected 'uniform' or 'sqrt'")
         if self.noisy_target not in ("pooled", "pair"):
             raise ValueError(f"noisy_target={self.noisy_target!r}: expected 'pooled' or 'pair'")
         for name in ("steps", "batch", "crop"):
@@ -67,9 +79,13 @@ class DenoiserConfig:
             raise ValueError(f"lr={self.lr}: must be > 0")
 
 
-def relative_l2(pred: torch.Tensor, target: torch.Tensor, eps: float = 0.01) -> torch.Tensor:
-    """mean (f - y)^2 / (f_detached + eps)^2 (Lehtinen et al. 2018): minimised by f = E[y]."""
-    return ((pred - target) ** 2 / (pred.detach() + eps) ** 2).mean()
+def relative_l2(
+    pred: torch.Tensor, target: torch.Tensor, eps: float = 0.01, weights: torch.Tensor | None = None
+) -> torch.Tensor:
+    """mean (f - y)^2 / (f_detached + eps)^2 (Lehtinen et al. 2018): minimised by f = E[y];
+    ``weights`` (N,): each image's mean weighted, sum_n w_n l_n / N."""
+    per_image = ((pred - target) ** 2 / (pred.detach() + eps) ** 2).flatten(1).mean(1)
+    return (per_image * weights).mean() if weights is not None else per_image.mean()
 
 
 def _stack(views, keys, idx) -> torch.Tensor:
@@ -113,16 +129,18 @@ def _augment(tensors: dict, rng: np.random.Generator) -> dict:
 
 
 def training_batch(views, config: DenoiserConfig, rng: np.random.Generator):
-    """(features, target) of a random batch: views, input spp, which half is the input,
+    """(features, target, loss weights (N,)) of a random batch: views, input spp, which half is the input,
     crop positions and augmentations are drawn from ``rng``. Noise2Noise targets are
     the other half's render of the same spp (``noisy_target="pair"``, Lehtinen et al.)
     or all of the other half's renders pooled (``"pooled"``: still noisy and independent
     of the input, at no extra rendering cost)."""
     levels = spp_levels(views[0])
-    samples = []
+    norm = np.mean(np.sqrt(levels))
+    samples, weights = [], []
     for _ in range(config.batch):
         view = views[int(rng.integers(len(views)))]
         spp = int(rng.choice(levels))
+        weights.append(np.sqrt(spp) / norm if config.spp_weighting == "sqrt" else 1.0)
         mine, other = ("b", "a") if rng.random() < 0.5 else ("a", "b")
         h, w = view["albedo"].shape[:2]
         c = min(config.crop, h, w)
@@ -144,11 +162,15 @@ def training_batch(views, config: DenoiserConfig, rng: np.random.Generator):
         }
         if config.variance:
             arrays["variance"] = window[f"variance_{mine}_{spp}"]
+        if config.emission:  # both with the light seen directly kept out, as split_emission does
+            arrays["input"] = np.maximum(arrays["input"] - window["emission"], 0.0)
+            arrays["target"] = np.maximum(arrays["target"] - window["emission"], 0.0)
         crop = {k: torch.from_numpy(np.ascontiguousarray(a)).permute(2, 0, 1) for k, a in arrays.items()}
         samples.append(_augment(crop, rng) if config.augment else crop)
     batch = {k: torch.stack([s[k] for s in samples]) for k in samples[0]}
     target = sanitize(batch["target"], "color")
-    return features(batch["input"], batch["albedo"], batch["normal"], batch.get("variance")), target
+    feat = features(batch["input"], batch["albedo"], batch["normal"], batch.get("variance"))
+    return feat, target, torch.tensor(weights, dtype=torch.float32)
 
 
 def train_denoiser(
@@ -170,6 +192,10 @@ def train_denoiser(
         k.replace("noisy", "variance", 1) in v for v in views for k in v if k.startswith("noisy_")
     ):
         raise ValueError("variance=True needs views with variance AOVs (rendering.denoise.data.load_views)")
+    if config.emission and not all("emission" in v for v in views):
+        raise ValueError(
+            "emission=True needs views with the emission AOV (rendering.denoise.data.load_views)"
+        )
     if resume and not out_dir:
         raise ValueError("resume=True needs the out_dir that holds the run's checkpoint.pt")
     torch.manual_seed(config.seed)
@@ -204,8 +230,8 @@ def train_denoiser(
         total=config.steps,
     ) as bar:
         for step in bar:
-            feat, target = training_batch(views, config, rng)
-            loss = relative_l2(model.radiance(feat), target)
+            feat, target, weights = training_batch(views, config, rng)
+            loss = relative_l2(model.radiance(feat), target, weights=weights)
             if not torch.isfinite(loss):
                 raise RuntimeError(f"step {step}: the loss is {float(loss)}; lower --lr")
             opt.zero_grad()
