@@ -462,13 +462,15 @@ def test_train_denoiser_and_bench_denoise_cli(tmp_path, monkeypatch):
     no_clean = [a if a != "8" else "0" for a in data]
     rc = main(
         ["bench", "denoise", *no_clean, *heldout, "--cornell-reference-spp", "0"]
-        + ["--no-clean-target", "--no-dense-twin", "--variance"]
+        + ["--no-clean-target", "--no-dense-twin", "--variance", "--emission", "--spp-weighting", "sqrt"]
         + ["--out", str(tmp_path / "bench2"), "--runs", str(tmp_path / "runs2")]
     )
     assert rc == 0
     result = json.loads((tmp_path / "bench2" / "denoise.json").read_text())
     assert set(result["training"]) == {"noisy", "noisy-sampled"}
     assert result["training"]["noisy"]["inputs"][-1] == "variance"
+    assert result["summary"]["n2n_row"] == "Noise2Noise, emission AOV kept out (ORT)"
+    assert result["train_config"]["emission"] and result["train_config"]["spp_weighting"] == "sqrt"
 
 
 def test_tiled_denoising_equals_the_whole_image():

@@ -107,6 +107,7 @@ def _pick_strengths(views, spps) -> dict:
 
 LABELS = {
     "shipped": "shipped model (ORT, rendering/models)",
+    "shipped-emission": "shipped model, emission AOV kept out (ORT)",
     "noisy": "Noise2Noise (ORT, path-sparse fp32)",
     "noisy-emission": "Noise2Noise, emission AOV kept out (ORT)",
     "noisy-dense": "Noise2Noise, dense twin (ORT)",
@@ -232,8 +233,10 @@ def denoise_benchmark(
             table[f"{m} @ {spp} spp"] = {
                 k: float(np.mean([r[k] for r in mine])) for k in ("psnr", "ssim", "rel_mse", "seconds")
             }
-    summary = _summary(table, names, spps, strengths)
-    summary["per_family"] = _per_family(rows, names, spps)
+    # the Noise2Noise model as it is meant to run: with the emission AOV when trained without lights
+    n2n = LABELS["noisy-emission"] if train_config.emission else LABELS["noisy"]
+    summary = _summary(table, names, spps, strengths, n2n)
+    summary["per_family"] = _per_family(rows, names, spps, n2n)
     if references:
         summary["references"] = _reference_noise(references, table, names, spps)
     summary["ort_seconds"] = {
@@ -243,7 +246,7 @@ def denoise_benchmark(
     summary["tiled"] = tiled_run_memory(runs_dir / "noisy.onnx", tiled_size)
     if cornell_reference_spp:
         cornell = _cornell_box(
-            methods, train_spec.size, cornell_reference_spp, heldout_spec.max_depth, progress
+            methods, train_spec.size, cornell_reference_spp, heldout_spec.max_depth, progress, n2n
         )
         images, reference = cornell.pop("images"), cornell.pop("reference")
         summary["cornell_box"] = cornell
@@ -277,9 +280,10 @@ def _methods(sessions: dict, strengths: dict) -> dict:
     methods = {
         LABELS[name]: lambda c, a, n, v, e, s=s: s(c, a, n, variance=v) for name, s in sessions.items()
     }
-    methods[LABELS["noisy-emission"]] = lambda c, a, n, v, e, s=sessions["noisy"]: s(
-        c, a, n, variance=v, emission=e
-    )
+    for name in ("noisy", "shipped"):
+        methods[LABELS[f"{name}-emission"]] = lambda c, a, n, v, e, s=sessions[name]: s(
+            c, a, n, variance=v, emission=e
+        )
     for method, strength in strengths.items():
         methods[f"skimage {method}"] = lambda c, a, n, v, e, m=method, s=strength: skimage_denoise(m, c, s)
     if oidn_denoise(*(np.zeros((8, 8, 3), np.float32),) * 3) is not None:
@@ -296,7 +300,7 @@ def _score(methods: dict, color, albedo, normal, variance, emission) -> dict:
     return outputs
 
 
-def _per_family(rows: list[dict], names, spps) -> dict:
+def _per_family(rows: list[dict], names, spps, n2n: str) -> dict:
     """{scene family: {spp: {method: mean PSNR}, "n2n_minus_nl_means_db": {spp: dB}}}."""
     out = {}
     for scene in dict.fromkeys(r["scene"] for r in rows):
@@ -311,14 +315,10 @@ def _per_family(rows: list[dict], names, spps) -> dict:
         out[scene] = {
             "views": len({r["view"] for r in mine}),
             "psnr": psnrs,
-            "n2n_minus_nl_means_db": {
-                s: p[LABELS["noisy"]] - p["skimage nl-means"] for s, p in psnrs.items()
-            },
+            "n2n_minus_nl_means_db": {s: p[n2n] - p["skimage nl-means"] for s, p in psnrs.items()},
         }
         if OIDN_LABEL in names:
-            out[scene]["n2n_minus_oidn_db"] = {
-                s: p[LABELS["noisy"]] - p[OIDN_LABEL] for s, p in psnrs.items()
-            }
+            out[scene]["n2n_minus_oidn_db"] = {s: p[n2n] - p[OIDN_LABEL] for s, p in psnrs.items()}
     return out
 
 
@@ -344,15 +344,15 @@ def _metrics(image, reference) -> dict:
     }
 
 
-def _summary(table: dict, names, spps, strengths) -> dict:
-    """The issue's margins in dB, per input spp."""
+def _summary(table: dict, names, spps, strengths, n2n: str) -> dict:
+    """The issue's margins in dB, per input spp, of the Noise2Noise row ``n2n``."""
 
     def margin(a, b):
         return {str(s): table[f"{a} @ {s} spp"]["psnr"] - table[f"{b} @ {s} spp"]["psnr"] for s in spps}
 
-    n2n = LABELS["noisy"]
     best_skimage = {str(s): max(table[f"skimage {m} @ {s} spp"]["psnr"] for m in strengths) for s in spps}
     summary = {
+        "n2n_row": n2n,
         "n2n_gain_over_input_db": margin(n2n, "noisy input"),
         "n2n_minus_nl_means_db": margin(n2n, "skimage nl-means"),
         "n2n_minus_best_skimage_db": {
@@ -362,7 +362,10 @@ def _summary(table: dict, names, spps, strengths) -> dict:
     }
     if LABELS["clean"] in names:
         summary["n2n_minus_clean_target_db"] = margin(n2n, LABELS["clean"])
-    summary["n2n_minus_shipped_db"] = margin(n2n, LABELS["shipped"])
+    # against the shipped model run the same way (with or without the emission AOV)
+    summary["n2n_minus_shipped_db"] = margin(
+        n2n, LABELS["shipped-emission"] if n2n == LABELS["noisy-emission"] else LABELS["shipped"]
+    )
     summary["n2n_gain_16_to_64_db"] = (
         table[f"{n2n} @ 64 spp"]["psnr"] - table[f"{n2n} @ 16 spp"]["psnr"] if {16, 64} <= set(spps) else None
     )
@@ -373,7 +376,9 @@ def _summary(table: dict, names, spps, strengths) -> dict:
     return summary
 
 
-def _cornell_box(methods: dict, size: int, reference_spp: int, max_depth: int, progress: bool) -> dict:
+def _cornell_box(
+    methods: dict, size: int, reference_spp: int, max_depth: int, progress: bool, n2n_row: str
+) -> dict:
     """Every method on the Cornell box at ``size`` and 16 spp (the render a user makes with
     ``mcnn-render render --scene cornell-box --spp 16 --aovs``) against a cached
     ``reference_spp`` independent-sampler reference."""
@@ -390,7 +395,7 @@ def _cornell_box(methods: dict, size: int, reference_spp: int, max_depth: int, p
     variance, emission = result.variance[..., :1].float().numpy(), result.emission.float().numpy()
     outputs = _score(methods, color, albedo, normal, variance, emission)
     scores = {name: _metrics(img, reference) for name, (img, _) in outputs.items()}
-    n2n = scores[LABELS["noisy"]]["psnr"]
+    n2n = scores[n2n_row]["psnr"]
     out = {
         "size": size,
         "spp": 16,
@@ -398,8 +403,6 @@ def _cornell_box(methods: dict, size: int, reference_spp: int, max_depth: int, p
         "psnr_ssim_rel_mse": scores,
         "n2n_gain_over_input_db": n2n - scores["noisy input"]["psnr"],
         "n2n_minus_nl_means_db": n2n - scores["skimage nl-means"]["psnr"],
-        "n2n_emission_minus_nl_means_db": scores[LABELS["noisy-emission"]]["psnr"]
-        - scores["skimage nl-means"]["psnr"],
         "images": {name: img for name, (img, _) in outputs.items()},
         "reference": reference,
     }
