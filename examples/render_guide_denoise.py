@@ -42,8 +42,12 @@ guide = QGuide.for_scene(scene)
 training = train_guide(scene, settings, guide, spp=32)  # separate passes, then frozen
 guided = render(scene, settings, guide=guide)
 
-denoised = OnnxDenoiser()(
-    noisy.image.numpy(), noisy.albedo.numpy(), noisy.normal.numpy(), emission=noisy.emission.numpy()
+denoised = OnnxDenoiser()(  # the variance AOV for a model that reads it, the emission kept out
+    noisy.image.numpy(),
+    noisy.albedo.numpy(),
+    noisy.normal.numpy(),
+    emission=noisy.emission.numpy(),
+    variance=noisy.variance.numpy(),
 )
 
 out = Path(args.out)

@@ -348,8 +348,10 @@ def test_shipped_model_and_denoise_cli(tmp_path, capsys):
     meta = OnnxDenoiser().metadata
     assert meta["kind"] == "denoiser" and json.loads(meta["stats"])["pointwise_density"] < 1
     color, albedo, normal = _images(20, 30, scale=1.0)
-    for name, img in (("noisy", color), ("albedo", albedo), ("normal", normal)):
+    variance = 0.05 * color**2  # the shipped model may read the variance AOV: every call gives it
+    for name, img in (("noisy", color), ("albedo", albedo), ("normal", normal), ("variance", variance)):
         write_exr(tmp_path / f"{name}.exr", img)
+    var = ["--variance", str(tmp_path / "variance.exr")]
     rc = main(
         [
             "denoise",
@@ -361,6 +363,7 @@ def test_shipped_model_and_denoise_cli(tmp_path, capsys):
             str(tmp_path / "normal.exr"),
             "--out",
             str(tmp_path / "clean.exr"),
+            *var,
         ]
     )
     assert rc == 0 and (tmp_path / "clean.png").is_file()
@@ -378,6 +381,7 @@ def test_shipped_model_and_denoise_cli(tmp_path, capsys):
             str(tmp_path / "normal.exr"),
             "--out",
             str(tmp_path / "c2.exr"),
+            *var,
         ]
     )
     assert rc == 2 and "sizes differ" in capsys.readouterr().err
@@ -385,7 +389,9 @@ def test_shipped_model_and_denoise_cli(tmp_path, capsys):
     alpha = np.full((20, 30), 0.5, np.float32)
     write_exr(tmp_path / "rgba.exr", color, alpha)
     args = ["denoise", "--in", str(tmp_path / "rgba.exr"), "--albedo", str(tmp_path / "albedo.exr")]
-    assert main([*args, "--normal", str(tmp_path / "normal.exr"), "--out", str(tmp_path / "c3.exr")]) == 0
+    assert (
+        main([*args, "--normal", str(tmp_path / "normal.exr"), *var, "--out", str(tmp_path / "c3.exr")]) == 0
+    )
     rgb, kept = read_exr(tmp_path / "c3.exr", with_alpha=True)
     np.testing.assert_array_equal(rgb, out)
     np.testing.assert_array_equal(kept, alpha)
@@ -395,7 +401,7 @@ def test_shipped_model_and_denoise_cli(tmp_path, capsys):
     write_exr(tmp_path / "lit.exr", color + light)
     write_exr(tmp_path / "emission.exr", light)
     args = ["denoise", "--in", str(tmp_path / "lit.exr"), "--albedo", str(tmp_path / "albedo.exr")]
-    args += ["--normal", str(tmp_path / "normal.exr"), "--emission", str(tmp_path / "emission.exr")]
+    args += ["--normal", str(tmp_path / "normal.exr"), "--emission", str(tmp_path / "emission.exr"), *var]
     assert main([*args, "--out", str(tmp_path / "c4.exr")]) == 0
     np.testing.assert_allclose(read_exr(tmp_path / "c4.exr"), out + light, rtol=1e-3, atol=1e-3)
 
@@ -482,11 +488,13 @@ def test_tiled_denoising_equals_the_whole_image():
     albedo = rng.random((300, 420, 3)).astype(np.float32)
     normal = rng.normal(size=(300, 420, 3)).astype(np.float32)
     normal /= np.linalg.norm(normal, axis=2, keepdims=True)
+    variance = 0.05 * color[..., :1] ** 2
     denoiser = OnnxDenoiser()
-    whole = denoiser(color, albedo, normal, tile=None)
-    np.testing.assert_allclose(denoiser(color, albedo, normal, tile=64), whole, rtol=1e-5, atol=1e-5)
+    whole = denoiser(color, albedo, normal, tile=None, variance=variance)
+    tiled = denoiser(color, albedo, normal, tile=64, variance=variance)
+    np.testing.assert_allclose(tiled, whole, rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match="multiple of the model's stride"):
-        denoiser(color, albedo, normal, tile=60)
+        denoiser(color, albedo, normal, tile=60, variance=variance)
 
 
 def test_bad_pixels_are_repaired_locally_and_named():
@@ -500,15 +508,16 @@ def test_bad_pixels_are_repaired_locally_and_named():
     albedo = np.full((48, 48, 3), 0.6, np.float32)
     normal = np.zeros((48, 48, 3), np.float32)
     normal[..., 2] = 1
+    variance = np.full((48, 48, 1), 0.02**2, np.float32)
     denoiser = OnnxDenoiser()
-    clean = denoiser(color, albedo, normal)
+    clean = denoiser(color, albedo, normal, variance=variance)
     for which, row, col, value in (("albedo", 20, 30, np.nan), ("color", 10, 12, np.inf)):
         images = {"color": color.copy(), "albedo": albedo.copy()}
         images[which][row, col, 1] = value
         with pytest.warns(
             RuntimeWarning, match=f"{which}: 1 NaN/Inf pixels \\(the first at row {row}, column {col}\\)"
         ):
-            out = denoiser(images["color"], images["albedo"], normal)
+            out = denoiser(images["color"], images["albedo"], normal, variance=variance)
         change = np.abs(out - clean).max(-1)
         assert np.isfinite(out).all() and change.max() < 0.05 * float(clean.max())
         assert (change > 1e-3).mean() < 0.2  # a neighbourhood, not the image

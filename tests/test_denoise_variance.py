@@ -76,8 +76,8 @@ def test_the_variance_changes_the_output_and_is_required_where_read(tmp_path):
     onnx = OnnxDenoiser(export_denoiser(model, tmp_path / "v.onnx"))
     with pytest.raises(ValueError, match="reads the render's variance AOV"):
         onnx(color, albedo, normal)
-    # a model without the input (the shipped one, old checkpoints) ignores a variance given
-    plain = OnnxDenoiser()
+    # a model without the input (old checkpoints and models) ignores a variance given
+    plain = OnnxDenoiser(export_denoiser(Denoiser(widths=(8, 12), seed=1), tmp_path / "p.onnx"))
     assert plain.inputs == ("color", "albedo", "normal")
     np.testing.assert_array_equal(
         plain(color, albedo, normal, variance=variance), plain(color, albedo, normal)
