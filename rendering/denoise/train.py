@@ -84,8 +84,8 @@ def relative_l2(
 ) -> torch.Tensor:
     """mean (f - y)^2 / (f_detached + eps)^2 (Lehtinen et al. 2018): minimised by f = E[y];
     ``weights`` (N,): each image's mean weighted, sum_n w_n l_n / N."""
-    per_image = ((pred - target) ** 2 / (pred.detach() + eps) ** 2).flatten(1).mean(1)
-    return (per_image * weights).mean() if weights is not None else per_image.mean()
+    err = (pred - target) ** 2 / (pred.detach() + eps) ** 2
+    return err.mean() if weights is None else (err.flatten(1).mean(1) * weights).mean()
 
 
 def _stack(views, keys, idx) -> torch.Tensor:
