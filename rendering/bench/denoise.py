@@ -275,8 +275,9 @@ def denoise_benchmark(
 def _methods(sessions: dict, strengths: dict) -> dict:
     """name -> f(color, albedo, normal, variance, emission): every denoiser of the benchmark,
     on equal inputs (the variance AOV is read by the models trained with it, by no other;
-    the emission AOV by the Noise2Noise model's second row, as ``mcnn-render denoise
-    --emission`` uses it: lights seen directly kept out of the filter)."""
+    the emission AOV by the "emission AOV kept out" rows of the new and the shipped model,
+    as ``mcnn-render denoise --emission`` uses it: lights seen directly kept out of the
+    filter)."""
     methods = {
         LABELS[name]: lambda c, a, n, v, e, s=s: s(c, a, n, variance=v) for name, s in sessions.items()
     }
