@@ -469,12 +469,8 @@ def check_variance(variance, inputs, shape) -> np.ndarray | None:
             f"variance: shape {v.shape}, expected ({shape[0]}, {shape[1]}) with 1 or 3 channels: the "
             "variance AOV of the same render (mcnn-render render --aovs writes OUT.variance.exr)"
         )
-    v = v.astype(np.float32, copy=False)
-    if v.shape[2] == 3:
-        v = repair_nonfinite(v, VARIANCE).mean(-1, keepdims=True)
-    else:
-        v = repair_nonfinite(np.repeat(v, 3, -1), VARIANCE)[..., :1]
-    return sanitize(v, VARIANCE)
+    v = repair_nonfinite(v.astype(np.float32, copy=False), VARIANCE)  # any channel count
+    return sanitize(v.mean(-1, keepdims=True), VARIANCE)
 
 
 @torch.no_grad()
