@@ -169,13 +169,14 @@ def test_clamped_records_keep_one_lucky_record_from_holding_the_tree():
 
 def test_a_tree_stops_guiding_where_its_records_say_it_does_not_pay():
     # records drawn by cosine sampling (p = cos / pi) where the tree's pdf is far below the
-    # cosine's: the mixture's second moment is above cosine sampling's, so beta becomes 0
+    # cosine's: the mixture's variance is above cosine sampling's, so beta becomes 0 (the
+    # radiance varies, so that cosine sampling's variance is not 0 up to rounding)
     guide = SDTreeGuide.for_scene(CORNELL)
-    cos = 0.5
-    guide.record(_records(np.ones(3), cos=cos, p=cos / math.pi, p_tree=1e-3))
+    cos, radiance = 0.5, np.array([1.0, 2.0, 3.0])
+    guide.record(_records(radiance, cos=cos, p=cos / math.pi, p_tree=1e-3))
     guide.build(1)
-    assert (guide.d_beta == 0).all() or guide.d_beta[0] == 0
-    guide.record(_records(np.ones(3), cos=cos, p=cos / math.pi, p_tree=10.0))  # a tree that pays
+    assert guide.d_beta[0] == 0
+    guide.record(_records(radiance, cos=cos, p=cos / math.pi, p_tree=10.0))  # a tree that pays
     guide.build(1)
     assert guide.d_beta[0] == guide.beta and guide.stats()["guiding_leaves"] >= 1
 

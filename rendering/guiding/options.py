@@ -70,6 +70,28 @@ class SDTreeOptions:
             "records (the trees only; the image stays unbiased; 0: no clamping)"
         },
     )
+    spatial_filter: str = field(
+        default="nearest",
+        metadata={
+            "help": "nearest: a record trains its own leaf; stochastic: the leaf at its vertex jittered "
+            "within that leaf's box (PPG 2019)"
+        },
+    )
+    directional_filter: str = field(
+        default="nearest",
+        metadata={
+            "help": "nearest: a record's energy goes to its quadtree leaf; box: spread over a square "
+            "of that leaf's size around it (PPG 2019)"
+        },
+    )
+    share_loss: str = field(
+        default="none",
+        metadata={
+            "help": "none: share beta where min-gain says the tree pays, else 0; kl / variance: each "
+            "tree's share learnt by Adam on that loss from beta up (PPG 2019)"
+        },
+    )
+    seed: int = field(default=0, metadata={"help": "seed of the stochastic spatial filter's jitter"})
 
 
 @dataclass(frozen=True)

@@ -32,6 +32,16 @@ sends towards the light are not the ones it kills, and a record of a vertex whos
 segment survived the roulette with probability q carries L / q, so the records stay
 unbiased under roulette (Mueller et al. turn roulette off on guided vertices instead).
 
+Three options of Mueller's "Practical Path Guiding in Production" (2019), off by default
+(what each bought is on the results page): ``spatial_filter="stochastic"`` trains, with
+each record, the leaf at its vertex jittered uniformly within the vertex's own leaf box
+(a stochastic box filter over space: a leaf learns from its neighbours' records too);
+``directional_filter="box"`` spreads a record's energy over a square of the side of the
+quadtree leaf it falls in, centred on its direction, each quadrant getting the share it
+overlaps; ``share_loss="kl"`` / ``"variance"`` learns each tree's share beta by Adam on
+the KL divergence (or relative variance) of the mixture to the records' integrand
+(``_splat``), replacing the on / off test of step 2.
+
 What is recorded is the radiance NEE does not already find: with NEE on (``mis`` /
 ``nee``) an emitter hit straight through w is left out of L(x, w) (as the Q-guide's
 targets do; ``direct=True`` keeps it, as Mueller et al.); with ``bsdf`` it is part of
@@ -61,30 +71,79 @@ MAX_LEAVES = 1 << 16
 _warm = False  # warm_up ran in this process
 
 
+SPATIAL_FILTERS = ("nearest", "stochastic")
+DIRECTIONAL_FILTERS = ("nearest", "box")
+SHARE_LOSSES = ("none", "kl", "variance")
+SHARE_LEARNING_RATE, SHARE_L2 = 0.01, 0.01  # Adam's step and the L2 pull of theta (PPG 2019's)
+# a learnt share stays <= 0.95: cosine sampling keeps 5 % of the directions, so a quadrant
+# the tree has no energy in (pdf 0) is still sampled with a bounded weight
+SHARE_LOGIT_RANGE = (-20.0, math.log(0.95 / 0.05))
+
+
 @njit(cache=True, error_model="numpy")
-def _splat(b_child, b_energy, b_start, counts, gain, tree, sd, beta, product):
-    """Add each record's energy (L cos / p, or L / p) into every level of its tree, and
-    the two second moments of ``gain`` (serial: deterministic). A record is (u, v, L, cos,
-    p, p_tree): the mixture's pdf p it was drawn with and the tree's pdf p_tree of its
-    direction (0: the tree had no data). With f = L cos / pi, from draws of p:
-    gain[t, 0] += f^2 / (p p_mix), the mixture's second moment E_mix[(f / p_mix)^2],
-    p_mix = beta p_tree + (1 - beta) cos / pi; gain[t, 1] += f^2 / (p cos / pi), cosine
-    sampling's; gain[t, 2] counts the records with p_tree > 0; gain[t, 3] += f / p, the
-    mean both estimators share (so their variances are M2 - mean^2)."""
-    for i in range(tree.shape[0]):
-        t = tree[i]
-        root = b_start[t]
-        node = root
+def _splat(building, spatial, tree, sd, jitter, counts, gain, share, beta, product, box_splat, share_power):
+    """Add each record's energy (L cos / p, or L / p) into every level of a building
+    quadtree, the two second moments of ``gain`` and, with ``share_power`` > 0, one Adam
+    step of its tree's share (serial: deterministic). ``sd``: records in
+    ``sdtree_numba``'s layout (u, v, L, cos, p, p_tree, x, y, z, normal class), from
+    draws of the mixture p of the trees ``tree`` (N,); the tree a record trains is that
+    one, or, with
+    ``jitter`` (N, 3) uniforms, at x + (jitter - 1/2) * that leaf's box (PPG 2019's
+    stochastic spatial box filter: the records of a leaf spread over the leaves it
+    borders). ``box_splat``: the energy is spread over a square of the side of the
+    quadtree's leaf at (u, v), centred there, each node getting the share of the square
+    it overlaps (PPG 2019's directional box filter) instead of all of it to that leaf.
+
+    With f = L cos / pi and p_mix = beta p_tree + (1 - beta) cos / pi, the gain sums of
+    the tree that sampled the record: gain[t, 0] += f^2 / (p p_mix), the mixture's second
+    moment E_mix[(f / p_mix)^2]; gain[t, 1] += f^2 / (p cos / pi), cosine sampling's;
+    gain[t, 2] counts the records with p_tree > 0; gain[t, 3] += f / p, their common mean.
+
+    The share (``share`` (T, 6): theta, Adam's two moments, its steps, the sum of f / p
+    and the records summed; beta = sigmoid theta) descends a loss of p_mix against f / F,
+    F = E_p[f / p] the running mean of the tree's records: with k = ``share_power`` = 1 the
+    KL divergence D(f / F || p_mix), with k = 2 the relative variance of f / p_mix. Per
+    record dL/dbeta = -(f / (F p_mix))^k (p_tree - cos / pi) / p, times beta (1 - beta),
+    plus SHARE_L2 theta (Mueller, "Practical Path Guiding in Production", 2019, and
+    Tom94/practical-path-guiding's ``optimizeBsdfSamplingFraction``, with the guide's share
+    in place of the BSDF's; divided by F, so that the step does not depend on the scene's
+    brightness, as PPG's does)."""
+    b_child, b_energy, b_start = building
+    s_child, s_axis, s_dtree, box = spatial
+    stack_node = np.empty(4 * 32, dtype=np.int64)  # depth-first: <= 3 pending per level + 4
+    stack_square = np.empty((4 * 32, 3))
+    for i in range(sd.shape[0]):
+        t = tree[i]  # the tree that sampled the record (its pdfs are in the record)
         uu, vv, radiance, cos, p, p_tree = sd[i, 0], sd[i, 1], sd[i, 2], sd[i, 3], sd[i, 4], sd[i, 5]
         p = max(p, 1e-300)
-        val = radiance * cos / p if product else radiance / p
-        counts[t] += 1.0
         if p_tree > 0 and cos > 0:
             f = radiance * cos / math.pi
-            gain[t, 0] += f * f / (p * (beta * p_tree + (1 - beta) * cos / math.pi))
-            gain[t, 1] += f * f / (p * cos / math.pi)
+            p_cos = cos / math.pi
+            gain[t, 0] += f * f / (p * (beta * p_tree + (1 - beta) * p_cos))
+            gain[t, 1] += f * f / (p * p_cos)
             gain[t, 2] += 1.0
             gain[t, 3] += f / p
+            share[t, 4] += f / p
+            share[t, 5] += 1.0
+            if share_power > 0 and f > 0:
+                _share_step(share, t, f, p, p_tree, p_cos, share_power)
+        target = t
+        if jitter.shape[0] > 0:
+            cls = np.int64(sd[i, 9])
+            _, ex, ey, ez = sk.spatial_leaf_box(s_child, s_axis, box, sd[i, 6], sd[i, 7], sd[i, 8], cls)
+            jx = min(max(sd[i, 6] + ex * (jitter[i, 0] - 0.5), box[0]), box[3])
+            jy = min(max(sd[i, 7] + ey * (jitter[i, 1] - 0.5), box[1]), box[4])
+            jz = min(max(sd[i, 8] + ez * (jitter[i, 2] - 0.5), box[2]), box[5])
+            target = s_dtree[sk.spatial_leaf(s_child, s_axis, box, jx, jy, jz, cls)]
+        counts[target] += 1.0
+        val = radiance * cos / p if product else radiance / p
+        root = b_start[target]
+        if not val > 0:
+            continue
+        if box_splat:
+            _splat_box(b_child, b_energy, root, uu, vv, val, stack_node, stack_square)
+            continue
+        node = root
         while True:
             ubit = 1 if uu >= 0.5 else 0
             vbit = 1 if vv >= 0.5 else 0
@@ -95,6 +154,64 @@ def _splat(b_child, b_energy, b_start, counts, gain, tree, sd, beta, product):
             if child < 0:
                 break
             node = root + child
+
+
+@njit(cache=True, error_model="numpy")
+def _share_step(share, t, f, p, p_tree, p_cos, power):
+    """One Adam step (beta1 0.9, beta2 0.999, eps 1e-8) of tree t's share logit (``_splat``)."""
+    mean = share[t, 4] / share[t, 5]
+    theta = share[t, 0]
+    beta = 1.0 / (1.0 + math.exp(-theta))
+    ratio = (f / (mean * (beta * p_tree + (1 - beta) * p_cos))) ** power
+    grad = -ratio * (p_tree - p_cos) / p * beta * (1 - beta) + SHARE_L2 * theta
+    if not math.isfinite(grad):
+        return
+    share[t, 3] += 1.0
+    k = share[t, 3]
+    share[t, 1] = 0.9 * share[t, 1] + 0.1 * grad
+    share[t, 2] = 0.999 * share[t, 2] + 0.001 * grad * grad
+    rate = SHARE_LEARNING_RATE * math.sqrt(1 - 0.999**k) / (1 - 0.9**k)
+    theta -= rate * share[t, 1] / (math.sqrt(share[t, 2]) + 1e-8)
+    share[t, 0] = min(max(theta, SHARE_LOGIT_RANGE[0]), SHARE_LOGIT_RANGE[1])
+
+
+@njit(cache=True, error_model="numpy")
+def _splat_box(b_child, b_energy, root, u, v, val, stack_node, stack_square):
+    """``val`` spread uniformly over the square of the side s of the quadtree's leaf at
+    (u, v), centred there: each quadrant gets val times the share of the square it
+    overlaps, at every level (the part outside [0, 1]^2 is dropped, as PPG does)."""
+    node, side = root, 1.0
+    uu, vv = u, v
+    while True:  # the leaf's side at (u, v)
+        ubit = 1 if uu >= 0.5 else 0
+        vbit = 1 if vv >= 0.5 else 0
+        uu, vv = 2.0 * uu - ubit, 2.0 * vv - vbit
+        side *= 0.5
+        child = b_child[node, 2 * vbit + ubit]
+        if child < 0:
+            break
+        node = root + child
+    lo_u, lo_v = u - side / 2, v - side / 2
+    density = val / (side * side)
+    sp = 1
+    stack_node[0] = root
+    stack_square[0, 0], stack_square[0, 1], stack_square[0, 2] = 0.0, 0.0, 1.0
+    while sp > 0:
+        sp -= 1
+        node = stack_node[sp]
+        ox, oy, half = stack_square[sp, 0], stack_square[sp, 1], stack_square[sp, 2] / 2
+        for q in range(4):
+            qx, qy = ox + (q & 1) * half, oy + (q >> 1) * half
+            wu = min(lo_u + side, qx + half) - max(lo_u, qx)
+            wv = min(lo_v + side, qy + half) - max(lo_v, qy)
+            if wu <= 0 or wv <= 0:
+                continue
+            b_energy[node, q] += density * wu * wv
+            child = b_child[node, q]
+            if child >= 0:
+                stack_node[sp] = root + child
+                stack_square[sp, 0], stack_square[sp, 1], stack_square[sp, 2] = qx, qy, half
+                sp += 1
 
 
 @njit(cache=True, error_model="numpy")
@@ -206,6 +323,10 @@ class SDTreeGuide:
         direct: bool = False,
         min_gain: float = 1.2,
         clamp: float = 0.0,
+        spatial_filter: str = "nearest",
+        directional_filter: str = "nearest",
+        share_loss: str = "none",
+        seed: int = 0,
     ):
         lo, hi = (np.asarray(b, dtype=np.float64).reshape(3) for b in box)
         if not (np.isfinite(lo).all() and np.isfinite(hi).all() and (hi > lo).all()):
@@ -224,6 +345,19 @@ class SDTreeGuide:
         if not (math.isfinite(clamp) and clamp >= 0):
             raise ValueError(f"clamp={clamp}: must be a finite multiple of the mean record >= 0 (0: off)")
         self.clamp = float(clamp)
+        for name, value, allowed in (
+            ("spatial_filter", spatial_filter, SPATIAL_FILTERS),
+            ("directional_filter", directional_filter, DIRECTIONAL_FILTERS),
+            ("share_loss", share_loss, SHARE_LOSSES),
+        ):
+            if value not in allowed:
+                raise ValueError(f"{name}={value!r}: expected one of {', '.join(allowed)}")
+        self.spatial_filter, self.directional_filter, self.share_loss = (
+            spatial_filter,
+            directional_filter,
+            share_loss,
+        )
+        self.seed = int(seed)
         self.options = SDTreeOptions(
             beta=beta,
             spatial_threshold=spatial_threshold,
@@ -233,6 +367,10 @@ class SDTreeGuide:
             direct=bool(direct),
             min_gain=self.min_gain,
             clamp=self.clamp,
+            spatial_filter=spatial_filter,
+            directional_filter=directional_filter,
+            share_loss=share_loss,
+            seed=self.seed,
         )
         self.box = np.concatenate([lo, hi])
         self.beta, self.spatial_threshold, self.rho, self.max_depth = (
@@ -253,6 +391,11 @@ class SDTreeGuide:
         self.counts = np.zeros(classes)
         self.d_beta = np.full(classes, float(beta))  # each sampling tree's share of directions
         self.gain = np.zeros((classes, 4))
+        # each tree's learned share (share_loss): logit, Adam's moments and steps, sum f / p, n
+        self.share = np.zeros((classes, 6))
+        top = SHARE_LOGIT_RANGE[1]
+        self.share[:, 0] = min(math.log(beta / (1 - beta)), top) if beta < 1 else top  # from beta up
+        self.calls = 0  # record calls this iteration (the spatial filter's random stream)
 
     @classmethod
     def for_scene(cls, scene, **kw) -> SDTreeGuide:
@@ -291,15 +434,24 @@ class SDTreeGuide:
         global _warm
         if _warm:
             return
-        scratch = SDTreeGuide((self.box[:3], self.box[3:]), product=self.product)
-        scratch.record({"records": (np.zeros(1, dtype=np.int64), np.array([[0.5, 0.5, 1.0, 1.0, 1.0, 1.0]]))})
-        scratch.build(1)
-        scratch.build(1)
+        for box_splat in (False, True):  # both directional filters, every other option on
+            scratch = SDTreeGuide(
+                (self.box[:3], self.box[3:]),
+                product=self.product,
+                spatial_filter="stochastic",
+                directional_filter="box" if box_splat else "nearest",
+                share_loss="kl",
+            )
+            record = np.array([[0.5, 0.5, 1.0, 1.0, 1.0, 1.0, *self.box[:3], 0.0]])
+            for _ in range(2):
+                scratch.record({"records": (np.zeros(1, dtype=np.int64), record.copy())})
+                scratch.build(1)
         _warm = True
 
     def record(self, out: dict) -> None:
-        """Splat a kernel call's records (trees (N,), (N, 6) u, v, L, cos, p, p_tree per
-        traced segment) into the building trees and their gain statistics."""
+        """Splat a kernel call's records (trees (N,), (N, RECORD_COLUMNS) in ``sdtree_numba``'s
+        layout, one per traced segment) into the building trees, their gain statistics and,
+        with ``share_loss``, the trees' shares (``_splat``)."""
         tree, sd = out["records"]
         if tree.size == 0 or not self.learning:
             return
@@ -311,17 +463,34 @@ class SDTreeGuide:
             positive = sd[:, 2] > 0
             if positive.any():
                 np.minimum(sd[:, 2], self.clamp * sd[positive, 2].mean(), out=sd[:, 2])
+        if self.spatial_filter == "stochastic":
+            if sd.shape[1] < sk.RECORD_COLUMNS:
+                raise ValueError(
+                    f"records of {sd.shape[1]} columns: the stochastic spatial filter needs "
+                    f"{sk.RECORD_COLUMNS} (sdtree_numba's layout, with each record's vertex)"
+                )
+            rng = np.random.default_rng([self.seed, self.iterations, self.calls])
+            jitter = rng.random((sd.shape[0], 3))
+        else:
+            jitter = np.empty((0, 3))
+        self.calls += 1
+        learn_share = self.share_loss != "none"
         _splat(
-            self.b_child,
-            self.b_energy,
-            self.b_start,
+            (self.b_child, self.b_energy, self.b_start),
+            (self.s_child, self.s_axis, self.s_dtree, self.box),
+            np.ascontiguousarray(tree, dtype=np.int64),
+            sd,
+            jitter,
             self.counts,
             self.gain,
-            tree,
-            sd,
+            self.share,
             self.beta,
             self.product,
+            self.directional_filter == "box",
+            {"none": 0.0, "kl": 1.0, "variance": 2.0}[self.share_loss],
         )
+        if learn_share:  # the next kernel call samples with the shares learnt so far
+            self.d_beta = 1.0 / (1.0 + np.exp(-self.share[:, 0]))
 
     def build(self, passes: int) -> None:
         """End of a training iteration of ``passes`` passes: refine space, make the building
@@ -336,8 +505,13 @@ class SDTreeGuide:
         var_cos = np.maximum(b / np.maximum(n, 1) - mean2, 0.0)
         pays = (n == 0) | (var_mix * self.min_gain < var_cos)
         source = self._refine_space(threshold)
-        self.d_beta = np.where(pays, self.beta, 0.0)[source]
+        self.share = self.share[source]  # a halved leaf's halves start from its share
+        if self.share_loss == "none":
+            self.d_beta = np.where(pays, self.beta, 0.0)[source]
+        else:  # the learnt share replaces the on / off test
+            self.d_beta = 1.0 / (1.0 + np.exp(-self.share[:, 0]))
         self.gain = np.zeros((len(source), 4))
+        self.calls = 0
         rows = [np.arange(self.b_start[t], self.b_start[t + 1]) for t in source]
         sizes = np.array([r.size for r in rows], dtype=np.int64)
         take = np.concatenate(rows)
@@ -380,16 +554,23 @@ class SDTreeGuide:
 
     # -- across ranks ------------------------------------------------------------------
     def snapshot(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The building energies, record counts and gain sums a round of recording starts from."""
-        return self.b_energy.copy(), self.counts.copy(), self.gain.copy()
+        """The building energies, record counts, gain sums and learnt shares a round of
+        recording starts from."""
+        return self.b_energy.copy(), self.counts.copy(), self.gain.copy(), self.share.copy()
 
-    def merge(self, world, base: tuple[np.ndarray, np.ndarray]) -> None:
+    def merge(self, world, base: tuple) -> None:
         """Add what every rank recorded since ``base`` (its ``snapshot``, the same on every
-        rank): the trees have one structure on every rank, built from the same sums."""
-        for name, start in zip(("b_energy", "counts", "gain"), base):
+        rank): the trees have one structure on every rank, built from the same sums; the
+        learnt shares (and their Adam moments) move by the mean of the ranks' moves, so
+        they are close to, not equal to, a one-process run's (whose steps are sequential)."""
+        for name, start in zip(("b_energy", "counts", "gain", "share"), base):
             delta = torch.from_numpy(getattr(self, name) - start)
             world.all_reduce(delta)
+            if name == "share":  # logit, moments, steps: the mean move; sum f / p and n: summed
+                delta[:, :4] /= world.size
             setattr(self, name, start + delta.numpy())
+        if self.share_loss != "none":
+            self.d_beta = 1.0 / (1.0 + np.exp(-self.share[:, 0]))
 
     # -- sampling and density, for tests and users ---------------------------------------
     def _lookup_arrays(self) -> tuple:
@@ -423,7 +604,7 @@ class SDTreeGuide:
             self.d_start,
             self.d_beta,
         )
-        building = (self.b_child, self.b_energy, self.b_start, self.counts, self.gain)
+        building = (self.b_child, self.b_energy, self.b_start, self.counts, self.gain, self.share)
         return {
             "method": self.method,
             "leaves": leaves,
@@ -439,6 +620,10 @@ class SDTreeGuide:
             "rho": self.rho,
             "product": self.product,
             "direct": self.direct,
+            "spatial_filter": self.spatial_filter,
+            "directional_filter": self.directional_filter,
+            "share_loss": self.share_loss,
+            "share_mean": float(self.d_beta[self.s_dtree[self.s_child[:, 0] < 0]].mean()),
             "options": dataclasses.asdict(self.options),
         }
 

@@ -15,6 +15,12 @@ Arrays (built by ``rendering.guiding.sdtree.SDTreeGuide``):
   ``d_start[t]`` (-1: the quadrant is a leaf), ``d_energy`` (M, 4) float64 the energy of
   each quadrant (quadrant q = 2 * (v >= 1/2) + (u >= 1/2) of its node's square).
 
+Records (what the compiled core hands ``SDTreeGuide.record`` while it learns), one row of
+``RECORD_COLUMNS`` per traced segment leaving a vertex x along w: (u, v) the square point
+of w, L the radiance estimate along w, cos the cosine of w to the shading normal, p the
+mixture's pdf w was drawn with, p_tree the sampling tree's pdf of w (0: no data), x
+(three columns, the packed frame) and x's normal class.
+
 Sampling descends from the root choosing quadrants with probability proportional to
 their energy (u first, then v given u; both uniforms rescaled at every level) and ends
 uniformly inside a leaf quadrant; the density on the square is the product over the
@@ -28,6 +34,7 @@ import math
 from numba import njit
 
 JIT = {"cache": True, "error_model": "numpy"}
+RECORD_COLUMNS = 10  # u, v, L, cos, p, p_tree, x, y, z, normal class
 PI = math.pi
 ONE_BELOW = 1.0 - 2.0**-53
 
@@ -46,9 +53,10 @@ def normal_class(nx, ny, nz):
 
 
 @njit(**JIT)
-def spatial_leaf(s_child, s_axis, box, px, py, pz, root):
+def spatial_leaf_box(s_child, s_axis, box, px, py, pz, root):
     """The leaf under spatial node ``root`` (a normal class's tree) whose box holds
-    (px, py, pz) (points outside the root box go to the nearest leaf along each split)."""
+    (px, py, pz) (points outside the root box go to the nearest leaf along each split),
+    and that box's three edge lengths: (leaf, dx, dy, dz)."""
     lo0, lo1, lo2, hi0, hi1, hi2 = box[0], box[1], box[2], box[3], box[4], box[5]
     node = root
     while s_child[node, 0] >= 0:
@@ -71,7 +79,13 @@ def spatial_leaf(s_child, s_axis, box, px, py, pz, root):
                 node, lo2 = s_child[node, 1], mid
             else:
                 node, hi2 = s_child[node, 0], mid
-    return node
+    return node, hi0 - lo0, hi1 - lo1, hi2 - lo2
+
+
+@njit(**JIT)
+def spatial_leaf(s_child, s_axis, box, px, py, pz, root):
+    """``spatial_leaf_box``'s leaf alone."""
+    return spatial_leaf_box(s_child, s_axis, box, px, py, pz, root)[0]
 
 
 @njit(**JIT)

@@ -81,9 +81,9 @@ def _make_path_loop(guide_kind: int):
         records[...][path, j] (key -1: no record): the Q-guide's (x's cell key, its slot in
         the guide the call samples from or -1, patch, target), the SD-tree's (x's tree; the
         direction's square point u, v, L(x, w), cos, the mixture's pdf and the tree's pdf
-        of w; L holds the emitter hit through w in full with ``direct`` or the ``bsdf``
-        strategy). ``L2`` sums the square of each
-        path's mean-of-RGB radiance (the variance of an iteration)."""
+        of w, the vertex x and its normal class: ``sdtree_numba``'s record layout; L holds the
+        emitter hit through w in full with ``direct`` or the ``bsdf`` strategy). ``L2`` sums
+        the square of each path's mean-of-RGB radiance (the variance of an iteration)."""
         camera, width, height = view
         (quads, n_quads, spheres), bvh, materials, lights = scene
         quad_normal, prim_material, reflectance, emission, alpha_of = materials
@@ -108,7 +108,8 @@ def _make_path_loop(guide_kind: int):
             # the SD-tree's records of one path: vertex j's tree, direction (u, v) and pdf; the
             # radiance sum and throughput sum on arrival at vertex j (after its emission)
             v_tree = np.empty(max_depth + 1, dtype=np.int64)
-            v_sd = np.empty((max_depth + 1, 5))  # u, v, cos, the mixture's pdf, the tree's pdf
+            # u, v, cos, the mixture's pdf, the tree's pdf, the vertex and its normal class
+            v_sd = np.empty((max_depth + 1, 9))
             v_L, v_b = np.empty(max_depth + 2), np.empty(max_depth + 2)
             v_q = np.empty(max_depth + 1)  # the roulette's survival probability after vertex j
             for si in range(samples.shape[0]):
@@ -203,13 +204,15 @@ def _make_path_loop(guide_kind: int):
                         if strategy == STRATEGY_BSDF and cos_in > 0:
                             target += (emission[mat, 0] + emission[mat, 1] + emission[mat, 2]) / 3
                     if guide_kind == GUIDE_SD_TREE:
-                        tree = s_dtree[
-                            sk.spatial_leaf(s_child, s_axis, s_box, px, py, pz, sk.normal_class(nx, ny, nz))
-                        ]
+                        n_class = sk.normal_class(nx, ny, nz)
+                        tree = s_dtree[sk.spatial_leaf(s_child, s_axis, s_box, px, py, pz, n_class)]
                         root = d_start[tree]
                         has_data = sk.tree_energy(d_energy, root) > 0
                         g_share = d_beta[tree] if has_data and alpha == 0 else 0.0
                         v_tree[depth] = tree
+                        if learning:  # where the record is splatted (the spatial filter jitters it)
+                            v_sd[depth, 5], v_sd[depth, 6], v_sd[depth, 7] = px, py, pz
+                            v_sd[depth, 8] = n_class
                     if depth == max_depth:  # y's NEE is not traced: no target for the last segment
                         break
                     u0, u1, u2, u3 = pixel_dimension_set(sampler, key_pixel, sample, depth + 1, 4, tables)
@@ -360,8 +363,8 @@ def _make_path_loop(guide_kind: int):
                             v_sd[j, 1],
                             value,
                         )
-                        rec_sd[path, j, 3], rec_sd[path, j, 4] = v_sd[j, 2], v_sd[j, 3]
-                        rec_sd[path, j, 5] = v_sd[j, 4]
+                        for c in range(2, 9):  # cos, p, p_tree, the vertex, its normal class
+                            rec_sd[path, j, c + 1] = v_sd[j, c]
                 out_L[i, 0] += L0
                 out_L[i, 1] += L1
                 out_L[i, 2] += L2
@@ -433,21 +436,28 @@ NO_SD_TABLES = (
 )
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, parallel=True, error_model="numpy")
 def _compact(rec_key, rec_sd):
-    """The SD-tree's records (rec_key >= 0) as (trees (N,), (N, 6)), in path order."""
-    keys = rec_key.ravel()
-    n = 0
-    for k in keys:
-        n += k >= 0
-    trees, sd = np.empty(n, dtype=np.int64), np.empty((n, 6))
-    flat = rec_sd.reshape(keys.shape[0], 6)
-    j = 0
-    for i in range(keys.shape[0]):
-        if keys[i] >= 0:
-            trees[j] = keys[i]
-            sd[j] = flat[i]
-            j += 1
+    """The SD-tree's records (rec_key >= 0) as (trees (N,), (N, RECORD_COLUMNS)), in path
+    order (each path's records counted, then copied to their offsets, both in parallel)."""
+    paths, slots = rec_key.shape
+    counts = np.zeros(paths + 1, dtype=np.int64)
+    for i in prange(paths):
+        c = 0
+        for j in range(slots):
+            c += rec_key[i, j] >= 0
+        counts[i + 1] = c
+    offsets = np.cumsum(counts)
+    n = offsets[paths]
+    trees, sd = np.empty(n, dtype=np.int64), np.empty((n, sk.RECORD_COLUMNS))
+    for i in prange(paths):
+        k = offsets[i]
+        for j in range(slots):
+            if rec_key[i, j] >= 0:
+                trees[k] = rec_key[i, j]
+                for c in range(sk.RECORD_COLUMNS):
+                    sd[k, c] = rec_sd[i, j, c]
+                k += 1
     return trees, sd
 
 
@@ -474,7 +484,8 @@ def trace_pixels(
     mean-of-RGB radiance), zero-contribution paths and segments (P,) int64. ``guide``: a
     guide's ``tables()`` (``QGuide``, ``SDTreeGuide``); while it learns, ``records`` holds
     the kernel's records for the guide's ``record``: (keys, their slots or -1, patches,
-    targets) of a Q-guide, (trees, (N, 6) u, v, L, cos, pdf, tree pdf) of an SD-tree."""
+    targets) of a Q-guide, (trees, (N, RECORD_COLUMNS) ``sdtree_numba``'s record layout) of
+    an SD-tree."""
     n = pixels.shape[0]
     kind = GUIDE_NONE if guide is None else int(guide["kind"])
     learning = kind != GUIDE_NONE and bool(guide["learning"])
@@ -495,7 +506,7 @@ def trace_pixels(
         np.zeros(q_shape, dtype=np.int64),  # the key's slot in the guide the call sampled (-1: none)
         np.zeros(q_shape, dtype=np.int64),
         np.zeros(q_shape),
-        _record_buffer("sd", (*sd_shape, 6), np.float64),  # read only where the key is >= 0
+        _record_buffer("sd", (*sd_shape, sk.RECORD_COLUMNS), np.float64),  # read where the key is >= 0
     )
     scale = compiled.scale
     view = (compiled.camera, int(settings.width), int(settings.height))
@@ -547,7 +558,7 @@ def warm_up(compiled, settings, guide: dict | None = None) -> None:
     if kind not in _compile_seconds:
         trace_pixels(compiled, settings, np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64), guide)
         if guide is not None and guide["learning"]:
-            _compact(np.full((1, 1), -1, dtype=np.int64), np.zeros((1, 1, 6)))
+            _compact(np.full((1, 1), -1, dtype=np.int64), np.zeros((1, 1, sk.RECORD_COLUMNS)))
 
 
 def will_compile(guide_kind: int = GUIDE_NONE) -> bool:

@@ -1,0 +1,191 @@
+"""The SD-tree's PPG 2019 additions: the stochastic spatial filter, the directional box
+splat and the share learnt per tree (each against what it must conserve or do, and the
+image unbiased with all of them on)."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from rendering.driver import RenderSettings, render
+from rendering.guiding.sdtree import SDTreeGuide
+from rendering.guiding.sdtree_numba import RECORD_COLUMNS
+from rendering.image import rel_mse
+from rendering.scene.builtin import builtin_scene
+
+CORNELL = builtin_scene("cornell-box")
+
+
+def _records(n, u, v, radiance=1.0, cos=0.5, p=0.3, p_tree=0.0, point=(0.0, -0.5, 0.0), cls=3):
+    sd = np.zeros((n, RECORD_COLUMNS))
+    sd[:, 0], sd[:, 1], sd[:, 2], sd[:, 3], sd[:, 4], sd[:, 5] = u, v, radiance, cos, p, p_tree
+    sd[:, 6:9], sd[:, 9] = point, cls
+    return sd
+
+
+def _record(guide, sd, trees=None):
+    if trees is None:  # the tree the compiled core would name: the leaf at the record's vertex
+        from rendering.guiding.sdtree import _leaf
+
+        trees = np.array(
+            [guide.s_dtree[_leaf(guide.s_child, guide.s_axis, guide.box, r[6:9], _normal(r[9]))] for r in sd]
+        )
+    guide.record({"records": (trees.astype(np.int64), sd.copy())})
+
+
+def _normal(cls):
+    n = np.zeros(3)
+    n[int(cls) // 2] = 1.0 if int(cls) % 2 else -1.0
+    return n
+
+
+def _refined_guide(**kw):
+    """A guide whose floor tree (class 3, normal +y) has a refined quadtree and whose space is
+    split: 4000 records at one direction, one build."""
+    guide = SDTreeGuide.for_scene(CORNELL, spatial_threshold=100, **kw)
+    rng = np.random.default_rng(0)
+    n = 4000
+    sd = _records(n, 0.8 + 0.01 * rng.random(n), 0.3 + 0.01 * rng.random(n))
+    sd[:, 6:9] = rng.uniform(-0.9, 0.9, (n, 3)) * [1, 0, 1] + [0, -0.99, 0]
+    _record(guide, sd)
+    guide.build(1)
+    return guide
+
+
+def _root_energy(guide, tree):
+    return guide.b_energy[guide.b_start[tree]].sum()
+
+
+def test_box_splat_conserves_energy_and_keeps_every_level_the_sum_of_its_children():
+    guide = _refined_guide(directional_filter="box")
+    tree = 3  # a floor tree (its halves copy its quadtree and keep index 3 for one of them)
+    first = guide.b_start[tree]
+    assert guide.b_start[tree + 1] - first > 4  # a refined quadtree to splat into
+    # a record at the centre of the square: its box lies inside, so all of its energy stays
+    p, cos, radiance = 0.25, 0.5, 2.0
+    guide.record({"records": (np.array([tree]), _records(1, 0.5, 0.5, radiance, cos, p))})
+    assert _root_energy(guide, tree) == pytest.approx(radiance * cos / p, rel=1e-12)
+    # a node's quadrant energy is the sum of its child's four (the sampler reads every level)
+    rows = np.arange(first, guide.b_start[tree + 1])
+    for row in rows:
+        for q in range(4):
+            child = guide.b_child[row, q]
+            if child >= 0:
+                assert guide.b_energy[row, q] == pytest.approx(guide.b_energy[first + child].sum(), rel=1e-12)
+    # it is spread over several leaves where the tree is fine around it, one leaf with "nearest"
+    touched = (guide.b_energy[rows] > 0).sum()
+    nearest = _refined_guide()
+    nearest.record({"records": (np.array([tree]), _records(1, 0.5, 0.5, radiance, cos, p))})
+    assert touched > (nearest.b_energy[rows] > 0).sum()
+    # near the square's edge the part of the box outside [0, 1]^2 is dropped (as PPG does)
+    edge = _refined_guide(directional_filter="box")
+    edge.record({"records": (np.array([tree]), _records(1, 1e-9, 0.5, radiance, cos, p))})
+    assert 0 < _root_energy(edge, tree) < radiance * cos / p
+
+
+def test_stochastic_spatial_filter_spreads_records_over_neighbouring_leaves_deterministically():
+    def spread(seed, spatial_filter):
+        guide = _refined_guide(spatial_filter=spatial_filter, seed=seed)
+        assert guide.stats()["leaves"] > 8
+        sd = _records(2000, 0.5, 0.5, point=(0.0, -0.99, 0.0))
+        _record(guide, sd)
+        return guide.counts.copy(), np.array([_root_energy(guide, t) for t in range(len(guide.counts))])
+
+    counts, energy = spread(1, "stochastic")
+    assert counts.sum() == 2000 and energy.sum() == pytest.approx(2000 * 0.5 / 0.3)
+    assert (counts > 0).sum() > 1  # the leaves the vertex's leaf borders got some
+    plain_counts, _ = spread(1, "nearest")
+    assert (plain_counts > 0).sum() == 1
+    again, _ = spread(1, "stochastic")
+    other, _ = spread(2, "stochastic")
+    assert np.array_equal(counts, again) and not np.array_equal(counts, other)
+    with pytest.raises(ValueError, match="stochastic spatial filter needs"):
+        guide = SDTreeGuide.for_scene(CORNELL, spatial_filter="stochastic")
+        guide.record({"records": (np.zeros(1, dtype=np.int64), np.ones((1, 6)))})
+
+
+def _share_after(p_tree_of, steps=3000, share_loss="kl"):
+    """The learnt share of tree 0 after ``steps`` records drawn from the mixture at beta 0.3,
+    f = cos / pi (L = 1), the tree's pdf of each direction p_tree_of(cos)."""
+    guide = SDTreeGuide.for_scene(CORNELL, share_loss=share_loss)
+    rng = np.random.default_rng(3)
+    cos = np.sqrt(rng.random(steps))  # cosine-distributed directions, pdf cos / pi
+    p_tree = p_tree_of(cos)
+    p_mix = 0.3 * p_tree + 0.7 * cos / math.pi
+    sd = _records(steps, 0.5, 0.5, 1.0, cos, p_mix, p_tree)
+    guide.record({"records": (np.zeros(steps, dtype=np.int64), sd)})
+    return float(guide.d_beta[0])
+
+
+def test_learnt_share_falls_where_cosine_sampling_is_already_exact():
+    # L = 1: f / (cos / pi) is constant, so any other tree only adds variance: its share
+    # must go down from 0.3, for a lobe tree and for one with almost no mass anywhere
+    lobe = 41 / (2 * math.pi)  # cos^40, normalised on the hemisphere
+    for loss in ("kl", "variance"):
+        assert _share_after(lambda c: lobe * c**40, share_loss=loss) < 0.2
+        assert _share_after(lambda c: np.full_like(c, 1e-3), share_loss=loss) < 0.2
+
+
+@pytest.mark.parametrize("scale", [1e-6, 1.0, 1e6])
+def test_learnt_share_rises_where_the_tree_holds_the_light_at_any_brightness(scale):
+    """Radiance from one small cone: a tree with its mass there is worth sampling, so the
+    share rises from 0.3; the step divides by the tree's mean, so the scene's brightness
+    does not change it."""
+    rng = np.random.default_rng(4)
+    n = 4000
+    cone = 0.02  # the light's solid angle around the normal, sr
+    from_tree = rng.random(n) < 0.3  # draws from the mixture at 0.3: uniform in the cone, or cosine
+    cos = np.where(from_tree, 1 - rng.random(n) * cone / (2 * math.pi), np.sqrt(rng.random(n)))
+    inside = cos > 1 - cone / (2 * math.pi)
+    p_tree = np.where(inside, 1 / cone, 1e-6)
+    p_mix = 0.3 * p_tree + 0.7 * cos / math.pi
+    guide = SDTreeGuide.for_scene(CORNELL, share_loss="kl")
+    sd = _records(n, 0.5, 0.5, np.where(inside, scale, 0.0), cos, p_mix, p_tree)
+    guide.record({"records": (np.zeros(n, dtype=np.int64), sd)})
+    assert guide.d_beta[0] > 0.6
+    assert guide.share[0, 4] / guide.share[0, 5] == pytest.approx(np.mean(sd[:, 2] * cos / math.pi / p_mix))
+
+
+def test_filters_and_learnt_share_keep_the_image_unbiased_and_deterministic():
+    settings = RenderSettings(width=2, height=2, spp=8192, seed=3)
+    plain = render(CORNELL, settings).image
+    kw = dict(spatial_threshold=50, spatial_filter="stochastic", directional_filter="box", share_loss="kl")
+    guided = render(CORNELL, settings, guide=SDTreeGuide.for_scene(CORNELL, **kw))
+    stats = guided.stats["guiding"]
+    assert stats["spatial_filter"] == "stochastic" and stats["share_loss"] == "kl"
+    assert 0 < stats["share_mean"] < 1
+    assert rel_mse(guided.image, plain) < 2e-3
+    again = render(CORNELL, settings, guide=SDTreeGuide.for_scene(CORNELL, **kw)).image
+    assert torch.equal(guided.image, again)
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        ({"spatial_filter": "box"}, "spatial_filter='box': expected one of nearest, stochastic"),
+        ({"directional_filter": "tent"}, "directional_filter"),
+        ({"share_loss": "l1"}, "share_loss"),
+    ],
+)
+def test_bad_filter_and_share_options_are_refused_naming_them(kw, match):
+    with pytest.raises(ValueError, match=match):
+        SDTreeGuide.for_scene(CORNELL, **kw)
+
+
+def test_cli_flags_reach_the_filters_and_a_bad_value_is_named(tmp_path, capsys):
+    import json
+
+    from rendering.cli import main
+
+    base = "render --scene cornell-box --width 8 --height 8 --spp 8 --no-progress --guiding sd-tree".split()
+    flags = "--guide-spatial-filter stochastic --guide-directional-filter box".split()
+    out = tmp_path / "f.exr"
+    given = "--guide-share-loss variance --guide-seed 5".split()
+    assert main([*base, *flags, *given, "--out", str(out)]) == 0
+    recorded = json.loads(out.with_suffix(".json").read_text())["guiding"]
+    assert recorded["options"]["spatial_filter"] == "stochastic" and recorded["options"]["seed"] == 5
+    assert recorded["directional_filter"] == "box" and recorded["share_loss"] == "variance"
+    capsys.readouterr()
+    assert main([*base, *flags, "--guide-share-loss", "kld", "--out", str(tmp_path / "g.exr")]) == 2
+    assert "share_loss='kld': expected one of none, kl, variance" in capsys.readouterr().err
