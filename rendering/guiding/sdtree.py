@@ -87,8 +87,8 @@ def _splat(building, spatial, tree, sd, jitter, counts, gain, share, beta, produ
     step of its tree's share (serial: deterministic). ``sd``: records in
     ``sdtree_numba``'s layout (u, v, L, cos, p, p_tree, x, y, z, normal class), from
     draws of the mixture p of the trees ``tree`` (N,); the tree a record trains is that
-    one, or, with
-    ``jitter`` (N, 3) uniforms, at x + (jitter - 1/2) * that leaf's box (PPG 2019's
+    one, or, with ``jitter`` (N, 3) uniforms, the leaf at x + (jitter - 1/2) * the box of
+    x's leaf (PPG 2019's
     stochastic spatial box filter: the records of a leaf spread over the leaves it
     borders). ``box_splat``: the energy is spread over a square of the side of the
     quadtree's leaf at (u, v), centred there, each node getting the share of the square
@@ -104,10 +104,12 @@ def _splat(building, spatial, tree, sd, jitter, counts, gain, share, beta, produ
     F = E_p[f / p] the running mean of the tree's records: with k = ``share_power`` = 1 the
     KL divergence D(f / F || p_mix), with k = 2 the relative variance of f / p_mix. Per
     record dL/dbeta = -(f / (F p_mix))^k (p_tree - cos / pi) / p, times beta (1 - beta),
-    plus SHARE_L2 theta (Mueller, "Practical Path Guiding in Production", 2019, and
-    Tom94/practical-path-guiding's ``optimizeBsdfSamplingFraction``, with the guide's share
-    in place of the BSDF's; divided by F, so that the step does not depend on the scene's
-    brightness, as PPG's does)."""
+    plus SHARE_L2 (theta - theta0), theta0 = logit ``beta`` (the configured share is the
+    prior; PPG pulls towards 1/2, its start), theta kept in SHARE_LOGIT_RANGE (Mueller,
+    "Practical Path Guiding in Production", 2019, and Tom94/practical-path-guiding's
+    ``optimizeBsdfSamplingFraction``, with the guide's share in place of the BSDF's;
+    divided by F, so that the step does not depend on the scene's brightness, as PPG's
+    does)."""
     b_child, b_energy, b_start = building
     s_child, s_axis, s_dtree, box = spatial
     stack_node = np.empty(4 * 32, dtype=np.int64)  # depth-first: <= 3 pending per level + 4
@@ -126,7 +128,7 @@ def _splat(building, spatial, tree, sd, jitter, counts, gain, share, beta, produ
             share[t, 4] += f / p
             share[t, 5] += 1.0
             if share_power > 0 and f > 0:
-                _share_step(share, t, f, p, p_tree, p_cos, share_power)
+                _share_step(share, t, f, p, p_tree, p_cos, share_power, beta)
         target = t
         if jitter.shape[0] > 0:
             cls = np.int64(sd[i, 9])
@@ -157,13 +159,15 @@ def _splat(building, spatial, tree, sd, jitter, counts, gain, share, beta, produ
 
 
 @njit(cache=True, error_model="numpy")
-def _share_step(share, t, f, p, p_tree, p_cos, power):
-    """One Adam step (beta1 0.9, beta2 0.999, eps 1e-8) of tree t's share logit (``_splat``)."""
+def _share_step(share, t, f, p, p_tree, p_cos, power, prior):
+    """One Adam step (beta1 0.9, beta2 0.999, eps 1e-8) of tree t's share logit, pulled
+    towards logit ``prior`` (``_splat``)."""
     mean = share[t, 4] / share[t, 5]
     theta = share[t, 0]
     beta = 1.0 / (1.0 + math.exp(-theta))
     ratio = (f / (mean * (beta * p_tree + (1 - beta) * p_cos))) ** power
-    grad = -ratio * (p_tree - p_cos) / p * beta * (1 - beta) + SHARE_L2 * theta
+    prior_logit = math.log(prior / (1 - prior)) if prior < 1 else SHARE_LOGIT_RANGE[1]
+    grad = -ratio * (p_tree - p_cos) / p * beta * (1 - beta) + SHARE_L2 * (theta - prior_logit)
     if not math.isfinite(grad):
         return
     share[t, 3] += 1.0
