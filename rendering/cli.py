@@ -248,6 +248,24 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--out", default="benchmarks")
     g.add_argument("--no-progress", action="store_true")
     _guide_arguments(g)
+    o = b.add_parser(
+        "guide-options", help="one guide's options against each other and unguided: equal time, seeds"
+    )
+    o.set_defaults(func=cmd_bench_guide_options)
+    o.add_argument("--method", default="sd-tree", choices=GUIDES, help="the guide whose options are compared")
+    o.add_argument(
+        "--configs",
+        default=None,
+        help="JSON object: name -> that guide's option fields, e.g. "
+        '\'{"box": {"directional_filter": "box"}}\' (default for sd-tree: its defaults, each of '
+        "PPG 2019's filters and share losses alone, and all together)",
+    )
+    o.add_argument("--scenes", default="door-ajar,window", help="comma-separated")
+    o.add_argument("--size", type=int, default=128, help="image width and height")
+    o.add_argument("--budget", type=float, default=15.0, help="seconds of every run, training counted")
+    o.add_argument("--seeds", type=int_tuple, default=(1, 2, 3), help="render seeds; medians are over them")
+    o.add_argument("--reference-spp", type=int, default=12288, help="spp of each reference half")
+    o.add_argument("--out", default="benchmarks")
     pr = b.add_parser("processes", help="rendering throughput against process count (1 and N ranks)")
     pr.set_defaults(func=cmd_bench_processes)
     pr.add_argument("--nproc", type=int, default=2, help="processes of the multi-process runs (default 2)")
@@ -566,6 +584,41 @@ def cmd_bench_guiding(args) -> int:
     )
     print(json.dumps(result["summary"], indent=1))
     print(f"wrote {args.out}/guiding.{{json,csv,png}} and {args.out}/guiding_images.png")
+    return 0
+
+
+def cmd_bench_guide_options(args) -> int:
+    from .bench.guide_options import guide_options_benchmark
+
+    configs = None
+    if args.configs is not None:
+        try:
+            configs = json.loads(args.configs)
+        except json.JSONDecodeError as err:
+            raise ValueError(
+                f"--configs {args.configs!r}: not JSON ({err.msg}); give an object of objects"
+            ) from None
+        if not (isinstance(configs, dict) and configs and all(isinstance(v, dict) for v in configs.values())):
+            raise ValueError(
+                f"--configs {args.configs!r}: expected a non-empty JSON object of name -> option fields"
+            )
+    result = guide_options_benchmark(
+        method=args.method,
+        configs=configs,
+        scenes=[s for s in args.scenes.split(",") if s],
+        size=args.size,
+        budget=args.budget,
+        seeds=list(args.seeds),
+        reference_spp=args.reference_spp,
+        out_dir=args.out,
+        command=args.command_line,
+    )
+    for scene, entries in result["summary"].items():
+        for config, e in entries.items():
+            seeds = ", ".join(f"{x:.2f}" for x in e["seed_ratios"] if x is not None)
+            ratio = e["rel_mse_ratio"]
+            print(f"{scene:12s} {config:28s} relMSE ratio {ratio:.3f} ({seeds})  spp {e['spp']:.0f}")
+    print(f"wrote {args.out}/guide_options.{{json,csv,png}}")
     return 0
 
 

@@ -189,3 +189,30 @@ def test_cli_flags_reach_the_filters_and_a_bad_value_is_named(tmp_path, capsys):
     capsys.readouterr()
     assert main([*base, *flags, "--guide-share-loss", "kld", "--out", str(tmp_path / "g.exr")]) == 2
     assert "share_loss='kld': expected one of none, kl, variance" in capsys.readouterr().err
+
+
+def test_guide_options_benchmark_compares_configs_over_seeds(tmp_path, monkeypatch, capsys):
+    import json
+
+    from rendering.cli import main
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    configs = '{"defaults": {}, "box": {"directional_filter": "box", "share_loss": "kl"}}'
+    args = "bench guide-options --scenes cornell-box --size 8 --budget 0.3 --seeds 1,2 --reference-spp 32"
+    assert main([*args.split(), "--configs", configs, "--out", str(tmp_path)]) == 0
+    result = json.loads((tmp_path / "guide_options.json").read_text())
+    assert result["method"] == "sd-tree" and result["seeds"] == [1, 2]
+    rows = result["rows"]
+    assert len(rows) == 3 * 2 and {r["config"] for r in rows} == {"unguided", "defaults", "box"}
+    summary = result["summary"]["cornell-box"]
+    plain = np.median([r["rel_mse"] for r in rows if r["config"] == "unguided"])
+    box = [r["rel_mse"] for r in rows if r["config"] == "box"]
+    assert summary["box"]["rel_mse_ratio"] == pytest.approx(np.median(box) / plain)
+    assert summary["box"]["share_mean"] is not None and summary["unguided"]["share_mean"] is None
+    assert (tmp_path / "guide_options.png").is_file() and (tmp_path / "guide_options.csv").is_file()
+    assert "relMSE ratio" in capsys.readouterr().out
+    # bad configurations are named before any render
+    assert main([*args.split(), "--configs", "[1]", "--out", str(tmp_path)]) == 2
+    assert "--configs '[1]': expected a non-empty JSON object" in capsys.readouterr().err
+    assert main([*args.split(), "--configs", '{"a": {"rows": 4}}', "--out", str(tmp_path)]) == 2
+    assert "sd-tree has no option rows" in capsys.readouterr().err
