@@ -615,9 +615,10 @@ def cmd_bench_guide_options(args) -> int:
     )
     for scene, entries in result["summary"].items():
         for config, e in entries.items():
-            seeds = ", ".join(f"{x:.2f}" for x in e["seed_ratios"] if x is not None)
-            ratio = e["rel_mse_ratio"]
-            print(f"{scene:12s} {config:28s} relMSE ratio {ratio:.3f} ({seeds})  spp {e['spp']:.0f}")
+            seeds = ", ".join("n/a" if x is None else f"{x:.2f}" for x in e["seed_ratios"])
+            ratio = "n/a (unguided's error is below the reference's noise)"
+            ratio = ratio if e["rel_mse_ratio"] is None else f"{e['rel_mse_ratio']:.3f}"
+            print(f"{scene:12s} {config:28s} relMSE ratio {ratio} ({seeds})  spp {e['spp']:.0f}")
     print(f"wrote {args.out}/guide_options.{{json,csv,png}}")
     return 0
 

@@ -198,7 +198,8 @@ def test_guide_options_benchmark_compares_configs_over_seeds(tmp_path, monkeypat
 
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     configs = '{"defaults": {}, "box": {"directional_filter": "box", "share_loss": "kl"}}'
-    args = "bench guide-options --scenes cornell-box --size 8 --budget 0.3 --seeds 1,2 --reference-spp 32"
+    # references far above what 0.2 s reaches, so that unguided's corrected error is > 0
+    args = "bench guide-options --scenes cornell-box --size 8 --budget 0.2 --seeds 1,2 --reference-spp 16384"
     assert main([*args.split(), "--configs", configs, "--out", str(tmp_path)]) == 0
     result = json.loads((tmp_path / "guide_options.json").read_text())
     assert result["method"] == "sd-tree" and result["seeds"] == [1, 2]
