@@ -106,6 +106,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--spp; the JSON records passes, spp and seconds",
     )
     r.add_argument(
+        "--no-guide-fallback",
+        action="store_true",
+        help="within --time-budget, keep sampling the guide even where it does not pay (by default the "
+        "render starts with 2 unguided passes and traces the rest unguided once a training iteration's "
+        "guide is less efficient than they were: relative variance x seconds per pass; JSON guided_final)",
+    )
+    r.add_argument(
         "--out",
         default=None,
         help="the .exr file; the .png and .json (and with --aovs the albedo, normal, emission and "
@@ -233,6 +240,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="seconds of each equal-time row, training counted (default 5,15,45)",
     )
     g.add_argument("--bsdf-scenes", default="door-ajar", help="scenes also run BSDF-only (no NEE)")
+    g.add_argument(
+        "--no-guide-fallback",
+        action="store_true",
+        help="equal time: every guide samples to the end, even where it does not pay (render's "
+        "--no-guide-fallback); by default a guide that does not pay hands the rest of the budget "
+        "to unguided tracing",
+    )
     g.add_argument(
         "--spp",
         type=int_tuple,
@@ -484,7 +498,13 @@ def _render(args, world, scene) -> int:
                 f"{training['seconds']:.2f} s; give a larger budget or fewer --guide-training-spp"
             )
     result = render(
-        scene, settings, progress=not args.no_progress, guide=guide, world=world, time_budget=budget
+        scene,
+        settings,
+        progress=not args.no_progress,
+        guide=guide,
+        world=world,
+        time_budget=budget,
+        fallback=not args.no_guide_fallback,
     )
     if not world.is_main:  # rank 0 writes the image
         return 0
@@ -567,6 +587,7 @@ def cmd_bench_guiding(args) -> int:
             progress=not args.no_progress,
             command=args.command_line,
             guide_options=options,
+            fallback=not args.no_guide_fallback,
         )
         print(json.dumps(result["summary"], indent=1))
         print(f"wrote {args.out}/guiding.{{json,csv,png}} and {args.out}/guiding_images.png")

@@ -29,6 +29,7 @@ STRATEGIES = ("mis", "nee", "bsdf")
 CORES = ("auto", "numba", "torch")
 COMPILED_PATHS_PER_CALL = 1 << 20  # ~0.4 s a call: Ctrl-C (checked between calls) stops a render at once
 LEARNING_PATHS_PER_CALL, LEARNING_PASSES_PER_CALL = 1 << 15, 8
+PROBE_PASSES = 2  # unguided passes a guided render within a time budget starts with (``_iterations``)
 RECORDING_PATHS_PER_CALL = 1 << 18
 
 
@@ -99,6 +100,7 @@ def render(
     world: World | None = None,
     time_budget: float | None = None,
     train_only: bool = False,
+    fallback: bool = True,
 ) -> RenderResult:
     """Progressive render: ``spp`` passes over all pixels, each traced in wavefront chunks;
     with ``time_budget`` (seconds), passes until the budget is spent instead (rounds of
@@ -108,7 +110,11 @@ def render(
     trained in iterations (Mueller et al. 2017): iteration k traces 1, 1, 2, 4, ... passes sampling
     from the guide as it stands, records into it, and ends with ``guide.build``; the last
     iteration, frozen, gets the rest, at least half the passes (or of the time budget:
-    training stops when the next iteration would end after half the budget). The image
+    training stops when the next iteration would end after half the budget). Within a
+    time budget the guide has to pay for itself (``fallback``, on by default): the render
+    starts with an unguided probe of 2 passes, and once a training iteration's guide is
+    less efficient than the probe (relative variance per pass times seconds per pass),
+    training stops and the rest of the budget is traced unguided (``_iterations``). The image
     combines the iterations' images weighted by the inverse of their variance (the mean
     over pixels of the per-pixel sample variance over passes, of the mean-of-RGB
     radiance), ``_combine``; without a learning guide it is the plain mean of all passes.
@@ -123,10 +129,12 @@ def render(
     Stats: ``samples_per_second`` (camera paths), ``rays_per_second`` (camera and
     bounce rays, shadow rays not counted), ``zero_contribution_fraction`` (paths whose
     radiance is 0 in every channel), ``mean_path_length`` (surface hits after the
-    first, per camera path), ``iterations`` (passes, seconds and weight of each).
+    first, per camera path), ``iterations`` (of each: passes, seconds, the path loop's
+    ``kernel_seconds``, weight, whether it sampled the guide, its noise per pass),
+    ``guided_final`` (whether the final iteration sampled the guide; None without one).
     """
     world = world or current_world()
-    run = _Run(pack(scene), resolve_core(settings, guide), settings, guide, world)
+    run = _Run(pack(scene), resolve_core(settings, guide), settings, guide, world, fallback)
     if run.core == "numba":
         import numba
 
@@ -136,6 +144,8 @@ def render(
         # the JIT's first calls are reported apart (stats["compile_seconds"]): the path loop of
         # this guide's kind, and what the guide's record / build call
         warm_up(run.packed.compiled, settings, None if guide is None else guide.tables())
+        if guide is not None and fallback and time_budget is not None:
+            warm_up(run.packed.compiled, settings, None)  # the unguided probe's loop
         if guide is not None and type(guide) not in _GUIDE_WARM_SECONDS:
             t = time.perf_counter()
             guide.warm_up()
@@ -190,9 +200,17 @@ def render(
         "core": run.core,
         "compile_seconds": _compile_seconds(guide) if run.core == "numba" else None,
         "iterations": [
-            {"passes": it["passes"], "seconds": it["seconds"], "weight": w}
+            {
+                "passes": it["passes"],
+                "seconds": it["seconds"],
+                "kernel_seconds": it["kernel_seconds"],
+                "weight": w,
+                "guided": it["guided"],
+                **_iteration_noise(it, image),
+            }
             for it, w in zip(iterations, weights)
         ],
+        "guided_final": None if guide is None else iterations[-1]["guided"],
         "guiding": None if guide is None else guide.stats(),
     }
     return RenderResult(
@@ -216,6 +234,7 @@ class _Run:
     settings: RenderSettings
     guide: object
     world: World
+    fallback: bool = True  # within a time budget, trace unguided once the guide does not pay
     aovs: tuple = ()
     counts: list = dataclasses.field(default_factory=lambda: [0, 0])
     t0: float = 0.0
@@ -224,20 +243,34 @@ class _Run:
 
 def _iterations(run: _Run, time_budget: float | None, train_only: bool) -> list[dict]:
     """The render's iterations (one without a learning guide): each one's film sums,
-    passes and seconds (the guide's build counted in the next one's)."""
+    passes, seconds (the guide's build counted in the next one's), ``kernel_seconds`` (the
+    path loop's calls alone) and whether it sampled the guide (``guided``).
+
+    Within a time budget a learning guide has to pay (``run.fallback``): the first
+    ``PROBE_PASSES`` passes are traced unguided, a probe of unguided tracing's efficiency
+    (the guide learns from the passes after it), and after each training iteration that
+    sampled a guide with data (the first one sampled an empty guide) ``_pays`` compares
+    the two; once the guide does not pay, training stops and the final iteration is
+    traced unguided."""
     guide, settings = run.guide, run.settings
     trains = guide is not None and guide.learning
-    iterations, done, k = [], 0, 0
+    probe = trains and run.fallback and time_budget is not None and not train_only
+    iterations, done, k, pays = [], 0, 0, True
+    if probe:
+        guide.learning = False
+        iterations.append(_iteration(run, iterations, done, PROBE_PASSES, None, use_guide=False))
+        done += iterations[-1]["passes"]
     while True:
         passes, final = _next_iteration(
-            k, done, settings.spp, time_budget, run.t0, iterations, trains, run.world
+            done, settings.spp, time_budget, run.t0, iterations, trains, run.world
         )
         if train_only:  # 1, 1, 2, 4, ... passes up to spp, every one learning
-            passes, final = min(1 << max(k - 1, 0), settings.spp - done), False
+            passes, final = min(max(done, 1), settings.spp - done), False
+        if not pays:
+            passes, final = None, True
         if trains:
             guide.learning = not final
-        film = _trace_passes(run, done, passes, time_budget if final else None)
-        film["seconds"] = time.perf_counter() - run.t0 - sum(it["seconds"] for it in iterations)
+        film = _iteration(run, iterations, done, passes, time_budget if final else None, use_guide=pays)
         iterations.append(film)
         done += film["passes"]
         if final:
@@ -246,18 +279,51 @@ def _iterations(run: _Run, time_budget: float | None, train_only: bool) -> list[
         if train_only and done >= settings.spp:
             return iterations
         k += 1
+        if probe and k >= 2:
+            pays = _pays(iterations, run.world)
 
 
-def _next_iteration(k, done, spp, time_budget, t0, iterations, trains, world) -> tuple[int | None, bool]:
-    """(passes, final) of iteration k: 1, 1, 2, 4, ... passes (the passes done stay a power
-    of two, so every iteration's sample indices are an aligned block of the Sobol'
-    sequence) while the final iteration keeps at least half the spp, or, within a time
-    budget, while the next training iteration (timed by the last one's seconds per pass)
-    ends before half the budget, decided on the slowest rank's clock; the final iteration
-    gets the rest (None: until the budget is spent)."""
+def _iteration(run: _Run, iterations: list, first: int, passes, time_budget, use_guide: bool) -> dict:
+    """``_trace_passes`` timed: its film sums with ``seconds`` (since the last iteration
+    ended) and ``guided``."""
+    film = _trace_passes(run, first, passes, time_budget, use_guide)
+    film["seconds"] = time.perf_counter() - run.t0 - sum(it["seconds"] for it in iterations)
+    film["guided"] = use_guide and run.guide is not None
+    return film
+
+
+def _pays(iterations: list[dict], world: World) -> bool:
+    """Whether the guide of the last (training) iteration is more efficient than the unguided
+    probe (iteration 0): relative variance per pass times the path loop's seconds per pass,
+    lower for the guide. The relative variance is the mean over pixels of the passes'
+    sample variance over (m^2 + 0.01), m the mean of all passes so far (the weighting of
+    relMSE, the same for both); the seconds are the path loop's (records written
+    included; their use by the guide and its build left out, as a frozen guide has
+    neither), averaged over ranks, so every rank comes to the same verdict."""
+    probe, last = iterations[0], iterations[-1]
+    n = sum(it["passes"] for it in iterations)
+    m = sum(it["L"] for it in iterations).mean(1) / n
+    weight = 1.0 / (m * m + 0.01)
+
+    def cost(it):
+        seconds = torch.tensor([it["kernel_seconds"] / it["passes"]], dtype=torch.float64)
+        seconds = world.all_reduce(seconds, op="max") if world.active else seconds
+        return float((_sample_variance(it) * weight).mean()) * float(seconds)
+
+    return cost(last) <= cost(probe)
+
+
+def _next_iteration(done, spp, time_budget, t0, iterations, trains, world) -> tuple[int | None, bool]:
+    """(passes, final) of the next iteration: as many passes as are done (1, 1, 2, 4, ..., or
+    2, 4, 8, ... after a probe of 2: the passes done stay a power of two, so every
+    iteration's sample indices are an aligned block of the Sobol' sequence) while the final
+    iteration keeps at least half the spp, or, within a time budget, while the next
+    training iteration (timed by the last one's seconds per pass) ends before half the
+    budget, decided on the slowest rank's clock; the final iteration gets the rest (None:
+    until the budget is spent)."""
     if not trains:
         return (None if time_budget is not None else spp), True
-    n = 1 << max(k - 1, 0)  # 1, 1, 2, 4, ...: iteration k >= 1 traces [2^(k-1), 2^k), a Sobol' net
+    n = max(done, 1)  # [done, 2 done): a Sobol' net
     if time_budget is None:
         return (n, False) if 2 * (done + n) <= spp else (spp - done, True)
     if not (math.isfinite(time_budget) and time_budget > 0):
@@ -270,11 +336,13 @@ def _next_iteration(k, done, spp, time_budget, t0, iterations, trains, world) ->
     return n, False
 
 
-def _trace_passes(run: _Run, first: int, passes, time_budget: float | None) -> dict:
+def _trace_passes(run: _Run, first: int, passes, time_budget: float | None, use_guide: bool = True) -> dict:
     """One iteration: the passes (sample indices) [first, first + passes) of every rank, or
-    within ``time_budget`` rounds from ``first`` until it is spent; returns its film sums
-    (L (pixels, 3), L2 (pixels,), all-reduced across ranks) and its number of passes."""
-    settings, guide, world = run.settings, run.guide, run.world
+    within ``time_budget`` rounds from ``first`` until it is spent, sampling the guide
+    unless ``use_guide`` is False; returns its film sums (L (pixels, 3), L2 (pixels,),
+    all-reduced across ranks), its number of passes and this rank's ``kernel_seconds``."""
+    settings, world = run.settings, run.world
+    guide = run.guide if use_guide else None
     sampler = make_sampler(settings.sampler, settings.seed)
     pixels = settings.width * settings.height
     L = torch.zeros(pixels, 3, dtype=torch.float64)
@@ -294,15 +362,17 @@ def _trace_passes(run: _Run, first: int, passes, time_budget: float | None) -> d
         else:
             per_chunk = max(per_chunk, COMPILED_PATHS_PER_CALL // pixels)
     merging = learning and world.active
-    done = 0
+    done, kernel = 0, [0.0]
     for ids, round_passes in _rounds(first, passes, per_chunk, world, time_budget, run.t0):
         base = guide.snapshot() if merging else None
         for start in range(0, pixels if ids.numel() else 0, settings.wavefront):
             stop = min(start + settings.wavefront, pixels)
             if run.core == "numba":
-                c = _trace_compiled(run.packed.compiled, settings, start, stop, ids, films, guide)
+                c = _trace_compiled(run.packed.compiled, settings, start, stop, ids, films, guide, kernel)
             else:
+                t = time.perf_counter()
                 c = _trace_torch(run.packed, settings, start, stop, ids, sampler, guide, films)
+                kernel[0] += time.perf_counter() - t
             run.counts[0], run.counts[1] = run.counts[0] + c[0], run.counts[1] + c[1]
         if merging:
             guide.merge(world, base)
@@ -311,7 +381,7 @@ def _trace_passes(run: _Run, first: int, passes, time_budget: float | None) -> d
     if world.active:
         world.all_reduce(L)
         world.all_reduce(L2)
-    return {"L": L, "L2": L2, "passes": done}
+    return {"L": L, "L2": L2, "passes": done, "kernel_seconds": kernel[0]}
 
 
 def _combine(iterations: list[dict]) -> tuple[torch.Tensor, list[float], torch.Tensor]:
@@ -364,6 +434,21 @@ def _pixel_variance(iterations: list[dict], w: torch.Tensor) -> torch.Tensor:
         s2 = _sample_variance(it) if m >= 2 else it["L2"] / max(m, 1)
         out += w[k] ** 2 * s2 / max(m, 1)
     return out
+
+
+def _iteration_noise(iteration: dict, image: torch.Tensor) -> dict:
+    """An iteration's noise per pass, the mean over pixels of its passes' unbiased sample
+    variance s^2 of the mean-of-RGB radiance: ``variance_per_pass`` (absolute) and
+    ``relative_variance_per_pass`` (s^2 / (m^2 + 0.01), m the pixel's value in ``image``, the
+    weighting of relMSE); None for an iteration of fewer than two passes."""
+    if iteration["passes"] < 2:
+        return {"variance_per_pass": None, "relative_variance_per_pass": None}
+    s2 = _sample_variance(iteration)
+    m = image.mean(1)
+    return {
+        "variance_per_pass": float(s2.mean()),
+        "relative_variance_per_pass": float((s2 / (m * m + 0.01)).mean()),
+    }
 
 
 def _sample_variance(iteration: dict) -> torch.Tensor:
@@ -421,13 +506,17 @@ def _trace_torch(packed, settings, start, stop, ids, sampler, guide, films) -> t
     return int((out["L"].max(dim=1).values <= 0).sum()), int(out["length"].sum())
 
 
-def _trace_compiled(compiled, settings, start, stop, ids, films, guide=None) -> tuple[int, int]:
+def _trace_compiled(compiled, settings, start, stop, ids, films, guide=None, kernel=None) -> tuple[int, int]:
     """Pixels [start, stop) x samples ``ids`` on the compiled core, added into ``films``; a
-    learning guide is updated from the call's records afterwards."""
+    learning guide is updated from the call's records afterwards. ``kernel``: a list whose
+    first item the call's seconds (the path loop and its records' compaction) are added to."""
     from .tracer.pathtracer_numba import trace_pixels
 
     tables = None if guide is None else guide.tables()
+    t = time.perf_counter()
     out = trace_pixels(compiled, settings, torch.arange(start, stop).numpy(), ids.numpy(), tables)
+    if kernel is not None:
+        kernel[0] += time.perf_counter() - t
     if "records" in out:
         guide.record(out)
     finite = torch.isfinite(torch.from_numpy(out["L"])).all(1)

@@ -7,7 +7,9 @@ options needs a change measured alone against the same runs. Here every configur
 render each scene once per seed within the same budget, errors against the reference
 halves of ``guiding_time`` (the reference's noise removed, ``corrected_errors``); the
 summary gives each configuration's median relMSE ratio to unguided's median over the
-seeds, the ratios of the single seeds beside it, and the median spp reached.
+seeds, the ratios of the single seeds beside it, and the median spp reached. Every
+guided run samples its guide to the end (``render``'s unguided fallback is off), so the
+options are compared as they are.
 """
 
 from __future__ import annotations
@@ -77,6 +79,7 @@ def guide_options_benchmark(
                     RenderSettings(width=size, height=size, seed=int(seed)),
                     guide=guide,
                     time_budget=budget,
+                    fallback=False,  # each option set's own guide to the end, even where it does not pay
                 )
                 rows.append(
                     {

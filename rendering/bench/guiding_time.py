@@ -95,11 +95,14 @@ def guiding_time_benchmark(
     progress: bool = True,
     command: str = "",
     guide_options: dict | None = None,
+    fallback: bool = True,
 ) -> dict:
     """Rows per (scene, strategy, method, budget): spp reached, corrected MSE / relMSE,
-    zero-contribution fraction, time per sample of the frozen and the learning iterations;
-    the strategy is MIS everywhere and also BSDF-only (no NEE: the guide must find the
-    light) on ``bsdf_scenes``. Writes guiding.{json,csv,png} and guiding_images.png."""
+    zero-contribution fraction, time per sample of the frozen and the learning iterations,
+    whether the final iteration sampled the guide (``fallback``: ``render``'s, on by
+    default, traces unguided once a guide does not pay; its probe is not counted as
+    learning); the strategy is MIS everywhere and also BSDF-only (no NEE: the guide must
+    find the light) on ``bsdf_scenes``. Writes guiding.{json,csv,png} and guiding_images.png."""
     for scene in scenes:
         builtin_scene(scene)  # unknown names fail before any long render
     if size < 1 or reference_spp < 1 or not budgets or min(budgets) <= 0:
@@ -124,12 +127,12 @@ def guiding_time_benchmark(
                 for budget in budgets:
                     guide = None if method == "none" else make_guide(method, scene, options[method])
                     settings = RenderSettings(width=size, height=size, seed=1, strategy=strategy)
-                    r = render(scene, settings, guide=guide, time_budget=float(budget))
+                    r = render(scene, settings, guide=guide, time_budget=float(budget), fallback=fallback)
                     image = r.image.numpy()
                     images[(scene_name, strategy, method, budget)] = image
                     its = r.stats["iterations"]
                     pixels = size * size
-                    final, learning = its[-1], its[:-1]
+                    final, learning = its[-1], [it for it in its[:-1] if it["guided"]]
                     learn_passes = sum(it["passes"] for it in learning)
                     rows.append(
                         {
@@ -149,6 +152,7 @@ def guiding_time_benchmark(
                                 else None
                             ),
                             "training_passes": learn_passes,
+                            "guided_final": r.stats["guided_final"],
                             **ref_info,
                         }
                     )
@@ -163,6 +167,7 @@ def guiding_time_benchmark(
         "reference": "two halves of MIS path tracing, independent sampler, seeds 12345 and 54321; errors "
         "corrected for the reference's noise",
         "methods": ["none", *methods],
+        "fallback": fallback,
         "guide": {m: dataclasses.asdict(o) for m, o in options.items()},
         "machine": machine_info(),
         "summary": summary,
@@ -205,9 +210,10 @@ def _summary(rows: list[dict]) -> dict:
         entry.setdefault("rel_mse_ratio", {})[key] = ratio(row["rel_mse"], plain["rel_mse"])
         entry.setdefault("mse_ratio", {})[key] = ratio(row["mse"], plain["mse"])
         entry.setdefault("zero_contribution", {})[key] = row["zero_contribution_fraction"]
-        entry.setdefault("frozen_time_per_sample_ratio", {})[key] = ratio(
-            row["us_per_sample_final"], plain["us_per_sample_final"]
+        entry.setdefault("frozen_time_per_sample_ratio", {})[key] = (
+            ratio(row["us_per_sample_final"], plain["us_per_sample_final"]) if row["guided_final"] else None
         )
+        entry.setdefault("guided_final", {})[key] = row["guided_final"]
         if row["us_per_sample_learning"] is not None:
             entry.setdefault("learning_time_per_sample_ratio", {})[key] = ratio(
                 row["us_per_sample_learning"], plain["us_per_sample_final"]
@@ -268,7 +274,8 @@ def _side_by_side(images, references, scenes, methods, budget, path: Path) -> No
 def markdown_table(result: dict) -> str:
     """The results page's table of an equal-time run (``guiding.json``): per scene and
     strategy, each guide's relMSE ratio to unguided at every budget, the spp reached at the
-    largest budget, the frozen and learning time per sample against unguided's."""
+    largest budget, the frozen and learning time per sample against unguided's ("final
+    unguided" where the guide did not pay and the fallback traced the rest unguided)."""
     budgets = [f"{b:g}" for b in result["budgets"]]
     rows = result["rows"]
     head = "| scene | strategy | guide | " + " | ".join(f"relMSE ratio at {b} s" for b in budgets)
@@ -292,7 +299,8 @@ def markdown_table(result: dict) -> str:
 
                 frozen = entry["frozen_time_per_sample_ratio"].get(budgets[-1])
                 learning = entry.get("learning_time_per_sample_ratio", {}).get(budgets[-1])
-                cost = f"{frozen:.2f}x / " + ("-" if learning is None else f"{learning:.2f}x")
+                cost = ("final unguided" if frozen is None else f"{frozen:.2f}x") + " / "
+                cost += "-" if learning is None else f"{learning:.2f}x"
                 lines.append(
                     f"| {scene} | {strategy} | {method} | {ratios} | {spp(method)} ({spp('none')}) | {cost} |"
                 )
