@@ -112,9 +112,10 @@ def render(
     iteration, frozen, gets the rest, at least half the passes (or of the time budget:
     training stops when the next iteration would end after half the budget). Within a
     time budget the guide has to pay for itself (``fallback``, on by default): the render
-    starts with an unguided probe of 2 passes, and once a training iteration's guide is
-    less efficient than the probe (relative variance per pass times seconds per pass),
-    training stops and the rest of the budget is traced unguided (``_iterations``). The image
+    starts with an unguided probe of 2 passes, and once a training iteration's guide (or
+    the frozen guide's first 2 passes) is less efficient than the probe (relative variance
+    per pass times seconds per pass), training stops and the rest of the budget is traced
+    unguided (``_iterations``). The image
     combines the iterations' images weighted by the inverse of their variance (the mean
     over pixels of the per-pixel sample variance over passes, of the mean-of-RGB
     radiance), ``_combine``; without a learning guide it is the plain mean of all passes.
@@ -248,10 +249,11 @@ def _iterations(run: _Run, time_budget: float | None, train_only: bool) -> list[
 
     Within a time budget a learning guide has to pay (``run.fallback``): the first
     ``PROBE_PASSES`` passes are traced unguided, a probe of unguided tracing's efficiency
-    (the guide learns from the passes after it), and after each training iteration that
-    sampled a guide with data (the first one sampled an empty guide) ``_pays`` compares
-    the two; once the guide does not pay, training stops and the final iteration is
-    traced unguided."""
+    (the guide learns from the passes after it). After each training iteration that
+    sampled a guide with data (the first one sampled an empty guide), and after the
+    frozen guide's first ``PROBE_PASSES`` passes (an iteration of their own before the
+    final one), ``_pays`` compares the two; once the guide does not pay, training stops
+    and the final iteration is traced unguided."""
     guide, settings = run.guide, run.settings
     trains = guide is not None and guide.learning
     probe = trains and run.fallback and time_budget is not None and not train_only
@@ -270,6 +272,10 @@ def _iterations(run: _Run, time_budget: float | None, train_only: bool) -> list[
             passes, final = None, True
         if trains:
             guide.learning = not final
+        if final and probe and pays:  # the frozen guide's own first passes are judged too
+            iterations.append(_iteration(run, iterations, done, PROBE_PASSES, None, use_guide=True))
+            done += iterations[-1]["passes"]
+            pays = _pays(iterations, run.world)
         film = _iteration(run, iterations, done, passes, time_budget if final else None, use_guide=pays)
         iterations.append(film)
         done += film["passes"]

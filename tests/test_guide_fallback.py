@@ -78,9 +78,12 @@ def test_a_guide_that_does_not_pay_hands_the_rest_of_the_budget_to_unguided_trac
 def test_a_guide_that_pays_keeps_learning_and_renders_the_final_iteration(monkeypatch):
     r, guide, calls = _budget_render(monkeypatch, pays=True)
     its = r.stats["iterations"]
-    assert len(calls) == len(its) - 3 >= 1  # judged after every training iteration but the first
+    # judged after every training iteration but the first, and after the frozen guide's first
+    # 2 passes (an iteration of their own before the final one)
+    assert len(calls) == len(its) - 3 >= 1 and calls[-1] == len(its) - 1
     assert not its[0]["guided"] and all(it["guided"] for it in its[1:]) and r.stats["guided_final"] is True
-    assert [it["passes"] for it in its[:-1]] == [2 << max(k - 1, 0) for k in range(len(its) - 1)]
+    training = len(its) - 3
+    assert [it["passes"] for it in its[:-1]] == [2 << max(k - 1, 0) for k in range(training + 1)] + [2]
 
 
 def test_the_fallback_needs_a_time_budget_and_can_be_turned_off(monkeypatch, tmp_path):
@@ -96,3 +99,13 @@ def test_the_fallback_needs_a_time_budget_and_can_be_turned_off(monkeypatch, tmp
     on, off = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("on", "off"))
     assert not on["iterations"][0]["guided"] and on["guided_final"] is False
     assert all(it["guided"] for it in off["iterations"]) and off["guided_final"] is True
+
+
+def test_a_frozen_guide_that_does_not_pay_is_dropped_after_its_first_passes(monkeypatch):
+    scene = builtin_scene("door")
+    guide = SDTreeGuide.for_scene(scene)
+    monkeypatch.setattr(driver, "_pays", lambda iterations, world: guide.learning)  # frozen: no
+    r = render(scene, RenderSettings(width=16, height=16), guide=guide, time_budget=0.6)
+    its = r.stats["iterations"]
+    assert [it["guided"] for it in its] == [False] + [True] * (len(its) - 2) + [False]
+    assert its[-2]["passes"] == 2 and r.stats["guided_final"] is False and len(its) >= 5

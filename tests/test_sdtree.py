@@ -210,26 +210,19 @@ def test_sd_tree_refuses_the_torch_core_and_make_guide_refuses_unknown_methods()
 def test_time_budget_keeps_half_for_the_final_iteration():
     scene = builtin_scene("door")
     r = render(
-        scene, RenderSettings(width=16, height=16), guide=SDTreeGuide.for_scene(scene), time_budget=1.0
+        scene,
+        RenderSettings(width=16, height=16),
+        guide=SDTreeGuide.for_scene(scene),
+        time_budget=1.0,
+        fallback=False,  # the schedule alone (tests/test_guide_fallback.py has the probe's)
     )
     its = r.stats["iterations"]
     training = sum(it["seconds"] for it in its[:-1])
     # training stops when the next iteration is predicted to end after half the budget (the
     # prediction, from the last iteration's seconds per pass, may be short by a little)
     assert len(its) >= 2 and training <= 0.5 + 0.3 and r.stats["seconds"] < 1.3
-    # an unguided probe of 2 passes, then iterations as long as the passes done (aligned Sobol' nets)
-    assert [it["passes"] for it in its[:-1]] == [2 << max(k - 1, 0) for k in range(len(its) - 1)]
-    assert not its[0]["guided"] and all(it["guided"] for it in its[1:-1])
-    assert r.stats["spp"] == sum(it["passes"] for it in its)
-    plain = render(
-        scene,
-        RenderSettings(width=16, height=16),
-        guide=SDTreeGuide.for_scene(scene),
-        time_budget=1.0,
-        fallback=False,
-    ).stats["iterations"]
-    assert [it["passes"] for it in plain[:-1]] == [1 << max(k - 1, 0) for k in range(len(plain) - 1)]
-    assert all(it["guided"] for it in plain)
+    assert [it["passes"] for it in its[:-1]] == [1 << max(k - 1, 0) for k in range(len(its) - 1)]
+    assert r.stats["spp"] == sum(it["passes"] for it in its) and all(it["guided"] for it in its)
 
 
 def test_each_guide_runs_at_its_own_defaults_through_the_cli(tmp_path, capsys):
