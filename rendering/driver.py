@@ -112,10 +112,10 @@ def render(
     iteration, frozen, gets the rest, at least half the passes (or of the time budget:
     training stops when the next iteration would end after half the budget). Within a
     time budget the guide has to pay for itself (``fallback``, on by default): the render
-    starts with an unguided probe of 2 passes, and once a training iteration's guide (or
-    the frozen guide's first 2 passes) is less efficient than the probe (relative variance
-    per pass times seconds per pass), training stops and the rest of the budget is traced
-    unguided (``_iterations``). The image
+    starts with an unguided probe of 2 passes, and where the frozen guide's first 2 passes
+    are less efficient than the probe (relative variance
+    per pass times seconds per pass), the rest of the budget is traced unguided
+    (``_iterations``). The image
     combines the iterations' images weighted by the inverse of their variance (the mean
     over pixels of the per-pixel sample variance over passes, of the mean-of-RGB
     radiance), ``_combine``; without a learning guide it is the plain mean of all passes.
@@ -235,7 +235,7 @@ class _Run:
     settings: RenderSettings
     guide: object
     world: World
-    fallback: bool = True  # within a time budget, trace unguided once the guide does not pay
+    fallback: bool = True  # within a time budget, trace unguided where the frozen guide does not pay
     aovs: tuple = ()
     counts: list = dataclasses.field(default_factory=lambda: [0, 0])
     t0: float = 0.0
@@ -249,15 +249,17 @@ def _iterations(run: _Run, time_budget: float | None, train_only: bool) -> list[
 
     Within a time budget a learning guide has to pay (``run.fallback``): the first
     ``PROBE_PASSES`` passes are traced unguided, a probe of unguided tracing's efficiency
-    (the guide learns from the passes after it). After each training iteration that
-    sampled a guide with data (the first one sampled an empty guide), and after the
-    frozen guide's first ``PROBE_PASSES`` passes (an iteration of their own before the
-    final one), ``_pays`` compares the two; once the guide does not pay, training stops
-    and the final iteration is traced unguided."""
+    (the guide learns from the passes after it); when training ends, the frozen guide's
+    first ``PROBE_PASSES`` passes are an iteration of their own, ``_pays`` compares the
+    two, and the final iteration samples the guide only where it pays. Training
+    iterations are not judged: a guide early in its training is no measure of the trained
+    one (on the door ajar, a guide that ends at a quarter of unguided's error did not pay
+    after its first iterations).
+    """
     guide, settings = run.guide, run.settings
     trains = guide is not None and guide.learning
     probe = trains and run.fallback and time_budget is not None and not train_only
-    iterations, done, k, pays = [], 0, 0, True
+    iterations, done, pays = [], 0, True
     if probe:
         guide.learning = False
         iterations.append(_iteration(run, iterations, done, PROBE_PASSES, None, use_guide=False))
@@ -268,11 +270,9 @@ def _iterations(run: _Run, time_budget: float | None, train_only: bool) -> list[
         )
         if train_only:  # 1, 1, 2, 4, ... passes up to spp, every one learning
             passes, final = min(max(done, 1), settings.spp - done), False
-        if not pays:
-            passes, final = None, True
         if trains:
             guide.learning = not final
-        if final and probe and pays:  # the frozen guide's own first passes are judged too
+        if final and probe:  # the frozen guide's first passes, judged against the probe's
             iterations.append(_iteration(run, iterations, done, PROBE_PASSES, None, use_guide=True))
             done += iterations[-1]["passes"]
             pays = _pays(iterations, run.world)
@@ -284,9 +284,6 @@ def _iterations(run: _Run, time_budget: float | None, train_only: bool) -> list[
         guide.build(film["passes"])
         if train_only and done >= settings.spp:
             return iterations
-        k += 1
-        if probe and k >= 2:
-            pays = _pays(iterations, run.world)
 
 
 def _iteration(run: _Run, iterations: list, first: int, passes, time_budget, use_guide: bool) -> dict:
@@ -299,13 +296,13 @@ def _iteration(run: _Run, iterations: list, first: int, passes, time_budget, use
 
 
 def _pays(iterations: list[dict], world: World) -> bool:
-    """Whether the guide of the last (training) iteration is more efficient than the unguided
+    """Whether the guide of the last iteration is more efficient than the unguided
     probe (iteration 0): relative variance per pass times the path loop's seconds per pass,
     lower for the guide. The relative variance is the mean over pixels of the passes'
     sample variance over (m^2 + 0.01), m the mean of all passes so far (the weighting of
-    relMSE, the same for both); the seconds are the path loop's (records written
-    included; their use by the guide and its build left out, as a frozen guide has
-    neither), averaged over ranks, so every rank comes to the same verdict."""
+    relMSE, the same for both); the seconds are the path loop's (of a learning guide:
+    records written included, their use and the build left out), averaged over ranks, so
+    every rank comes to the same verdict."""
     probe, last = iterations[0], iterations[-1]
     n = sum(it["passes"] for it in iterations)
     m = sum(it["L"] for it in iterations).mean(1) / n

@@ -63,11 +63,12 @@ def _budget_render(monkeypatch, pays: bool, budget: float = 0.6):
 def test_a_guide_that_does_not_pay_hands_the_rest_of_the_budget_to_unguided_tracing(monkeypatch):
     r, guide, calls = _budget_render(monkeypatch, pays=False)
     its = r.stats["iterations"]
-    # the probe, the first training iteration (an empty guide: not judged), the judged one,
-    # then the final iteration, unguided, with the rest of the budget
-    assert calls == [3] and len(its) == 4
-    assert [it["guided"] for it in its] == [False, True, True, False] and r.stats["guided_final"] is False
-    assert [it["passes"] for it in its[:3]] == [2, 2, 4] and its[-1]["passes"] > 8
+    # the probe, the training iterations (never judged), the frozen guide's first 2 passes
+    # (judged, once), then the final iteration, unguided, with the rest of the budget
+    assert calls == [len(its) - 1] and len(its) >= 5
+    assert [it["guided"] for it in its] == [False] + [True] * (len(its) - 2) + [False]
+    assert [it["passes"] for it in its[:-2]] == [2 << max(k - 1, 0) for k in range(len(its) - 2)]
+    assert its[-2]["passes"] == 2 and its[-1]["passes"] > 8 and r.stats["guided_final"] is False
     assert guide.learning and r.stats["seconds"] < 0.6 + 0.4
     assert all(it["kernel_seconds"] <= it["seconds"] for it in its)
     # unbiased: the image agrees with an unguided render of many samples
@@ -75,15 +76,11 @@ def test_a_guide_that_does_not_pay_hands_the_rest_of_the_budget_to_unguided_trac
     assert abs(float(r.image.mean() / reference.mean()) - 1) < 0.05
 
 
-def test_a_guide_that_pays_keeps_learning_and_renders_the_final_iteration(monkeypatch):
+def test_a_guide_that_pays_samples_to_the_end(monkeypatch):
     r, guide, calls = _budget_render(monkeypatch, pays=True)
     its = r.stats["iterations"]
-    # judged after every training iteration but the first, and after the frozen guide's first
-    # 2 passes (an iteration of their own before the final one)
-    assert len(calls) == len(its) - 3 >= 1 and calls[-1] == len(its) - 1
-    assert not its[0]["guided"] and all(it["guided"] for it in its[1:]) and r.stats["guided_final"] is True
-    training = len(its) - 3
-    assert [it["passes"] for it in its[:-1]] == [2 << max(k - 1, 0) for k in range(training + 1)] + [2]
+    assert calls == [len(its) - 1] and not its[0]["guided"] and all(it["guided"] for it in its[1:])
+    assert its[-2]["passes"] == 2 and r.stats["guided_final"] is True
 
 
 def test_the_fallback_needs_a_time_budget_and_can_be_turned_off(monkeypatch, tmp_path):
@@ -99,13 +96,3 @@ def test_the_fallback_needs_a_time_budget_and_can_be_turned_off(monkeypatch, tmp
     on, off = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("on", "off"))
     assert not on["iterations"][0]["guided"] and on["guided_final"] is False
     assert all(it["guided"] for it in off["iterations"]) and off["guided_final"] is True
-
-
-def test_a_frozen_guide_that_does_not_pay_is_dropped_after_its_first_passes(monkeypatch):
-    scene = builtin_scene("door")
-    guide = SDTreeGuide.for_scene(scene)
-    monkeypatch.setattr(driver, "_pays", lambda iterations, world: guide.learning)  # frozen: no
-    r = render(scene, RenderSettings(width=16, height=16), guide=guide, time_budget=0.6)
-    its = r.stats["iterations"]
-    assert [it["guided"] for it in its] == [False] + [True] * (len(its) - 2) + [False]
-    assert its[-2]["passes"] == 2 and r.stats["guided_final"] is False and len(its) >= 5
