@@ -30,6 +30,7 @@ CORES = ("auto", "numba", "torch")
 COMPILED_PATHS_PER_CALL = 1 << 20  # ~0.4 s a call: Ctrl-C (checked between calls) stops a render at once
 LEARNING_PATHS_PER_CALL, LEARNING_PASSES_PER_CALL = 1 << 15, 8
 PROBE_PASSES = 2  # unguided passes a guided render within a time budget starts with (``_iterations``)
+DUEL_ROUNDS = 8  # at most, of a frozen guided and an unguided pass each, before the final iteration
 RECORDING_PATHS_PER_CALL = 1 << 18
 
 
@@ -248,13 +249,14 @@ def _iterations(run: _Run, time_budget: float | None, train_only: bool) -> list[
     path loop's calls alone) and whether it sampled the guide (``guided``).
 
     Within a time budget a learning guide has to pay (``run.fallback``): the first
-    ``PROBE_PASSES`` passes are traced unguided, a probe of unguided tracing's efficiency
-    (the guide learns from the passes after it); when training ends, the frozen guide's
-    first ``PROBE_PASSES`` passes are an iteration of their own, ``_pays`` compares the
-    two, and the final iteration samples the guide only where it pays. Training
-    iterations are not judged: a guide early in its training is no measure of the trained
-    one (on the door ajar, a guide that ends at a quarter of unguided's error did not pay
-    after its first iterations).
+    ``PROBE_PASSES`` passes are traced unguided, a probe of unguided tracing (the guide
+    learns from the passes after it); when training ends, the frozen guide and unguided
+    tracing trace a few passes each, alternating (``_duel``: a quarter of the last training
+    iteration's passes, 2 to ``DUEL_ROUNDS``), ``_pays`` compares their efficiency, and
+    the final iteration samples the guide only where it pays. Training iterations are
+    not judged: a guide early in its training is no measure of the trained one (on the
+    door ajar, guides that end at 0.25-0.6x of unguided's error were less efficient than
+    unguided tracing after their first iterations).
     """
     guide, settings = run.guide, run.settings
     trains = guide is not None and guide.learning
@@ -272,10 +274,12 @@ def _iterations(run: _Run, time_budget: float | None, train_only: bool) -> list[
             passes, final = min(max(done, 1), settings.spp - done), False
         if trains:
             guide.learning = not final
-        if final and probe:  # the frozen guide's first passes, judged against the probe's
-            iterations.append(_iteration(run, iterations, done, PROBE_PASSES, None, use_guide=True))
-            done += iterations[-1]["passes"]
-            pays = _pays(iterations, run.world)
+        if final and probe:  # the frozen guide against unguided tracing, side by side
+            rounds = min(max(PROBE_PASSES, iterations[-1]["passes"] // 4), DUEL_ROUNDS)
+            guided, unguided = _duel(run, iterations, done, rounds)
+            iterations += [guided, unguided]
+            done += guided["passes"] + unguided["passes"]
+            pays = _pays(guided, [iterations[0], unguided], iterations[1:-2], run.world)
         film = _iteration(run, iterations, done, passes, time_budget if final else None, use_guide=pays)
         iterations.append(film)
         done += film["passes"]
@@ -295,25 +299,51 @@ def _iteration(run: _Run, iterations: list, first: int, passes, time_budget, use
     return film
 
 
-def _pays(iterations: list[dict], world: World) -> bool:
-    """Whether the guide of the last iteration is more efficient than the unguided
-    probe (iteration 0): relative variance per pass times the path loop's seconds per pass,
-    lower for the guide. The relative variance is the mean over pixels of the passes'
-    sample variance over (m^2 + 0.01), m the mean of all passes so far (the weighting of
-    relMSE, the same for both); the seconds are the path loop's (of a learning guide:
-    records written included, their use and the build left out), averaged over ranks, so
-    every rank comes to the same verdict."""
-    probe, last = iterations[0], iterations[-1]
-    n = sum(it["passes"] for it in iterations)
-    m = sum(it["L"] for it in iterations).mean(1) / n
+def _duel(run: _Run, iterations: list, first: int, rounds: int) -> list[dict]:
+    """The frozen guide against unguided tracing: ``rounds`` rounds of one pass per rank of
+    each, alternating, so that both meet the same load on the machine; two iterations
+    (guided, unguided) of ``rounds`` passes per rank each, the passes from ``first`` on."""
+    size, t0 = run.world.size, time.perf_counter()
+    sums = [None, None]
+    seconds = [0.0, 0.0]
+    for j in range(rounds):
+        for side, guided in enumerate((True, False)):
+            t = time.perf_counter()
+            film = _trace_passes(run, first + (2 * j + side) * size, size, None, guided)
+            seconds[side] += time.perf_counter() - t
+            if sums[side] is None:
+                sums[side] = film
+            else:
+                for key in ("L", "L2", "passes", "kernel_seconds"):
+                    sums[side][key] = sums[side][key] + film[key]
+    spent = time.perf_counter() - t0 - sum(seconds)  # between the calls: shared alike
+    for side, guided in enumerate((True, False)):
+        sums[side]["seconds"] = seconds[side] + spent / 2
+        sums[side]["guided"] = guided
+    sums[0]["seconds"] += t0 - run.t0 - sum(it["seconds"] for it in iterations)  # since the last iteration
+    return sums
+
+
+def _pays(guided: dict, unguided: list[dict], weighting: list[dict], world: World) -> bool:
+    """Whether the frozen guide (iteration ``guided``) is more efficient than unguided tracing
+    (``unguided``: the probe and the duel's unguided passes, their sample variances pooled):
+    relative variance per pass times the path loop's seconds per pass, lower for the guide.
+    The relative variance is the mean over pixels of the sample variance over (m^2 + 0.01),
+    m the mean of the ``weighting`` iterations' passes (the training iterations: the
+    weighting of relMSE, from samples neither side's variance is taken from); the seconds,
+    averaged over ranks, are the path loop's, so every rank comes to the same verdict."""
+    n = sum(it["passes"] for it in weighting)
+    m = sum(it["L"] for it in weighting).mean(1) / n
     weight = 1.0 / (m * m + 0.01)
 
-    def cost(it):
-        seconds = torch.tensor([it["kernel_seconds"] / it["passes"]], dtype=torch.float64)
-        seconds = world.all_reduce(seconds, op="max") if world.active else seconds
-        return float((_sample_variance(it) * weight).mean()) * float(seconds)
+    def cost(its):
+        dof = sum(it["passes"] - 1 for it in its)
+        s2 = sum((it["passes"] - 1) * _sample_variance(it) for it in its) / dof
+        seconds = torch.tensor([sum(it["kernel_seconds"] for it in its) / sum(it["passes"] for it in its)])
+        seconds = world.all_reduce(seconds.double()) / world.size if world.active else seconds
+        return float((s2 * weight).mean()) * float(seconds)
 
-    return cost(last) <= cost(probe)
+    return cost([guided]) <= cost(unguided)
 
 
 def _next_iteration(done, spp, time_budget, t0, iterations, trains, world) -> tuple[int | None, bool]:
@@ -396,7 +426,8 @@ def _combine(iterations: list[dict]) -> tuple[torch.Tensor, list[float], torch.T
     samples they weight favour iterations that came out dark (a biased image: the
     results page has the measurement). Few passes underestimate a heavy-tailed variance
     (2 passes of a dark image look noiseless), so v_k is raised to the largest v_j of the
-    later iterations (the guide does not get worse with training); iterations of one pass get no weight, and
+    later iterations of its kind, guided or unguided (the guide does not get worse with
+    training); iterations of one pass get no weight, and
     a pixel without any weight (or an image of one pixel) takes the plain mean of all
     passes. Returns (image (pixels, 3), each iteration's weight averaged over pixels,
     the variance of each pixel's estimate (pixels,), ``_pixel_variance``)."""
@@ -416,8 +447,14 @@ def _combine(iterations: list[dict]) -> tuple[torch.Tensor, list[float], torch.T
         return plain, (n / n.sum()).tolist(), _pixel_variance(iterations, w)
     s2 = torch.stack([_sample_variance(it) for it in iterations])  # (K, P)
     v = (s2.sum(1, keepdim=True) - s2) / (pixels - 1)  # leave-one-out variance per pass
-    for k in reversed(range(len(iterations) - 1)):  # v_k >= v_k+1 where v_k is known
-        v[k] = torch.where(v[k] > 0, torch.maximum(v[k], v[k + 1]), v[k])
+    later: dict = {}  # guided or not -> the variance the next such iteration was raised to
+    for k in reversed(range(len(iterations))):  # v_k >= v_j of the later ones of its kind
+        kind = iterations[k].get("guided", True)
+        if kind in later:
+            v[k] = torch.where(v[k] > 0, torch.maximum(v[k], later[kind]), v[k])
+            later[kind] = torch.where(v[k] > 0, v[k], later[kind])
+        else:
+            later[kind] = v[k]
     w = torch.where(v > 0, n[:, None] / v.clamp(min=1e-300), 0.0)  # (K, P)
     none = w.sum(0) <= 0
     w[:, none] = n[:, None]

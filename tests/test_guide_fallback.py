@@ -27,31 +27,34 @@ def _iteration(samples: np.ndarray, kernel_seconds: float) -> dict:
     }
 
 
-def test_a_guide_pays_when_variance_times_seconds_per_pass_is_below_the_probes():
+def test_a_guide_pays_when_variance_times_seconds_per_pass_is_below_unguided_tracings():
     rng = np.random.default_rng(0)
-    pixels, mean = 4096, 1.0
+    pixels, mean, world = 4096, 1.0, current_world()
+    weighting = [_iteration(mean + 0.1 * rng.standard_normal((8, pixels)), 1.0)]
     probe = _iteration(mean + 1.0 * rng.standard_normal((2, pixels)), kernel_seconds=2.0)  # 1 s a pass
+    unguided = _iteration(mean + 1.0 * rng.standard_normal((4, pixels)), kernel_seconds=4.0)
     # the guide halves the variance: it pays at 1.6x the time per pass, not at 2.5x
     cheap = _iteration(mean + 0.5**0.5 * rng.standard_normal((4, pixels)), kernel_seconds=4 * 1.6)
     dear = _iteration(mean + 0.5**0.5 * rng.standard_normal((4, pixels)), kernel_seconds=4 * 2.5)
-    world = current_world()
-    assert driver._pays([probe, cheap], world) and not driver._pays([probe, dear], world)
+    assert driver._pays(cheap, [probe, unguided], weighting, world)
+    assert not driver._pays(dear, [probe, unguided], weighting, world)
     # relative variance, relMSE's weighting: a guide that quiets the bright half of the image
     # and makes the dark half 3x noisier does not pay, though its absolute variance is lower
     level = np.where(np.arange(pixels) < pixels // 2, 10.0, 0.1)
+    weighting = [_iteration(level * (1 + 0.01 * rng.standard_normal((8, pixels))), 1.0)]
     probe = _iteration(level * (1 + 0.3 * rng.standard_normal((2, pixels))), kernel_seconds=2.0)
     noise = np.where(level > 1, 0.1, 0.9)
     skewed = _iteration(level * (1 + noise * rng.standard_normal((4, pixels))), kernel_seconds=4.0)
     assert driver._sample_variance(skewed).mean() < driver._sample_variance(probe).mean() / 4
-    assert not driver._pays([probe, skewed], world)
+    assert not driver._pays(skewed, [probe], weighting, world)
 
 
 def _budget_render(monkeypatch, pays: bool, budget: float = 0.6):
     scene = builtin_scene("door")
     calls = []
 
-    def verdict(iterations, world):
-        calls.append(len(iterations))
+    def verdict(guided, unguided, weighting, world):
+        calls.append((guided, unguided, weighting))
         return pays
 
     monkeypatch.setattr(driver, "_pays", verdict)
@@ -60,17 +63,29 @@ def _budget_render(monkeypatch, pays: bool, budget: float = 0.6):
     return r, guide, calls
 
 
+def _check_duel(its, calls):
+    """The probe, the training iterations (never judged), the duel's two iterations (judged
+    once: the guided one against the probe and the duel's unguided passes, weighted by the
+    training iterations), then the final one."""
+    assert len(calls) == 1 and len(its) >= 5
+    guided, unguided, weighting = calls[0]
+    assert unguided[0]["passes"] == 2 and not unguided[0]["guided"] and len(weighting) == len(its) - 4
+    duel = its[-3:-1]
+    assert [it["guided"] for it in its[:-1]] == [False] + [True] * (len(its) - 4) + [True, False]
+    assert duel[0]["passes"] == duel[1]["passes"] == guided["passes"] == unguided[1]["passes"]
+    assert 2 <= duel[0]["passes"] <= driver.DUEL_ROUNDS
+    assert [it["passes"] for it in its[:-3]] == [2 << max(k - 1, 0) for k in range(len(its) - 3)]
+
+
 def test_a_guide_that_does_not_pay_hands_the_rest_of_the_budget_to_unguided_tracing(monkeypatch):
     r, guide, calls = _budget_render(monkeypatch, pays=False)
     its = r.stats["iterations"]
-    # the probe, the training iterations (never judged), the frozen guide's first 2 passes
-    # (judged, once), then the final iteration, unguided, with the rest of the budget
-    assert calls == [len(its) - 1] and len(its) >= 5
-    assert [it["guided"] for it in its] == [False] + [True] * (len(its) - 2) + [False]
-    assert [it["passes"] for it in its[:-2]] == [2 << max(k - 1, 0) for k in range(len(its) - 2)]
-    assert its[-2]["passes"] == 2 and its[-1]["passes"] > 8 and r.stats["guided_final"] is False
+    _check_duel(its, calls)
+    assert not its[-1]["guided"] and its[-1]["passes"] > 8 and r.stats["guided_final"] is False
     assert guide.learning and r.stats["seconds"] < 0.6 + 0.4
     assert all(it["kernel_seconds"] <= it["seconds"] for it in its)
+    assert abs(sum(it["seconds"] for it in its) - r.stats["seconds"]) < 0.05
+    assert r.stats["spp"] == sum(it["passes"] for it in its)
     # unbiased: the image agrees with an unguided render of many samples
     reference = render(builtin_scene("door"), RenderSettings(width=16, height=16, spp=4096, seed=3)).image
     assert abs(float(r.image.mean() / reference.mean()) - 1) < 0.05
@@ -79,12 +94,12 @@ def test_a_guide_that_does_not_pay_hands_the_rest_of_the_budget_to_unguided_trac
 def test_a_guide_that_pays_samples_to_the_end(monkeypatch):
     r, guide, calls = _budget_render(monkeypatch, pays=True)
     its = r.stats["iterations"]
-    assert calls == [len(its) - 1] and not its[0]["guided"] and all(it["guided"] for it in its[1:])
-    assert its[-2]["passes"] == 2 and r.stats["guided_final"] is True
+    _check_duel(its, calls)
+    assert its[-1]["guided"] and r.stats["guided_final"] is True
 
 
 def test_the_fallback_needs_a_time_budget_and_can_be_turned_off(monkeypatch, tmp_path):
-    monkeypatch.setattr(driver, "_pays", lambda iterations, world: False)
+    monkeypatch.setattr(driver, "_pays", lambda *args: False)
     scene = builtin_scene("door")
     fixed = render(scene, RenderSettings(width=8, height=8, spp=16), guide=make_guide("q-learning", scene))
     assert all(it["guided"] for it in fixed.stats["iterations"]) and fixed.stats["guided_final"]
