@@ -111,3 +111,13 @@ def test_the_fallback_needs_a_time_budget_and_can_be_turned_off(monkeypatch, tmp
     on, off = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("on", "off"))
     assert not on["iterations"][0]["guided"] and on["guided_final"] is False
     assert all(it["guided"] for it in off["iterations"]) and off["guided_final"] is True
+
+
+def test_a_budget_too_short_to_train_still_renders_an_image():
+    scene = builtin_scene("door")
+    r = render(
+        scene, RenderSettings(width=32, height=32), guide=make_guide("sd-tree", scene), time_budget=1e-3
+    )
+    its = r.stats["iterations"]
+    assert not its[0]["guided"] and r.stats["spp"] == sum(it["passes"] for it in its) >= 2
+    assert torch.isfinite(r.image).all() and r.image.mean() > 0
