@@ -109,8 +109,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-guide-fallback",
         action="store_true",
         help="within --time-budget, keep sampling the guide even where it does not pay (by default the "
-        "render starts with 2 unguided passes and traces the rest unguided where the frozen guide's first "
-        "2 passes are less efficient than they were: relative variance x seconds a pass; JSON guided_final)",
+        "render starts with 2 unguided passes, and when training ends frozen guided and unguided passes "
+        "alternate; where the guide is the less efficient, relative variance x seconds a pass, the rest is "
+        "traced unguided; JSON guided_final)",
     )
     r.add_argument(
         "--out",

@@ -113,9 +113,9 @@ def render(
     iteration, frozen, gets the rest, at least half the passes (or of the time budget:
     training stops when the next iteration would end after half the budget). Within a
     time budget the guide has to pay for itself (``fallback``, on by default): the render
-    starts with an unguided probe of 2 passes, and where the frozen guide's first 2 passes
-    are less efficient than the probe (relative variance
-    per pass times seconds per pass), the rest of the budget is traced unguided
+    starts with an unguided probe of 2 passes; when training ends, a few frozen guided
+    and unguided passes alternate, and where the guide is the less efficient (relative
+    variance per pass times seconds per pass) the rest of the budget is traced unguided
     (``_iterations``). The image
     combines the iterations' images weighted by the inverse of their variance (the mean
     over pixels of the per-pixel sample variance over passes, of the mean-of-RGB
