@@ -273,7 +273,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="JSON object: name -> that guide's option fields, e.g. "
         '\'{"box": {"directional_filter": "box"}}\' (default for sd-tree: its defaults, each of '
-        "PPG 2019's filters and share losses alone, and all together)",
+        "PPG 2019's filters and share losses alone, and all together); a configuration's "
+        '"fallback": true lets render hand a guide that does not pay over to unguided tracing',
     )
     o.add_argument("--scenes", default="door-ajar,window", help="comma-separated")
     o.add_argument("--size", type=int, default=128, help="image width and height")

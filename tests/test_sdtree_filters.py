@@ -197,7 +197,7 @@ def test_guide_options_benchmark_compares_configs_over_seeds(tmp_path, monkeypat
     from rendering.cli import main
 
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
-    configs = '{"defaults": {}, "box": {"directional_filter": "box", "share_loss": "kl"}}'
+    configs = '{"defaults": {}, "box": {"directional_filter": "box", "share_loss": "kl", "fallback": true}}'
     # references far above what 0.2 s reaches, so that unguided's corrected error is > 0
     args = "bench guide-options --scenes cornell-box --size 8 --budget 0.2 --seeds 1,2 --reference-spp 16384"
     assert main([*args.split(), "--configs", configs, "--out", str(tmp_path)]) == 0
@@ -210,6 +210,12 @@ def test_guide_options_benchmark_compares_configs_over_seeds(tmp_path, monkeypat
     box = [r["rel_mse"] for r in rows if r["config"] == "box"]
     assert summary["box"]["rel_mse_ratio"] == pytest.approx(np.median(box) / plain)
     assert summary["box"]["share_mean"] is not None and summary["unguided"]["share_mean"] is None
+    # the fallback only where a configuration asks for it: its rows start with the unguided probe
+    assert all(g in (True, False) for g in summary["box"]["guided_final"])
+    assert (
+        summary["defaults"]["guided_final"] == [True, True]
+        and summary["unguided"]["guided_final"] == [None] * 2
+    )
     assert (tmp_path / "guide_options.png").is_file() and (tmp_path / "guide_options.csv").is_file()
     assert "relMSE ratio" in capsys.readouterr().out
     # bad configurations are named before any render
@@ -217,3 +223,5 @@ def test_guide_options_benchmark_compares_configs_over_seeds(tmp_path, monkeypat
     assert "--configs '[1]': expected a non-empty JSON object" in capsys.readouterr().err
     assert main([*args.split(), "--configs", '{"a": {"rows": 4}}', "--out", str(tmp_path)]) == 2
     assert "sd-tree has no option rows" in capsys.readouterr().err
+    assert main([*args.split(), "--configs", '{"a": {"fallback": 1}}', "--out", str(tmp_path)]) == 2
+    assert "fallback=1: expected true or false" in capsys.readouterr().err

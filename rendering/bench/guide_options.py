@@ -7,9 +7,11 @@ options needs a change measured alone against the same runs. Here every configur
 render each scene once per seed within the same budget, errors against the reference
 halves of ``guiding_time`` (the reference's noise removed, ``corrected_errors``); the
 summary gives each configuration's median relMSE ratio to unguided's median over the
-seeds, the ratios of the single seeds beside it, and the median spp reached. Every
-guided run samples its guide to the end (``render``'s unguided fallback is off), so the
-options are compared as they are.
+seeds, the ratios of the single seeds beside it, and the median spp reached. A guided
+run samples its guide to the end (``render``'s unguided fallback off), so the options are
+compared as they are, unless its configuration says ``"fallback": true`` (then the rows
+say whether the final iteration was guided: ``guided_final``); each seed runs every
+configuration back to back, so a drift in the machine's speed meets them alike.
 """
 
 from __future__ import annotations
@@ -57,7 +59,14 @@ def guide_options_benchmark(
     configs = dict(
         SD_TREE_CONFIGS if configs is None and method == "sd-tree" else configs or {"defaults": {}}
     )
-    options = {name: guide_options_of(method, given) for name, given in configs.items()}  # bad ones fail now
+    for name, given in configs.items():
+        if not isinstance(given.get("fallback", False), bool):
+            raise ValueError(f"configs[{name!r}]: fallback={given['fallback']!r}: expected true or false")
+    fallback = {name: given.get("fallback", False) for name, given in configs.items()}
+    options = {  # bad ones fail now
+        name: guide_options_of(method, {k: v for k, v in given.items() if k != "fallback"})
+        for name, given in configs.items()
+    }
     if "unguided" in configs:
         raise ValueError('configs: "unguided" names the unguided rows; call the configuration otherwise')
     if not (size >= 1 and budget > 0 and seeds and reference_spp >= 1):
@@ -71,15 +80,15 @@ def guide_options_benchmark(
     for scene_name in scenes:
         scene = builtin_scene(scene_name)
         a, b = reference_halves(scene_name, size, reference_spp)
-        for config in ("unguided", *configs):
-            for seed in seeds:
+        for seed in seeds:  # each seed's configurations back to back: they meet the same machine load
+            for config in ("unguided", *configs):
                 guide = None if config == "unguided" else make_guide(method, scene, options[config])
                 r = render(
                     scene,
                     RenderSettings(width=size, height=size, seed=int(seed)),
                     guide=guide,
                     time_budget=budget,
-                    fallback=False,  # each option set's own guide to the end, even where it does not pay
+                    fallback=fallback.get(config, False),
                 )
                 rows.append(
                     {
@@ -90,6 +99,7 @@ def guide_options_benchmark(
                         "seconds": r.stats["seconds"],
                         **corrected_errors(r.image.numpy(), a, b),
                         "share_mean": (r.stats.get("guiding") or {}).get("share_mean"),
+                        "guided_final": r.stats["guided_final"],
                         "mean_path_length": r.stats["mean_path_length"],
                     }
                 )
@@ -134,6 +144,7 @@ def _summary(rows, scenes, configs) -> dict:
                 "seed_ratios": [r["rel_mse"] / plain if plain > 0 else None for r in mine],
                 "spp": float(np.median([r["spp"] for r in mine])),
                 "share_mean": float(np.median(shares)) if shares else None,
+                "guided_final": [r["guided_final"] for r in mine],
             }
     return summary
 
