@@ -61,8 +61,9 @@ def test_readme_set_up_works_on_a_pep_668_python():
 
 def test_nothing_a_guided_render_calls_compiles_after_its_clock_starts(tmp_path):
     """Item 1: everything a guided render calls is compiled (or loaded from numba's cache)
-    by the steps `render` takes before its clock starts (the path loop's warm-up and the
-    guide's own), so a time budget never pays for it. In a fresh process: those steps,
+    by the steps `render` takes before its clock starts (the path loop's warm-up, the
+    unguided loop's for the fallback's probe, and the guide's own), so a time budget never
+    pays for it. In a fresh process: those steps,
     then a count of every numba dispatcher's compiled signatures, then a render; the
     render must add none."""
     script = tmp_path / "warm.py"
@@ -79,6 +80,7 @@ def test_nothing_a_guided_render_calls_compiles_after_its_clock_starts(tmp_path)
         "settings = RenderSettings(width=16, height=16, spp=4, seed=0)\n"
         "guide = make_guide(method, scene)\n"
         "pn.warm_up(pack(scene).compiled, settings, guide.tables())\n"
+        "pn.warm_up(pack(scene).compiled, settings, None)  # the time budget's unguided probe\n"
         "guide.warm_up()\n"
         "def compiled():\n"
         "    found = {}\n"
