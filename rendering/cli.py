@@ -114,6 +114,14 @@ def build_parser() -> argparse.ArgumentParser:
         "traced unguided; JSON guided_final)",
     )
     r.add_argument(
+        "--guide-balance",
+        action="store_true",
+        help="within --time-budget, also stop training where it stops paying: after the first training "
+        "iteration whose predicted final variance, relative variance x seconds a pass over the budget "
+        "left at its start, exceeds the one before it (Mueller et al. 2017's balance of learning and "
+        "rendering; by default training runs to half the budget)",
+    )
+    r.add_argument(
         "--out",
         default=None,
         help="the .exr file; the .png and .json (and with --aovs the albedo, normal, emission and "
@@ -146,9 +154,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument(
         "--tile",
         type=int,
-        default=512,
-        help="denoise in tiles of this many pixels a side (bounded memory: 2048x2048 peaks at 1.95 GB "
-        "with 512); 0: the whole image at once (default 512)",
+        default=None,
+        help="denoise in tiles of this many pixels a side (bounded memory: 2048x2048 peaks at 1.27 GB "
+        "with 384); 0: the whole image at once (default: the denoiser's, 384)",
     )
     t = sub.add_parser("train-denoiser", help="render training pairs and train a denoiser")
     t.set_defaults(func=cmd_train_denoiser)
@@ -242,6 +250,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     g.add_argument("--bsdf-scenes", default="door-ajar", help="scenes also run BSDF-only (no NEE)")
     g.add_argument(
+        "--seeds",
+        type=int_tuple,
+        default=(1,),
+        help="equal time: render seeds, each (budget, seed)'s methods back to back; the summary's "
+        "figures are medians over them (default 1)",
+    )
+    g.add_argument(
         "--no-guide-fallback",
         action="store_true",
         help="equal time: every guide samples to the end, even where it does not pay (render's "
@@ -274,7 +289,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="JSON object: name -> that guide's option fields, e.g. "
         '\'{"box": {"directional_filter": "box"}}\' (default for sd-tree: its defaults, each of '
         "PPG 2019's filters and share losses alone, and all together); a configuration's "
-        '"fallback": true lets render hand a guide that does not pay over to unguided tracing',
+        '"fallback": true lets render hand a guide that does not pay over to unguided tracing, '
+        '"balance": true stops its training where it stops paying (render --guide-balance)',
     )
     o.add_argument("--scenes", default="door-ajar,window", help="comma-separated")
     o.add_argument("--size", type=int, default=128, help="image width and height")
@@ -507,6 +523,7 @@ def _render(args, world, scene) -> int:
         world=world,
         time_budget=budget,
         fallback=not args.no_guide_fallback,
+        balance=args.guide_balance,
     )
     if not world.is_main:  # rank 0 writes the image
         return 0
@@ -590,6 +607,7 @@ def cmd_bench_guiding(args) -> int:
             command=args.command_line,
             guide_options=options,
             fallback=not args.no_guide_fallback,
+            seeds=args.seeds,
         )
         print(json.dumps(result["summary"], indent=1))
         print(f"wrote {args.out}/guiding.{{json,csv,png}} and {args.out}/guiding_images.png")
@@ -664,7 +682,7 @@ def cmd_bench_processes(args) -> int:
 
 
 def cmd_denoise(args) -> int:
-    from .denoise.export import OnnxDenoiser
+    from .denoise.export import DEFAULT_TILE, OnnxDenoiser
     from .image import read_exr, write_exr, write_png
 
     out = Path(args.out)
@@ -676,8 +694,9 @@ def cmd_denoise(args) -> int:
     color, alpha = read_exr(args.input, with_alpha=True, finite=False)
     albedo, normal = (read_exr(p, finite=False) for p in (args.albedo, args.normal))
     t0 = time.perf_counter()
-    if args.tile < 0:
-        raise ValueError(f"--tile {args.tile}: expected a tile side in pixels, or 0 for the whole image")
+    tile = DEFAULT_TILE if args.tile is None else args.tile
+    if tile < 0:
+        raise ValueError(f"--tile {tile}: expected a tile side in pixels, or 0 for the whole image")
     emission = None if args.emission is None else read_exr(args.emission, finite=False)
     variance = None if args.variance is None else read_exr(args.variance, finite=False)
     if variance is None and "variance" in denoiser.inputs:
@@ -685,7 +704,7 @@ def cmd_denoise(args) -> int:
             f"--model {denoiser.path}: reads the render's variance AOV (trained with --variance); give "
             "--variance OUT.variance.exr (mcnn-render render --aovs writes it)"
         )
-    image = denoiser(color, albedo, normal, tile=args.tile or None, emission=emission, variance=variance)
+    image = denoiser(color, albedo, normal, tile=tile or None, emission=emission, variance=variance)
     seconds = time.perf_counter() - t0
     write_exr(out, image, alpha)
     write_png(out.with_suffix(".png"), image)

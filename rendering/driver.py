@@ -102,6 +102,7 @@ def render(
     time_budget: float | None = None,
     train_only: bool = False,
     fallback: bool = True,
+    balance: bool = False,
 ) -> RenderResult:
     """Progressive render: ``spp`` passes over all pixels, each traced in wavefront chunks;
     with ``time_budget`` (seconds), passes until the budget is spent instead (rounds of
@@ -116,7 +117,8 @@ def render(
     starts with an unguided probe of 2 passes; when training ends, a few frozen guided
     and unguided passes alternate, and where the guide is the less efficient (relative
     variance per pass times seconds per pass) the rest of the budget is traced unguided
-    (``_iterations``). The image
+    (``_iterations``). ``balance`` (within a time budget): training also stops where it
+    stops paying, Mueller et al.'s balance of learning and rendering (``_balanced``). The image
     combines the iterations' images weighted by the inverse of their variance (the mean
     over pixels of the per-pixel sample variance over passes, of the mean-of-RGB
     radiance), ``_combine``; without a learning guide it is the plain mean of all passes.
@@ -136,7 +138,7 @@ def render(
     ``guided_final`` (whether the final iteration sampled the guide; None without one).
     """
     world = world or current_world()
-    run = _Run(pack(scene), resolve_core(settings, guide), settings, guide, world, fallback)
+    run = _Run(pack(scene), resolve_core(settings, guide), settings, guide, world, fallback, balance)
     if run.core == "numba":
         import numba
 
@@ -237,6 +239,7 @@ class _Run:
     guide: object
     world: World
     fallback: bool = True  # within a time budget, trace unguided where the frozen guide does not pay
+    balance: bool = False  # within a time budget, stop training where it stops paying (``_balanced``)
     aovs: tuple = ()
     counts: list = dataclasses.field(default_factory=lambda: [0, 0])
     t0: float = 0.0
@@ -268,7 +271,7 @@ def _iterations(run: _Run, time_budget: float | None, train_only: bool) -> list[
         done += iterations[-1]["passes"]
     while True:
         passes, final = _next_iteration(
-            done, settings.spp, time_budget, run.t0, iterations, trains, run.world
+            done, settings.spp, time_budget, run.t0, iterations, trains, run.world, run.balance
         )
         if train_only:  # 1, 1, 2, 4, ... passes up to spp, every one learning
             passes, final = min(max(done, 1), settings.spp - done), False
@@ -328,33 +331,68 @@ def _duel(run: _Run, iterations: list, first: int, rounds: int) -> list[dict]:
 def _pays(guided: dict, unguided: list[dict], weighting: list[dict], world: World) -> bool:
     """Whether the frozen guide (iteration ``guided``) is more efficient than unguided tracing
     (``unguided``: the probe and the duel's unguided passes, their sample variances pooled):
-    relative variance per pass times the path loop's seconds per pass, lower for the guide.
-    The relative variance is the mean over pixels of the sample variance over (m^2 + 0.01),
-    m the mean of the ``weighting`` iterations' passes (the training iterations: the
-    weighting of relMSE, from samples neither side's variance is taken from); the seconds,
-    averaged over ranks, are the path loop's, so every rank comes to the same verdict."""
-    n = sum(it["passes"] for it in weighting)
-    m = sum(it["L"] for it in weighting).mean(1) / n
-    weight = 1.0 / (m * m + 0.01)
-
-    def cost(its):
-        dof = sum(it["passes"] - 1 for it in its)
-        s2 = sum((it["passes"] - 1) * _sample_variance(it) for it in its) / dof
-        seconds = torch.tensor([sum(it["kernel_seconds"] for it in its) / sum(it["passes"] for it in its)])
-        seconds = world.all_reduce(seconds.double()) / world.size if world.active else seconds
-        return float((s2 * weight).mean()) * float(seconds)
-
-    return cost([guided]) <= cost(unguided)
+    ``_cost`` with the path loop's seconds, lower for the guide, the relative variance
+    weighted by the training iterations (``weighting``: samples neither side's variance
+    is taken from)."""
+    weight = _relative_weight(weighting)
+    return _cost([guided], weight, world) <= _cost(unguided, weight, world)
 
 
-def _next_iteration(done, spp, time_budget, t0, iterations, trains, world) -> tuple[int | None, bool]:
+def _relative_weight(iterations: list[dict]) -> torch.Tensor:
+    """(P,) relMSE's per-pixel weight 1 / (m^2 + 0.01), m the mean-of-RGB radiance of the
+    ``iterations``' passes."""
+    m = sum(it["L"] for it in iterations).mean(1) / sum(it["passes"] for it in iterations)
+    return 1.0 / (m * m + 0.01)
+
+
+def _cost(its: list[dict], weight: torch.Tensor, world: World, seconds: str = "kernel_seconds") -> float:
+    """Relative variance per pass times seconds per pass of iterations ``its`` (their sample
+    variances pooled): the mean over pixels of the sample variance times ``weight``
+    (``_relative_weight``), times the iterations' ``seconds`` (the path loop's, or the
+    wall clock's "seconds") per pass averaged over ranks, so every rank comes to the same
+    number. Lower is more efficient: the time one unit of relMSE takes."""
+    dof = sum(it["passes"] - 1 for it in its)
+    s2 = sum((it["passes"] - 1) * _sample_variance(it) for it in its) / dof
+    per_pass = torch.tensor([sum(it[seconds] for it in its) / sum(it["passes"] for it in its)])
+    per_pass = world.all_reduce(per_pass.double()) / world.size if world.active else per_pass
+    return float((s2 * weight).mean()) * float(per_pass)
+
+
+def _balanced(iterations: list[dict], time_budget: float, world: World) -> bool:
+    """Whether training has reached its balance with rendering (Mueller et al., "Practical
+    path guiding for efficient light-transport simulation", 2017, "Balancing learning and
+    rendering"): with tau_k = V_k B_k the budget to unit variance of
+    training iteration k (``_cost`` on the wall clock) and B^_k the budget left at its
+    start, the final image rendered with iteration k's guide would have variance
+    V^_k = tau_k / B^_k; training stops after the first iteration whose V^ exceeds its
+    predecessor's (tau falls ever more slowly while B^ shrinks). Iterations of one pass
+    (no sample variance) and unguided ones are not counted; the clocks are averaged over
+    ranks, so every rank comes to the same verdict."""
+    training = [k for k, it in enumerate(iterations) if it["guided"] and it["passes"] >= 2]
+    if len(training) < 2 or training[-1] != len(iterations) - 1:
+        return False
+    weight = _relative_weight([iterations[k] for k in training])
+    seconds = torch.tensor([it["seconds"] for it in iterations], dtype=torch.float64)
+    seconds = world.all_reduce(seconds) / world.size if world.active else seconds
+
+    def predicted(k):
+        left = time_budget - float(seconds[:k].sum())
+        return _cost([iterations[k]], weight, world, "seconds") / max(left, 1e-9)
+
+    return predicted(training[-1]) > predicted(training[-2])
+
+
+def _next_iteration(
+    done, spp, time_budget, t0, iterations, trains, world, balance=False
+) -> tuple[int | None, bool]:
     """(passes, final) of the next iteration: as many passes as are done (1, 1, 2, 4, ..., or
     2, 4, 8, ... after a probe of 2: the passes done stay a power of two, so every
     iteration's sample indices are an aligned block of the Sobol' sequence) while the final
     iteration keeps at least half the spp, or, within a time budget, while the next
     training iteration (timed by the last one's seconds per pass) ends before half the
-    budget, decided on the slowest rank's clock; the final iteration gets the rest (None:
-    until the budget is spent)."""
+    budget, decided on the slowest rank's clock, and (``balance``) until training has
+    reached its balance with rendering (``_balanced``); the final iteration gets the rest
+    (None: until the budget is spent)."""
     if not trains:
         return (None if time_budget is not None else spp), True
     n = max(done, 1)  # [done, 2 done): a Sobol' net
@@ -365,7 +403,7 @@ def _next_iteration(done, spp, time_budget, t0, iterations, trains, world) -> tu
     elapsed = time.perf_counter() - t0
     per_pass = iterations[-1]["seconds"] / max(iterations[-1]["passes"], 1) if iterations else 0.0
     stop = torch.tensor([elapsed + n * per_pass > time_budget / 2], dtype=torch.int64)
-    if int(world.all_reduce(stop)) > 0:
+    if int(world.all_reduce(stop)) > 0 or (balance and _balanced(iterations, time_budget, world)):
         return None, True
     return n, False
 

@@ -121,3 +121,69 @@ def test_a_budget_too_short_to_train_still_renders_an_image():
     its = r.stats["iterations"]
     assert not its[0]["guided"] and r.stats["spp"] == sum(it["passes"] for it in its) >= 2
     assert torch.isfinite(r.image).all() and r.image.mean() > 0
+
+
+def _timed(samples: np.ndarray, seconds: float, guided: bool = True) -> dict:
+    it = _iteration(samples, kernel_seconds=seconds)
+    it["seconds"], it["guided"] = seconds, guided
+    return it
+
+
+def test_training_stops_at_its_balance_with_rendering():
+    """Mueller et al.'s balance (``driver._balanced``): V^_k = V_k B_k / (budget left at the
+    start of k). Budget 100 s, a probe of 2 s, an iteration of 8 passes in 16 s: the next
+    one (16 passes, 32 s) keeps training going where it halves the variance per pass, and
+    stops it where it cuts it by 5 % only (its start leaves 82 s, not 98: V^ rises); the
+    unguided probe and one-pass iterations are not counted; a budget of 1000 s makes the
+    same 5 % worth its time."""
+    rng = np.random.default_rng(1)
+    pixels, world = 4096, current_world()
+
+    def noisy(passes, variance):
+        return 1.0 + variance**0.5 * rng.standard_normal((passes, pixels))
+
+    probe = _timed(noisy(2, 1.0), 2.0, guided=False)
+    first = _timed(noisy(8, 0.6), 16.0)
+    assert not driver._balanced([probe, first], 100.0, world)  # one counted iteration: no verdict
+    assert not driver._balanced([probe, first, _timed(noisy(16, 0.3), 32.0)], 100.0, world)
+    slower = _timed(noisy(16, 0.6 * 0.95), 32.0)
+    assert driver._balanced([probe, first, slower], 100.0, world)
+    assert not driver._balanced([probe, _timed(noisy(1, 0.6), 2.0), slower], 100.0, world)
+    assert not driver._balanced([probe, first, slower], 1000.0, world)
+
+
+def test_balance_ends_training_before_half_the_budget(monkeypatch, tmp_path):
+    """render(balance=True) within a time budget stops training at the first iteration
+    ``_balanced`` says has stopped paying (here: the second, as if it had), then duels and
+    renders as before; without it training runs to half the budget."""
+    scene = builtin_scene("door")
+    seen = []
+
+    def balanced(iterations, time_budget, world):
+        seen.append(len(iterations))
+        return sum(it["guided"] for it in iterations) >= 2
+
+    monkeypatch.setattr(driver, "_balanced", balanced)
+    settings = RenderSettings(width=16, height=16)
+    on = render(scene, settings, guide=make_guide("q-learning", scene), time_budget=1.0, balance=True)
+    its = on.stats["iterations"]
+    assert [it["guided"] for it in its[:3]] == [False, True, True] and len(its) == 6  # + duel + final
+    assert seen and on.stats["spp"] == sum(it["passes"] for it in its)
+    off = render(scene, settings, guide=make_guide("q-learning", scene), time_budget=1.0)
+    assert len(off.stats["iterations"]) > 6
+    base = ["render", "--scene", "door", "--width", "8", "--height", "8", "--guiding", "q-learning"]
+    assert (
+        main(
+            [
+                *base,
+                "--time-budget",
+                "0.4",
+                "--no-progress",
+                "--guide-balance",
+                "--out",
+                str(tmp_path / "b.exr"),
+            ]
+        )
+        == 0
+    )
+    assert json.loads((tmp_path / "b.json").read_text())["guided_final"] is not None

@@ -287,3 +287,53 @@ def test_the_kernels_cell_lookup_is_the_guides():
         assert qk.grid_slot(grid, box, guide.keys.numpy(), guide.slots.numpy(), k) == w
         assert qk.grid_slot(empty, box, guide.keys.numpy(), guide.slots.numpy(), k) == w
     assert (want[:4000] == -1).any() and (want[:4000] >= 0).any()
+
+
+@pytest.mark.parametrize("core", ["torch", "numba"])
+def test_mis_weights_of_a_guided_render_sum_to_one(core):
+    """Both MIS weights take the mixture's cosine part (1 - beta) cos / pi for the BSDF
+    side (``pathtracer.trace``): under a guide drawing 90 % of the directions, in the room
+    lit through a window (NEE and BSDF sampling both reach the large emitter outside), the
+    guided image is the unguided one. Weights that do not sum to one fail here: the
+    emitter hit's weight from the full mixture while NEE's takes the cosine part gave
+    relMSE 3.3e-3 against a 65536-spp render on the torch core, against 2.3e-4 (and
+    unguided 3.0e-4) when they match."""
+    scene = builtin_scene("window")
+    settings = RenderSettings(width=2, height=2, spp=8192, seed=7, core=core)
+    guide = QGuide(cell_size=0.25, beta=0.9)
+    render(scene, RenderSettings(width=8, height=8, spp=16, core=core), guide=guide)
+    guide.learning = False
+    guided = render(scene, settings, guide=guide).image
+    assert rel_mse(guided, render(scene, settings).image) < 1.5e-3
+
+
+def test_equal_time_benchmark_runs_each_seeds_methods_back_to_back_and_takes_medians(tmp_path, monkeypatch):
+    """``bench guiding`` at equal time over two seeds: each (budget, seed) runs unguided and
+    every guide back to back (a drift of the machine's speed meets them alike), and the
+    summary's relMSE ratio is the ratio of the medians over the seeds, the single seeds'
+    ratios beside it."""
+    import json
+
+    from rendering.cli import main
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    argv = ["bench", "guiding", "--scenes", "cornell-box", "--size", "8", "--budgets", "0.2"]
+    argv += ["--methods", "q-learning", "--seeds", "1,2", "--bsdf-scenes", "", "--reference-spp", "16"]
+    assert main([*argv, "--out", str(tmp_path), "--no-progress"]) == 0
+    result = json.loads((tmp_path / "guiding.json").read_text())
+    rows = result["rows"]
+    assert [(r["seed"], r["method"]) for r in rows] == [
+        (1, "none"),
+        (1, "q-learning"),
+        (2, "none"),
+        (2, "q-learning"),
+    ]
+    entry = result["summary"]["cornell-box"]["mis"]["q-learning"]
+    ratios = [rows[1]["rel_mse"] / rows[0]["rel_mse"], rows[3]["rel_mse"] / rows[2]["rel_mse"]]
+    assert entry["rel_mse_ratio_seeds"]["0.2"] == pytest.approx(ratios)
+    medians = [
+        float(np.median([r["rel_mse"] for r in rows if r["method"] == m])) for m in ("q-learning", "none")
+    ]
+    assert entry["rel_mse_ratio"]["0.2"] == pytest.approx(medians[0] / medians[1])
+    assert len(entry["guided_final"]["0.2"]) == 2 and result["seeds"] == [1, 2]
+    assert (tmp_path / "guiding.md").read_text().count("| cornell-box | mis | q-learning |") == 1

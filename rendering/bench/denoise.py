@@ -32,7 +32,7 @@ from mcnn.bench.common import machine_info, pyplot, timing
 from mcnn.files import atomic_save_figure, atomic_write_csv, atomic_write_json
 
 from ..denoise.data import DataSpec, generation_cost, load_views
-from ..denoise.export import OnnxDenoiser, export_denoiser
+from ..denoise.export import DEFAULT_TILE, OnnxDenoiser, export_denoiser
 from ..denoise.model import default_model_path, level_stats, sample_weights
 from ..denoise.train import DenoiserConfig, finished_checkpoint, load_checkpoint, train_denoiser
 from ..denoise.train import spp_levels as spp_levels_of
@@ -428,7 +428,7 @@ def _ort_time(session, size: int, repeats: int = 7) -> float:
     return timing(lambda: session(c, a, n, variance=v), repeats, warmup=1).median_ms / 1e3
 
 
-def tiled_run_memory(model_path, size: int, tile: int = 512) -> dict:
+def tiled_run_memory(model_path, size: int, tile: int = DEFAULT_TILE) -> dict:
     """Seconds and peak resident memory (its own ru_maxrss) of one size x size denoise in
     ``tile`` tiles, run in a fresh process, so the peak is that run's alone."""
     import subprocess

@@ -10,7 +10,8 @@ summary gives each configuration's median relMSE ratio to unguided's median over
 seeds, the ratios of the single seeds beside it, and the median spp reached. A guided
 run samples its guide to the end (``render``'s unguided fallback off), so the options are
 compared as they are, unless its configuration says ``"fallback": true`` (then the rows
-say whether the final iteration was guided: ``guided_final``); each seed runs every
+say whether the final iteration was guided: ``guided_final``); ``"balance": true`` stops
+its training where it stops paying (``render``'s ``balance``); each seed runs every
 configuration back to back, so a drift in the machine's speed meets them alike.
 """
 
@@ -29,6 +30,7 @@ from ..guiding import guide_options as guide_options_of
 from ..scene.builtin import builtin_scene
 from .guiding_time import corrected_errors, reference_halves
 
+RENDER_KEYS = ("fallback", "balance")  # ``render``'s switches, off unless a configuration sets them
 # PPG 2019's additions to the SD-tree, one at a time and together (``sdtree.SDTreeGuide``)
 SD_TREE_CONFIGS = {
     "defaults": {},
@@ -59,12 +61,14 @@ def guide_options_benchmark(
     configs = dict(
         SD_TREE_CONFIGS if configs is None and method == "sd-tree" else configs or {"defaults": {}}
     )
+    render_options = {}  # render's own switches a configuration may set
     for name, given in configs.items():
-        if not isinstance(given.get("fallback", False), bool):
-            raise ValueError(f"configs[{name!r}]: fallback={given['fallback']!r}: expected true or false")
-    fallback = {name: given.get("fallback", False) for name, given in configs.items()}
+        for key in RENDER_KEYS:
+            if not isinstance(given.get(key, False), bool):
+                raise ValueError(f"configs[{name!r}]: {key}={given[key]!r}: expected true or false")
+        render_options[name] = {key: given.get(key, False) for key in RENDER_KEYS}
     options = {  # bad ones fail now
-        name: guide_options_of(method, {k: v for k, v in given.items() if k != "fallback"})
+        name: guide_options_of(method, {k: v for k, v in given.items() if k not in RENDER_KEYS})
         for name, given in configs.items()
     }
     if "unguided" in configs:
@@ -88,7 +92,7 @@ def guide_options_benchmark(
                     RenderSettings(width=size, height=size, seed=int(seed)),
                     guide=guide,
                     time_budget=budget,
-                    fallback=fallback.get(config, False),
+                    **render_options.get(config, dict.fromkeys(RENDER_KEYS, False)),
                 )
                 rows.append(
                     {

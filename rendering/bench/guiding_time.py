@@ -20,6 +20,7 @@ that part of the image is next-event estimation's to get right, not a guide's.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -96,18 +97,24 @@ def guiding_time_benchmark(
     command: str = "",
     guide_options: dict | None = None,
     fallback: bool = True,
+    seeds=(1,),
 ) -> dict:
     """Rows per (scene, strategy, method, budget): spp reached, corrected MSE / relMSE,
     zero-contribution fraction, time per sample of the frozen and the learning iterations,
     whether the final iteration sampled the guide (``fallback``: ``render``'s, on by
     default, traces unguided once a guide does not pay; its probe is not counted as
     learning); the strategy is MIS everywhere and also BSDF-only (no NEE: the guide must
-    find the light) on ``bsdf_scenes``. Writes guiding.{json,csv,png} and guiding_images.png."""
+    find the light) on ``bsdf_scenes``. Each (budget, seed) runs its methods back to back,
+    so a drift of the machine's speed (up to 2x within minutes on the shared 2-core
+    machine) meets the rows a ratio compares alike; with several ``seeds`` the summary's
+    figures are medians over them (``_summary``) and the images are the first seed's.
+    Writes guiding.{json,csv,png} and guiding_images.png."""
     for scene in scenes:
         builtin_scene(scene)  # unknown names fail before any long render
-    if size < 1 or reference_spp < 1 or not budgets or min(budgets) <= 0:
+    if size < 1 or reference_spp < 1 or not budgets or min(budgets) <= 0 or not seeds:
         raise ValueError(
-            f"size={size}, budgets={list(budgets)}, reference_spp={reference_spp}: need positive values"
+            f"size={size}, budgets={list(budgets)}, reference_spp={reference_spp}, seeds={list(seeds)}: "
+            "need positive values and at least one seed"
         )
     options = {m: guide_options_of(m, (guide_options or {}).get(m)) for m in methods}
     rows, images, references = [], {}, {}
@@ -123,39 +130,40 @@ def guiding_time_benchmark(
             "direct_share": float(direct.mean() / max(references[scene_name].mean(), 1e-300)),
         }
         for strategy in ("mis", "bsdf") if scene_name in bsdf_scenes else ("mis",):
-            for method in ("none", *methods):
-                for budget in budgets:
-                    guide = None if method == "none" else make_guide(method, scene, options[method])
-                    settings = RenderSettings(width=size, height=size, seed=1, strategy=strategy)
-                    r = render(scene, settings, guide=guide, time_budget=float(budget), fallback=fallback)
-                    image = r.image.numpy()
-                    images[(scene_name, strategy, method, budget)] = image
-                    its = r.stats["iterations"]
-                    pixels = size * size
-                    final, learning = its[-1], [it for it in its[:-1] if it["guided"]]
-                    learn_passes = sum(it["passes"] for it in learning)
-                    rows.append(
-                        {
-                            "scene": scene_name,
-                            "strategy": strategy,
-                            "method": method,
-                            "budget": float(budget),
-                            "seconds": r.stats["seconds"],
-                            "spp": r.stats["spp"],
-                            **corrected_errors(image, a, b),
-                            "zero_contribution_fraction": r.stats["zero_contribution_fraction"],
-                            "mean_path_length": r.stats["mean_path_length"],
-                            "us_per_sample_final": 1e6 * final["seconds"] / max(final["passes"] * pixels, 1),
-                            "us_per_sample_learning": (
-                                1e6 * sum(it["seconds"] for it in learning) / (learn_passes * pixels)
-                                if learn_passes
-                                else None
-                            ),
-                            "training_passes": learn_passes,
-                            "guided_final": r.stats["guided_final"],
-                            **ref_info,
-                        }
-                    )
+            # each (budget, seed)'s methods back to back: they meet the same machine load
+            for budget, seed, method in itertools.product(budgets, seeds, ("none", *methods)):
+                guide = None if method == "none" else make_guide(method, scene, options[method])
+                settings = RenderSettings(width=size, height=size, seed=int(seed), strategy=strategy)
+                r = render(scene, settings, guide=guide, time_budget=float(budget), fallback=fallback)
+                image = r.image.numpy()
+                images.setdefault((scene_name, strategy, method, budget), image)
+                its = r.stats["iterations"]
+                pixels = size * size
+                final, learning = its[-1], [it for it in its[:-1] if it["guided"]]
+                learn_passes = sum(it["passes"] for it in learning)
+                rows.append(
+                    {
+                        "scene": scene_name,
+                        "strategy": strategy,
+                        "method": method,
+                        "budget": float(budget),
+                        "seed": int(seed),
+                        "seconds": r.stats["seconds"],
+                        "spp": r.stats["spp"],
+                        **corrected_errors(image, a, b),
+                        "zero_contribution_fraction": r.stats["zero_contribution_fraction"],
+                        "mean_path_length": r.stats["mean_path_length"],
+                        "us_per_sample_final": 1e6 * final["seconds"] / max(final["passes"] * pixels, 1),
+                        "us_per_sample_learning": (
+                            1e6 * sum(it["seconds"] for it in learning) / (learn_passes * pixels)
+                            if learn_passes
+                            else None
+                        ),
+                        "training_passes": learn_passes,
+                        "guided_final": r.stats["guided_final"],
+                        **ref_info,
+                    }
+                )
     summary = _summary(rows)
     result = {
         "benchmark": "guiding",
@@ -167,6 +175,7 @@ def guiding_time_benchmark(
         "reference": "two halves of MIS path tracing, independent sampler, seeds 12345 and 54321; errors "
         "corrected for the reference's noise",
         "methods": ["none", *methods],
+        "seeds": [int(s) for s in seeds],
         "fallback": fallback,
         "guide": {m: dataclasses.asdict(o) for m, o in options.items()},
         "machine": machine_info(),
@@ -186,39 +195,56 @@ def guiding_time_benchmark(
     return result
 
 
+def _runs(rows: list[dict]) -> dict:
+    """Rows grouped by (scene, strategy, method, budget): one row per seed, in seed order."""
+    runs: dict = {}
+    for row in rows:
+        runs.setdefault((row["scene"], row["strategy"], row["method"], row["budget"]), []).append(row)
+    return runs
+
+
+def _median(group: list[dict], field: str):
+    values = [r[field] for r in group if r[field] is not None]
+    return float(np.median(values)) if values else None
+
+
 def _summary(rows: list[dict]) -> dict:
     """Per scene and strategy, per guide: relMSE and MSE ratios to unguided at each budget,
-    the frozen guide's and the learning iterations' time per sample against unguided's."""
+    the frozen guide's and the learning iterations' time per sample against unguided's;
+    with several seeds each figure is the ratio of the medians over the seeds (the frozen
+    time over the seeds whose final iteration was guided), ``rel_mse_ratio_seeds`` the
+    single seeds' ratios and ``guided_final`` a list, one per seed."""
     summary: dict = {}
-    for row in rows:
-        if row["method"] == "none":
+    runs = _runs(rows)
+    for (scene, strategy, method, budget), group in runs.items():
+        if method == "none":
             continue
-        plain = next(
-            r
-            for r in rows
-            if (r["scene"], r["strategy"], r["method"], r["budget"])
-            == (row["scene"], row["strategy"], "none", row["budget"])
-        )
-        entry = (
-            summary.setdefault(row["scene"], {}).setdefault(row["strategy"], {}).setdefault(row["method"], {})
-        )
-        key = f"{row['budget']:g}"
+        plain = runs[(scene, strategy, "none", budget)]
+        entry = summary.setdefault(scene, {}).setdefault(strategy, {}).setdefault(method, {})
+        key = f"{budget:g}"
 
         def ratio(x, y):
-            return x / y if y > 0 else None
+            return x / y if x is not None and y else None
 
-        entry.setdefault("rel_mse_ratio", {})[key] = ratio(row["rel_mse"], plain["rel_mse"])
-        entry.setdefault("mse_ratio", {})[key] = ratio(row["mse"], plain["mse"])
-        entry.setdefault("zero_contribution", {})[key] = row["zero_contribution_fraction"]
-        entry.setdefault("frozen_time_per_sample_ratio", {})[key] = (
-            ratio(row["us_per_sample_final"], plain["us_per_sample_final"]) if row["guided_final"] else None
+        entry.setdefault("rel_mse_ratio", {})[key] = ratio(
+            _median(group, "rel_mse"), _median(plain, "rel_mse")
         )
-        entry.setdefault("guided_final", {})[key] = row["guided_final"]
-        if row["us_per_sample_learning"] is not None:
-            entry.setdefault("learning_time_per_sample_ratio", {})[key] = ratio(
-                row["us_per_sample_learning"], plain["us_per_sample_final"]
-            )
-        entry["direct_share"] = row["direct_share"]
+        entry.setdefault("mse_ratio", {})[key] = ratio(_median(group, "mse"), _median(plain, "mse"))
+        entry.setdefault("zero_contribution", {})[key] = _median(group, "zero_contribution_fraction")
+        guided = [r for r in group if r["guided_final"]]
+        entry.setdefault("frozen_time_per_sample_ratio", {})[key] = ratio(
+            _median(guided, "us_per_sample_final") if guided else None, _median(plain, "us_per_sample_final")
+        )
+        finals = [r["guided_final"] for r in group]
+        entry.setdefault("guided_final", {})[key] = finals[0] if len(finals) == 1 else finals
+        if len(group) > 1:
+            entry.setdefault("rel_mse_ratio_seeds", {})[key] = [
+                ratio(r["rel_mse"], p["rel_mse"]) for r, p in zip(group, plain)
+            ]
+        learning = ratio(_median(group, "us_per_sample_learning"), _median(plain, "us_per_sample_final"))
+        if learning is not None:
+            entry.setdefault("learning_time_per_sample_ratio", {})[key] = learning
+        entry["direct_share"] = group[0]["direct_share"]
     return summary
 
 
@@ -228,14 +254,15 @@ def _plot(rows: list[dict], path: Path) -> None:
     fig, axes = plt.subplots(1, len(panels), figsize=(3.6 * len(panels), 3.4), squeeze=False)
     for ax, (scene, strategy) in zip(axes[0], panels):
         for method in LABELS:
-            mine = sorted(
-                (r for r in rows if (r["scene"], r["strategy"], r["method"]) == (scene, strategy, method)),
-                key=lambda r: r["budget"],
+            mine = sorted(  # the median over seeds at each budget
+                (budget, _median(group, "rel_mse"))
+                for (sc, st, m, budget), group in _runs(rows).items()
+                if (sc, st, m) == (scene, strategy, method)
             )
             if mine:
                 ax.plot(
-                    [r["budget"] for r in mine],
-                    [max(r["rel_mse"], 1e-12) for r in mine],
+                    [budget for budget, _ in mine],
+                    [max(value, 1e-12) for _, value in mine],
                     marker="o",
                     ms=3,
                     color=COLORS[method],
@@ -273,8 +300,8 @@ def _side_by_side(images, references, scenes, methods, budget, path: Path) -> No
 
 def markdown_table(result: dict) -> str:
     """The results page's table of an equal-time run (``guiding.json``): per scene and
-    strategy, each guide's relMSE ratio to unguided at every budget, the spp reached at the
-    largest budget, the frozen and learning time per sample against unguided's ("final
+    strategy, each guide's relMSE ratio to unguided at every budget (medians over seeds),
+    the spp reached at the largest budget, the frozen and learning time per sample against unguided's ("final
     unguided" where the guide did not pay and the fallback traced the rest unguided)."""
     budgets = [f"{b:g}" for b in result["budgets"]]
     rows = result["rows"]
@@ -290,12 +317,8 @@ def markdown_table(result: dict) -> str:
                 )
                 last = float(budgets[-1])
 
-                def spp(m):
-                    return next(
-                        r["spp"]
-                        for r in rows
-                        if (r["scene"], r["strategy"], r["method"], r["budget"]) == (scene, strategy, m, last)
-                    )
+                def spp(m):  # the median over seeds
+                    return round(_median(_runs(rows)[(scene, strategy, m, last)], "spp"))
 
                 frozen = entry["frozen_time_per_sample_ratio"].get(budgets[-1])
                 learning = entry.get("learning_time_per_sample_ratio", {}).get(budgets[-1])

@@ -230,7 +230,9 @@ def export_denoiser(model: Denoiser, path, metadata: dict | None = None) -> Path
     return save_model(build_denoiser_onnx(model, metadata), path)
 
 
-DEFAULT_TILE = 512  # pixels per tile side of OnnxDenoiser (a multiple of any stride up to 512)
+# pixels per tile side of OnnxDenoiser (a multiple of any stride up to 128): a 2048 x 2048 image
+# peaks at 1.27 GB resident with 384 against 1.74 GB with 512, for 9-13 % more time (2026-12-22)
+DEFAULT_TILE = 384
 HALO = 96  # margin read around each tile: >= the receptive-field radius (62 px measured for 5 levels)
 
 

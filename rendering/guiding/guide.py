@@ -4,8 +4,9 @@ A guide is what ``rendering.driver.render`` (and the compiled core,
 ``rendering.tracer.pathtracer_numba``) asks for the next direction's distribution at a
 path vertex; it is trained in iterations (``render``'s docstring): sample with it as it
 stands, ``record`` what the paths found, ``build`` after each training iteration. The
-tracer draws directions from beta p_guide + (1 - beta) cos / pi and uses that pdf in the
-estimator and both MIS weights, so an image is unbiased given the guide it sampled with.
+tracer draws directions from beta p_guide + (1 - beta) cos / pi and divides by that pdf
+(both MIS weights take its cosine part, ``tracer.pathtracer.trace``), so an image is
+unbiased given the guide it sampled with.
 Unguided tracing is the path loop without tables, which is the same as an SD-tree without
 data: its leaves have beta = 0 (tested bit for bit).
 

@@ -136,12 +136,6 @@ def sample_patch_direction(cdf, n_cells, n, rows, cols, cell, u0, u1, u2):
 
 
 @njit(**JIT)
-def direction_pdf(cdf, n_cells, rows, cols, cell, x, y, z):
-    """QGuide.pdf of a local direction with z > 0."""
-    return patch_pdf(cdf, n_cells, rows * cols, cell, patch_of(x, y, z, rows, cols))
-
-
-@njit(**JIT)
 def mixture_direction(cdf, n_cells, rows, cols, beta, cell, u0, u1, u_inside):
     """wavefront._sample_guided: a local direction from beta p_guide + (1 - beta) cos / pi
     (u0 < beta picks the guide, rescaled; else cosine sampling), its patch and the mixed

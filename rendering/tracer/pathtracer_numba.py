@@ -75,9 +75,10 @@ def _make_path_loop(guide_kind: int):
         out: (L, L2, albedo, normal, zero, segments, emission); records: (key, cell, patch, target, sd).
 
         A guide samples directions from beta p_guide + (1 - beta) cos / pi (``QGuide.tables``,
-        ``SDTreeGuide.tables``) and that pdf is used in the estimator and both MIS weights,
-        as ``pathtracer.trace``; an SD-tree leaf without data has beta = 0 (cosine
-        sampling). While a guide learns, segment j of path i * len(samples) + s records in
+        ``SDTreeGuide.tables``), that pdf divides the estimate, and both MIS weights take
+        the mixture's cosine part (1 - beta) cos / pi for the BSDF side, as
+        ``pathtracer.trace`` (which says why); an SD-tree leaf without data has beta = 0
+        (cosine sampling). While a guide learns, segment j of path i * len(samples) + s records in
         records[...][path, j] (key -1: no record): the Q-guide's (x's cell key, its slot in
         the guide the call samples from or -1, patch, target), the SD-tree's (x's tree; the
         direction's square point u, v, L(x, w), cos, the mixture's pdf and the tree's pdf
@@ -256,21 +257,10 @@ def _make_path_loop(guide_kind: int):
                                     )
                                 if strategy == STRATEGY_MIS:
                                     p_light = dist * dist / (max(abs(cos_y), 1e-12) * emitter_area)
-                                    if guide_kind == GUIDE_Q_LEARNING and alpha == 0:
-                                        p_g = qk.direction_pdf(
-                                            g_cdf,
-                                            n_cells,
-                                            g_rows,
-                                            g_cols,
-                                            cell,
-                                            wx * t0 + wy * t1 + wz * t2,
-                                            wx * s0 + wy * s1 + wz * s2,
-                                            cos_x,
-                                        )
-                                        p_b = g_beta * p_g + (1 - g_beta) * p_b
+                                    if guide_kind == GUIDE_Q_LEARNING and alpha == 0:  # the weight's pdf:
+                                        p_b = (1 - g_beta) * p_b  # the mixture's cosine part
                                     if guide_kind == GUIDE_SD_TREE and g_share > 0:
-                                        p_g = sk.guide_direction_pdf(d_child, d_energy, root, wx, wy, wz)
-                                        p_b = g_share * p_g + (1 - g_share) * p_b
+                                        p_b = (1 - g_share) * p_b
                                     g *= p_light * p_light / (p_light * p_light + p_b * p_b)
                                 L0 += b0 * r0 * emission[lm, 0] * g
                                 L1 += b1 * r1 * emission[lm, 1] * g
@@ -346,7 +336,11 @@ def _make_path_loop(guide_kind: int):
                             v_q[depth] = qrr
                     if max(b0, b1, b2) <= 0:
                         break
-                    pdf_bsdf = pdf
+                    pdf_bsdf = pdf  # the MIS weight's pdf: a guide mixture's cosine part
+                    if alpha == 0 and guide_kind == GUIDE_Q_LEARNING:
+                        pdf_bsdf = (1 - g_beta) * z / math.pi
+                    elif alpha == 0 and guide_kind == GUIDE_SD_TREE and g_share > 0:
+                        pdf_bsdf = (1 - g_share) * max(z, 0.0) / math.pi
                     sampled = depth + 1
                 if guide_kind == GUIDE_SD_TREE and learning:  # L(x_j, w_j): gathered after reaching x_j+1
                     total = L0 + L1 + L2
