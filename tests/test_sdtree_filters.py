@@ -147,10 +147,48 @@ def test_learnt_share_rises_where_the_tree_holds_the_light_at_any_brightness(sca
     assert guide.share[0, 4] / guide.share[0, 5] == pytest.approx(np.mean(sd[:, 2] * cos / math.pi / p_mix))
 
 
-def test_filters_and_learnt_share_keep_the_image_unbiased_and_deterministic():
+def test_decay_starts_the_next_trees_from_the_energies_just_learnt():
+    recorded = 4000 * 0.5 / 0.3  # _refined_guide's records: L 1, cos 0.5, p 0.3
+    reset, kept = _refined_guide(), _refined_guide(decay=0.5)
+    assert not reset.b_energy.any()  # PPG's reset, the default
+    assert kept.stats()["leaves"] > 6  # the floor's leaf was halved: its halves share its energies
+    roots = [_root_energy(kept, t) for t in range(len(kept.counts))]
+    assert sum(roots) == pytest.approx(0.5 * recorded, rel=1e-12)
+    for row in range(kept.b_child.shape[0]):  # still every level the sum of its children
+        tree = np.searchsorted(kept.b_start, row, side="right") - 1
+        for q in range(4):
+            child = kept.b_child[row, q]
+            if child >= 0:
+                below = kept.b_energy[kept.b_start[tree] + child].sum()
+                assert kept.b_energy[row, q] == pytest.approx(below, rel=1e-12)
+    np.testing.assert_array_equal(kept.b_child, reset.b_child)  # the structure is decay's no matter
+
+
+@pytest.mark.parametrize("decay, first_share", [(0.0, 0.0), (0.5, 0.2), (1.0, 1 / 3)])
+def test_decayed_trees_remember_the_light_an_earlier_iteration_found(decay, first_share):
+    """Iteration 1 (1 pass) finds light at (0.8, 0.3), root quadrant 1; iteration 2 (2
+    passes, twice the records) finds as much per pass at (0.2, 0.7), quadrant 2: the trees
+    built after iteration 2 sample the first light only if the statistics are kept, with
+    the share d E_1 / (d E_1 + E_2)."""
+    guide = SDTreeGuide.for_scene(CORNELL, decay=decay)
+    for it, (u, v) in enumerate([(0.8, 0.3), (0.2, 0.7)]):
+        _record(guide, _records(1000 * 2**it, u, v))
+        guide.build(2**it)
+    root = guide.d_energy[guide.d_start[3]]  # the floor's tree (class 3), never halved here
+    assert root[1] / root.sum() == pytest.approx(first_share, rel=1e-9, abs=1e-12)
+    assert root[2] / root.sum() == pytest.approx(1 - first_share, rel=1e-9)
+
+
+def test_every_option_keeps_the_image_unbiased_and_deterministic():
     settings = RenderSettings(width=2, height=2, spp=8192, seed=3)
     plain = render(CORNELL, settings).image
-    kw = dict(spatial_threshold=50, spatial_filter="stochastic", directional_filter="box", share_loss="kl")
+    kw = dict(
+        spatial_threshold=50,
+        spatial_filter="stochastic",
+        directional_filter="box",
+        share_loss="kl",
+        decay=0.5,
+    )
     guided = render(CORNELL, settings, guide=SDTreeGuide.for_scene(CORNELL, **kw))
     stats = guided.stats["guiding"]
     assert stats["spatial_filter"] == "stochastic" and stats["share_loss"] == "kl"
@@ -166,6 +204,7 @@ def test_filters_and_learnt_share_keep_the_image_unbiased_and_deterministic():
         ({"spatial_filter": "box"}, "spatial_filter='box': expected one of nearest, stochastic"),
         ({"directional_filter": "tent"}, "directional_filter"),
         ({"share_loss": "l1"}, "share_loss"),
+        ({"decay": 1.5}, r"decay=1.5: the share of its energies a tree keeps must be in \[0, 1\]"),
     ],
 )
 def test_bad_filter_and_share_options_are_refused_naming_them(kw, match):
@@ -181,10 +220,11 @@ def test_cli_flags_reach_the_filters_and_a_bad_value_is_named(tmp_path, capsys):
     base = "render --scene cornell-box --width 8 --height 8 --spp 8 --no-progress --guiding sd-tree".split()
     flags = "--guide-spatial-filter stochastic --guide-directional-filter box".split()
     out = tmp_path / "f.exr"
-    given = "--guide-share-loss variance --guide-seed 5".split()
+    given = "--guide-share-loss variance --guide-seed 5 --guide-decay 0.25".split()
     assert main([*base, *flags, *given, "--out", str(out)]) == 0
     recorded = json.loads(out.with_suffix(".json").read_text())["guiding"]
     assert recorded["options"]["spatial_filter"] == "stochastic" and recorded["options"]["seed"] == 5
+    assert recorded["options"]["decay"] == 0.25
     assert recorded["directional_filter"] == "box" and recorded["share_loss"] == "variance"
     capsys.readouterr()
     assert main([*base, *flags, "--guide-share-loss", "kld", "--out", str(tmp_path / "g.exr")]) == 2

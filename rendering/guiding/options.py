@@ -91,6 +91,14 @@ class SDTreeOptions:
             "tree's share learnt by Adam on that loss from beta up (PPG 2019)"
         },
     )
+    decay: float = field(
+        default=0.0,
+        metadata={
+            "help": "share of its energies a tree keeps after each training iteration, the next "
+            "iteration's records added to it (0: each tree learns from its iteration alone, as "
+            "PPG 2017; OpenPGL keeps its statistics)"
+        },
+    )
     seed: int = field(default=0, metadata={"help": "seed of the stochastic spatial filter's jitter"})
 
 

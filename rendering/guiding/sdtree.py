@@ -24,7 +24,12 @@ quadtree level adds it, so a node's energy estimates the integral over its direc
    being recorded);
 3. new building trees: a quadrant whose share of its tree's energy exceeds rho is a
    node (down to ``max_depth`` levels; a quadrant that was a leaf is split with a
-   quarter of its energy in each child), other quadrants are leaves; energies zeroed.
+   quarter of its energy in each child), other quadrants are leaves; energies zeroed,
+   or, with ``decay`` d > 0, set to d times the energies just learnt (projected onto
+   the new structure; the halves of a halved leaf a half each), so the next tree
+   learns from d E_k + E_{k+1}: every iteration's energies estimate the same integrals
+   whatever guide sampled them, and a tree keeps what its iterations saw (statistics
+   kept across iterations, as OpenPGL's fields keep theirs; PPG 2017 resets, d = 0).
 
 Russian roulette takes its survival probability from the *unguided* throughput (the
 guide's cos / (pi p_mix) weights divided out, as Cycles does), so the paths the guide
@@ -219,9 +224,11 @@ def _splat_box(b_child, b_energy, root, u, v, val, stack_node, stack_square):
 
 
 @njit(cache=True, error_model="numpy")
-def _refine(d_child, d_energy, d_start, rho, max_depth, out_child, out_start):
-    """New quadtree structures from energies (step 3 of ``build``) into out_child; returns
-    the rows used, or -1 when out_child is too small."""
+def _refine(d_child, d_energy, d_start, rho, max_depth, out_child, out_energy, out_start):
+    """New quadtree structures from energies (step 3 of ``build``) into out_child, and into
+    out_energy each new node's energies projected from the old tree (a node the old tree
+    has keeps its energies; the children of a split old leaf get a quarter of its
+    quadrant's each); returns the rows used, or -1 when out_child is too small."""
     trees = d_start.shape[0] - 1
     capacity = out_child.shape[0]
     stack_old = np.empty(4 * max_depth + 8, dtype=np.int64)
@@ -235,6 +242,7 @@ def _refine(d_child, d_energy, d_start, rho, max_depth, out_child, out_start):
             return -1
         out_child[row, :] = -1
         root = d_start[t]
+        out_energy[row, :] = d_energy[root, :]
         total = d_energy[root, 0] + d_energy[root, 1] + d_energy[root, 2] + d_energy[root, 3]
         row += 1
         if not total > 0:
@@ -260,6 +268,7 @@ def _refine(d_child, d_energy, d_start, rho, max_depth, out_child, out_start):
                     else:
                         stack_old[sp] = -1
                         stack_e[sp, :] = e[q] / 4
+                    out_energy[row, :] = stack_e[sp, :]
                     sp += 1
                     row += 1
     out_start[trees] = row
@@ -310,7 +319,8 @@ class SDTreeGuide:
     et al.'s L(x, w) (records L / p); ``direct``: L holds the light of an emitter hit
     straight through w also with NEE on (as Mueller et al.), instead of only what NEE
     does not find; ``clamp``: records' L clamped at clamp times the mean nonzero L of
-    their kernel call before they train the trees (0: off).
+    their kernel call before they train the trees (0: off); ``decay``: the share of its
+    energies a tree keeps into the next iteration (0: PPG's reset; module docstring).
     """
 
     kind = GUIDE_SD_TREE  # the compiled core's specialisation for this guide
@@ -330,6 +340,7 @@ class SDTreeGuide:
         spatial_filter: str = "nearest",
         directional_filter: str = "nearest",
         share_loss: str = "none",
+        decay: float = 0.0,
         seed: int = 0,
     ):
         lo, hi = (np.asarray(b, dtype=np.float64).reshape(3) for b in box)
@@ -349,6 +360,11 @@ class SDTreeGuide:
         if not (math.isfinite(clamp) and clamp >= 0):
             raise ValueError(f"clamp={clamp}: must be a finite multiple of the mean record >= 0 (0: off)")
         self.clamp = float(clamp)
+        if not 0 <= decay <= 1:
+            raise ValueError(
+                f"decay={decay}: the share of its energies a tree keeps must be in [0, 1] (0: PPG's reset)"
+            )
+        self.decay = float(decay)
         for name, value, allowed in (
             ("spatial_filter", spatial_filter, SPATIAL_FILTERS),
             ("directional_filter", directional_filter, DIRECTIONAL_FILTERS),
@@ -374,6 +390,7 @@ class SDTreeGuide:
             spatial_filter=spatial_filter,
             directional_filter=directional_filter,
             share_loss=share_loss,
+            decay=self.decay,
             seed=self.seed,
         )
         self.box = np.concatenate([lo, hi])
@@ -521,10 +538,13 @@ class SDTreeGuide:
         take = np.concatenate(rows)
         self.d_child, self.d_energy = self.b_child[take].copy(), self.b_energy[take].copy()
         self.d_start = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
-        self.b_child, self.b_start = _refined(
+        self.b_child, kept, self.b_start = _refined(
             self.d_child, self.d_energy, self.d_start, self.rho, self.max_depth
         )
-        self.b_energy = np.zeros((self.b_child.shape[0], 4))
+        # statistics kept across iterations (``decay``): the new building trees start from
+        # decay times the energies just learnt, a halved leaf's halves from their share
+        copies = np.bincount(source)[source].astype(np.float64)  # trees sharing an old leaf's
+        self.b_energy = kept * (self.decay / np.repeat(copies, np.diff(self.b_start)))[:, None]
         self.counts = np.zeros(len(source))
         self.iterations += 1
 
@@ -637,12 +657,14 @@ def _empty_trees(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.full((n, 4), -1, dtype=np.int64), np.zeros((n, 4)), np.arange(n + 1, dtype=np.int64)
 
 
-def _refined(d_child, d_energy, d_start, rho, max_depth) -> tuple[np.ndarray, np.ndarray]:
+def _refined(d_child, d_energy, d_start, rho, max_depth) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``_refine``'s (child, energy, start) of the new quadtrees."""
     capacity = 4 * d_child.shape[0] + 64 * (d_start.shape[0] - 1)
     while True:
         out_child = np.empty((capacity, 4), dtype=np.int64)
+        out_energy = np.empty((capacity, 4))
         out_start = np.empty(d_start.shape[0], dtype=np.int64)
-        rows = _refine(d_child, d_energy, d_start, rho, max_depth, out_child, out_start)
+        rows = _refine(d_child, d_energy, d_start, rho, max_depth, out_child, out_energy, out_start)
         if rows >= 0:
-            return out_child[:rows].copy(), out_start
+            return out_child[:rows].copy(), out_energy[:rows].copy(), out_start
         capacity *= 2
