@@ -333,6 +333,12 @@ def build_parser() -> argparse.ArgumentParser:
     _loss_arguments(n)
     n.add_argument("--no-dense-twin", action="store_true", help="skip the dense (density 1) twin")
     n.add_argument("--tiled-size", type=int, default=2048, help="image side of the tiled memory check")
+    n.add_argument(
+        "--timing-sizes",
+        type=int_tuple,
+        default=(256, 512),
+        help="image sides the models and OIDN are timed at",
+    )
     add_default_argument(n, "--steps", DenoiserConfig, help="optimizer steps of each model")
     n.add_argument("--out", default="benchmarks")
     n.add_argument("--runs", default="runs/denoise", help="where the benchmark's models are written")
@@ -800,6 +806,7 @@ def cmd_bench_denoise(args) -> int:
         dense_twin=not args.no_dense_twin,
         cornell_reference_spp=args.cornell_reference_spp,
         tiled_size=args.tiled_size,
+        timing_sizes=args.timing_sizes,
         clean_target=not args.no_clean_target,
     )
     print(json.dumps(result["summary"], indent=1))

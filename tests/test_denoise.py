@@ -440,6 +440,7 @@ def test_train_denoiser_and_bench_denoise_cli(tmp_path, monkeypatch):
     assert OnnxDenoiser(tmp_path / "run" / "model.onnx").metadata["target"] == "noisy"
     heldout = ["--heldout-views", "1", "--heldout-size", "16", "--heldout-clean-spp", "16"]
     heldout += ["--heldout-spp", "2,4", "--tiled-size", "80", "--steps", "3", "--no-progress"]
+    heldout += ["--timing-sizes", "24"]  # (256 and 512 by default: half a minute a run)
     rc = main(
         ["bench", "denoise", *data, *heldout, "--cornell-reference-spp", "32"]
         + ["--out", str(tmp_path / "bench"), "--runs", str(tmp_path / "runs")]
@@ -451,7 +452,7 @@ def test_train_denoiser_and_bench_denoise_cli(tmp_path, monkeypatch):
     assert result["training"]["noisy-dense"]["pointwise_density"] == 1.0
     cornell = result["summary"]["cornell_box"]
     assert cornell["size"] == 16 and np.isfinite(cornell["n2n_gain_over_input_db"])
-    assert set(result["summary"]["ort_seconds"]) == {"256", "512"}
+    assert set(result["summary"]["ort_seconds"]) == set(result["summary"]["oidn_seconds"]) == {"24"}
     assert result["summary"]["tiled"]["size"] == 80 and result["summary"]["tiled"]["peak_rss_mb"] > 10
     assert (tmp_path / "bench" / "denoise.png").is_file()
     assert result["heldout_spec"]["reference_halves"] and result["heldout_spec"]["scene_order"] == "cycle"

@@ -137,12 +137,15 @@ def denoise_benchmark(
     cornell_reference_spp: int = 4096,
     tiled_size: int = 2048,
     clean_target: bool = True,
+    timing_sizes=(256, 512),
 ) -> dict:
     """Train (or reuse) the models, then score every method on the held-out views and on
     the Cornell box as users render it (``cornell_reference_spp`` 0: skip that part);
-    time the models at 256 and 512 pixels a side and measure the memory of one
+    time the models and OIDN at ``timing_sizes`` pixels a side and measure the memory of one
     ``tiled_size`` image denoised in tiles. ``clean_target`` False: no clean-target
     model (the training views may then have no clean targets)."""
+    if not timing_sizes or min(timing_sizes) < 1:  # before any work
+        raise ValueError(f"timing_sizes={list(timing_sizes)}: need at least one image side >= 1")
     train_spec = train_spec or DataSpec()
     heldout_spec = heldout_spec or HELDOUT
     train_config = train_config or DenoiserConfig()
@@ -240,9 +243,9 @@ def denoise_benchmark(
     if references:
         summary["references"] = _reference_noise(references, table, names, spps)
     summary["ort_seconds"] = {
-        size: {name: _ort_time(session, size) for name, session in sessions.items()} for size in (256, 512)
+        size: {name: _ort_time(session, size) for name, session in sessions.items()} for size in timing_sizes
     }
-    summary["oidn_seconds"] = {size: _oidn_time(size) for size in (256, 512)}
+    summary["oidn_seconds"] = {size: _oidn_time(size) for size in timing_sizes}
     summary["tiled"] = tiled_run_memory(runs_dir / "noisy.onnx", tiled_size)
     if cornell_reference_spp:
         cornell = _cornell_box(
