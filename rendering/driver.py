@@ -19,6 +19,7 @@ from tqdm.auto import tqdm
 from mcnn.distributed import World, current_world
 from mcnn.qmc import derive_seed
 
+from . import schedule
 from .guiding.options import GUIDE_Q_LEARNING, GUIDE_SD_TREE
 from .salts import SALT_GUIDE_TRAINING
 from .scene.packed import PackedScene, pack
@@ -29,8 +30,6 @@ STRATEGIES = ("mis", "nee", "bsdf")
 CORES = ("auto", "numba", "torch")
 COMPILED_PATHS_PER_CALL = 1 << 20  # ~0.4 s a call: Ctrl-C (checked between calls) stops a render at once
 LEARNING_PATHS_PER_CALL, LEARNING_PASSES_PER_CALL = 1 << 15, 8
-PROBE_PASSES = 2  # unguided passes a guided render within a time budget starts with (``_iterations``)
-DUEL_ROUNDS = 8  # at most, of a frozen guided and an unguided pass each, before the final iteration
 RECORDING_PATHS_PER_CALL = 1 << 18
 
 
@@ -118,7 +117,7 @@ def render(
     and unguided passes alternate, and where the guide is the less efficient (relative
     variance per pass times seconds per pass) the rest of the budget is traced unguided
     (``_iterations``). ``balance`` (within a time budget): training also stops where it
-    stops paying, Mueller et al.'s balance of learning and rendering (``_balanced``). The image
+    stops paying, Mueller et al.'s balance of learning and rendering (``schedule.balanced``). The image
     combines the iterations' images weighted by the inverse of their variance (the mean
     over pixels of the per-pixel sample variance over passes, of the mean-of-RGB
     radiance), ``_combine``; without a learning guide it is the plain mean of all passes.
@@ -239,7 +238,7 @@ class _Run:
     guide: object
     world: World
     fallback: bool = True  # within a time budget, trace unguided where the frozen guide does not pay
-    balance: bool = False  # within a time budget, stop training where it stops paying (``_balanced``)
+    balance: bool = False  # within a time budget, stop training where it stops paying (``schedule.balanced``)
     aovs: tuple = ()
     counts: list = dataclasses.field(default_factory=lambda: [0, 0])
     t0: float = 0.0
@@ -252,10 +251,10 @@ def _iterations(run: _Run, time_budget: float | None, train_only: bool) -> list[
     path loop's calls alone) and whether it sampled the guide (``guided``).
 
     Within a time budget a learning guide has to pay (``run.fallback``): the first
-    ``PROBE_PASSES`` passes are traced unguided, a probe of unguided tracing (the guide
+    ``schedule.PROBE_PASSES`` passes are traced unguided, a probe of unguided tracing (the guide
     learns from the passes after it); when training ends, the frozen guide and unguided
     tracing trace a few passes each, alternating (``_duel``: a quarter of the last training
-    iteration's passes, 2 to ``DUEL_ROUNDS``), ``_pays`` compares their efficiency, and
+    iteration's passes, 2 to ``schedule.DUEL_ROUNDS``), ``schedule.pays`` compares their efficiency, and
     the final iteration samples the guide only where it pays. Training iterations are
     not judged: a guide early in its training is no measure of the trained one (on the
     door ajar, guides that end at 0.25-0.6x of unguided's error were less efficient than
@@ -267,10 +266,10 @@ def _iterations(run: _Run, time_budget: float | None, train_only: bool) -> list[
     iterations, done, pays = [], 0, True
     if probe:
         guide.learning = False
-        iterations.append(_iteration(run, iterations, done, PROBE_PASSES, None, use_guide=False))
+        iterations.append(_iteration(run, iterations, done, schedule.PROBE_PASSES, None, use_guide=False))
         done += iterations[-1]["passes"]
     while True:
-        passes, final = _next_iteration(
+        passes, final = schedule.next_iteration(
             done, settings.spp, time_budget, run.t0, iterations, trains, run.world, run.balance
         )
         if train_only:  # 1, 1, 2, 4, ... passes up to spp, every one learning
@@ -278,12 +277,12 @@ def _iterations(run: _Run, time_budget: float | None, train_only: bool) -> list[
         if trains:
             guide.learning = not final
         if final and probe:  # the frozen guide against unguided tracing, side by side
-            rounds = min(max(PROBE_PASSES, iterations[-1]["passes"] // 4), DUEL_ROUNDS)
+            rounds = min(max(schedule.PROBE_PASSES, iterations[-1]["passes"] // 4), schedule.DUEL_ROUNDS)
             guided, unguided = _duel(run, iterations, done, rounds)
             iterations += [guided, unguided]
             done += guided["passes"] + unguided["passes"]
             training = iterations[1:-2] or iterations  # (a budget too short to train: none)
-            pays = _pays(guided, [iterations[0], unguided], training, run.world)
+            pays = schedule.pays(guided, [iterations[0], unguided], training, run.world)
         film = _iteration(run, iterations, done, passes, time_budget if final else None, use_guide=pays)
         iterations.append(film)
         done += film["passes"]
@@ -326,86 +325,6 @@ def _duel(run: _Run, iterations: list, first: int, rounds: int) -> list[dict]:
         sums[side]["guided"] = guided
     sums[0]["seconds"] += t0 - run.t0 - sum(it["seconds"] for it in iterations)  # since the last iteration
     return sums
-
-
-def _pays(guided: dict, unguided: list[dict], weighting: list[dict], world: World) -> bool:
-    """Whether the frozen guide (iteration ``guided``) is more efficient than unguided tracing
-    (``unguided``: the probe and the duel's unguided passes, their sample variances pooled):
-    ``_cost`` with the path loop's seconds, lower for the guide, the relative variance
-    weighted by the training iterations (``weighting``: samples neither side's variance
-    is taken from)."""
-    weight = _relative_weight(weighting)
-    return _cost([guided], weight, world) <= _cost(unguided, weight, world)
-
-
-def _relative_weight(iterations: list[dict]) -> torch.Tensor:
-    """(P,) relMSE's per-pixel weight 1 / (m^2 + 0.01), m the mean-of-RGB radiance of the
-    ``iterations``' passes."""
-    m = sum(it["L"] for it in iterations).mean(1) / sum(it["passes"] for it in iterations)
-    return 1.0 / (m * m + 0.01)
-
-
-def _cost(its: list[dict], weight: torch.Tensor, world: World, seconds: str = "kernel_seconds") -> float:
-    """Relative variance per pass times seconds per pass of iterations ``its`` (their sample
-    variances pooled): the mean over pixels of the sample variance times ``weight``
-    (``_relative_weight``), times the iterations' ``seconds`` (the path loop's, or the
-    wall clock's "seconds") per pass averaged over ranks, so every rank comes to the same
-    number. Lower is more efficient: the time one unit of relMSE takes."""
-    dof = sum(it["passes"] - 1 for it in its)
-    s2 = sum((it["passes"] - 1) * _sample_variance(it) for it in its) / dof
-    per_pass = torch.tensor([sum(it[seconds] for it in its) / sum(it["passes"] for it in its)])
-    per_pass = world.all_reduce(per_pass.double()) / world.size if world.active else per_pass
-    return float((s2 * weight).mean()) * float(per_pass)
-
-
-def _balanced(iterations: list[dict], time_budget: float, world: World) -> bool:
-    """Whether training has reached its balance with rendering (Mueller et al., "Practical
-    path guiding for efficient light-transport simulation", 2017, "Balancing learning and
-    rendering"): with tau_k = V_k B_k the budget to unit variance of
-    training iteration k (``_cost`` on the wall clock) and B^_k the budget left at its
-    start, the final image rendered with iteration k's guide would have variance
-    V^_k = tau_k / B^_k; training stops after the first iteration whose V^ exceeds its
-    predecessor's (tau falls ever more slowly while B^ shrinks). Iterations of one pass
-    (no sample variance) and unguided ones are not counted; the clocks are averaged over
-    ranks, so every rank comes to the same verdict."""
-    training = [k for k, it in enumerate(iterations) if it["guided"] and it["passes"] >= 2]
-    if len(training) < 2 or training[-1] != len(iterations) - 1:
-        return False
-    weight = _relative_weight([iterations[k] for k in training])
-    seconds = torch.tensor([it["seconds"] for it in iterations], dtype=torch.float64)
-    seconds = world.all_reduce(seconds) / world.size if world.active else seconds
-
-    def predicted(k):
-        left = time_budget - float(seconds[:k].sum())
-        return _cost([iterations[k]], weight, world, "seconds") / max(left, 1e-9)
-
-    return predicted(training[-1]) > predicted(training[-2])
-
-
-def _next_iteration(
-    done, spp, time_budget, t0, iterations, trains, world, balance=False
-) -> tuple[int | None, bool]:
-    """(passes, final) of the next iteration: as many passes as are done (1, 1, 2, 4, ..., or
-    2, 4, 8, ... after a probe of 2: the passes done stay a power of two, so every
-    iteration's sample indices are an aligned block of the Sobol' sequence) while the final
-    iteration keeps at least half the spp, or, within a time budget, while the next
-    training iteration (timed by the last one's seconds per pass) ends before half the
-    budget, decided on the slowest rank's clock, and (``balance``) until training has
-    reached its balance with rendering (``_balanced``); the final iteration gets the rest
-    (None: until the budget is spent)."""
-    if not trains:
-        return (None if time_budget is not None else spp), True
-    n = max(done, 1)  # [done, 2 done): a Sobol' net
-    if time_budget is None:
-        return (n, False) if 2 * (done + n) <= spp else (spp - done, True)
-    if not (math.isfinite(time_budget) and time_budget > 0):
-        raise ValueError(f"time_budget={time_budget}: expected a positive number of seconds")
-    elapsed = time.perf_counter() - t0
-    per_pass = iterations[-1]["seconds"] / max(iterations[-1]["passes"], 1) if iterations else 0.0
-    stop = torch.tensor([elapsed + n * per_pass > time_budget / 2], dtype=torch.int64)
-    if int(world.all_reduce(stop)) > 0 or (balance and _balanced(iterations, time_budget, world)):
-        return None, True
-    return n, False
 
 
 def _trace_passes(run: _Run, first: int, passes, time_budget: float | None, use_guide: bool = True) -> dict:
@@ -484,7 +403,7 @@ def _combine(iterations: list[dict]) -> tuple[torch.Tensor, list[float], torch.T
         plain = (flat * n[:, None, None]).sum(0) / n.sum()
         w = (n / n.sum())[:, None].expand(-1, pixels)
         return plain, (n / n.sum()).tolist(), _pixel_variance(iterations, w)
-    s2 = torch.stack([_sample_variance(it) for it in iterations])  # (K, P)
+    s2 = torch.stack([schedule.sample_variance(it) for it in iterations])  # (K, P)
     v = (s2.sum(1, keepdim=True) - s2) / (pixels - 1)  # leave-one-out variance per pass
     later: dict = {}  # guided or not -> the variance the next such iteration was raised to
     for k in reversed(range(len(iterations))):  # v_k >= v_j of the later ones of its kind
@@ -510,7 +429,7 @@ def _pixel_variance(iterations: list[dict], w: torch.Tensor) -> torch.Tensor:
     out = torch.zeros(w.shape[1], dtype=torch.float64)
     for k, it in enumerate(iterations):
         m = it["passes"]
-        s2 = _sample_variance(it) if m >= 2 else it["L2"] / max(m, 1)
+        s2 = schedule.sample_variance(it) if m >= 2 else it["L2"] / max(m, 1)
         out += w[k] ** 2 * s2 / max(m, 1)
     return out
 
@@ -522,22 +441,12 @@ def _iteration_noise(iteration: dict, image: torch.Tensor) -> dict:
     weighting of relMSE); None for an iteration of fewer than two passes."""
     if iteration["passes"] < 2:
         return {"variance_per_pass": None, "relative_variance_per_pass": None}
-    s2 = _sample_variance(iteration)
+    s2 = schedule.sample_variance(iteration)
     m = image.mean(1)
     return {
         "variance_per_pass": float(s2.mean()),
         "relative_variance_per_pass": float((s2 / (m * m + 0.01)).mean()),
     }
-
-
-def _sample_variance(iteration: dict) -> torch.Tensor:
-    """(P,) unbiased sample variance over an iteration's passes of each pixel's mean-of-RGB
-    radiance (0 with fewer than 2 passes)."""
-    m = iteration["passes"]
-    if m < 2:
-        return torch.zeros_like(iteration["L2"])
-    mean = iteration["L"].mean(1) / m
-    return (iteration["L2"] / m - mean * mean).clamp(min=0) * (m / (m - 1))
 
 
 def _rounds(first: int, passes, per_chunk: int, world: World, time_budget: float | None, t0: float):

@@ -1,5 +1,5 @@
 """Within a time budget a guide has to pay: an unguided probe, the efficiency test
-(``driver._pays``), and the unguided final iteration where the guide does not pay."""
+(``schedule.pays``), and the unguided final iteration where the guide does not pay."""
 
 import json
 
@@ -7,7 +7,7 @@ import numpy as np
 import torch
 
 from mcnn.distributed import current_world
-from rendering import driver
+from rendering import schedule
 from rendering.cli import main
 from rendering.driver import RenderSettings, render
 from rendering.guiding import make_guide
@@ -36,8 +36,8 @@ def test_a_guide_pays_when_variance_times_seconds_per_pass_is_below_unguided_tra
     # the guide halves the variance: it pays at 1.6x the time per pass, not at 2.5x
     cheap = _iteration(mean + 0.5**0.5 * rng.standard_normal((4, pixels)), kernel_seconds=4 * 1.6)
     dear = _iteration(mean + 0.5**0.5 * rng.standard_normal((4, pixels)), kernel_seconds=4 * 2.5)
-    assert driver._pays(cheap, [probe, unguided], weighting, world)
-    assert not driver._pays(dear, [probe, unguided], weighting, world)
+    assert schedule.pays(cheap, [probe, unguided], weighting, world)
+    assert not schedule.pays(dear, [probe, unguided], weighting, world)
     # relative variance, relMSE's weighting: a guide that quiets the bright half of the image
     # and makes the dark half 3x noisier does not pay, though its absolute variance is lower
     level = np.where(np.arange(pixels) < pixels // 2, 10.0, 0.1)
@@ -45,8 +45,8 @@ def test_a_guide_pays_when_variance_times_seconds_per_pass_is_below_unguided_tra
     probe = _iteration(level * (1 + 0.3 * rng.standard_normal((2, pixels))), kernel_seconds=2.0)
     noise = np.where(level > 1, 0.1, 0.9)
     skewed = _iteration(level * (1 + noise * rng.standard_normal((4, pixels))), kernel_seconds=4.0)
-    assert driver._sample_variance(skewed).mean() < driver._sample_variance(probe).mean() / 4
-    assert not driver._pays(skewed, [probe], weighting, world)
+    assert schedule.sample_variance(skewed).mean() < schedule.sample_variance(probe).mean() / 4
+    assert not schedule.pays(skewed, [probe], weighting, world)
 
 
 def _budget_render(monkeypatch, pays: bool, budget: float = 0.6):
@@ -57,7 +57,7 @@ def _budget_render(monkeypatch, pays: bool, budget: float = 0.6):
         calls.append((guided, unguided, weighting))
         return pays
 
-    monkeypatch.setattr(driver, "_pays", verdict)
+    monkeypatch.setattr(schedule, "pays", verdict)
     guide = SDTreeGuide.for_scene(scene)
     r = render(scene, RenderSettings(width=16, height=16), guide=guide, time_budget=budget)
     return r, guide, calls
@@ -73,7 +73,7 @@ def _check_duel(its, calls):
     duel = its[-3:-1]
     assert [it["guided"] for it in its[:-1]] == [False] + [True] * (len(its) - 4) + [True, False]
     assert duel[0]["passes"] == duel[1]["passes"] == guided["passes"] == unguided[1]["passes"]
-    assert 2 <= duel[0]["passes"] <= driver.DUEL_ROUNDS
+    assert 2 <= duel[0]["passes"] <= schedule.DUEL_ROUNDS
     assert [it["passes"] for it in its[:-3]] == [2 << max(k - 1, 0) for k in range(len(its) - 3)]
 
 
@@ -99,7 +99,7 @@ def test_a_guide_that_pays_samples_to_the_end(monkeypatch):
 
 
 def test_the_fallback_needs_a_time_budget_and_can_be_turned_off(monkeypatch, tmp_path):
-    monkeypatch.setattr(driver, "_pays", lambda *args: False)
+    monkeypatch.setattr(schedule, "pays", lambda *args: False)
     scene = builtin_scene("door")
     fixed = render(scene, RenderSettings(width=8, height=8, spp=16), guide=make_guide("q-learning", scene))
     assert all(it["guided"] for it in fixed.stats["iterations"]) and fixed.stats["guided_final"]
@@ -130,7 +130,7 @@ def _timed(samples: np.ndarray, seconds: float, guided: bool = True) -> dict:
 
 
 def test_training_stops_at_its_balance_with_rendering():
-    """Mueller et al.'s balance (``driver._balanced``): V^_k = V_k B_k / (budget left at the
+    """Mueller et al.'s balance (``schedule.balanced``): V^_k = V_k B_k / (budget left at the
     start of k). Budget 100 s, a probe of 2 s, an iteration of 8 passes in 16 s: the next
     one (16 passes, 32 s) keeps training going where it halves the variance per pass, and
     stops it where it cuts it by 5 % only (its start leaves 82 s, not 98: V^ rises); the
@@ -144,17 +144,17 @@ def test_training_stops_at_its_balance_with_rendering():
 
     probe = _timed(noisy(2, 1.0), 2.0, guided=False)
     first = _timed(noisy(8, 0.6), 16.0)
-    assert not driver._balanced([probe, first], 100.0, world)  # one counted iteration: no verdict
-    assert not driver._balanced([probe, first, _timed(noisy(16, 0.3), 32.0)], 100.0, world)
+    assert not schedule.balanced([probe, first], 100.0, world)  # one counted iteration: no verdict
+    assert not schedule.balanced([probe, first, _timed(noisy(16, 0.3), 32.0)], 100.0, world)
     slower = _timed(noisy(16, 0.6 * 0.95), 32.0)
-    assert driver._balanced([probe, first, slower], 100.0, world)
-    assert not driver._balanced([probe, _timed(noisy(1, 0.6), 2.0), slower], 100.0, world)
-    assert not driver._balanced([probe, first, slower], 1000.0, world)
+    assert schedule.balanced([probe, first, slower], 100.0, world)
+    assert not schedule.balanced([probe, _timed(noisy(1, 0.6), 2.0), slower], 100.0, world)
+    assert not schedule.balanced([probe, first, slower], 1000.0, world)
 
 
 def test_balance_ends_training_before_half_the_budget(monkeypatch, tmp_path):
     """render(balance=True) within a time budget stops training at the first iteration
-    ``_balanced`` says has stopped paying (here: the second, as if it had), then duels and
+    ``schedule.balanced`` says has stopped paying (here: the second, as if it had), then duels and
     renders as before; without it training runs to half the budget."""
     scene = builtin_scene("door")
     seen = []
@@ -163,9 +163,10 @@ def test_balance_ends_training_before_half_the_budget(monkeypatch, tmp_path):
         seen.append(len(iterations))
         return sum(it["guided"] for it in iterations) >= 2
 
-    monkeypatch.setattr(driver, "_balanced", balanced)
+    monkeypatch.setattr(schedule, "balanced", balanced)
     settings = RenderSettings(width=16, height=16)
-    on = render(scene, settings, guide=make_guide("q-learning", scene), time_budget=1.0, balance=True)
+    # (2 s: half of it is far more than the two training iterations take, even on a loaded machine)
+    on = render(scene, settings, guide=make_guide("q-learning", scene), time_budget=2.0, balance=True)
     its = on.stats["iterations"]
     assert [it["guided"] for it in its[:3]] == [False, True, True] and len(its) == 6  # + duel + final
     assert seen and on.stats["spp"] == sum(it["passes"] for it in its)
