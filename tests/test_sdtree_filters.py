@@ -42,7 +42,9 @@ def _normal(cls):
 
 def _refined_guide(**kw):
     """A guide whose floor tree (class 3, normal +y) has a refined quadtree and whose space is
-    split: 4000 records at one direction, one build."""
+    split: 4000 records at one direction, one build (and, unless ``decay`` is given, the
+    new building trees empty, so that a test counts its own records' energy alone)."""
+    kw.setdefault("decay", 0.0)
     guide = SDTreeGuide.for_scene(CORNELL, spatial_threshold=100, **kw)
     rng = np.random.default_rng(0)
     n = 4000
@@ -149,8 +151,8 @@ def test_learnt_share_rises_where_the_tree_holds_the_light_at_any_brightness(sca
 
 def test_decay_starts_the_next_trees_from_the_energies_just_learnt():
     recorded = 4000 * 0.5 / 0.3  # _refined_guide's records: L 1, cos 0.5, p 0.3
-    reset, kept = _refined_guide(), _refined_guide(decay=0.5)
-    assert not reset.b_energy.any()  # PPG's reset, the default
+    reset, kept = _refined_guide(decay=0.0), _refined_guide(decay=0.5)
+    assert not reset.b_energy.any()  # PPG's reset
     assert kept.stats()["leaves"] > 6  # the floor's leaf was halved: its halves share its energies
     roots = [_root_energy(kept, t) for t in range(len(kept.counts))]
     assert sum(roots) == pytest.approx(0.5 * recorded, rel=1e-12)

@@ -92,11 +92,11 @@ class SDTreeOptions:
         },
     )
     decay: float = field(
-        default=0.0,
+        default=1.0,
         metadata={
             "help": "share of its energies a tree keeps after each training iteration, the next "
-            "iteration's records added to it (0: each tree learns from its iteration alone, as "
-            "PPG 2017; OpenPGL keeps its statistics)"
+            "iteration's records added to it (1: every iteration's records count alike, as "
+            "OpenPGL keeps its statistics; 0: each tree learns from its iteration alone, PPG 2017)"
         },
     )
     seed: int = field(default=0, metadata={"help": "seed of the stochastic spatial filter's jitter"})

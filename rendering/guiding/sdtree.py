@@ -24,12 +24,14 @@ quadtree level adds it, so a node's energy estimates the integral over its direc
    being recorded);
 3. new building trees: a quadrant whose share of its tree's energy exceeds rho is a
    node (down to ``max_depth`` levels; a quadrant that was a leaf is split with a
-   quarter of its energy in each child), other quadrants are leaves; energies zeroed,
-   or, with ``decay`` d > 0, set to d times the energies just learnt (projected onto
-   the new structure; the halves of a halved leaf a half each), so the next tree
-   learns from d E_k + E_{k+1}: every iteration's energies estimate the same integrals
-   whatever guide sampled them, and a tree keeps what its iterations saw (statistics
-   kept across iterations, as OpenPGL's fields keep theirs; PPG 2017 resets, d = 0).
+   quarter of its energy in each child), other quadrants are leaves, their energies
+   set to ``decay`` d times the energies just learnt (projected onto the new structure;
+   the halves of a halved leaf a half each), so the next tree learns from
+   d E_k + E_{k+1}: every iteration's energies estimate the same integrals whatever
+   guide sampled them, and a tree keeps what its iterations saw (statistics kept across
+   iterations, as OpenPGL's fields keep theirs; d = 1 by default, which cut the door
+   ajar's relMSE ratio at 60 s from 0.66x to 0.51x, results page; PPG 2017 resets the
+   energies, d = 0).
 
 Russian roulette takes its survival probability from the *unguided* throughput (the
 guide's cos / (pi p_mix) weights divided out, as Cycles does), so the paths the guide
@@ -320,7 +322,8 @@ class SDTreeGuide:
     straight through w also with NEE on (as Mueller et al.), instead of only what NEE
     does not find; ``clamp``: records' L clamped at clamp times the mean nonzero L of
     their kernel call before they train the trees (0: off); ``decay``: the share of its
-    energies a tree keeps into the next iteration (0: PPG's reset; module docstring).
+    energies a tree keeps into the next iteration (1, the default: all of them; 0: PPG's
+    reset; module docstring).
     """
 
     kind = GUIDE_SD_TREE  # the compiled core's specialisation for this guide
@@ -340,7 +343,7 @@ class SDTreeGuide:
         spatial_filter: str = "nearest",
         directional_filter: str = "nearest",
         share_loss: str = "none",
-        decay: float = 0.0,
+        decay: float = 1.0,
         seed: int = 0,
     ):
         lo, hi = (np.asarray(b, dtype=np.float64).reshape(3) for b in box)
