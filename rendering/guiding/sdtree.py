@@ -546,7 +546,7 @@ class SDTreeGuide:
         )
         # statistics kept across iterations (``decay``): the new building trees start from
         # decay times the energies just learnt, a halved leaf's halves from their share
-        copies = np.bincount(source)[source].astype(np.float64)  # trees sharing an old leaf's
+        copies = np.bincount(source)[source].astype(np.float64)  # new trees sharing each one's old leaf
         self.b_energy = kept * (self.decay / np.repeat(copies, np.diff(self.b_start)))[:, None]
         self.counts = np.zeros(len(source))
         self.iterations += 1
