@@ -163,7 +163,7 @@ def test_decay_starts_the_next_trees_from_the_energies_just_learnt():
             if child >= 0:
                 below = kept.b_energy[kept.b_start[tree] + child].sum()
                 assert kept.b_energy[row, q] == pytest.approx(below, rel=1e-12)
-    np.testing.assert_array_equal(kept.b_child, reset.b_child)  # the structure is decay's no matter
+    np.testing.assert_array_equal(kept.b_child, reset.b_child)  # decay changes no structure
 
 
 @pytest.mark.parametrize("decay, first_share", [(0.0, 0.0), (0.5, 0.2), (1.0, 1 / 3)])
