@@ -133,7 +133,8 @@ def render(
     bounce rays, shadow rays not counted), ``zero_contribution_fraction`` (paths whose
     radiance is 0 in every channel), ``mean_path_length`` (surface hits after the
     first, per camera path), ``iterations`` (of each: passes, seconds, the path loop's
-    ``kernel_seconds``, weight, whether it sampled the guide, its noise per pass),
+    ``kernel_seconds``, this rank's bounce ``segments``, weight, whether it sampled the
+    guide, its noise per pass),
     ``guided_final`` (whether the final iteration sampled the guide; None without one).
     """
     world = world or current_world()
@@ -207,6 +208,7 @@ def render(
                 "passes": it["passes"],
                 "seconds": it["seconds"],
                 "kernel_seconds": it["kernel_seconds"],
+                "segments": it["segments"],
                 "weight": w,
                 "guided": it["guided"],
                 **_iteration_noise(it, image),
@@ -317,7 +319,7 @@ def _duel(run: _Run, iterations: list, first: int, rounds: int) -> list[dict]:
             if sums[side] is None:
                 sums[side] = film
             else:
-                for key in ("L", "L2", "passes", "kernel_seconds"):
+                for key in ("L", "L2", "passes", "kernel_seconds", "segments"):
                     sums[side][key] = sums[side][key] + film[key]
     spent = time.perf_counter() - t0 - sum(seconds)  # between the calls: shared alike
     for side, guided in enumerate((True, False)):
@@ -331,7 +333,8 @@ def _trace_passes(run: _Run, first: int, passes, time_budget: float | None, use_
     """One iteration: the passes (sample indices) [first, first + passes) of every rank, or
     within ``time_budget`` rounds from ``first`` until it is spent, sampling the guide
     unless ``use_guide`` is False; returns its film sums (L (pixels, 3), L2 (pixels,),
-    all-reduced across ranks), its number of passes and this rank's ``kernel_seconds``."""
+    all-reduced across ranks), its number of passes, this rank's ``kernel_seconds`` and its
+    bounce ``segments`` (surface hits after the camera ray's)."""
     settings, world = run.settings, run.world
     guide = run.guide if use_guide else None
     sampler = make_sampler(settings.sampler, settings.seed)
@@ -353,7 +356,7 @@ def _trace_passes(run: _Run, first: int, passes, time_budget: float | None, use_
         else:
             per_chunk = max(per_chunk, COMPILED_PATHS_PER_CALL // pixels)
     merging = learning and world.active
-    done, kernel = 0, [0.0]
+    done, kernel, segments = 0, [0.0], 0
     for ids, round_passes in _rounds(first, passes, per_chunk, world, time_budget, run.t0):
         base = guide.snapshot() if merging else None
         for start in range(0, pixels if ids.numel() else 0, settings.wavefront):
@@ -365,6 +368,7 @@ def _trace_passes(run: _Run, first: int, passes, time_budget: float | None, use_
                 c = _trace_torch(run.packed, settings, start, stop, ids, sampler, guide, films)
                 kernel[0] += time.perf_counter() - t
             run.counts[0], run.counts[1] = run.counts[0] + c[0], run.counts[1] + c[1]
+            segments += c[1]
         if merging:
             guide.merge(world, base)
         done += round_passes
@@ -372,7 +376,7 @@ def _trace_passes(run: _Run, first: int, passes, time_budget: float | None, use_
     if world.active:
         world.all_reduce(L)
         world.all_reduce(L2)
-    return {"L": L, "L2": L2, "passes": done, "kernel_seconds": kernel[0]}
+    return {"L": L, "L2": L2, "passes": done, "kernel_seconds": kernel[0], "segments": segments}
 
 
 def _combine(iterations: list[dict]) -> tuple[torch.Tensor, list[float], torch.Tensor]:

@@ -6,7 +6,7 @@ import torch
 from scipy import stats
 
 from rendering.driver import RenderSettings, render
-from rendering.guiding.qlearning import QGuide, hemisphere_to_square, square_to_hemisphere
+from rendering.guiding.qlearning import QGuide, cosine_from_square, hemisphere_to_square, square_to_hemisphere
 from rendering.image import rel_mse
 from rendering.scene.builtin import builtin_scene
 
@@ -40,6 +40,35 @@ def test_square_map_is_an_area_preserving_bijection():
     assert torch.isfinite(
         hemisphere_to_square(torch.tensor([[0, 0, 1.0], [1, 0, 0], [0, -1, 0]], dtype=torch.float64))
     ).all()
+
+
+def test_cosine_from_square_is_cosine_weighted_and_knows_its_patch():
+    """Concentric disk + Malley: pdf z / pi (chi-square over the guide's equal-area
+    patches, where patch k holds the probability C_k / pi); the square point it returns is
+    the one the equal-area map takes to the direction (no inverse map needed); the
+    compiled twin gives the same numbers."""
+    from rendering.guiding import qlearning_numba as qk
+
+    guide = QGuide(cell_size=1.0)
+    n = 200000
+    uv = torch.rand(n, 2, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    local, square = cosine_from_square(uv)
+    torch.testing.assert_close(torch.linalg.norm(local, dim=1), torch.ones(n, dtype=torch.float64))
+    torch.testing.assert_close(square_to_hemisphere(square), local, atol=1e-9, rtol=0)
+    torch.testing.assert_close(hemisphere_to_square(local), square, atol=1e-9, rtol=0)
+    counts = torch.bincount(guide.patch_of_square(square), minlength=guide.n).double()
+    assert (guide.patch_of_square(square) == guide.patch_of(local)).float().mean() > 0.9999
+    expected = (guide.cos_integral / math.pi * n).numpy()
+    assert stats.chisquare(counts.numpy(), expected * counts.sum().item() / expected.sum()).pvalue > 1e-3
+    # the square's centre, corners and edge midpoints stay finite
+    edge = torch.tensor([[0.5, 0.5], [0, 0], [1, 1], [0, 1], [1, 0], [0.5, 0], [0, 0.5]], dtype=torch.float64)
+    assert all(torch.isfinite(t).all() for t in cosine_from_square(edge))
+    for (u, v), w, sq in zip(uv[:50].tolist(), local[:50].tolist(), square[:50].tolist()):
+        x, y, z, su, sv = qk.cosine_from_square(u, v)
+        assert np.allclose([x, y, z, su, sv], [*w, *sq], rtol=0, atol=1e-12)
+        assert qk.patch_of_square(su, sv, guide.rows, guide.cols) == int(
+            guide.patch_of_square(torch.tensor([sq]))
+        )
 
 
 def test_patches_have_equal_solid_angle_and_cos_integrals_sum_to_pi():
@@ -297,14 +326,17 @@ def test_mis_weights_of_a_guided_render_sum_to_one(core):
     guided image is the unguided one. Weights that do not sum to one fail here: the
     emitter hit's weight from the full mixture while NEE's takes the cosine part gave
     relMSE 3.3e-3 against a 65536-spp render on the torch core, against 2.3e-4 (and
-    unguided 3.0e-4) when they match."""
+    unguided 3.0e-4) when they match. (Against an unguided render of as many samples the
+    matched weights' relMSE was 2.7e-4 to 1.8e-3 over seeds 7-11: so 32768 guided
+    samples against 262144 unguided ones, 1.9e-4 to 9.4e-4 at 16384 against 65536.)"""
     scene = builtin_scene("window")
-    settings = RenderSettings(width=2, height=2, spp=8192, seed=7, core=core)
+    settings = RenderSettings(width=2, height=2, spp=32768, seed=7, core=core)
     guide = QGuide(cell_size=0.25, beta=0.9)
     render(scene, RenderSettings(width=8, height=8, spp=16, core=core), guide=guide)
     guide.learning = False
     guided = render(scene, settings, guide=guide).image
-    assert rel_mse(guided, render(scene, settings).image) < 1.5e-3
+    reference = render(scene, RenderSettings(width=2, height=2, spp=262144, seed=99)).image
+    assert rel_mse(guided, reference) < 1.5e-3
 
 
 def test_equal_time_benchmark_runs_each_seeds_methods_back_to_back_and_takes_medians(tmp_path, monkeypatch):

@@ -154,6 +154,11 @@ def guiding_time_benchmark(
                         "zero_contribution_fraction": r.stats["zero_contribution_fraction"],
                         "mean_path_length": r.stats["mean_path_length"],
                         "us_per_sample_final": 1e6 * final["seconds"] / max(final["passes"] * pixels, 1),
+                        # per ray traced (camera ray and bounces): the guide's own cost, apart
+                        # from its paths' length (a guide that avoids escaping traces longer paths)
+                        "us_per_ray_final": 1e6
+                        * final["seconds"]
+                        / max(final["passes"] * pixels + final["segments"], 1),
                         "us_per_sample_learning": (
                             1e6 * sum(it["seconds"] for it in learning) / (learn_passes * pixels)
                             if learn_passes
@@ -210,7 +215,8 @@ def _median(group: list[dict], field: str):
 
 def _summary(rows: list[dict]) -> dict:
     """Per scene and strategy, per guide: relMSE and MSE ratios to unguided at each budget,
-    the frozen guide's and the learning iterations' time per sample against unguided's;
+    the frozen guide's and the learning iterations' time per sample against unguided's
+    (and the frozen guide's time per ray, which its paths' length does not change);
     with several seeds each figure is the ratio of the medians over the seeds (the frozen
     time over the seeds whose final iteration was guided), ``rel_mse_ratio_seeds`` the
     single seeds' ratios and ``guided_final`` a list, one per seed."""
@@ -234,6 +240,9 @@ def _summary(rows: list[dict]) -> dict:
         guided = [r for r in group if r["guided_final"]]
         entry.setdefault("frozen_time_per_sample_ratio", {})[key] = ratio(
             _median(guided, "us_per_sample_final") if guided else None, _median(plain, "us_per_sample_final")
+        )
+        entry.setdefault("frozen_time_per_ray_ratio", {})[key] = ratio(
+            _median(guided, "us_per_ray_final") if guided else None, _median(plain, "us_per_ray_final")
         )
         finals = [r["guided_final"] for r in group]
         entry.setdefault("guided_final", {})[key] = finals[0] if len(finals) == 1 else finals
@@ -301,8 +310,9 @@ def _side_by_side(images, references, scenes, methods, budget, path: Path) -> No
 def markdown_table(result: dict) -> str:
     """The results page's table of an equal-time run (``guiding.json``): per scene and
     strategy, each guide's relMSE ratio to unguided at every budget (medians over seeds),
-    the spp reached at the largest budget, the frozen and learning time per sample against unguided's ("final
-    unguided" where the guide did not pay and the fallback traced the rest unguided)."""
+    the spp reached at the largest budget, the frozen (in brackets: per ray) and learning
+    time per sample against unguided's ("final unguided" where the guide did not pay and
+    the fallback traced the rest unguided)."""
     budgets = [f"{b:g}" for b in result["budgets"]]
     rows = result["rows"]
     head = "| scene | strategy | guide | " + " | ".join(f"relMSE ratio at {b} s" for b in budgets)
@@ -322,7 +332,10 @@ def markdown_table(result: dict) -> str:
 
                 frozen = entry["frozen_time_per_sample_ratio"].get(budgets[-1])
                 learning = entry.get("learning_time_per_sample_ratio", {}).get(budgets[-1])
-                cost = ("final unguided" if frozen is None else f"{frozen:.2f}x") + " / "
+                per_ray = entry.get("frozen_time_per_ray_ratio", {}).get(budgets[-1])
+                cost = "final unguided" if frozen is None else f"{frozen:.2f}x"
+                cost += "" if per_ray is None else f" ({per_ray:.2f}x per ray)"
+                cost += " / "
                 cost += "-" if learning is None else f"{learning:.2f}x"
                 lines.append(
                     f"| {scene} | {strategy} | {method} | {ratios} | {spp(method)} ({spp('none')}) | {cost} |"

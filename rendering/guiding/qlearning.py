@@ -91,6 +91,25 @@ def hemisphere_to_square(w: torch.Tensor) -> torch.Tensor:
     return torch.stack([(a + 1) / 2, (b + 1) / 2], dim=1).clamp(0, 1)
 
 
+def cosine_from_square(uv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(N, 2) points of [0, 1]^2 -> (N, 3) cosine-weighted directions about +z (pdf z / pi)
+    and (N, 2) the points ``hemisphere_to_square`` maps them to: the concentric map to the
+    disk (Shirley & Chiu 1997) lifted by Malley's method, z = sqrt(1 - r^2). The
+    equal-area map (``square_to_hemisphere``) takes the same square ray (a, b) k to the same
+    direction when its radius r k satisfies 1 - (r k)^2 = z, k = 1 / sqrt(1 + z): so the
+    direction's patch needs no inverse map (no arctangent)."""
+    a, b = 2 * uv[:, 0] - 1, 2 * uv[:, 1] - 1
+    first = a.abs() > b.abs()
+    safe_a = torch.where(a == 0, 1.0, a)
+    safe_b = torch.where(b == 0, 1.0, b)
+    r = torch.where(first, a, b)
+    phi = torch.where(first, (math.pi / 4) * (b / safe_a), math.pi / 2 - (math.pi / 4) * (a / safe_b))
+    z = torch.sqrt((1 - r * r).clamp(min=0))
+    k = 1 / torch.sqrt(1 + z)
+    local = torch.stack([r * torch.cos(phi), r * torch.sin(phi), z], dim=1)
+    return local, torch.stack([(a * k + 1) / 2, (b * k + 1) / 2], dim=1).clamp(0, 1)
+
+
 class QGuide:
     """Sample / pdf / update of a Q-learning guide over a spatial hash grid.
 
@@ -218,7 +237,10 @@ class QGuide:
     # -- directions --------------------------------------------------------------
     def patch_of(self, local: torch.Tensor) -> torch.Tensor:
         """Patch index (row * cols + col) of local directions (z = cos theta >= 0)."""
-        uv = hemisphere_to_square(local)
+        return self.patch_of_square(hemisphere_to_square(local))
+
+    def patch_of_square(self, uv: torch.Tensor) -> torch.Tensor:
+        """Patch index of points of the square (``hemisphere_to_square``'s)."""
         col = (uv[:, 0] * self.cols).long().clamp(0, self.cols - 1)
         row = (uv[:, 1] * self.rows).long().clamp(0, self.rows - 1)
         return row * self.cols + col

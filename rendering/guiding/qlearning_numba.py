@@ -76,24 +76,24 @@ def square_to_hemisphere(u, v):
 
 
 @njit(**JIT)
-def _sign(x):
-    return 1.0 if x > 0 else (-1.0 if x < 0 else 0.0)
+def cosine_from_square(u, v):
+    """qlearning.cosine_from_square: the concentric map's disk point lifted by Malley's
+    method, and the point of the square the equal-area map takes to that direction:
+    (x, y, z, su, sv)."""
+    a, b = 2 * u - 1, 2 * v - 1
+    if abs(a) > abs(b):
+        r, phi = a, (PI / 4) * (b / a)
+    else:
+        r, phi = b, PI / 2 - (PI / 4) * (a / (b if b != 0 else 1.0))
+    z = math.sqrt(max(1 - r * r, 0.0))
+    k = 1 / math.sqrt(1 + z)
+    su, sv = min(max((a * k + 1) / 2, 0.0), 1.0), min(max((b * k + 1) / 2, 0.0), 1.0)
+    return r * math.cos(phi), r * math.sin(phi), z, su, sv
 
 
 @njit(**JIT)
-def patch_of(x, y, z, rows, cols):
-    """QGuide.patch_of: the patch (row * cols + col) of a local direction, through
-    guiding.hemisphere_to_square."""
-    r = math.sqrt(min(max(1 - z, 0.0), 1.0))
-    planar = max(math.sqrt(x * x + y * y), 1e-300)
-    dx, dy = r * x / planar, r * y / planar
-    if abs(dx) >= abs(dy):
-        a = _sign(dx) * r
-        b = a * (4 / PI) * math.atan(dy / (dx if dx != 0 else 1.0))
-    else:
-        a = _sign(dy) * r * (4 / PI) * math.atan(dx / (dy if dy != 0 else 1.0))
-        b = _sign(dy) * r
-    su, sv = min(max((a + 1) / 2, 0.0), 1.0), min(max((b + 1) / 2, 0.0), 1.0)
+def patch_of_square(su, sv, rows, cols):
+    """QGuide.patch_of_square: the patch of a point of the square."""
     col = min(max(int(su * cols), 0), cols - 1)
     row = min(max(int(sv * rows), 0), rows - 1)
     return row * cols + col
@@ -137,9 +137,9 @@ def sample_patch_direction(cdf, n_cells, n, rows, cols, cell, u0, u1, u2):
 
 @njit(**JIT)
 def mixture_direction(cdf, n_cells, rows, cols, beta, cell, u0, u1, u_inside):
-    """wavefront._sample_guided: a local direction from beta p_guide + (1 - beta) cos / pi
-    (u0 < beta picks the guide, rescaled; else cosine sampling), its patch and the mixed
-    pdf: (x, y, z, patch, pdf)."""
+    """pathtracer._sample_guided: a local direction from beta p_guide + (1 - beta) cos / pi
+    (u0 < beta picks the guide, rescaled; else cosine sampling, ``cosine_from_square``), its
+    patch and the mixed pdf: (x, y, z, patch, pdf)."""
     n = rows * cols
     if u0 < beta:  # drawn inside patch k: its density there, without mapping it back
         x, y, z, patch = sample_patch_direction(
@@ -147,7 +147,6 @@ def mixture_direction(cdf, n_cells, rows, cols, beta, cell, u0, u1, u_inside):
         )
     else:
         u0c = min(max((u0 - beta) / max(1 - beta, 1e-12), 0.0), 1 - 1e-12)
-        r, phi = math.sqrt(u0c), 2 * PI * u1
-        x, y, z = r * math.cos(phi), r * math.sin(phi), math.sqrt(max(1 - u0c, 0.0))
-        patch = patch_of(x, y, z, rows, cols)
+        x, y, z, su, sv = cosine_from_square(u0c, u1)
+        patch = patch_of_square(su, sv, rows, cols)
     return x, y, z, patch, beta * patch_pdf(cdf, n_cells, n, cell, patch) + (1 - beta) * z / PI

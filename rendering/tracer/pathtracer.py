@@ -29,9 +29,9 @@ import torch
 # hashed draws (Russian roulette, points inside guide patches) stay out of the QMC dimensions
 from mcnn.qmc import uniform_from_hash
 
+from ..guiding.qlearning import cosine_from_square
 from ..salts import SALT_GUIDE_PATCH, SALT_ROULETTE
 from .directions import (
-    cosine_local,
     emitter_pdf,
     orthonormal_basis,
     sample_cosine_hemisphere,
@@ -209,7 +209,8 @@ def _sample_guided(guide, cell, ns, u, pixel, sample, seed, depth):
     u0_cos = ((u[:, 0] - guide.beta) / max(1 - guide.beta, 1e-12)).clamp(0, 1 - 1e-12)
     u_inside = uniform_from_hash(seed, pixel, sample, SALT_GUIDE_PATCH, depth)
     local_g = guide.sample_local(cell, torch.stack([u0_guide, u[:, 1], u_inside], 1))
-    local = torch.where(use_guide[:, None], local_g, cosine_local(u0_cos, u[:, 1]))
-    patch = guide.patch_of(local)
+    local_c, square_c = cosine_from_square(torch.stack([u0_cos, u[:, 1]], 1))
+    local = torch.where(use_guide[:, None], local_g, local_c)
+    patch = torch.where(use_guide, guide.patch_of(local), guide.patch_of_square(square_c))
     pdf = guide.beta * guide.pdf_of_patch(cell, patch) + (1 - guide.beta) * local[:, 2] / math.pi
     return to_world(local, ns), pdf, patch

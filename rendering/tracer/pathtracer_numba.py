@@ -199,11 +199,13 @@ def _make_path_loop(guide_kind: int):
                     if guide_kind == GUIDE_Q_LEARNING:
                         key = qk.cell_key(px, py, pz, nx, ny, nz, g_cell_size)
                         cell = qk.grid_slot(g_grid, g_grid_box, g_keys, g_slots, key)
-                        # Q learns what NEE does not find: reflected light, or all of it for "bsdf"
-                        irradiance = g_irradiance[cell] if cell >= 0 else 0.0
-                        target = (r0 + r1 + r2) / 3 / math.pi * irradiance
-                        if strategy == STRATEGY_BSDF and cos_in > 0:
-                            target += (emission[mat, 0] + emission[mat, 1] + emission[mat, 2]) / 3
+                        if (
+                            learning
+                        ):  # Q learns what NEE does not find: reflected light, or all of it for "bsdf"
+                            irradiance = g_irradiance[cell] if cell >= 0 else 0.0
+                            target = (r0 + r1 + r2) / 3 / math.pi * irradiance
+                            if strategy == STRATEGY_BSDF and cos_in > 0:
+                                target += (emission[mat, 0] + emission[mat, 1] + emission[mat, 2]) / 3
                     if guide_kind == GUIDE_SD_TREE:
                         n_class = sk.normal_class(nx, ny, nz)
                         tree = s_dtree[sk.spatial_leaf(s_child, s_axis, s_box, px, py, pz, n_class)]
@@ -249,7 +251,9 @@ def _make_path_loop(guide_kind: int):
                                     p_b, f_cos = cos_x / math.pi, cos_x / math.pi
                                 g = f_cos * cos_y / (dist * dist) * emitter_area
                                 lm = prim_material[q]
-                                if guide_kind == GUIDE_Q_LEARNING:  # (rho / pi) E_direct, mean of RGB
+                                if (
+                                    guide_kind == GUIDE_Q_LEARNING and learning
+                                ):  # (rho / pi) E_direct, RGB mean
                                     target += (
                                         (r0 * emission[lm, 0] + r1 * emission[lm, 1] + r2 * emission[lm, 2])
                                         / 3
