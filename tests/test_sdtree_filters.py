@@ -26,10 +26,13 @@ def _records(n, u, v, radiance=1.0, cos=0.5, p=0.3, p_tree=0.0, point=(0.0, -0.5
 
 def _record(guide, sd, trees=None):
     if trees is None:  # the tree the compiled core would name: the leaf at the record's vertex
-        from rendering.guiding.sdtree import _leaf
+        from rendering.guiding.sdtree_kernels import leaf_of
 
         trees = np.array(
-            [guide.s_dtree[_leaf(guide.s_child, guide.s_axis, guide.box, r[6:9], _normal(r[9]))] for r in sd]
+            [
+                guide.s_dtree[leaf_of(guide.s_child, guide.s_axis, guide.box, r[6:9], _normal(r[9]))]
+                for r in sd
+            ]
         )
     guide.record({"records": (trees.astype(np.int64), sd.copy())})
 
