@@ -63,15 +63,22 @@ MAX_PATCH_SIDE = 64  # rows and cols: 4096 patches a cell at most (32 kB of Q pe
 MAX_SLOT_GRID = 1 << 22  # entries of the kernel's dense cell lookup (16 MB of int32)
 
 
-def square_to_hemisphere(uv: torch.Tensor) -> torch.Tensor:
-    """(N, 2) points of [0, 1]^2 -> (N, 3) unit directions with z >= 0, area-preserving:
-    concentric square-to-disk map (Shirley & Chiu 1997), then z = 1 - r^2."""
+def _concentric(uv: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """Shirley & Chiu's (1997) concentric square-to-disk map of (N, 2) points of [0, 1]^2:
+    the square point (a, b) in [-1, 1]^2 and its disk point's signed radius r and angle phi."""
     a, b = 2 * uv[:, 0] - 1, 2 * uv[:, 1] - 1
     first = a.abs() > b.abs()
     safe_a = torch.where(a == 0, 1.0, a)
     safe_b = torch.where(b == 0, 1.0, b)
     r = torch.where(first, a, b)
     phi = torch.where(first, (math.pi / 4) * (b / safe_a), math.pi / 2 - (math.pi / 4) * (a / safe_b))
+    return a, b, r, phi
+
+
+def square_to_hemisphere(uv: torch.Tensor) -> torch.Tensor:
+    """(N, 2) points of [0, 1]^2 -> (N, 3) unit directions with z >= 0, area-preserving:
+    concentric square-to-disk map (Shirley & Chiu 1997), then z = 1 - r^2."""
+    _, _, r, phi = _concentric(uv)
     r2 = r * r
     s = torch.sqrt((2 - r2).clamp(min=0))
     return torch.stack([r * s * torch.cos(phi), r * s * torch.sin(phi), 1 - r2], dim=1)
@@ -98,12 +105,7 @@ def cosine_from_square(uv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     equal-area map (``square_to_hemisphere``) takes the same square ray (a, b) k to the same
     direction when its radius r k satisfies 1 - (r k)^2 = z, k = 1 / sqrt(1 + z): so the
     direction's patch needs no inverse map (no arctangent)."""
-    a, b = 2 * uv[:, 0] - 1, 2 * uv[:, 1] - 1
-    first = a.abs() > b.abs()
-    safe_a = torch.where(a == 0, 1.0, a)
-    safe_b = torch.where(b == 0, 1.0, b)
-    r = torch.where(first, a, b)
-    phi = torch.where(first, (math.pi / 4) * (b / safe_a), math.pi / 2 - (math.pi / 4) * (a / safe_b))
+    a, b, r, phi = _concentric(uv)
     z = torch.sqrt((1 - r * r).clamp(min=0))
     k = 1 / torch.sqrt(1 + z)
     local = torch.stack([r * torch.cos(phi), r * torch.sin(phi), z], dim=1)
