@@ -211,6 +211,6 @@ def _sample_guided(guide, cell, ns, u, pixel, sample, seed, depth):
     local_g = guide.sample_local(cell, torch.stack([u0_guide, u[:, 1], u_inside], 1))
     local_c, square_c = cosine_from_square(torch.stack([u0_cos, u[:, 1]], 1))
     local = torch.where(use_guide[:, None], local_g, local_c)
-    patch = torch.where(use_guide, guide.patch_of(local), guide.patch_of_square(square_c))
+    patch = torch.where(use_guide, guide.patch_of(local_g), guide.patch_of_square(square_c))
     pdf = guide.beta * guide.pdf_of_patch(cell, patch) + (1 - guide.beta) * local[:, 2] / math.pi
     return to_world(local, ns), pdf, patch

@@ -199,9 +199,8 @@ def _make_path_loop(guide_kind: int):
                     if guide_kind == GUIDE_Q_LEARNING:
                         key = qk.cell_key(px, py, pz, nx, ny, nz, g_cell_size)
                         cell = qk.grid_slot(g_grid, g_grid_box, g_keys, g_slots, key)
-                        if (
-                            learning
-                        ):  # Q learns what NEE does not find: reflected light, or all of it for "bsdf"
+                        # Q learns what NEE does not find: reflected light, or all of it for "bsdf"
+                        if learning:
                             irradiance = g_irradiance[cell] if cell >= 0 else 0.0
                             target = (r0 + r1 + r2) / 3 / math.pi * irradiance
                             if strategy == STRATEGY_BSDF and cos_in > 0:
@@ -251,9 +250,8 @@ def _make_path_loop(guide_kind: int):
                                     p_b, f_cos = cos_x / math.pi, cos_x / math.pi
                                 g = f_cos * cos_y / (dist * dist) * emitter_area
                                 lm = prim_material[q]
-                                if (
-                                    guide_kind == GUIDE_Q_LEARNING and learning
-                                ):  # (rho / pi) E_direct, RGB mean
+                                # the Q-target's (rho / pi) E_direct, mean of RGB
+                                if guide_kind == GUIDE_Q_LEARNING and learning:
                                     target += (
                                         (r0 * emission[lm, 0] + r1 * emission[lm, 1] + r2 * emission[lm, 2])
                                         / 3
