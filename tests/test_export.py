@@ -296,8 +296,14 @@ def test_scaling_benchmark_smoke(tmp_path):
     assert rows[(128, "path")]["total_bytes"] < rows[(128, "dense")]["total_bytes"]
     assert rows[(128, "block")]["nnz"] < rows[(128, "dense")]["nnz"]
     assert set(rows[(128, "block")]["ort"]) == {"block", "int8", "auto"}
-    assert set(rows[(128, "dense")]["ort"]) == {"fp32", "int8"}
-    assert "ort_speedup_vs_dense_int8_batch64" in result["dense_over_path"]["128/block"]
+    # ORT's own quantizer of the dense net is timed beside mcnn's int8 in the same run
+    assert set(rows[(128, "dense")]["ort"]) == {"fp32", "int8", "quantize-dynamic"}
+    block = result["dense_over_path"]["128/block"]
+    dense_ort = rows[(128, "dense")]["ort"]
+    for b, mine in ((64, "ort_inference_ms"), (1, "ort_inference_ms_batch1")):
+        faster = min(dense_ort["int8"][f"batch{b}_ms"], dense_ort["quantize-dynamic"][f"batch{b}_ms"])
+        assert block[f"ort_speedup_vs_faster_dense_int8_batch{b}"] == faster / rows[(128, "block")][mine]
+    assert "ort_speedup_vs_dense_int8_batch64" in block
     assert (tmp_path / "scaling.png").exists() and (tmp_path / "scaling.json").exists()
     assert "| 128 | block |" in (tmp_path / "scaling.md").read_text()
 

@@ -47,13 +47,19 @@ from ..files import atomic_open, atomic_save_figure, atomic_write_json
 from ..mlp import PathMLP
 from ..train import TrainConfig, train
 from .common import loglog_slope, machine_info, peak_rss, pyplot, reset_peak_rss, timing
+from .inference import ort_quantized
 from .peers import PEERS, available_peers, peer_model
 
 KINDS = ("dense", "path", "block")
 RSS_STEPS = 3  # training steps of the peak-RSS process
-# ONNX forms timed per kind: (label, format, sparse_compute)
+# ONNX forms timed per kind: (label, format, sparse_compute); "quantize-dynamic" is ORT's
+# own quantizer of the fp32 export (``onnxruntime.quantization.quantize_dynamic``), the peer
 ORT_FORMS = {
-    "dense": (("fp32", "fp32", "densify"), ("int8", "int8", "densify")),
+    "dense": (
+        ("fp32", "fp32", "densify"),
+        ("int8", "int8", "densify"),
+        ("quantize-dynamic", "fp32", "densify"),
+    ),
     "path": (("int8", "int8", "densify"), ("sparse-gather", "sparse", "gather"), ("auto", "auto", "densify")),
     "block": (("block", "block", "densify"), ("int8", "int8", "densify"), ("auto", "auto", "densify")),
 }
@@ -178,6 +184,9 @@ def _measure(model, kind: str, batch: int, repeats: int, tmp: Path) -> dict:
     for label, fmt, compute in ORT_FORMS[kind]:
         # int8 calibrated as `mcnn export` does (on the timing batch: values do not change the speed)
         path = export_onnx(model, tmp / "model.onnx", fmt, compute, calibration=x.numpy())
+        if label == "quantize-dynamic":
+            path = ort_quantized(path, tmp / "model-qd.onnx", "quantize_dynamic", x.numpy())
+            (tmp / "model.onnx").unlink()
         session = OnnxClassifier(path)
         form = {"format": session.metadata["format"], "bytes": path.stat().st_size}
         for b in (1, 64):
@@ -307,6 +316,22 @@ def markdown_table(result: dict) -> str:
     return "".join(lines)
 
 
+def _int8_peer_ratios(dense: dict, net: dict) -> dict:
+    """How much faster ``net``'s ``--format auto`` runs than ORT's ``quantize_dynamic`` of
+    the dense net, and than the faster of that and mcnn's int8 export of it, at batch 64
+    and 1 (empty for a run made before the peer was timed)."""
+    if "quantize-dynamic" not in dense["ort"]:
+        return {}
+    out = {}
+    for b, mine in ((64, net["ort_inference_ms"]), (1, net["ort_inference_ms_batch1"])):
+        peer = dense["ort"]["quantize-dynamic"][f"batch{b}_ms"]
+        out[f"ort_speedup_vs_dense_quantize_dynamic_batch{b}"] = peer / mine
+        out[f"ort_speedup_vs_faster_dense_int8_batch{b}"] = (
+            min(peer, dense["ort"]["int8"][f"batch{b}_ms"]) / mine
+        )
+    return out
+
+
 def summarise(rows: list[dict], widths) -> dict:
     """Slopes (widths >= 1024), ratios against dense, and the training-step crossover."""
     slopes = {}
@@ -324,7 +349,7 @@ def summarise(rows: list[dict], widths) -> dict:
         for kind in ("path", "block"):
             p = by[(w, kind)]
             key = str(w) if kind == "path" else f"{w}/block"
-            ratios[key] = {
+            ratios[key] = _int8_peer_ratios(d, p) | {
                 "train_step_speedup": d["train_step_ms"] / p["train_step_ms"],
                 "memory_ratio": d["total_bytes"] / p["total_bytes"],
                 "torch_inference_speedup": d["torch_inference_ms"] / p["torch_inference_ms"],
