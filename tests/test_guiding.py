@@ -144,6 +144,40 @@ def test_guide_zero_and_extreme_q_values():
         guide.update(torch.tensor([0]), torch.tensor([0]), torch.tensor([float("nan")], dtype=torch.float64))
 
 
+@pytest.mark.parametrize("constant_alpha", [None, 0.3])
+def test_update_is_the_running_mean_of_each_patchs_targets(constant_alpha):
+    # records hitting some patches many times, others once, and unknown cells (-1):
+    # against the closed form per patch, (Q v + sum t) / (v + c) or (1 - a) Q + a mean(t)
+    guide = _trained_guide(constant_alpha=constant_alpha)
+    g = torch.Generator().manual_seed(3)
+    cells = guide.Q.shape[0]
+    cell = torch.randint(-1, cells, (5000,), generator=g)
+    patch = torch.randint(0, 8, (5000,), generator=g)  # 8 of the 128 patches: many repeats
+    target = torch.rand(5000, generator=g, dtype=torch.float64) * 10.0 ** torch.randint(
+        -30, 31, (5000,), generator=g
+    )
+    q0, v0 = guide.Q.clone(), guide.visits.clone()
+    guide.update(cell, patch, target)
+    expected_q, expected_v = q0.clone(), v0.clone()
+    kept = cell >= 0
+    for c, k in {(int(c), int(k)) for c, k in zip(cell[kept], patch[kept])}:
+        t = target[kept & (cell == c) & (patch == k)]
+        if constant_alpha is None:
+            expected_q[c, k] = (q0[c, k] * v0[c, k] + t.sum()) / (v0[c, k] + len(t))
+        else:
+            expected_q[c, k] = (1 - constant_alpha) * q0[c, k] + constant_alpha * t.mean()
+        expected_v[c, k] = v0[c, k] + len(t)
+    torch.testing.assert_close(guide.Q, expected_q, rtol=1e-12, atol=0)
+    torch.testing.assert_close(guide.visits, expected_v, rtol=0, atol=0)
+    # a non-finite target anywhere leaves Q and the visits as they were
+    q1, v1 = guide.Q.clone(), guide.visits.clone()
+    target[4000] = float("inf")
+    cell[4000] = 0
+    with pytest.raises(RuntimeError, match="non-finite"):
+        guide.update(cell, patch, target)
+    assert torch.equal(guide.Q, q1) and torch.equal(guide.visits, v1)
+
+
 @pytest.mark.parametrize(
     "kw, match",
     [

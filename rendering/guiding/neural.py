@@ -119,7 +119,8 @@ class NeuralGuide(QGuide):
     def warm_up(self) -> None:
         """Before a render's clock: the one-time imports of the net's first training
         (torch's first optimizer imports ``torch._dynamo``: 2.4 s, measured, which the
-        first ``build`` of a process paid inside the budget)."""
+        first ``build`` of a process paid inside the budget), and the Q-guide's own."""
+        super().warm_up()
         torch.optim.Adam([torch.zeros(1, requires_grad=True)])
 
     # -- learning ----------------------------------------------------------------------

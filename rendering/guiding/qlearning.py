@@ -57,6 +57,7 @@ import math
 import numpy as np
 import torch
 
+from . import qlearning_numba as qk
 from .options import GUIDE_Q_LEARNING, QLearningOptions
 
 MAX_PATCH_SIDE = 64  # rows and cols: 4096 patches a cell at most (32 kB of Q per cell)
@@ -358,23 +359,21 @@ class QGuide:
 
     def update(self, cell: torch.Tensor, patch: torch.Tensor, target: torch.Tensor) -> None:
         """Q(cell, patch) <- running mean of its targets (or a constant-alpha blend)."""
-        keep = cell >= 0
-        if not self.learning or not keep.any():
+        if not self.learning or cell.numel() == 0 or self.Q.numel() == 0:
             return
-        if not torch.isfinite(target[keep]).all():
+        applied = qk.apply_targets(  # on the tensors' own memory, one pass over the records
+            cell.numpy().astype(np.int64, copy=False),
+            patch.numpy().astype(np.int64, copy=False),
+            target.numpy().astype(np.float64, copy=False),
+            self.n,
+            self.Q.view(-1).numpy(),
+            self.visits.view(-1).numpy(),
+            0.0 if self.constant_alpha is None else float(self.constant_alpha),
+        )
+        if applied < 0:
             raise RuntimeError("non-finite Q-learning target: the scene produced NaN/Inf radiance")
-        flat = cell[keep] * self.n + patch[keep]
-        target = target[keep]
-        count = torch.zeros(self.Q.numel(), dtype=torch.float64).index_add_(0, flat, torch.ones_like(target))
-        total = torch.zeros(self.Q.numel(), dtype=torch.float64).index_add_(0, flat, target)
-        q, v = self.Q.view(-1), self.visits.view(-1)
-        hit = torch.nonzero(count).flatten()
-        if self.constant_alpha is None:
-            q[hit] = (q[hit] * v[hit] + total[hit]) / (v[hit] + count[hit])
-        else:
-            q[hit] = (1 - self.constant_alpha) * q[hit] + self.constant_alpha * total[hit] / count[hit]
-        v[hit] += count[hit]
-        self._refresh()
+        if applied > 0:
+            self._refresh()
 
     # -- the compiled core ----------------------------------------------------------
     def tables(self) -> dict:
@@ -401,7 +400,17 @@ class QGuide:
         }
 
     def warm_up(self) -> None:
-        """Nothing to compile: ``record`` and ``build`` are torch code."""
+        """Compile (or load from numba's cache) ``update``'s kernel outside any timed render
+        (``record`` and ``build`` are torch code around it)."""
+        qk.apply_targets(
+            np.zeros(1, dtype=np.int64),
+            np.zeros(1, dtype=np.int64),
+            np.zeros(1),
+            1,
+            np.zeros(1),
+            np.zeros(1),
+            0.0,
+        )
 
     def update_keys(
         self, keys: torch.Tensor, patch: torch.Tensor, target: torch.Tensor, slots: torch.Tensor | None = None

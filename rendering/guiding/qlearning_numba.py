@@ -2,10 +2,11 @@
 patch maps, sampling and pdf, on scalars, from the tables ``QGuide.tables()`` exports.
 
 Each function is the numba twin of the QGuide method named in its docstring (same
-formulas, float64; tested against them). The guide's state is not changed here: while
-a guide learns, the kernel records (cell key, patch, target) per traced segment and
-``QGuide.update_keys`` applies the records after the call, so within one call the
-kernel samples from a fixed guide (the estimate stays unbiased given that guide).
+formulas, float64; tested against them). The kernel never changes the guide: while a
+guide learns, it records (cell key, patch, target) per traced segment and
+``QGuide.update_keys`` applies the records after the call (through ``apply_targets``,
+one pass over them), so within one call the kernel samples from a fixed guide (the
+estimate stays unbiased given that guide).
 """
 
 from __future__ import annotations
@@ -150,3 +151,33 @@ def mixture_direction(cdf, n_cells, rows, cols, beta, cell, u0, u1, u_inside):
         x, y, z, su, sv = cosine_from_square(u0c, u1)
         patch = patch_of_square(su, sv, rows, cols)
     return x, y, z, patch, beta * patch_pdf(cdf, n_cells, n, cell, patch) + (1 - beta) * z / PI
+
+
+@njit(**JIT)
+def apply_targets(slot, patch, target, n, q, visits, alpha):
+    """QGuide.update on the flat (cells * n) views of Q and its visits: every record r with
+    slot[r] >= 0 adds its target to entry slot[r] * n + patch[r]; an entry hit c times with
+    targets summing to s becomes the running mean (Q v + s) / (v + c), or with a constant
+    ``alpha`` > 0 the blend (1 - alpha) Q + alpha s / c, and its visits v + c. The sums run
+    in record order. Returns how many records it applied, or -1, with Q and the visits
+    unchanged, if a kept target is not finite."""
+    count, total = np.zeros(q.shape[0]), np.zeros(q.shape[0])
+    applied = 0
+    for r in range(slot.shape[0]):
+        if slot[r] >= 0:
+            t = target[r]
+            if not np.isfinite(t):
+                return -1
+            applied += 1
+            k = slot[r] * n + patch[r]
+            count[k] += 1.0
+            total[k] += t
+    for k in range(q.shape[0]):
+        c = count[k]
+        if c > 0:
+            if alpha > 0:
+                q[k] = (1 - alpha) * q[k] + alpha * total[k] / c
+            else:
+                q[k] = (q[k] * visits[k] + total[k]) / (visits[k] + c)
+            visits[k] += c
+    return applied

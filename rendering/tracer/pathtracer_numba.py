@@ -433,9 +433,9 @@ NO_SD_TABLES = (
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def _compact(rec_key, rec_sd):
-    """The SD-tree's records (rec_key >= 0) as (trees (N,), (N, RECORD_COLUMNS)), in path
-    order (each path's records counted, then copied to their offsets, both in parallel)."""
+def _record_offsets(rec_key):
+    """Where each path's records (rec_key[path, j] >= 0) start in the compacted arrays,
+    and one past the last: (paths + 1,) (each path's records counted in parallel)."""
     paths, slots = rec_key.shape
     counts = np.zeros(paths + 1, dtype=np.int64)
     for i in prange(paths):
@@ -443,7 +443,34 @@ def _compact(rec_key, rec_sd):
         for j in range(slots):
             c += rec_key[i, j] >= 0
         counts[i + 1] = c
-    offsets = np.cumsum(counts)
+    return np.cumsum(counts)
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def _compact_q(rec_key, rec_cell, rec_patch, rec_target):
+    """The Q-guide's records (rec_key >= 0) as (keys, slots, patches, targets) (N,), in
+    path order (copied to ``_record_offsets`` in parallel)."""
+    paths, slots = rec_key.shape
+    offsets = _record_offsets(rec_key)
+    n = offsets[paths]
+    keys, cells = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
+    patches, targets = np.empty(n, dtype=np.int64), np.empty(n)
+    for i in prange(paths):
+        k = offsets[i]
+        for j in range(slots):
+            if rec_key[i, j] >= 0:
+                keys[k], cells[k], patches[k] = rec_key[i, j], rec_cell[i, j], rec_patch[i, j]
+                targets[k] = rec_target[i, j]
+                k += 1
+    return keys, cells, patches, targets
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def _compact(rec_key, rec_sd):
+    """The SD-tree's records (rec_key >= 0) as (trees (N,), (N, RECORD_COLUMNS)), in path
+    order (copied to ``_record_offsets`` in parallel)."""
+    paths, slots = rec_key.shape
+    offsets = _record_offsets(rec_key)
     n = offsets[paths]
     trees, sd = np.empty(n, dtype=np.int64), np.empty((n, sk.RECORD_COLUMNS))
     for i in prange(paths):
@@ -498,11 +525,12 @@ def trace_pixels(
         "segments": np.zeros(n, dtype=np.int64),
     }
     records = (
+        # every other buffer is read only where the key is >= 0 (written there by the loop)
         _record_buffer("key", shape, np.int64, fill=-1),
-        np.zeros(q_shape, dtype=np.int64),  # the key's slot in the guide the call sampled (-1: none)
-        np.zeros(q_shape, dtype=np.int64),
-        np.zeros(q_shape),
-        _record_buffer("sd", (*sd_shape, sk.RECORD_COLUMNS), np.float64),  # read where the key is >= 0
+        _record_buffer("cell", q_shape, np.int64),  # the key's slot in the guide the call sampled (-1: none)
+        _record_buffer("patch", q_shape, np.int64),
+        _record_buffer("target", q_shape, np.float64),
+        _record_buffer("sd", (*sd_shape, sk.RECORD_COLUMNS), np.float64),
     )
     scale = compiled.scale
     view = (compiled.camera, int(settings.width), int(settings.height))
@@ -539,8 +567,7 @@ def trace_pixels(
     _compile_seconds.setdefault(kind, time.perf_counter() - t0)
     if learning:
         if kind == GUIDE_Q_LEARNING:
-            keep = records[0] >= 0
-            out["records"] = tuple(r[keep] for r in records[:4])
+            out["records"] = _compact_q(*records[:4])
         else:
             out["records"] = _compact(records[0], records[4])
     return out
