@@ -362,9 +362,9 @@ class QGuide:
         if not self.learning or cell.numel() == 0 or self.Q.numel() == 0:
             return
         applied = qk.apply_targets(  # on the tensors' own memory, one pass over the records
-            cell.numpy().astype(np.int64, copy=False),
-            patch.numpy().astype(np.int64, copy=False),
-            target.numpy().astype(np.float64, copy=False),
+            np.ascontiguousarray(cell.numpy(), dtype=np.int64),
+            np.ascontiguousarray(patch.numpy(), dtype=np.int64),
+            np.ascontiguousarray(target.numpy(), dtype=np.float64),
             self.n,
             self.Q.view(-1).numpy(),
             self.visits.view(-1).numpy(),
