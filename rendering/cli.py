@@ -189,6 +189,12 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="the model also reads the render's variance AOV (denoise it with --variance OUT.variance.exr)",
     )
+    t.add_argument(
+        "--noise-guide",
+        action="store_true",
+        help="with --variance: the kernels also stop at radiance steps larger than the pixels' noise "
+        "(a noise-normalised cross-bilateral distance)",
+    )
     _loss_arguments(t)
     t.add_argument("--out", required=True, help="folder for checkpoint.pt, model.onnx, train.json")
     t.add_argument(
@@ -330,6 +336,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     n.add_argument("--no-clean-target", action="store_true", help="skip the model trained on clean targets")
     n.add_argument("--variance", action="store_true", help="the Noise2Noise model reads the variance AOV")
+    n.add_argument(
+        "--noise-guide",
+        action="store_true",
+        help="with --variance: a noise-normalised radiance distance in the kernels (train-denoiser's)",
+    )
     _loss_arguments(n)
     n.add_argument("--no-dense-twin", action="store_true", help="skip the dense (density 1) twin")
     n.add_argument("--tiled-size", type=int, default=2048, help="image side of the tiled memory check")
@@ -358,6 +369,13 @@ def _loss_arguments(p) -> None:
         "--emission",
         action="store_true",
         help="train on color - emission (the emission AOV kept out, as `denoise --emission` does)",
+    )
+    p.add_argument(
+        "--pooled-inputs",
+        type=float,
+        default=0.0,
+        help="share of crops whose input is one half's renders pooled (85 spp for 1,4,16,64; its target "
+        "the other half pooled): higher-spp inputs at no rendering cost (default 0)",
     )
 
 
@@ -747,8 +765,10 @@ def cmd_train_denoiser(args) -> int:
         noisy_target=args.noisy_target,
         augment=not args.no_augment,
         variance=args.variance,
+        noise_guide=args.noise_guide,
         spp_weighting=args.spp_weighting,
         emission=args.emission,
+        pooled_inputs=args.pooled_inputs,
     )
     out = check_output_dir(args.out, "checkpoint.pt", resume=args.resume, overwrite=args.overwrite)
     with locked_output_dir(out):  # a second run on the same --out stops at once, before any work
@@ -796,8 +816,10 @@ def cmd_bench_denoise(args) -> int:
             steps=args.steps,
             seed=args.seed,
             variance=args.variance,
+            noise_guide=args.noise_guide,
             spp_weighting=args.spp_weighting,
             emission=args.emission,
+            pooled_inputs=args.pooled_inputs,
         ),
         out_dir=args.out,
         runs_dir=args.runs,

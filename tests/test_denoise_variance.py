@@ -9,8 +9,24 @@ import torch
 import rendering.denoise.train as train_module
 from rendering.denoise.data import DataSpec, load_views
 from rendering.denoise.export import OnnxDenoiser, export_denoiser
-from rendering.denoise.model import Denoiser, denoise_torch, features, variance_feature
-from rendering.denoise.train import DenoiserConfig, load_checkpoint, train_denoiser, training_batch
+from rendering.denoise.model import (
+    NOISE_DISTANCE_MAX,
+    NOISE_FLOOR,
+    Denoiser,
+    denoise_torch,
+    features,
+    noise_distances,
+    variance_feature,
+    variance_of_feature,
+)
+from rendering.denoise.train import (
+    DenoiserConfig,
+    load_checkpoint,
+    pooled_render,
+    pooled_variance,
+    train_denoiser,
+    training_batch,
+)
 
 
 def _images(h, w, seed=0):
@@ -48,9 +64,12 @@ def test_the_variance_feature_is_the_log_relative_variance():
     ).all()
 
 
+@pytest.mark.parametrize("noise_guide", [False, True])
 @pytest.mark.parametrize("h, w", [(37, 51), (8, 8), (1, 1)])
-def test_a_variance_model_matches_in_onnx_runtime(tmp_path, h, w):
-    model = _perturbed(Denoiser(widths=(8, 12, 16), density=0.5, seed=3, variance=True))
+def test_a_variance_model_matches_in_onnx_runtime(tmp_path, h, w, noise_guide):
+    model = _perturbed(
+        Denoiser(widths=(8, 12, 16), density=0.5, seed=3, variance=True, noise_guide=noise_guide)
+    )
     color, albedo, normal, variance = _images(h, w)
     onnx = OnnxDenoiser(export_denoiser(model, tmp_path / "v.onnx"))
     assert onnx.inputs == ("color", "albedo", "normal", "variance") == model.inputs
@@ -86,10 +105,59 @@ def test_the_variance_changes_the_output_and_is_required_where_read(tmp_path):
 
 def test_checkpoints_without_the_variance_input_load_and_say_so(tmp_path):
     model = Denoiser(widths=(8, 12), seed=2)
-    config = {k: v for k, v in model.config().items() if k != "variance"}  # written before it
+    config = {k: v for k, v in model.config().items() if k not in ("variance", "noise_guide")}  # before them
     torch.save({"kind": "mcnn-denoiser", "model": config, "state": model.state_dict()}, tmp_path / "o.pt")
     restored = load_checkpoint(tmp_path / "o.pt")
     assert restored.inputs == ("color", "albedo", "normal") and restored.in_channels == 9
+    assert not restored.noise_guide
+
+
+def test_the_noise_distance_is_the_squared_step_in_units_of_its_noise():
+    """d = (m_p - m_q)^2 / (v_p + v_q + floor), clamped; the variance recovered from its feature."""
+    mean = torch.tensor([1.0, 3.0, 3.0]).view(1, 1, 1, 3)
+    var = torch.tensor([0.5, 1.5, 0.0]).view(1, 1, 1, 3)
+    d = noise_distances(mean, var, 3)  # (1, 9, 1, 3); offset 4 is the pixel itself
+    assert torch.equal(d[0, 4], torch.zeros(1, 3))
+    # pixel 0's right neighbour (offset 5) and pixel 1's left one (offset 3): 4 / (0.5 + 1.5)
+    assert float(d[0, 5, 0, 0]) == pytest.approx(2.0) == float(d[0, 3, 0, 1])
+    assert float(d[0, 5, 0, 1]) == 0.0  # equal means: no step, whatever the noise
+    # a step between noise-free pixels is certain: clamped, not infinite
+    clean = noise_distances(mean, torch.zeros_like(var), 3)
+    assert float(clean[0, 5, 0, 0]) == NOISE_DISTANCE_MAX
+    assert NOISE_FLOOR < 1e-6 and torch.isfinite(clean).all()
+    color = torch.full((1, 3, 1, 4), 2.0)
+    v = torch.tensor([0.0, 1e-6, 0.3, 40.0]).view(1, 1, 1, 4)
+    np.testing.assert_allclose(
+        variance_of_feature(color, variance_feature(color, v)), v, rtol=1e-4, atol=1e-12
+    )
+
+
+def test_the_noise_guide_keeps_a_step_the_render_resolves_and_smooths_one_it_does_not():
+    """An untrained model (kernel logits near zero) over a radiance step on one material: with
+    little variance the noise-normalised term stops the kernel at the step, with much it
+    does not, and without the term the step is blurred either way."""
+    color = np.ones((32, 32, 3), np.float32)
+    color[:, 16:] = 1.3  # a shading step: same albedo and normal on both sides
+    albedo, normal = np.full_like(color, 0.5), np.zeros_like(color)
+    normal[..., 2] = 1.0
+
+    def blur(noise_guide, variance):
+        torch.manual_seed(0)
+        model = Denoiser(widths=(8, 12), seed=0, variance=True, noise_guide=noise_guide, scales=1)
+        out = denoise_torch(model, color, albedo, normal, variance=np.full((32, 32, 1), variance, np.float32))
+        return float(np.abs(out - color).max())
+
+    assert blur(True, 1e-6) < 1e-3  # 0.3 is 300 standard deviations: the kernel stops
+    assert blur(True, 1.0) > 0.05 and blur(False, 1e-6) > 0.05
+
+
+def test_the_noise_guide_needs_the_variance_input():
+    with pytest.raises(ValueError, match="noise_guide=True needs variance=True"):
+        Denoiser(widths=(8,), noise_guide=True)
+    with pytest.raises(ValueError, match="--noise-guide.*needs variance=True"):
+        DenoiserConfig(noise_guide=True)
+    with pytest.raises(ValueError, match="pooled_inputs=1.5"):
+        DenoiserConfig(pooled_inputs=1.5)
 
 
 @pytest.fixture(scope="module")
@@ -151,6 +219,51 @@ def test_training_batches_carry_the_inputs_variance(views):
     no_variance = [{k: a for k, a in v.items() if not k.startswith("variance")} for v in train]
     with pytest.raises(ValueError, match="needs views with variance AOVs"):
         train_denoiser(no_variance, config, progress=False)
+
+
+def test_pooled_inputs_are_one_half_pooled_with_its_variance_against_the_other(views):
+    """pooled_inputs=1: every crop's input is its half's renders pooled (sum_s s x_s / S), its
+    variance sum_s (s / S)^2 var_s, its target the other half pooled, its sqrt weight that of
+    S = sum_s s spp."""
+    _, train = views
+    config = DenoiserConfig(
+        steps=1,
+        crop=16,
+        widths=(8, 16),
+        variance=True,
+        augment=False,
+        batch=4,
+        pooled_inputs=1.0,
+        spp_weighting="sqrt",
+    )
+    feat, target, weights = training_batch(train, config, np.random.default_rng(3))
+    rng = np.random.default_rng(3)
+    view = train[int(rng.integers(len(train)))]
+    rng.choice([2, 8]), rng.random()  # the level drawn, then whether the crop is pooled
+    mine, other = ("b", "a") if rng.random() < 0.5 else ("a", "b")
+    pooled = (2 * view[f"noisy_{mine}_2"] + 8 * view[f"noisy_{mine}_8"]) / 10
+    np.testing.assert_allclose(pooled_render(view, mine), pooled, rtol=1e-6)
+    np.testing.assert_allclose(
+        torch.expm1(feat[0, :3]).permute(1, 2, 0).numpy(), pooled, rtol=1e-5, atol=1e-6
+    )
+    np.testing.assert_allclose(target[0].permute(1, 2, 0).numpy(), pooled_render(view, other), rtol=1e-6)
+    var = 0.04 * view[f"variance_{mine}_2"] + 0.64 * view[f"variance_{mine}_8"]
+    np.testing.assert_allclose(pooled_variance(view, mine), var, rtol=1e-6)
+    expected = variance_feature(
+        torch.from_numpy(pooled).permute(2, 0, 1)[None], torch.from_numpy(var).permute(2, 0, 1)[None]
+    )
+    np.testing.assert_allclose(feat[0, 9], expected[0, 0], rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(weights, np.sqrt(10) / np.mean(np.sqrt([2, 8])), rtol=1e-6)
+    # pooled_inputs=0 draws no extra number: the batches of runs made before the option
+    plain = training_batch(
+        train, DenoiserConfig(steps=1, crop=16, widths=(8, 16), batch=4), np.random.default_rng(3)
+    )
+    again = training_batch(
+        train,
+        DenoiserConfig(steps=1, crop=16, widths=(8, 16), batch=4, pooled_inputs=0.0),
+        np.random.default_rng(3),
+    )
+    assert all(torch.equal(a, b) for a, b in zip(plain, again))
 
 
 def test_a_stopped_run_resumes_step_for_step(views, tmp_path, monkeypatch):

@@ -27,6 +27,8 @@ from .model import (
     LOG_MAX,
     MAX_RADIANCE,
     MAX_VARIANCE,
+    NOISE_DISTANCE_MAX,
+    NOISE_FLOOR,
     OUTPUT,
     VARIANCE,
     VARIANCE_FLOOR,
@@ -101,6 +103,27 @@ def _guide_distances_onnx(g: GraphBuilder, k: int, guides: str, weights: np.ndar
     return g.op("Concat", terms, axis=1)
 
 
+def _noise_distances_onnx(g: GraphBuilder, k: int, mean: str, variance: str) -> str:
+    """(N, k^2, H, W) min((m - shift_i(m))^2 / (v + shift_i(v) + floor), max) (model.noise_distances)."""
+    floor = g.const("nfloor", np.array(NOISE_FLOOR, np.float32))
+    top = g.const("nmax", np.array(NOISE_DISTANCE_MAX, np.float32))
+    terms = []
+    for m, v in zip(_shifts(g, k, mean), _shifts(g, k, variance)):
+        diff = g.op("Sub", [m, mean])
+        d = g.op("Div", [g.op("Mul", [diff, diff]), g.op("Add", [g.op("Add", [v, variance]), floor])])
+        terms.append(g.op("Min", [d, top]))
+    return g.op("Concat", terms, axis=1)
+
+
+def _variance_of_feature_onnx(g: GraphBuilder, color: str, feature: str) -> str:
+    """(10^(4 phi) - 1) 1e-4 (m^2 + floor) (model.variance_of_feature)."""
+    m = g.op("ReduceMean", [color], axes=[1], keepdims=1)
+    scale = g.op("Add", [g.op("Mul", [m, m]), g.const("floor", np.array(VARIANCE_FLOOR, np.float32))])
+    grown = g.op("Exp", [g.op("Mul", [feature, g.const("l4", np.array(4 * np.log(10.0), np.float32))])])
+    r = g.op("Sub", [grown, g.const("one", np.array(1, np.float32))])
+    return g.op("Mul", [g.op("Mul", [r, g.const("e-4", np.array(1e-4, np.float32))]), scale])
+
+
 def _channels(g: GraphBuilder, x: str, start: int, end: int) -> str:
     """x[:, start:end]."""
     return g.op(
@@ -115,7 +138,13 @@ def _channels(g: GraphBuilder, x: str, start: int, end: int) -> str:
 
 
 def _reconstruct_onnx(
-    g: GraphBuilder, model: Denoiser, heads: list[str], color: str, albedo: str, feat: str
+    g: GraphBuilder,
+    model: Denoiser,
+    heads: list[str],
+    color: str,
+    albedo: str,
+    feat: str,
+    variance_feature: str | None = None,
 ) -> str:
     """The kernels of every scale applied and composited coarse to fine (Denoiser.radiance)."""
     k, k2 = model.kernel, model.kernel**2
@@ -125,15 +154,26 @@ def _reconstruct_onnx(
         else None
     )
     colors, guides = [g.op("Div", [color, scale]) if scale else color], [feat]
+    if model.noise_guide:
+        means = [g.op("ReduceMean", [color], axes=[1], keepdims=1)]
+        noises = [_variance_of_feature_onnx(g, color, variance_feature)]
     for _ in range(1, model.scales):
         colors.append(g.op("AveragePool", [colors[-1]], kernel_shape=[2, 2], strides=[2, 2]))
         guides.append(g.op("AveragePool", [guides[-1]], kernel_shape=[2, 2], strides=[2, 2]))
+        if model.noise_guide:
+            means.append(g.op("AveragePool", [means[-1]], kernel_shape=[2, 2], strides=[2, 2]))
+            pooled = g.op("AveragePool", [noises[-1]], kernel_shape=[2, 2], strides=[2, 2])
+            noises.append(g.op("Mul", [pooled, g.const("quarter", np.array(0.25, np.float32))]))
     result = None
     for lvl in reversed(range(model.scales)):
         logits = _channels(g, heads[lvl], 0, k2) if lvl < model.scales - 1 else heads[lvl]
         if model.guided:
             weights = model.guide_weights(lvl).detach().numpy()
-            logits = g.op("Sub", [logits, _guide_distances_onnx(g, k, guides[lvl], weights)])
+            logits = g.op("Sub", [logits, _guide_distances_onnx(g, k, guides[lvl], weights[:3])])
+            if model.noise_guide:
+                d = _noise_distances_onnx(g, k, means[lvl], noises[lvl])
+                d = g.op("Mul", [d, g.const("nw", np.array(weights[3], np.float32))])
+                logits = g.op("Sub", [logits, d])
         filtered = _apply_kernel_onnx(g, k, logits, colors[lvl])
         if result is not None:  # low + alpha (U o - low) + (1 - beta) (f - low)
             alpha = g.op("Sigmoid", [_channels(g, heads[lvl], k2, k2 + 1)])
@@ -165,7 +205,8 @@ def build_denoiser_onnx(model: Denoiser, metadata: dict | None = None) -> onnx.M
     albedo = g.op("Min", [g.op("Max", [INPUTS[1], zero]), one])
     normal = g.op("Min", [g.op("Max", [INPUTS[2], g.const("m1", np.array(-1, np.float32))]), one])
     guides = g.op("Concat", [log_color, albedo, normal], axis=1)
-    feat = g.op("Concat", [guides, _variance_feature_onnx(g, color)], axis=1) if model.variance else guides
+    noise = _variance_feature_onnx(g, color) if model.variance else None
+    feat = g.op("Concat", [guides, noise], axis=1) if model.variance else guides
     skips, x = [], feat
     for lvl, seq in enumerate(model.encoder):
         if lvl:
@@ -190,7 +231,7 @@ def build_denoiser_onnx(model: Denoiser, metadata: dict | None = None) -> onnx.M
         by_level[lvl] = x
     heads = [_pointwise_onnx(g, by_level[lvl], head.layer) for lvl, head in enumerate(model.heads)]
     if model.kernel:
-        x = _reconstruct_onnx(g, model, heads, color, albedo, guides)
+        x = _reconstruct_onnx(g, model, heads, color, albedo, guides, noise)
     else:
         x = g.op("Add", [heads[0], log_color])
         x = g.op("Min", [x, g.const("logmax", np.array(LOG_MAX, np.float32))])

@@ -18,7 +18,11 @@ SIGGRAPH 2018): per pixel, softmax weights over a 5 x 5 neighbourhood, applied t
 noisy radiance demodulated by the albedo, c / (albedo + 0.01), at full resolution
 and average-pooled 2x, 4x, ...; a scale compositor blends the filtered scales coarse
 to fine (``Denoiser.radiance``) and the albedo is multiplied back, so flat regions
-average over up to 80 x 80 pixels while edges keep the fine kernel. ``kernel=0``
+average over up to 80 x 80 pixels while edges keep the fine kernel. Each kernel's logits
+are lowered by cross-bilateral distances over the guides (log radiance, albedo, normal;
+``guide_distances``) and, with ``noise_guide``, over the radiance in units of its noise,
+(m_p - m_q)^2 / (v_p + v_q) from the variance AOV (``noise_distances``), so a kernel
+stops at every step the render resolves and narrows as the samples grow. ``kernel=0``
 predicts log(1 + radiance) directly, as a residual over the input. Non-finite inputs
 are zeroed and radiance is clamped to [0, MAX_RADIANCE] first, so fireflies cannot
 produce NaN/Inf. What each choice measured is on the results page (benchmarks/README.md).
@@ -57,6 +61,9 @@ VARIANCE_FLOOR = 1e-4  # r = var / (m^2 + floor): a pixel darker than 0.01 count
 MAX_VARIANCE = 1e12
 GUIDES = ("log radiance", "albedo", "normal")  # the feature groups, in feature order
 GUIDE_WEIGHTS = (1.0, 10.0, 4.0)  # their initial cross-bilateral weights (learned)
+NOISE_GUIDE_WEIGHT = 0.25  # initial weight of the noise-normalised radiance distance (learned)
+NOISE_DISTANCE_MAX = 1e4  # the noise-normalised distance is clamped here (exp(-w d) is 0 beyond)
+NOISE_FLOOR = 1e-10  # added to v_p + v_q: noise-free pixels (black, or seen lights) stay finite
 INPUT_RANGES = {
     "color": (0.0, MAX_RADIANCE),
     "albedo": (0.0, 1.0),
@@ -151,9 +158,16 @@ class Denoiser(nn.Module):
         scales: int = 0,
         guided: bool = True,
         variance: bool = False,
+        noise_guide: bool = False,
     ):
         super().__init__()
         self.variance = bool(variance)
+        if noise_guide and not (variance and guided and kernel):
+            raise ValueError(
+                "noise_guide=True needs variance=True, guided=True and a kernel > 0: the "
+                "noise-normalised distance is a cross-bilateral term over the variance AOV"
+            )
+        self.noise_guide = bool(noise_guide)
         if kernel < 0 or kernel % 2 == 0 and kernel != 0:
             raise ValueError(f"kernel={kernel}: expected 0 (direct prediction) or an odd size >= 1")
         self.kernel = int(kernel)
@@ -204,7 +218,9 @@ class Denoiser(nn.Module):
                 head.layer.bias.zero_()
         # log-weights of the cross-bilateral terms per scale, starting at w = 1, 10, 4 for
         # log radiance, albedo, normal (an albedo step of 0.3 or a 60-degree crease: e^-2.7, e^-4)
-        initial = torch.log(torch.tensor(GUIDE_WEIGHTS)).repeat(self.scales, 1)
+        # (with ``noise_guide`` a fourth weight, of the noise-normalised radiance distance)
+        initial = GUIDE_WEIGHTS + ((NOISE_GUIDE_WEIGHT,) if self.noise_guide else ())
+        initial = torch.log(torch.tensor(initial)).repeat(self.scales, 1)
         self.guide_log_weights = nn.Parameter(initial) if self.guided else None
 
     @property
@@ -288,15 +304,26 @@ class Denoiser(nn.Module):
             return torch.expm1(outs[0].clamp(max=LOG_MAX)).clamp(min=0)
         albedo = feat[:, 3:6] + DEMODULATE_EPS if self.demodulate else 1.0
         # the clamped, finite input; the cross-bilateral guides are radiance, albedo and normal
-        colors, guides = [torch.expm1(feat[:, :3]) / albedo], [feat[:, :9]]
+        color = torch.expm1(feat[:, :3])
+        colors, guides = [color / albedo], [feat[:, :9]]
+        if self.noise_guide:  # the mean-of-RGB radiance and its estimate's variance, per scale
+            means, noises = [color.mean(1, keepdim=True)], [variance_of_feature(color, feat[:, 9:10])]
         for _ in range(1, self.scales):
             colors.append(F.avg_pool2d(colors[-1], 2))
             guides.append(F.avg_pool2d(guides[-1], 2))
+            if self.noise_guide:  # the mean of 4 independent pixels: a quarter of their mean variance
+                means.append(F.avg_pool2d(means[-1], 2))
+                noises.append(F.avg_pool2d(noises[-1], 2) / 4)
         k2, result = self.kernel**2, None
         for lvl in reversed(range(self.scales)):
             logits = outs[lvl][:, :k2]
             if self.guided:
-                logits = logits - guide_distances(guides[lvl], self.guide_weights(lvl), self.kernel)
+                weights = self.guide_weights(lvl)
+                logits = logits - guide_distances(guides[lvl], weights[: len(GUIDES)], self.kernel)
+                if self.noise_guide:
+                    logits = logits - weights[len(GUIDES)] * noise_distances(
+                        means[lvl], noises[lvl], self.kernel
+                    )
             filtered = apply_kernel(colors[lvl], logits, self.kernel)
             if result is not None:
                 alpha, beta = torch.sigmoid(outs[lvl][:, k2 : k2 + 1]), torch.sigmoid(outs[lvl][:, k2 + 1 :])
@@ -307,7 +334,8 @@ class Denoiser(nn.Module):
         return out.clamp(min=0) if self.scales > 1 else out
 
     def guide_weights(self, lvl: int) -> torch.Tensor:
-        """(3,) weights of scale ``lvl``'s cross-bilateral term, one per guide group."""
+        """(3,) weights of scale ``lvl``'s cross-bilateral term, one per guide group (``GUIDES``),
+        and with ``noise_guide`` a fourth, of the noise-normalised distance (``noise_distances``)."""
         return torch.exp(self.guide_log_weights[lvl])
 
     def pointwise_layers(self) -> list[nn.Module]:
@@ -336,6 +364,7 @@ class Denoiser(nn.Module):
             "scales": self.scales,
             "guided": self.guided,
             "variance": self.variance,
+            "noise_guide": self.noise_guide,
         }
 
 
@@ -361,6 +390,30 @@ def guide_distances(guides: torch.Tensor, weights: torch.Tensor, k: int) -> torc
         squared = ((shifted - guides[:, :, None]) ** 2).view(n, len(GUIDES), c // len(GUIDES), k * k, h, w)
         per_group = squared.sum(2)  # (N, groups, k^2, H, W)
     return torch.einsum("ngkhw,g->nkhw", per_group, weights)
+
+
+def variance_of_feature(color: torch.Tensor, feature: torch.Tensor) -> torch.Tensor:
+    """(N, 1, H, W) the variance AOV back from its feature (``variance_feature`` inverted):
+    var = (10^(4 phi) - 1) 1e-4 (m^2 + floor), m the mean of ``color``'s channels."""
+    m = color.mean(1, keepdim=True)
+    return torch.expm1(feature * (4 * math.log(10.0))) * 1e-4 * (m * m + VARIANCE_FLOOR)
+
+
+def noise_distances(mean: torch.Tensor, variance: torch.Tensor, k: int) -> torch.Tensor:
+    """(N, k^2, H, W) d_i(p) = min((m_p - m_q)^2 / (v_p + v_q + floor), 1e4), q = p + o_i over the
+    k x k offsets (edges replicated): the squared difference of two pixels' mean-of-RGB
+    radiance in units of its standard deviation (m the pixel's estimate, v its variance,
+    the variance AOV), the colour distance of Rousselle, Manzi and Zwicker, "Robust
+    denoising using feature and color information" (Pacific Graphics 2013). About 1 where
+    two pixels differ by their noise only, so a kernel stops at any step the render
+    resolves, the sooner the more samples it has: what lets the filter narrow with spp."""
+    (n, _, h, w), r = mean.shape, k // 2
+    with torch.no_grad():
+        pad = (r,) * 4
+        m = F.unfold(F.pad(mean, pad, mode="replicate"), k).view(n, k * k, h, w)
+        v = F.unfold(F.pad(variance, pad, mode="replicate"), k).view(n, k * k, h, w)
+        d = (m - mean) ** 2 / (v + variance + NOISE_FLOOR)
+        return d.clamp(max=NOISE_DISTANCE_MAX)
 
 
 def upsample(x: torch.Tensor) -> torch.Tensor:

@@ -21,6 +21,10 @@ high-spp crops (each weight is fixed per level, independent of the crop's own ta
 so the Noise2Noise minimiser is unchanged). ``emission``: inputs and targets with the
 view's emission AOV subtracted, what the model sees at inference when it is given the
 AOV (``split_emission``), so lights seen directly are neither filtered nor learned.
+``pooled_inputs`` p: a share p of the crops takes as its input one half's renders pooled
+(85 spp for 1, 4, 16 and 64; its variance sum_s (s / S)^2 var_s) and as its target the
+other half pooled: a Noise2Noise pair above the highest rendered spp at no rendering
+cost, so the model sees inputs nearer the 256 spp it is scored at.
 
 Checkpoints (model config, state, training config, step, losses, seconds, and the
 optimizer's, schedule's and batch generator's states) are written atomically every
@@ -60,8 +64,10 @@ class DenoiserConfig:
     demodulate: bool = True
     augment: bool = True  # random flips / transposes and colour-channel permutations
     variance: bool = False  # the variance AOV as a fourth input
+    noise_guide: bool = False  # with variance: a noise-normalised radiance distance in the kernels
     spp_weighting: str = "uniform"  # "uniform" or "sqrt": a crop's loss weight by its input spp
     emission: bool = False  # train on color - emission (the emission AOV kept out, as at inference)
+    pooled_inputs: float = 0.0  # share of crops whose input is one half pooled (sum of the spp levels)
     seed: int = 0
     checkpoint_every: int = 250
 
@@ -77,6 +83,13 @@ class DenoiserConfig:
                 raise ValueError(f"{name}={getattr(self, name)}: must be >= 1")
         if not self.lr > 0:
             raise ValueError(f"lr={self.lr}: must be > 0")
+        if self.noise_guide and not (self.variance and self.guided and self.kernel):
+            raise ValueError(
+                "noise_guide=True (--noise-guide) needs variance=True (--variance), guided kernels and "
+                f"kernel > 0 (kernel={self.kernel}, guided={self.guided})"
+            )
+        if not 0.0 <= self.pooled_inputs <= 1.0:
+            raise ValueError(f"pooled_inputs={self.pooled_inputs}: expected a share of crops in [0, 1]")
 
 
 def relative_l2(
@@ -98,6 +111,14 @@ def pooled_render(view: dict, half: str) -> np.ndarray:
     unbiased render of sum_s s samples per pixel, independent of the other half."""
     spps = spp_levels(view)
     return sum(s * view[f"noisy_{half}_{s}"] for s in spps) / sum(spps)
+
+
+def pooled_variance(view: dict, half: str) -> np.ndarray:
+    """The variance of ``pooled_render``'s estimate: sum_s (s / S)^2 var_s, S = sum_s s
+    (the renders are independent, each var_s the variance AOV of its own estimate)."""
+    spps = spp_levels(view)
+    total = sum(spps)
+    return sum((s / total) ** 2 * view[f"variance_{half}_{s}"] for s in spps)
 
 
 def spp_levels(view: dict) -> list[int]:
@@ -140,6 +161,9 @@ def training_batch(views, config: DenoiserConfig, rng: np.random.Generator):
     for _ in range(config.batch):
         view = views[int(rng.integers(len(views)))]
         spp = int(rng.choice(levels))
+        # drawn only when asked, so runs without pooled inputs keep their random stream
+        pooled = bool(config.pooled_inputs) and rng.random() < config.pooled_inputs
+        spp = sum(levels) if pooled else spp
         weights.append(np.sqrt(spp) / norm if config.spp_weighting == "sqrt" else 1.0)
         mine, other = ("b", "a") if rng.random() < 0.5 else ("a", "b")
         h, w = view["albedo"].shape[:2]
@@ -150,18 +174,18 @@ def training_batch(views, config: DenoiserConfig, rng: np.random.Generator):
         }
         if config.target == "clean":
             target = window["clean"]
-        elif config.noisy_target == "pooled":
+        elif config.noisy_target == "pooled" or pooled:
             target = pooled_render(window, other)  # pooled on the crop only
         else:
             target = window[f"noisy_{other}_{spp}"]
         arrays = {
-            "input": window[f"noisy_{mine}_{spp}"],
+            "input": pooled_render(window, mine) if pooled else window[f"noisy_{mine}_{spp}"],
             "target": target,
             "albedo": window["albedo"],
             "normal": window["normal"],
         }
         if config.variance:
-            arrays["variance"] = window[f"variance_{mine}_{spp}"]
+            arrays["variance"] = pooled_variance(window, mine) if pooled else window[f"variance_{mine}_{spp}"]
         if config.emission:  # both with the light seen directly kept out, as split_emission does
             arrays["input"] = np.maximum(arrays["input"] - window["emission"], 0.0)
             arrays["target"] = np.maximum(arrays["target"] - window["emission"], 0.0)
@@ -208,6 +232,7 @@ def train_denoiser(
         config.scales,
         config.guided,
         config.variance,
+        config.noise_guide,
     )
     if config.crop % model.stride:
         raise ValueError(f"crop={config.crop}: must be a multiple of the model's stride {model.stride}")
