@@ -314,6 +314,30 @@ def build_parser() -> argparse.ArgumentParser:
         help="arguments of mcnn-render render (default: Cornell box 128x128, 32 spp)",
     )
     pr.add_argument("--out", default="benchmarks")
+    ds = b.add_parser(
+        "denoise-scenes",
+        help="trained denoisers on the built-in scenes' own cameras (minutes; references cached)",
+    )
+    ds.set_defaults(func=cmd_bench_denoise_scenes)
+    ds.add_argument(
+        "--models",
+        required=True,
+        help="name=model.onnx pairs, comma-separated (e.g. shipped=rendering/models/denoiser.onnx,"
+        "new=runs/n2n/model.onnx)",
+    )
+    ds.add_argument(
+        "--scenes",
+        default=None,
+        help="built-in scenes, comma-separated (default: bench guiding's six, whose references it reuses)",
+    )
+    ds.add_argument("--size", type=int, default=256)
+    ds.add_argument("--spp", type=int_tuple, default=(4, 16, 64, 256), help="input spp scored")
+    ds.add_argument(
+        "--reference-spp", type=int, default=4096, help="spp of each reference half (bench guiding's)"
+    )
+    ds.add_argument("--no-peers", action="store_true", help="models only: no OIDN, no NL-means")
+    ds.add_argument("--out", default="benchmarks/denoise-scenes")
+    ds.add_argument("--no-progress", action="store_true")
     n = b.add_parser("denoise", help="denoisers on held-out views: PSNR/SSIM/relMSE and time")
     n.set_defaults(func=cmd_bench_denoise)
     _data_arguments(n)
@@ -789,6 +813,33 @@ def cmd_train_denoiser(args) -> int:
         f"trained in {history['seconds']:.0f} s, final loss {report['final_loss']:.4f} -> "
         f"{out}/checkpoint.pt, {out}/model.onnx"
     )
+    return 0
+
+
+def cmd_bench_denoise_scenes(args) -> int:
+    from .bench.denoise_scenes import SCENES, denoise_scenes_benchmark
+
+    models = {}
+    for pair in (p for p in args.models.split(",") if p):
+        name, sep, path = pair.partition("=")
+        if not sep or not name or not path:
+            raise ValueError(f"--models {args.models!r}: {pair!r} is not name=model.onnx")
+        if not Path(path).is_file():
+            raise FileNotFoundError(f"--models: {path} (model {name!r}) does not exist")
+        models[name] = path
+    result = denoise_scenes_benchmark(
+        models,
+        scenes=[s for s in args.scenes.split(",") if s] if args.scenes else SCENES,
+        size=args.size,
+        spps=tuple(args.spp),
+        reference_spp=args.reference_spp,
+        peers=not args.no_peers,
+        out_dir=args.out,
+        progress=not args.no_progress,
+        command=args.command_line,
+    )
+    print(json.dumps(result["summary"], indent=1))
+    print(f"wrote {args.out}/denoise_scenes.{{json,csv,png}}")
     return 0
 
 
