@@ -1,4 +1,5 @@
 import json
+import sys
 
 import numpy as np
 import pytest
@@ -531,3 +532,17 @@ def test_a_crop_larger_than_the_training_views_is_refused(tmp_path, capsys):
     assert main([*argv, "--no-progress"]) == 2
     assert "--crop 32: larger than the training views (--size 16)" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()
+
+
+def test_tiled_memory_is_the_childs_own_peak_not_its_parents(tmp_path):
+    """ru_maxrss survives fork and exec on Linux: the child of a process holding 1.5 GB would
+    report 1.5 GB. The address space's high-water mark (VmHWM) is the run's own."""
+    from rendering.bench.denoise import tiled_run_memory
+
+    model = export_denoiser(Denoiser(widths=(8, 16), seed=0, variance=True), tmp_path / "m.onnx")
+    ballast = np.ones(3 * 2**30 // 16)  # 1.5 GB resident here
+    result = tiled_run_memory(model, 64, tile=32)
+    assert ballast[-1] == 1.0
+    if sys.platform == "linux":
+        assert result["peak_from"] == "VmHWM"
+        assert 10 < result["peak_rss_mb"] < 1000  # python, torch and ORT: a few hundred MB

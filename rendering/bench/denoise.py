@@ -432,8 +432,12 @@ def _ort_time(session, size: int, repeats: int = 7) -> float:
 
 
 def tiled_run_memory(model_path, size: int, tile: int = DEFAULT_TILE) -> dict:
-    """Seconds and peak resident memory (its own ru_maxrss) of one size x size denoise in
-    ``tile`` tiles, run in a fresh process, so the peak is that run's alone."""
+    """Seconds and peak resident memory of one size x size denoise in ``tile`` tiles, run in a
+    fresh process, so the peak is that run's alone: its address space's high-water mark
+    (VmHWM of /proc/self/status, ``peak_from`` "VmHWM"). Not ru_maxrss, which Linux carries
+    over from the parent through fork and exec: spawned from a benchmark holding 2.4 GB it
+    read 2398 MB for a run whose own peak was 1437 MB (the figures of 2026-12-20 and
+    earlier were read so). Where /proc is missing, ru_maxrss (``peak_from`` "ru_maxrss")."""
     import subprocess
     import sys
 
@@ -443,11 +447,22 @@ def tiled_run_memory(model_path, size: int, tile: int = DEFAULT_TILE) -> dict:
         "from rendering.denoise.export import OnnxDenoiser\n"
         f"d = OnnxDenoiser({str(model_path)!r}); c, a, n, v = _test_images({size})\n"
         f"t = time.perf_counter(); d(c, a, n, tile={tile}, variance=v); t = time.perf_counter() - t\n"
-        "print(t, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)\n"
+        "try:\n"
+        "    status = open('/proc/self/status').read().split('\\n')\n"
+        "    peak, source = [l.split()[1] for l in status if l.startswith('VmHWM:')][0], 'VmHWM'\n"
+        "except (OSError, IndexError):\n"
+        "    peak, source = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, 'ru_maxrss'\n"
+        "print(t, peak, source)\n"
     )
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    seconds, peak_kb = run.stdout.split()[-2:]
-    return {"size": size, "tile": tile, "seconds": float(seconds), "peak_rss_mb": int(peak_kb) / 1024}
+    seconds, peak_kb, source = run.stdout.split()[-3:]
+    return {
+        "size": size,
+        "tile": tile,
+        "seconds": float(seconds),
+        "peak_rss_mb": int(peak_kb) / 1024,
+        "peak_from": source,
+    }
 
 
 def _oidn_time(size: int, repeats: int = 7) -> float | None:

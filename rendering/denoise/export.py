@@ -205,8 +205,8 @@ def build_denoiser_onnx(model: Denoiser, metadata: dict | None = None) -> onnx.M
     albedo = g.op("Min", [g.op("Max", [INPUTS[1], zero]), one])
     normal = g.op("Min", [g.op("Max", [INPUTS[2], g.const("m1", np.array(-1, np.float32))]), one])
     guides = g.op("Concat", [log_color, albedo, normal], axis=1)
-    noise = _variance_feature_onnx(g, color) if model.variance else None
-    feat = g.op("Concat", [guides, noise], axis=1) if model.variance else guides
+    noise_feature = _variance_feature_onnx(g, color) if model.variance else None
+    feat = g.op("Concat", [guides, noise_feature], axis=1) if model.variance else guides
     skips, x = [], feat
     for lvl, seq in enumerate(model.encoder):
         if lvl:
@@ -231,7 +231,7 @@ def build_denoiser_onnx(model: Denoiser, metadata: dict | None = None) -> onnx.M
         by_level[lvl] = x
     heads = [_pointwise_onnx(g, by_level[lvl], head.layer) for lvl, head in enumerate(model.heads)]
     if model.kernel:
-        x = _reconstruct_onnx(g, model, heads, color, albedo, guides, noise)
+        x = _reconstruct_onnx(g, model, heads, color, albedo, guides, noise_feature)
     else:
         x = g.op("Add", [heads[0], log_color])
         x = g.op("Min", [x, g.const("logmax", np.array(LOG_MAX, np.float32))])
