@@ -113,6 +113,7 @@ LABELS = {
     "noisy-dense": "Noise2Noise, dense twin (ORT)",
     "noisy-sampled": "Noise2Noise, integer-sampled 1x1 (ORT)",
     "clean": "clean-target model (ORT)",
+    "clean-emission": "clean-target model, emission AOV kept out (ORT)",
 }
 OIDN_LABEL = "OIDN (pyoidn, albedo+normal)"
 
@@ -278,13 +279,16 @@ def denoise_benchmark(
 def _methods(sessions: dict, strengths: dict) -> dict:
     """name -> f(color, albedo, normal, variance, emission): every denoiser of the benchmark,
     on equal inputs (the variance AOV is read by the models trained with it, by no other;
-    the emission AOV by the "emission AOV kept out" rows of the new and the shipped model,
+    the emission AOV by the "emission AOV kept out" rows of the new, the shipped and the
+    clean-target model,
     as ``mcnn-render denoise --emission`` uses it: lights seen directly kept out of the
     filter)."""
     methods = {
         LABELS[name]: lambda c, a, n, v, e, s=s: s(c, a, n, variance=v) for name, s in sessions.items()
     }
-    for name in ("noisy", "shipped"):
+    for name in ("noisy", "shipped", "clean"):
+        if name not in sessions:
+            continue
         methods[LABELS[f"{name}-emission"]] = lambda c, a, n, v, e, s=sessions[name]: s(
             c, a, n, variance=v, emission=e
         )
@@ -364,8 +368,9 @@ def _summary(table: dict, names, spps, strengths, n2n: str) -> dict:
         },
         "skimage_strengths": strengths,
     }
-    if LABELS["clean"] in names:
-        summary["n2n_minus_clean_target_db"] = margin(n2n, LABELS["clean"])
+    if LABELS["clean"] in names:  # like with like: both with the emission AOV, or both without
+        clean = LABELS["clean-emission"] if n2n == LABELS["noisy-emission"] else LABELS["clean"]
+        summary["n2n_minus_clean_target_db"] = margin(n2n, clean)
     # against the shipped model run the same way (with or without the emission AOV)
     summary["n2n_minus_shipped_db"] = margin(
         n2n, LABELS["shipped-emission"] if n2n == LABELS["noisy-emission"] else LABELS["shipped"]
