@@ -115,9 +115,9 @@ def _noise_distances_onnx(g: GraphBuilder, k: int, mean: str, variance: str) -> 
     return g.op("Concat", terms, axis=1)
 
 
-def _variance_of_feature_onnx(g: GraphBuilder, color: str, feature: str) -> str:
-    """(10^(4 phi) - 1) 1e-4 (m^2 + floor) (model.variance_of_feature)."""
-    m = g.op("ReduceMean", [color], axes=[1], keepdims=1)
+def _variance_of_feature_onnx(g: GraphBuilder, m: str, feature: str) -> str:
+    """(10^(4 phi) - 1) 1e-4 (m^2 + floor) (model.variance_of_feature), m the mean of the
+    color's channels."""
     scale = g.op("Add", [g.op("Mul", [m, m]), g.const("floor", np.array(VARIANCE_FLOOR, np.float32))])
     grown = g.op("Exp", [g.op("Mul", [feature, g.const("l4", np.array(4 * np.log(10.0), np.float32))])])
     r = g.op("Sub", [grown, g.const("one", np.array(1, np.float32))])
@@ -156,7 +156,7 @@ def _reconstruct_onnx(
     colors, guides = [g.op("Div", [color, scale]) if scale else color], [feat]
     if model.noise_guide:
         means = [g.op("ReduceMean", [color], axes=[1], keepdims=1)]
-        noises = [_variance_of_feature_onnx(g, color, variance_feature)]
+        noises = [_variance_of_feature_onnx(g, means[0], variance_feature)]
     for _ in range(1, model.scales):
         colors.append(g.op("AveragePool", [colors[-1]], kernel_shape=[2, 2], strides=[2, 2]))
         guides.append(g.op("AveragePool", [guides[-1]], kernel_shape=[2, 2], strides=[2, 2]))
