@@ -15,6 +15,7 @@ from .cli_args import (
     add_distributed_arguments,
     int_tuple,
     nonnegative_int,
+    positive_int,
     run_main,
     seed_arg,
 )
@@ -177,7 +178,23 @@ def build_parser() -> argparse.ArgumentParser:
         default="auto",
         choices=("auto", "7", "8"),
         help="int8: weight levels of 8 bits, or 7 for x86 CPUs without VNNI, whose ONNX Runtime "
-        "kernels saturate 8-bit weights (auto: 7 exactly when this CPU is one) (default auto)",
+        "kernels saturate 8-bit weights (auto: 7 exactly when this CPU is one; 8 for block-int8) "
+        "(default auto)",
+    )
+    ex.add_argument(
+        "--expected-batch",
+        type=positive_int,
+        default=1,
+        metavar="N",
+        help="auto: the batch size the model will mostly run at; block nets take block-int8 from "
+        "batch 32 on, block below (default 1)",
+    )
+    ex.add_argument(
+        "--int8-block-activations",
+        default="auto",
+        choices=("auto", "s8", "u8"),
+        help="block-int8: s8 activations (ORT's VNNI kernel) or u8 (no kernel saturates on CPUs "
+        "without VNNI) (auto: s8 exactly when this CPU has VNNI) (default auto)",
     )
     ex.add_argument("--data-dir", default=None, help="directory searched first for the dataset files")
     ex.add_argument("--no-download", action="store_true", help="fail instead of downloading missing files")
@@ -585,7 +602,10 @@ def cmd_export(args) -> int:
         if v is not None
     }
     calibration = None
-    if args.calibration_images and resolve_format(model, args.format) == "int8":
+    if args.calibration_images and resolve_format(model, args.format, args.expected_batch) in (
+        "int8",
+        "block-int8",
+    ):
         from .data import load_dataset
 
         dataset = checkpoint.get("dataset") or "fashion-mnist"
@@ -598,10 +618,11 @@ def cmd_export(args) -> int:
         calibration = train_set.images[: args.calibration_images]
     path = export_onnx(
         model, args.out, args.format, args.sparse_compute, metadata, calibration=calibration,
-        int8_weight_bits=args.int8_weight_bits,
+        int8_weight_bits=args.int8_weight_bits, block_int8_activations=args.int8_block_activations,
+        batch=args.expected_batch,
     )  # fmt: skip
     line = f"wrote {path} ({path.stat().st_size} bytes, format {args.format})"
-    if args.format == "int8":
+    if args.format in ("int8", "block-int8"):
         line += f"; ORT integer kernels: {', '.join(integer_kernels(path))}"
     print(line)
     return 0

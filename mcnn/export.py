@@ -38,6 +38,14 @@ layer, so each format says exactly which kernels ONNX Runtime runs:
   The logits layer (about 1 % of the weights) stays fp32: quantizing it flipped
   0.1 % of the test set's argmaxes. ``integer_kernels`` lists the integer ops that
   ORT's optimised graph runs.
+* ``block-int8``: a block net (every FC layer a ``BlockPathLinear``) on 8-bit
+  activations with calibrated constant scales, the logits layer included: the
+  ``block`` form's Gather of input blocks, then one batched ``MatMulIntegerToFloat``
+  per layer with u8 weight levels (per-neuron scales) on the left
+  (``mcnn.onnx_feature_major.block_int8_mlp``). Activations are s8 (zero point -128)
+  where this CPU has VNNI, else u8 (``block_int8_activations``; metadata
+  ``int8_block_activations``; a session on a CPU without VNNI warns about an s8 file).
+  Needs calibration images; batch-independent like ``int8``.
 * ``sparse``: the weights as nnz float values and int32 flat indices (8 bytes per
   nonzero, so the file grows with nnz), computed either
   - ``densify``: ScatterElements into a zero tensor; ORT constant-folds this at
@@ -69,13 +77,14 @@ from .cpu import int8_saturates
 from .layers import dense_weight_of
 from .mlp import MLP
 from .models import LeNet5
-from .onnx_feature_major import feature_major_mlp
+from .onnx_feature_major import block_int8_mlp, feature_major_mlp
 from .onnx_graph import ORT_DOMAIN, GraphBuilder, finish_model, open_session, run_session, save_model
 from .quantize import QuantizedLinear, fc_layers
 
 INPUT_NAME = "images"
 OUTPUT_NAME = "logits"
-FORMATS = ("fp32", "int8", "sparse", "block", "auto")
+FORMATS = ("fp32", "int8", "sparse", "block", "block-int8", "auto")
+BLOCK_INT8_ACTIVATIONS = ("auto", "s8", "u8")
 SPARSE_COMPUTE = ("densify", "gather")
 INT8_ACTIVATIONS = ("auto", "static", "calibrated", "per-sample", "per-tensor")
 # ``auto`` takes the block form when it saves this many dense multiply-adds per sample
@@ -85,10 +94,16 @@ BLOCK_MIN_WEIGHTS = 1 << 20
 # ``auto`` keeps int8 only where it agrees with torch's argmax on at least this share of
 # the calibration images (measured at export time in ONNX Runtime); else it exports fp32
 AUTO_INT8_MIN_AGREEMENT = 0.999
+# ``auto`` takes block-int8 over block from this expected batch on: block-int8 ran 1.0-1.4x
+# block's speed at batch 16-32 and 0.5-0.9x below 16, 1.1-1.9x at 64 (w = 1024-8192, B = 16,
+# Xeon with AVX-512 VNNI, 2 cores); ORT's integer kernel pays per block product, and at small
+# batches there are too few columns to pay for it
+BLOCK_INT8_MIN_BATCH = 32
 AUTO_RULE = (
     "int8 for sampled or dense-compute models; block when the block form saves >= "
-    f"{BLOCK_MIN_SPEEDUP:g}x the dense multiply-adds over >= {BLOCK_MIN_WEIGHTS} weights; "
-    f"block (block nets) or fp32 where int8 agrees with torch's argmax on < "
+    f"{BLOCK_MIN_SPEEDUP:g}x the dense multiply-adds over >= {BLOCK_MIN_WEIGHTS} weights, "
+    f"block-int8 instead for an expected batch >= {BLOCK_INT8_MIN_BATCH} (block layers only); "
+    f"block (block nets) or fp32 where an integer form agrees with torch's argmax on < "
     f"{100 * AUTO_INT8_MIN_AGREEMENT:g} % of the calibration images"
 )
 
@@ -342,8 +357,9 @@ def block_speedup(layers: list[nn.Module]) -> float:
     return dense / block
 
 
-def resolve_format(model: nn.Module, fmt: str) -> str:
-    """``auto``: the format measured fastest in ONNX Runtime for this model (``AUTO_RULE``).
+def resolve_format(model: nn.Module, fmt: str, batch: int = 1) -> str:
+    """``auto``: the format measured fastest in ONNX Runtime for this model at the expected
+    ``batch`` (``AUTO_RULE``).
 
     Sampled integer models take ``int8`` (exact levels on integer kernels). Models with
     block path layers take ``block`` when it saves at least ``BLOCK_MIN_SPEEDUP`` times
@@ -351,13 +367,25 @@ def resolve_format(model: nn.Module, fmt: str) -> str:
     batched MatMul over B x B blocks costs about that many times more per multiply-add
     than its dense int8 kernel (``mcnn bench inference``/``scaling``, 2 cores). Every
     other model takes ``int8``, the fastest dense form at every width measured (neuron
-    path nets included: no sparse form of theirs beats ORT's dense integer kernels).
+    path nets included: no sparse form of theirs beats ORT's dense integer kernels). A
+    net of block layers only takes ``block-int8`` instead of ``block`` when it will run at
+    batches of at least ``BLOCK_INT8_MIN_BATCH``.
     """
     if fmt not in FORMATS:
         raise ExportError(f"format={fmt!r}: expected one of {', '.join(FORMATS)}")
+    if isinstance(batch, bool) or not isinstance(batch, (int, np.integer)) or batch < 1:
+        raise ExportError(f"batch={batch!r}: expected the batch size the model will run at, an int >= 1")
     layers = _fc_layers(model)
     if fmt == "block" and not any(isinstance(l, BlockPathLinear) for l in layers):
         raise ExportError("format='block' needs block path layers: train with --block B (PathMLP(block=B))")
+    if fmt == "block-int8" and (
+        isinstance(model, LeNet5) or not all(isinstance(l, BlockPathLinear) for l in layers)
+    ):
+        kinds = ", ".join(sorted({type(l).__name__ for l in layers}))
+        raise ExportError(
+            f"format='block-int8' needs an MLP of block path layers only (this model has {kinds}): "
+            "train with --block B (PathMLP(block=B)), or export it as int8"
+        )
     if fmt != "auto":
         return fmt
     if all(isinstance(l, QuantizedLinear) for l in layers):
@@ -369,7 +397,8 @@ def resolve_format(model: nn.Module, fmt: str) -> str:
         and dense_weights >= BLOCK_MIN_WEIGHTS
         and block_speedup(layers) >= BLOCK_MIN_SPEEDUP
     ):
-        return "block"
+        only_blocks = all(isinstance(l, BlockPathLinear) for l in layers)
+        return "block-int8" if only_blocks and batch >= BLOCK_INT8_MIN_BATCH else "block"
     return "int8"
 
 
@@ -381,21 +410,32 @@ def build_onnx(
     int8_activations: str = "auto",
     calibration=None,
     int8_weight_bits="auto",
+    *,
+    block_int8_activations: str = "auto",
+    batch: int = 1,
 ) -> onnx.ModelProto:
     """The checked ONNX model of an mcnn classifier. ``calibration``: (N, in_features)
     images in [0, 1] that fix the int8 hidden layers' activation ranges
     (``activation_ranges``; needed by ``int8_activations="calibrated"``, used by ``auto``).
     ``int8_weight_bits``: 8, or 7 for CPUs whose integer kernels saturate 8-bit weights
-    (``"auto"``: 7 when this CPU is one of them, ``resolve_weight_bits``).
+    (``"auto"``: 7 when this CPU is one of them, ``resolve_weight_bits``; 8 for
+    ``block-int8``, whose kernels never saturate). ``block_int8_activations``: ``s8``,
+    ``u8`` or ``auto`` (s8 where this CPU has VNNI, else u8). ``batch``: the batch size
+    the model is expected to run at, for ``fmt="auto"`` (``resolve_format``).
 
-    ``fmt="auto"`` with calibration images: when the rule picks int8, the int8 model is
-    run in ONNX Runtime on the calibration images and kept only if its argmax agrees with
-    torch's on at least ``AUTO_INT8_MIN_AGREEMENT`` of them; else the export takes an exact
-    form, ``block`` for a block net and ``fp32`` otherwise (a block net's int8 agreed on
-    99.81 % of the Fashion-MNIST test set). The metadata records the measured
-    ``auto_int8_agreement``."""
-    proto = _build_onnx(model, fmt, sparse_compute, metadata, int8_activations, calibration, int8_weight_bits)
-    if fmt != "auto" or calibration is None or _meta(proto)["format"] != "int8":
+    ``fmt="auto"`` with calibration images: when the rule picks int8 or block-int8, the
+    integer model is run in ONNX Runtime on the calibration images and kept only if its
+    argmax agrees with torch's on at least ``AUTO_INT8_MIN_AGREEMENT`` of them; else the
+    export takes an exact form, ``block`` for a block net and ``fp32`` otherwise (a block
+    net's int8 agreed on 99.81 % of the Fashion-MNIST test set). The metadata records the
+    measured ``auto_int8_agreement``. Without calibration images block-int8 becomes block."""
+    if fmt == "auto" and calibration is None and resolve_format(model, fmt, batch) == "block-int8":
+        fmt = "block"  # its activation ranges need calibration images
+    proto = _build_onnx(
+        model, fmt, sparse_compute, metadata, int8_activations, calibration, int8_weight_bits,
+        block_int8_activations, batch,
+    )  # fmt: skip
+    if fmt != "auto" or calibration is None or _meta(proto)["format"] not in ("int8", "block-int8"):
         return proto
     agreement = f"{int8_agreement(model, proto, calibration):.6f}"
     if float(agreement) >= AUTO_INT8_MIN_AGREEMENT:
@@ -406,7 +446,7 @@ def build_onnx(
     # batch 64, examples/export_onnx.py --small on the AVX2 machine), else fp32
     exact = "block" if any(isinstance(l, BlockPathLinear) for l in _fc_layers(model)) else "fp32"
     fallback = {"auto_int8_agreement": agreement, "requested_format": "auto", **(metadata or {})}
-    return _build_onnx(model, exact, sparse_compute, fallback, "auto", None, "auto")
+    return _build_onnx(model, exact, sparse_compute, fallback, "auto", None, "auto", "auto", batch)
 
 
 def _meta(proto: onnx.ModelProto) -> dict:
@@ -442,9 +482,24 @@ def _build_onnx(
     int8_activations: str,
     calibration,
     int8_weight_bits,
+    block_int8_activations: str = "auto",
+    batch: int = 1,
 ) -> onnx.ModelProto:
-    requested, fmt = fmt, resolve_format(model, fmt)
+    requested, fmt = fmt, resolve_format(model, fmt, batch)
+    if fmt == "block-int8" and int8_weight_bits == "auto":
+        int8_weight_bits = 8  # u8 weights against s8 (VNNI) or u8 activations: no saturating kernel
     weight_bits = resolve_weight_bits(int8_weight_bits)
+    if block_int8_activations not in BLOCK_INT8_ACTIVATIONS:
+        raise ExportError(
+            f"block_int8_activations={block_int8_activations!r}: expected one of "
+            f"{', '.join(BLOCK_INT8_ACTIVATIONS)}"
+        )
+    if fmt == "block-int8" and calibration is None:
+        raise ExportError(
+            "format='block-int8' needs calibration images for its activation ranges (calibration=, "
+            "or `mcnn export --calibration-images N`, N >= 1); or export the exact 'block' form"
+        )
+    signed = block_int8_activations == "s8" or (block_int8_activations == "auto" and not int8_saturates())
     _check_finite(model)
     if int8_activations not in INT8_ACTIVATIONS:
         raise ExportError(
@@ -461,7 +516,8 @@ def _build_onnx(
     in_features = 784 if isinstance(model, LeNet5) else layers[0].in_features
     g = GraphBuilder()
     mean, std = float(model.normalize.mean), float(model.normalize.std)
-    fold = fmt == "int8" and not isinstance(model, LeNet5)  # int8 MLPs take raw pixels
+    # int8 MLPs take raw pixels (the normalisation folded into the first layer)
+    fold = fmt in ("int8", "block-int8") and not isinstance(model, LeNet5)
     h = INPUT_NAME
     if not fold:
         h = g.op("Sub", [INPUT_NAME, g.const("mean", np.array(mean, np.float32))])
@@ -472,12 +528,14 @@ def _build_onnx(
     if int8_activations == "auto":
         hidden_activations = "per-sample" if calibration is None else "calibrated"
     ranges = [1.0] * len(layers)
-    if fmt == "int8" and hidden_activations == "calibrated":
+    if (fmt == "int8" and hidden_activations == "calibrated") or fmt == "block-int8":
         ranges = activation_ranges(model, calibration)
     feature_major = fmt == "block" or (fmt == "sparse" and sparse_compute == "gather")
     if feature_major:
         h = feature_major_mlp(g, layers, h, "gather" if fmt == "sparse" else "dense")
-    for i, layer in enumerate([] if feature_major else layers):
+    if fmt == "block-int8":
+        h = block_int8_mlp(g, layers, h, ranges, mean, std, weight_bits, signed)
+    for i, layer in enumerate([] if feature_major or fmt == "block-int8" else layers):
         if fold and i == 0:  # raw pixels in [0, 1]: a static 1/255 scale is exact for 8-bit images
             first = "static" if int8_activations in ("auto", "calibrated") else int8_activations
             h = _first_layer_int8(layer, g, h, mean, std, first, weight_bits)
@@ -499,10 +557,16 @@ def _build_onnx(
     meta["requested_format"] = requested
     if requested == "auto" or (metadata or {}).get("requested_format") == "auto":
         meta["auto_rule"] = AUTO_RULE
+        meta["auto_batch"] = str(batch)
     if fmt == "sparse":
         meta["sparse_compute"] = sparse_compute
-    if fmt == "block":
+    if fmt in ("block", "block-int8"):
         meta["blocks"] = json.dumps([getattr(l, "block", None) for l in layers])
+    if fmt == "block-int8":
+        meta["int8_block_activations"] = "s8" if signed else "u8"
+        meta["int8_activation_ranges"] = json.dumps([float(f"{r:.6g}") for r in ranges])
+        meta["int8_calibration_images"] = str(len(calibration))
+        meta["int8_weight_bits"] = str(weight_bits)
     if fmt == "int8":
         meta["int8_activations"] = int8_activations
         meta["int8_hidden_activations"] = hidden_activations
@@ -531,9 +595,15 @@ def export_onnx(
     int8_activations: str = "auto",
     calibration=None,
     int8_weight_bits="auto",
+    *,
+    block_int8_activations: str = "auto",
+    batch: int = 1,
 ) -> Path:
     """Write the model as ONNX to ``path`` atomically (``build_onnx``); returns the path."""
-    proto = build_onnx(model, fmt, sparse_compute, metadata, int8_activations, calibration, int8_weight_bits)
+    proto = build_onnx(
+        model, fmt, sparse_compute, metadata, int8_activations, calibration, int8_weight_bits,
+        block_int8_activations=block_int8_activations, batch=batch,
+    )  # fmt: skip
     return save_model(proto, path)
 
 
@@ -605,6 +675,17 @@ class OnnxClassifier:
             path, "classifier", self.hint, threads, optimized_model_path
         )
         meta = self.metadata
+        if (
+            meta.get("format") == "block-int8"
+            and meta.get("int8_block_activations") == "s8"
+            and int8_saturates()
+        ):
+            logging.getLogger(__name__).warning(
+                "%s: s8 block-int8 activations on a CPU without VNNI, where ONNX Runtime's u8 x s8 "
+                "kernels saturate (wrong logits); re-export it here with `mcnn export --format "
+                "block-int8` (u8 activations on this CPU)",
+                path,
+            )
         if meta.get("format") == "int8" and meta.get("int8_weight_bits", "8") == "8" and int8_saturates():
             logging.getLogger(__name__).warning(
                 "%s: 8-bit int8 weights on a CPU without VNNI, where ONNX Runtime's u8 x s8 kernels "

@@ -295,7 +295,7 @@ def test_scaling_benchmark_smoke(tmp_path):
     assert rows[(128, "path")]["nnz"] < rows[(128, "dense")]["nnz"]
     assert rows[(128, "path")]["total_bytes"] < rows[(128, "dense")]["total_bytes"]
     assert rows[(128, "block")]["nnz"] < rows[(128, "dense")]["nnz"]
-    assert set(rows[(128, "block")]["ort"]) == {"block", "int8", "auto"}
+    assert set(rows[(128, "block")]["ort"]) == {"block", "block-int8", "int8", "auto", "auto-b64"}
     # ORT's own quantizer of the dense net is timed beside mcnn's int8 in the same run
     assert set(rows[(128, "dense")]["ort"]) == {"fp32", "int8", "quantize-dynamic"}
     block = result["dense_over_path"]["128/block"]

@@ -11,13 +11,17 @@
   edge a dense B x B block, nnz ~ c B (784 + 2 w).
 
 Measured per width: one Adam training step (batch 128); torch inference at batch 1
-and 64; ONNX Runtime at batch 1 and 64 for every export form (dense: fp32, int8;
-path: int8, sparse/gather, auto; block: block, int8, auto) with file sizes; memory of
-parameters + Adam state (+ index buffers). Every path and block row is compared with
-the *dense net's fastest export* (int8) measured in the same run. Log-log slopes
+and 64; ONNX Runtime at batch 1 and 64 for every export form (dense: fp32, int8, ORT's
+``quantize_dynamic``; path: int8, sparse/gather, auto; block: block, block-int8, int8,
+auto, and auto told to expect batch 64) with file sizes; memory of parameters + Adam
+state (+ index buffers). Every path and block row is compared with the *dense net's
+faster integer export* (mcnn's int8 or ``quantize_dynamic``) measured in the same run:
+at batch 1 its ``auto``, at batch 64 its ``auto`` for batch 64. Log-log slopes
 against width come from the widths >= 1024; the crossover is the first width where
 the path net's training step is faster. Accuracy after ``accuracy_epochs`` on
-Fashion-MNIST for the widths up to ``accuracy_max_width``.
+Fashion-MNIST for the widths up to ``accuracy_max_width``; there a block net's
+block-int8 export (calibrated on 1000 training images) also gets its test accuracy and
+its argmax agreement with torch.
 
 Training memory: every row's peak resident set of a fresh process that builds the net
 and runs ``RSS_STEPS`` training steps (the peak reset just before the net is built,
@@ -37,6 +41,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from tqdm.auto import tqdm
@@ -52,16 +57,28 @@ from .peers import PEERS, available_peers, peer_model
 
 KINDS = ("dense", "path", "block")
 RSS_STEPS = 3  # training steps of the peak-RSS process
-# ONNX forms timed per kind: (label, format, sparse_compute); "quantize-dynamic" is ORT's
-# own quantizer of the fp32 export (``onnxruntime.quantization.quantize_dynamic``), the peer
+# ONNX forms timed per kind: (label, format, sparse_compute, expected batch of ``auto``);
+# "quantize-dynamic" is ORT's own quantizer of the fp32 export
+# (``onnxruntime.quantization.quantize_dynamic``), the peer; "auto-b64" is `mcnn export
+# --format auto --expected-batch 64`
 ORT_FORMS = {
     "dense": (
-        ("fp32", "fp32", "densify"),
-        ("int8", "int8", "densify"),
-        ("quantize-dynamic", "fp32", "densify"),
+        ("fp32", "fp32", "densify", 1),
+        ("int8", "int8", "densify", 1),
+        ("quantize-dynamic", "fp32", "densify", 1),
     ),
-    "path": (("int8", "int8", "densify"), ("sparse-gather", "sparse", "gather"), ("auto", "auto", "densify")),
-    "block": (("block", "block", "densify"), ("int8", "int8", "densify"), ("auto", "auto", "densify")),
+    "path": (
+        ("int8", "int8", "densify", 1),
+        ("sparse-gather", "sparse", "gather", 1),
+        ("auto", "auto", "densify", 1),
+    ),
+    "block": (
+        ("block", "block", "densify", 1),
+        ("block-int8", "block-int8", "densify", 1),
+        ("int8", "int8", "densify", 1),
+        ("auto", "auto", "densify", 1),
+        ("auto-b64", "auto", "densify", 64),
+    ),
 }
 
 
@@ -181,9 +198,9 @@ def _measure_peer(model, batch: int, repeats: int) -> dict:
 def _measure(model, kind: str, batch: int, repeats: int, tmp: Path) -> dict:
     out, x = _torch_costs(model, batch, repeats)
     out["ort"] = {}
-    for label, fmt, compute in ORT_FORMS[kind]:
+    for label, fmt, compute, expected in ORT_FORMS[kind]:
         # int8 calibrated as `mcnn export` does (on the timing batch: values do not change the speed)
-        path = export_onnx(model, tmp / "model.onnx", fmt, compute, calibration=x.numpy())
+        path = export_onnx(model, tmp / "model.onnx", fmt, compute, calibration=x.numpy(), batch=expected)
         if label == "quantize-dynamic":
             path = ort_quantized(path, tmp / "model-qd.onnx", "quantize_dynamic", x.numpy())
             (tmp / "model.onnx").unlink()
@@ -194,11 +211,30 @@ def _measure(model, kind: str, batch: int, repeats: int, tmp: Path) -> dict:
             form[f"batch{b}_ms"] = timing(lambda: session(xn), 5 * repeats, warmup=3).median_ms
         out["ort"][label] = form
         path.unlink()
-    best = "int8" if kind == "dense" else "auto"  # what `mcnn export --format auto` gives
-    out["ort_inference_ms"] = out["ort"][best]["batch64_ms"]
+    # what `mcnn export --format auto` gives, told the batch (at 64: --expected-batch 64)
+    best = "int8" if kind == "dense" else "auto"
+    best64 = "auto-b64" if "auto-b64" in out["ort"] else best
+    out["ort_inference_ms"] = out["ort"][best64]["batch64_ms"]
     out["ort_inference_ms_batch1"] = out["ort"][best]["batch1_ms"]
     out["onnx_bytes"] = out["ort"][best]["bytes"]
     return out
+
+
+def _block_int8_accuracy(model, train_set, test_set, tmp: Path) -> dict:
+    """Test accuracy of a trained block net's block-int8 export and its argmax agreement
+    with torch (calibrated on the first 1000 training images, as `mcnn export`)."""
+    path = export_onnx(model, tmp / "int8.onnx", "block-int8", calibration=train_set.images[:1000])
+    session = OnnxClassifier(path)
+    x = test_set.images.numpy()
+    got = np.concatenate([session(x[i : i + 1000]) for i in range(0, len(x), 1000)]).argmax(1)
+    path.unlink()
+    with torch.no_grad():
+        want = model.eval()(test_set.images).argmax(1).numpy()
+    labels = test_set.labels.numpy()
+    return {
+        "block_int8_test_accuracy": float((got == labels).mean()),
+        "block_int8_agreement": float((got == want).mean()),
+    }
 
 
 def scaling_benchmark(
@@ -264,6 +300,8 @@ def scaling_benchmark(
                 metrics = train(fresh, train_set, test_set, TrainConfig(epochs=accuracy_epochs))
                 row["test_accuracy"] = metrics["test_accuracy"]
                 row["epoch_seconds"] = metrics["train_seconds"] / accuracy_epochs
+                if kind == "block":
+                    row.update(_block_int8_accuracy(fresh, train_set, test_set, Path(tmp)))
             rows.append(row)
             del model
             gc.collect()
@@ -299,7 +337,7 @@ def markdown_table(result: dict) -> str:
     ]
     for r in result["rows"]:
         forms = "; ".join(
-            f"{label}{'=' + f['format'] if label == 'auto' else ''} "
+            f"{label}{'=' + f['format'] if label.startswith('auto') else ''} "
             f"{f['batch1_ms']:.3f} / {f['batch64_ms']:.2f}"
             for label, f in r.get("ort", {}).items()
         )
@@ -359,6 +397,7 @@ def summarise(rows: list[dict], widths) -> dict:
                 "ort_speedup_vs_dense_int8_batch1": d["ort"]["int8"]["batch1_ms"]
                 / p["ort_inference_ms_batch1"],
                 "ort_format": p["ort"]["auto"]["format"],
+                "ort_format_batch64": p["ort"].get("auto-b64", p["ort"]["auto"])["format"],
                 "accuracy_delta_points": (
                     100 * (p["test_accuracy"] - d["test_accuracy"]) if "test_accuracy" in p else None
                 ),
