@@ -165,12 +165,21 @@ def _linear(
     int8_activations: str = "per-sample",
     a_max: float = 1.0,
     weight_bits: int = 8,
+    input_scale: np.ndarray | None = None,
+    defer_scale: list | None = None,
 ) -> str:
+    """One FC layer; ``input_scale`` (fp32): per-input factors folded into the weights'
+    columns (a previous layer's deferred weight scales); ``defer_scale``: see
+    ``_matmul_int8``."""
     if fmt == "fp32":
-        return _bias(layer, g, g.op("MatMul", [h, g.const("weight", dense_weight_of(layer).T)]))
+        w = dense_weight_of(layer).T  # (in, out)
+        if input_scale is not None:
+            w = w * input_scale.astype(np.float32)[:, None]
+        return _bias(layer, g, g.op("MatMul", [h, g.const("weight", w)]))
     if fmt == "int8":
         bias = None if layer.bias is None else layer.bias.detach().double().numpy()
-        return _matmul_int8(g, h, *int8_weights(layer, weight_bits)[:2], int8_activations, a_max, bias)
+        q, w_scale = int8_weights(layer, weight_bits)[:2]
+        return _matmul_int8(g, h, q, w_scale, int8_activations, a_max, bias, defer_scale)
     w = dense_weight_of(layer)  # (out, in)
     rows, cols = np.nonzero(w)
     if sparse_compute == "densify":
@@ -212,10 +221,14 @@ def _matmul_int8(
     activations: str = "per-sample",
     a_max: float = 1.0,
     bias: np.ndarray | None = None,
+    defer_scale: list | None = None,
 ) -> str:
     """(B, K) non-negative floats times int8 levels q (out, K) with per-neuron scales, plus
     ``bias`` (out,); ``a_max``: the fixed range [0, a_max] of ``static`` / ``calibrated``
-    activations."""
+    activations. ``defer_scale``: a list for a layer whose ReLU output feeds an fp32
+    layer: ReLU(w_j z_j + b_j) = w_j ReLU(z_j + b_j / w_j) for w_j > 0, so where the bias
+    folds into the kernel the Mul by the scales w is left out and w is appended to the
+    list, for the next layer's weight columns (exact up to float rounding)."""
     if activations in ("static", "calibrated"):
         # a fixed range [0, a_max] (pixels: the documented [0, 1], 1/255 exact for 8-bit
         # images; hidden layers: calibrated), one constant scale; QuantizeLinear saturates
@@ -251,6 +264,9 @@ def _matmul_int8(
         if folded:
             inputs.append(g.const("bias", inner_bias))
         acc = g.op("MatMulIntegerToFloat", inputs, domain=ORT_DOMAIN)
+        if defer_scale is not None and (folded or bias is None):
+            defer_scale.append(w_scale)  # 4 % of batch 1 at 4096 x 4096
+            return acc
         y = g.op("Mul", [acc, g.const("weight_scale", w_scale.astype(np.float32))])
         return y if folded else _add_bias(g, y, bias)
     if activations == "per-tensor":
@@ -294,7 +310,7 @@ def _add_bias(g: GraphBuilder, h: str, bias: np.ndarray | None) -> str:
 
 def _first_layer_int8(
     layer, g: GraphBuilder, x: str, mean: float, std: float, int8_activations: str = "per-sample",
-    weight_bits: int = 8,
+    weight_bits: int = 8, defer_scale: list | None = None,
 ) -> str:  # fmt: skip
     """The first FC layer on raw [0, 1] pixels with the normalisation folded in:
 
@@ -305,7 +321,7 @@ def _first_layer_int8(
     bias = -(mean / std) * dense_weight_of(layer).astype(np.float64).sum(axis=1)
     if layer.bias is not None:
         bias = bias + layer.bias.detach().double().numpy()
-    return _matmul_int8(g, x, q, w_scale / std, int8_activations, bias=bias)
+    return _matmul_int8(g, x, q, w_scale / std, int8_activations, bias=bias, defer_scale=defer_scale)
 
 
 def _features(model: LeNet5, g: GraphBuilder, h: str) -> str:
@@ -535,14 +551,26 @@ def _build_onnx(
         h = feature_major_mlp(g, layers, h, "gather" if fmt == "sparse" else "dense")
     if fmt == "block-int8":
         h = block_int8_mlp(g, layers, h, ranges, mean, std, weight_bits, signed)
+    deferred = []  # the last int8 layer's weight scales, left to the fp32 logits layer
     for i, layer in enumerate([] if feature_major or fmt == "block-int8" else layers):
+        defer = deferred if fmt == "int8" and i == len(layers) - 2 else None
         if fold and i == 0:  # raw pixels in [0, 1]: a static 1/255 scale is exact for 8-bit images
             first = "static" if int8_activations in ("auto", "calibrated") else int8_activations
-            h = _first_layer_int8(layer, g, h, mean, std, first, weight_bits)
-        elif fmt == "int8" and i == len(layers) - 1:
-            h = _linear(layer, g, h, "fp32", sparse_compute)  # the logits layer stays fp32
+            h = _first_layer_int8(layer, g, h, mean, std, first, weight_bits, defer)
+        elif fmt == "int8" and i == len(layers) - 1:  # the logits layer stays fp32
+            h = _linear(layer, g, h, "fp32", sparse_compute, input_scale=deferred[0] if deferred else None)
         else:
-            h = _linear(layer, g, h, fmt, sparse_compute, hidden_activations, ranges[i], weight_bits)
+            h = _linear(
+                layer,
+                g,
+                h,
+                fmt,
+                sparse_compute,
+                hidden_activations,
+                ranges[i],
+                weight_bits,
+                defer_scale=defer,
+            )
         if i < len(layers) - 1:
             h = g.op("Relu", [h])
     meta = {
