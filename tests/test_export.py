@@ -331,6 +331,7 @@ def test_inference_benchmark_smoke(tmp_path):
     engines = {(r["network"], r["engine"]) for r in result["rows"]}
     assert ("sampled-30pct", "ort-int8") in engines and ("sobol-20", "torch") in engines
     assert {("dense-wide", "ort-quantize-dynamic"), ("dense", "ort-quantize-static")} <= engines
+    assert ("sobol-block16", "ort-block-int8") in engines and ("dense", "ort-block-int8") not in engines
     assert all(r["argmax_agreement"] >= 0.9 for r in result["rows"])
     assert "int8_speedup_vs_quantize_dynamic_batch2" in result["summary"]["dense-wide"]
     assert result["machine"].get("isa") is not None  # the CPU's ISA is recorded

@@ -7,7 +7,7 @@ dense MLP sampled to 30 % of its weights (integer/ternary levels); with
 ``wide_epochs`` > 0 also a dense 784-4096-4096-10 (``dense-wide``; fp32, int8 and
 the peers only). Engines: torch (the model itself); ORT with the fp32, int8
 (calibrated static activation ranges, ``mcnn export``'s default), int8 per-sample,
-sparse/densify, sparse/gather, block (block nets only) and auto exports; and the
+sparse/densify, sparse/gather, block and block-int8 (block nets only) and auto exports; and the
 peers ``onnxruntime.quantization.quantize_dynamic`` and ``quantize_static`` (QOperator,
 per-channel, MinMax on the same calibration images) of the fp32 export. Integer
 engines run at the better of 1 and 2 ORT threads per batch (recorded). Each row has
@@ -50,6 +50,7 @@ ENGINES = (
     ("ort-sparse", "sparse", "densify", None, None),
     ("ort-sparse-gather", "sparse", "gather", None, None),
     ("ort-block", "block", "densify", None, None),
+    ("ort-block-int8", "block-int8", "densify", "auto", "best"),
     ("ort-auto", "auto", "densify", "auto", None),
 )
 WIDE = "dense-wide"  # the dense 784-w-w-10 (w = ``wide_width``, 4096) timed with the int8 engines
@@ -139,7 +140,7 @@ def _engine(model, net_name, engine, fmt, compute, mode, threads, tmp, calibrati
             calibration=calibration if int8_activations == "auto" else None,
         )
     row["file_bytes"] = path.stat().st_size
-    if fmt == "int8" or mode:
+    if fmt in ("int8", "block-int8") or mode:
         row["integer_kernels"] = integer_kernels(path)
     counts = (1, 2) if threads == "best" else (threads,)
     runs = {t: OnnxClassifier(path, threads=t) for t in counts}
@@ -233,7 +234,7 @@ def inference_benchmark(
             (n, e)
             for n in nets
             for e in ENGINES
-            if (e[1] != "block" or "block" in n) and (n != WIDE or e[0] in WIDE_ENGINES)
+            if (e[1] not in ("block", "block-int8") or "block" in n) and (n != WIDE or e[0] in WIDE_ENGINES)
         ]
         bar = tqdm(total=len(jobs), desc="bench inference", disable=not progress)
         for net_name in nets:
