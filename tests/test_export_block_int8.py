@@ -37,6 +37,8 @@ def _exact_logits(model, pixels: np.ndarray, ranges: list[float]) -> np.ndarray:
 def test_logits_equal_exact_integer_arithmetic(activations, tmp_path):
     """Widths that are not multiples of B (a padded input block, a partial output block),
     a padded fan-in table, weights spanning the whole level range."""
+    if activations == "s8" and export.int8_saturates():
+        pytest.skip("u8 weights against s8 activations saturate in ORT's kernels on this CPU without VNNI")
     model = PathMLP((60, 40, 10), walk="sobol", num_paths=12, block=8, seed=1, input_mean=0.3, input_std=0.4)
     assert any(layer.padded for layer in model.layers)
     rng = np.random.default_rng(0)
