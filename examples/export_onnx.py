@@ -2,7 +2,7 @@
 
 Trains a Sobol' path net (20 paths per input) and a block path net (16 x 16 blocks,
 about the same nnz) for one epoch, samples a dense net to integer levels, exports
-each in every format it has (fp32, int8, sparse, block for block nets, and auto,
+each in every format it has (fp32, int8, sparse, block and block-int8 for block nets, and auto,
 which picks the fastest by a measured rule) and times one batch of 64 in ONNX
 Runtime against torch. The logits of every format agree with torch (fp32 to 1e-5;
 int8, whose hidden layers are calibrated on 1000 training images as ``mcnn export``
@@ -53,7 +53,7 @@ for name, model in nets:
         reference = model(torch.from_numpy(test_x)).numpy()
         t_torch = timing(lambda: model(torch.from_numpy(x)), 50, warmup=5).median_ms
     print(f"{name}: torch {t_torch:.3f} ms per batch of 64")
-    for fmt in [f for f in FORMATS if f != "block" or name.startswith("block")]:
+    for fmt in [f for f in FORMATS if not f.startswith("block") or name.startswith("block")]:
         path = export_onnx(model, out / f"{name}-{fmt}.onnx", fmt, calibration=calibration)
         session = OnnxClassifier(path)
         logits = session(test_x)
@@ -62,7 +62,7 @@ for name, model in nets:
         t = timing(lambda: session(x), 50, warmup=5).median_ms
         chosen = session.metadata["format"]
         print(
-            f"  {fmt:>6} ({chosen}): {t:.3f} ms, {path.stat().st_size / 1e3:.0f} kB, "
+            f"  {fmt:>10} ({chosen}): {t:.3f} ms, {path.stat().st_size / 1e3:.0f} kB, "
             f"max |logit error| {error:.1e}, argmax agreement {100 * agree:.1f} %"
         )
 print(f"files in {out}")

@@ -50,8 +50,10 @@ def test_compress_by_sampling():
 
 def test_export_onnx(tmp_path):
     out = run_example("export_onnx.py", "--out", str(tmp_path))
-    assert out.count("argmax agreement 100.0 %") + out.count("argmax agreement 99.") >= 13
-    assert len(list(tmp_path.glob("*.onnx"))) == 13  # 4 formats each, + block for the block net
+    assert out.count("argmax agreement 100.0 %") + out.count("argmax agreement 99.") >= 14
+    assert (
+        len(list(tmp_path.glob("*.onnx"))) == 14
+    )  # 4 formats each, + block and block-int8 for the block net
 
 
 def test_pathlinear_in_your_cnn():

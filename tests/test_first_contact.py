@@ -23,7 +23,7 @@ def test_export_offers_every_format_of_the_python_api(capsys):
     from mcnn.export import FORMATS
 
     text = _help(main, ["export"], capsys)
-    (choices,) = set(re.findall(r"--format \{([a-z0-9,]+)\}", text))  # usage and options agree
+    (choices,) = set(re.findall(r"--format \{([a-z0-9,-]+)\}", text))  # usage and options agree
     assert tuple(choices.split(",")) == FORMATS and "block" in FORMATS
 
 
