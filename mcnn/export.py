@@ -77,7 +77,7 @@ from .cpu import int8_saturates
 from .layers import dense_weight_of
 from .mlp import MLP
 from .models import LeNet5
-from .onnx_feature_major import block_int8_mlp, feature_major_mlp
+from .onnx_feature_major import block_int8_mlp, feature_major_mlp, symmetric_levels
 from .onnx_graph import ORT_DOMAIN, GraphBuilder, finish_model, open_session, run_session, save_model
 from .quantize import QuantizedLinear, fc_layers
 
@@ -149,11 +149,8 @@ def int8_weights(layer: nn.Module, bits: int = 8) -> tuple[np.ndarray, np.ndarra
         levels[layer.rows, layer.cols.long()] = layer.levels.long()
         if layer.nnz == 0 or int(layer.levels.abs().max()) <= limit:
             return levels.to(torch.int8).numpy(), layer.scale.detach().float().numpy(), True
-    w = dense_weight_of(layer).astype(np.float64)
-    peak = np.abs(w).max(axis=1)
-    scale = np.where(peak > 0, peak / limit, 1.0)
-    q = np.clip(np.rint(w / scale[:, None]), -limit, limit).astype(np.int8)
-    return q, scale.astype(np.float32), False
+    q, scale = symmetric_levels(dense_weight_of(layer).astype(np.float64), bits)
+    return q.astype(np.int8), scale.astype(np.float32), False
 
 
 def _linear(
@@ -446,7 +443,8 @@ def build_onnx(
     net's int8 agreed on 99.81 % of the Fashion-MNIST test set). The metadata records the
     measured ``auto_int8_agreement``. Without calibration images block-int8 becomes block."""
     if fmt == "auto" and calibration is None and resolve_format(model, fmt, batch) == "block-int8":
-        fmt = "block"  # its activation ranges need calibration images
+        fmt = "block"  # its activation ranges need calibration images: the exact form instead
+        metadata = {"requested_format": "auto", **(metadata or {})}
     proto = _build_onnx(
         model, fmt, sparse_compute, metadata, int8_activations, calibration, int8_weight_bits,
         block_int8_activations, batch,

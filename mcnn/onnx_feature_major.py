@@ -134,7 +134,7 @@ def _batch_major(g: GraphBuilder, ht: str, rows: int, out: int) -> str:
     return g.op("Transpose", [ht], perm=[1, 0])
 
 
-def _levels(w: np.ndarray, bits: int) -> tuple[np.ndarray, np.ndarray]:
+def symmetric_levels(w: np.ndarray, bits: int) -> tuple[np.ndarray, np.ndarray]:
     """Symmetric per-neuron int levels of (..., K) weights: (levels, scale (...)), scale
     max_k |w_k| / (2^(bits-1) - 1) (1 for an all-zero neuron)."""
     limit = 2 ** (bits - 1) - 1
@@ -164,7 +164,7 @@ def block_int8_mlp(
 
         y_J = w_J * (s_l [W_q,J1 ... W_q,JF] [q_I1 - z; ...; q_IF - z]) + b_J
 
-    (w_J: per-neuron weight scales, ``_levels``), exact in int32 up to the float scaling.
+    (w_J: per-neuron weight scales, ``symmetric_levels``), exact in int32 up to the float scaling.
     The input normalisation is folded into the first layer: W (x - m) / s + b =
     (W / s) x + b - (m / s) W 1. ``signed``: s8 activations with z = -128 (VNNI);
     else u8 with z = 0 (u8 x u8 kernels widen before adding, so nothing saturates).
@@ -186,7 +186,7 @@ def block_int8_mlp(
         if i == 0:
             bias = bias - (mean / std) * weight.sum(axis=2, keepdims=True)
             weight = weight / std
-        levels, scale = _levels(weight, weight_bits)
+        levels, scale = symmetric_levels(weight, weight_bits)
         xb = g.op("Reshape", [x, g.const("shape", np.array([layer.nb_in, b, -1], np.int64))])
         if layer.padded:
             pads = np.zeros(6, np.int64)

@@ -114,8 +114,9 @@ def test_auto_takes_block_int8_for_large_batches_and_block_without_calibration(t
     assert resolve_format(wide, "auto", BLOCK_INT8_MIN_BATCH) == "block-int8"
     with pytest.raises(ExportError, match="batch=0: expected the batch size"):
         resolve_format(wide, "auto", 0)
-    path = export_onnx(wide, tmp_path / "nocal.onnx", "auto", batch=64)
-    assert OnnxClassifier(path).metadata["format"] == "block"  # its ranges need calibration images
+    meta = OnnxClassifier(export_onnx(wide, tmp_path / "nocal.onnx", "auto", batch=64)).metadata
+    assert meta["format"] == "block"  # its ranges need calibration images
+    assert meta["requested_format"] == "auto" and "auto_rule" in meta
     calibration = np.random.default_rng(0).integers(0, 256, (100, 784)) / 255.0
     meta = OnnxClassifier(
         export_onnx(wide, tmp_path / "a.onnx", "auto", calibration=calibration, batch=64)
