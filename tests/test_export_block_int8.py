@@ -157,3 +157,26 @@ def test_scaling_benchmark_scores_a_trained_block_nets_block_int8(trained_block,
     assert got["block_int8_agreement"] >= 0.98
     assert abs(got["block_int8_test_accuracy"] - torch_accuracy) <= 0.02
     assert not list(tmp_path.iterdir())  # its export is removed
+
+
+@pytest.mark.parametrize("case", ["zero block rows", "tiny weights"])
+def test_hard_weights_match_exact_integer_arithmetic(case, tmp_path):
+    """An all-zero out block (scale 1, levels 0) and 1e-30 weights (scales near float32's
+    normal limit) give the exact integer arithmetic's logits."""
+    model = PathMLP((64, 32, 10), walk="sobol", num_paths=12, block=8, seed=2, input_mean=0.3, input_std=0.4)
+    with torch.no_grad():
+        first = model.layers[0]
+        if case == "zero block rows":
+            first.weight[first.block_rows == 0] = 0.0  # every weight into out block 0
+            first.bias[:8] = -1.0  # its neurons are dead after ReLU
+        else:
+            first.weight.mul_(1e-30)
+            first.bias.mul_(1e-30)
+            model.layers[1].weight.mul_(1e30)  # logits of ordinary size again
+    calibration = np.random.default_rng(1).integers(0, 256, (32, 64)) / 255.0
+    session = OnnxClassifier(export_onnx(model, tmp_path / "h.onnx", "block-int8", calibration=calibration))
+    pixels = np.random.default_rng(2).integers(0, 256, (50, 64))
+    exact = _exact_logits(model, pixels, export.activation_ranges(model, calibration))
+    got = session((pixels / 255.0).astype(np.float32))
+    assert np.isfinite(got).all()
+    assert np.abs(got - exact).max() <= 1e-4 * np.abs(exact).max()
