@@ -103,15 +103,20 @@ def training_kernel(in_features: int, out_features: int, density: float) -> str:
 def inference_kernel(in_features: int, out_features: int, density: float, batch: int) -> str:
     """The faster kernel of a forward pass without gradients, by a rule measured here.
 
-    One forward pass, torch 2.13 on 2 cores (``mcnn bench kernels``, inference rows):
-    CSR costs about 0.03 ms per call before any work, so small layers (< 2^20
-    weights) take the cached dense weight at batch <= 16 and whenever the layer is
-    narrow (out < 64) or denser than 8 %; large layers take CSR below 15 % density
-    at any batch (4096 x 4096 at 10 %: 1.0 against 1.2 ms at batch 1, 3.2 against
-    8.7 ms at batch 64).
+    One forward pass, torch 2.13 on 2 cores (``mcnn bench kernels``, inference rows, on
+    an AMD EPYC and an Intel Xeon): CSR costs about 0.02-0.04 ms per call before any
+    work, so small layers (< 2^20 weights) take the cached dense weight at batch <= 16
+    and whenever the layer is narrow (out < 64); above that CSR below 4 % density
+    (784 x 300 at 3 %, batch 64: 0.121 against 0.149 ms on the EPYC, 0.172 against 0.161
+    on the Xeon) and, from batch 129 on, below 10 % (784 x 300 at 3 %, batch 256: 0.41
+    against 0.56 / 0.47 against 0.63 ms), the smaller worst-case loss of the two CPUs'
+    crossovers. Large layers take CSR below 15 % density at any batch (4096 x 4096 at
+    10 %: 1.0 against 1.2 ms at batch 1, 3.2 against 8.7 ms at batch 64).
     """
     if in_features * out_features < LARGE_LAYER_WEIGHTS:
-        return "csr" if batch > 16 and out_features >= 64 and density < 0.08 else "dense"
+        if batch <= 16 or out_features < 64:
+            return "dense"
+        return "csr" if density < 0.04 or (batch > 128 and density < 0.10) else "dense"
     return "csr" if density < 0.15 else "dense"
 
 

@@ -150,7 +150,9 @@ def test_inference_rule_and_kernel_benchmark(tmp_path):
 
     # the measured rule: small layers take the dense cache at small batches or when narrow
     assert inference_kernel(784, 300, 0.05, 1) == "dense"
-    assert inference_kernel(784, 300, 0.05, 64) == "csr"
+    assert inference_kernel(784, 300, 0.03, 64) == "csr"
+    assert inference_kernel(784, 300, 0.067, 64) == "dense"  # the Xeon's crossover is lower
+    assert inference_kernel(784, 300, 0.067, 256) == "csr"
     assert inference_kernel(300, 10, 0.05, 256) == "dense"
     assert inference_kernel(4096, 4096, 0.01, 1) == "csr"
     assert inference_kernel(4096, 4096, 0.3, 64) == "dense"
