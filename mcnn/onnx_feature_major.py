@@ -23,7 +23,8 @@ W_q + 128 (zero point 128), and the activations as the right one, s8 with zero p
 -128 (u8 with zero point 0 on CPUs whose u8 x s8 kernels saturate). That orientation
 runs ORT's u8 x s8 VNNI kernel (0.12 against 0.27 ms for fp32 at w = 4096, batch 64);
 the other (activations left) needs a Transpose of every gathered block that costs more
-than the product, and int8 weights on the right of u8 activations were 10x slower.
+than the product, and s8 weights on the left of u8 activations (ORT's s8 x u8 path) took
+2.8 ms there, 10x the u8 x s8 kernel.
 """
 
 from __future__ import annotations
