@@ -513,7 +513,10 @@ def _build_onnx(
             "format='block-int8' needs calibration images for its activation ranges (calibration=, "
             "or `mcnn export --calibration-images N`, N >= 1); or export the exact 'block' form"
         )
-    signed = block_int8_activations == "s8" or (block_int8_activations == "auto" and not int8_saturates())
+    # s8 activations where this CPU's u8 x s8 kernels do not saturate (read only for block-int8)
+    signed = fmt == "block-int8" and (
+        block_int8_activations == "s8" or (block_int8_activations == "auto" and not int8_saturates())
+    )
     _check_finite(model)
     if int8_activations not in INT8_ACTIVATIONS:
         raise ExportError(
