@@ -8,6 +8,7 @@ import json
 import sys
 import tempfile
 import time
+import warnings
 from pathlib import Path
 
 from mcnn.cli_args import (
@@ -74,8 +75,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--aovs",
         action="store_true",
         help="also write OUT.albedo.exr, OUT.normal.exr, OUT.emission.exr (the emission seen "
-        "directly) and OUT.variance.exr (the variance of each pixel's estimate of its mean-of-RGB "
-        "radiance, in R, G and B), the inputs of mcnn-render denoise",
+        "directly), OUT.variance.exr (the variance of each pixel's estimate of its mean-of-RGB "
+        "radiance, in R, G and B) and OUT.reflected-variance.exr (the same for the image less the "
+        "emission seen directly), the inputs of mcnn-render denoise",
     )
     r.add_argument(
         "--guiding",
@@ -146,8 +148,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument(
         "--variance",
         default=None,
-        help="variance AOV .exr (OUT.variance.exr of render --aovs): needed by a model trained with "
-        "--variance, unused by one without",
+        help="variance AOV .exr of render --aovs: needed by a model trained with --variance, unused by "
+        "one without; the variance of what the model filters: OUT.reflected-variance.exr with --emission "
+        "for a model trained with --reflected-variance, else OUT.variance.exr",
     )
     d.add_argument("--out", required=True, help="denoised .exr; a .png preview goes beside it")
     d.add_argument("--threads", type=int, default=None, help="ONNX Runtime intra-op threads")
@@ -395,6 +398,13 @@ def _loss_arguments(p) -> None:
         help="train on color - emission (the emission AOV kept out, as `denoise --emission` does)",
     )
     p.add_argument(
+        "--reflected-variance",
+        action="store_true",
+        help="with --variance and --emission: the variance AOV of the image less the emission seen "
+        "directly (OUT.reflected-variance.exr, what the model filters), so a light's antialiased edge "
+        "does not make its dark neighbours look noisy",
+    )
+    p.add_argument(
         "--pooled-inputs",
         type=float,
         default=0.0,
@@ -585,6 +595,7 @@ def _render(args, world, scene) -> int:
         write_exr(out.with_suffix(".normal.exr"), result.normal)
         write_exr(out.with_suffix(".emission.exr"), result.emission)
         write_exr(out.with_suffix(".variance.exr"), result.variance)
+        write_exr(out.with_suffix(".reflected-variance.exr"), result.reflected_variance)
     stats = {**result.stats, "scene": args.scene}
     with atomic_open(out.with_suffix(".json"), "w") as f:
         json.dump(stats, f, indent=2, sort_keys=True)
@@ -747,10 +758,24 @@ def cmd_denoise(args) -> int:
         raise ValueError(f"--tile {tile}: expected a tile side in pixels, or 0 for the whole image")
     emission = None if args.emission is None else read_exr(args.emission, finite=False)
     variance = None if args.variance is None else read_exr(args.variance, finite=False)
+    wanted = (
+        "reflected-variance" if denoiser.variance_aov == "reflected" and emission is not None else "variance"
+    )
     if variance is None and "variance" in denoiser.inputs:
         raise ValueError(
             f"--model {denoiser.path}: reads the render's variance AOV (trained with --variance); give "
-            "--variance OUT.variance.exr (mcnn-render render --aovs writes it)"
+            f"--variance OUT.{wanted}.exr (mcnn-render render --aovs writes it)"
+        )
+    if (
+        variance is not None
+        and wanted == "reflected-variance"
+        and not args.variance.endswith(".reflected-variance.exr")
+    ):
+        warnings.warn(
+            f"--variance {args.variance}: the model was trained on the reflected variance with the emission "
+            "kept out; with --emission give it OUT.reflected-variance.exr (the variance of the image less "
+            "the emission seen directly), or a light's edge blurs",
+            stacklevel=1,
         )
     image = denoiser(color, albedo, normal, tile=tile or None, emission=emission, variance=variance)
     seconds = time.perf_counter() - t0
@@ -793,12 +818,16 @@ def cmd_train_denoiser(args) -> int:
         spp_weighting=args.spp_weighting,
         emission=args.emission,
         pooled_inputs=args.pooled_inputs,
+        reflected_variance=args.reflected_variance,
     )
     out = check_output_dir(args.out, "checkpoint.pt", resume=args.resume, overwrite=args.overwrite)
     with locked_output_dir(out):  # a second run on the same --out stops at once, before any work
         views = load_views(spec, progress=not args.no_progress)
         model, history = train_denoiser(views, config, out, progress=not args.no_progress, resume=args.resume)
-        export_denoiser(model, out / "model.onnx", {"target": args.target, "steps": args.steps})
+        aov = "reflected" if config.reflected_variance else "image"
+        export_denoiser(
+            model, out / "model.onnx", {"target": args.target, "steps": args.steps, "variance_aov": aov}
+        )
         report = {
             "data": {**spec.__dict__, "folder": str(spec.folder())},
             "data_cost": generation_cost(views, spec),
@@ -871,6 +900,7 @@ def cmd_bench_denoise(args) -> int:
             spp_weighting=args.spp_weighting,
             emission=args.emission,
             pooled_inputs=args.pooled_inputs,
+            reflected_variance=args.reflected_variance,
         ),
         out_dir=args.out,
         runs_dir=args.runs,

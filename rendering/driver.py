@@ -90,6 +90,8 @@ class RenderResult:
     stats: dict
     emission: torch.Tensor | None = None  # (H, W, 3) the emission seen directly (part of image)
     variance: torch.Tensor | None = None  # (H, W, 3) variance of each pixel's estimate (``_pixel_variance``)
+    # (H, W, 3) the same for its reflected radiance, image - emission (what the denoiser filters)
+    reflected_variance: torch.Tensor | None = None
 
 
 def render(
@@ -224,7 +226,8 @@ def render(
         normal.reshape(shape),
         stats,
         (emission / done).reshape(shape),
-        variance[:, None].expand(-1, 3).reshape(shape),
+        variance[0, :, None].expand(-1, 3).reshape(shape),
+        variance[1, :, None].expand(-1, 3).reshape(shape),
     )
 
 
@@ -319,7 +322,7 @@ def _duel(run: _Run, iterations: list, first: int, rounds: int) -> list[dict]:
             if sums[side] is None:
                 sums[side] = film
             else:
-                for key in ("L", "L2", "passes", "kernel_seconds", "segments"):
+                for key in ("L", "L2", "R", "R2", "passes", "kernel_seconds", "segments"):
                     sums[side][key] = sums[side][key] + film[key]
     spent = time.perf_counter() - t0 - sum(seconds)  # between the calls: shared alike
     for side, guided in enumerate((True, False)):
@@ -340,8 +343,8 @@ def _trace_passes(run: _Run, first: int, passes, time_budget: float | None, use_
     sampler = make_sampler(settings.sampler, settings.seed)
     pixels = settings.width * settings.height
     L = torch.zeros(pixels, 3, dtype=torch.float64)
-    L2 = torch.zeros(pixels, dtype=torch.float64)
-    films = (L, L2, *run.aovs)
+    L2, R, R2 = (torch.zeros(pixels, dtype=torch.float64) for _ in range(3))
+    films = (L, L2, R, R2, *run.aovs)
     # a wavefront holds whole passes when the image is small, else a slice of one pass
     per_chunk = max(1, settings.wavefront // pixels)
     learning = guide is not None and guide.learning
@@ -374,9 +377,17 @@ def _trace_passes(run: _Run, first: int, passes, time_budget: float | None, use_
         done += round_passes
         run.bar.update(round_passes)
     if world.active:
-        world.all_reduce(L)
-        world.all_reduce(L2)
-    return {"L": L, "L2": L2, "passes": done, "kernel_seconds": kernel[0], "segments": segments}
+        for film in (L, L2, R, R2):
+            world.all_reduce(film)
+    return {
+        "L": L,
+        "L2": L2,
+        "R": R,
+        "R2": R2,
+        "passes": done,
+        "kernel_seconds": kernel[0],
+        "segments": segments,
+    }
 
 
 def _combine(iterations: list[dict]) -> tuple[torch.Tensor, list[float], torch.Tensor]:
@@ -392,7 +403,7 @@ def _combine(iterations: list[dict]) -> tuple[torch.Tensor, list[float], torch.T
     training); iterations of one pass get no weight, and
     a pixel without any weight (or an image of one pixel) takes the plain mean of all
     passes. Returns (image (pixels, 3), each iteration's weight averaged over pixels,
-    the variance of each pixel's estimate (pixels,), ``_pixel_variance``)."""
+    the variances of each pixel's estimate (2, pixels), ``_pixel_variance``)."""
     traced = [k for k, it in enumerate(iterations) if it["passes"] > 0]  # a budget can end one empty
     if len(traced) < len(iterations):
         image, w, variance = _combine([iterations[k] for k in traced])
@@ -425,16 +436,19 @@ def _combine(iterations: list[dict]) -> tuple[torch.Tensor, list[float], torch.T
 
 
 def _pixel_variance(iterations: list[dict], w: torch.Tensor) -> torch.Tensor:
-    """(P,) the variance of each pixel's estimate sum_k w_k x_k (w (K, P), x_k iteration k's
+    """(2, P) the variance of each pixel's estimate sum_k w_k x_k (w (K, P), x_k iteration k's
     mean of n_k passes), sum_k w_k^2 s_k^2 / n_k, with s_k^2 the unbiased sample variance over
-    the n_k passes of the pixel's mean-of-RGB radiance (the weights held fixed). An
-    iteration of one pass has no sample variance: its second moment stands in (an upper
-    bound, E[x^2] >= Var x), so a 1-spp render still says where it is noisy."""
-    out = torch.zeros(w.shape[1], dtype=torch.float64)
+    the n_k passes of the pixel's mean-of-RGB radiance (row 0) and of its reflected radiance,
+    the radiance less the emission seen directly (row 1: what the denoiser filters; the two
+    differ where a light's edge crosses a pixel), the weights held fixed. An iteration of one
+    pass has no sample variance: its second moment stands in (an upper bound, E[x^2] >=
+    Var x), so a 1-spp render still says where it is noisy."""
+    out = torch.zeros(2, w.shape[1], dtype=torch.float64)
     for k, it in enumerate(iterations):
         m = it["passes"]
-        s2 = schedule.sample_variance(it) if m >= 2 else it["L2"] / max(m, 1)
-        out += w[k] ** 2 * s2 / max(m, 1)
+        for row, (reflected, second) in enumerate(((False, "L2"), (True, "R2"))):
+            s2 = schedule.sample_variance(it, reflected) if m >= 2 else it[second] / max(m, 1)
+            out[row] += w[k] ** 2 * s2 / max(m, 1)
     return out
 
 
@@ -477,7 +491,9 @@ def _rounds(first: int, passes, per_chunk: int, world: World, time_budget: float
         k += 1
 
 
-FILMS = ("L", "L2", "albedo", "normal", "emission")  # what each pass adds up, per pixel
+# what each pass adds up, per pixel: the iteration's radiance, its squared mean of RGB, the
+# mean of RGB of its reflected radiance (L less the emission seen directly) and its square; the AOVs
+FILMS = ("L", "L2", "R", "R2", "albedo", "normal", "emission")
 
 
 def _trace_torch(packed, settings, start, stop, ids, sampler, guide, films) -> tuple[int, int]:
@@ -486,6 +502,8 @@ def _trace_torch(packed, settings, start, stop, ids, sampler, guide, films) -> t
     sample = ids.repeat_interleave(stop - start)
     out = trace(packed, settings, pixel, sample, sampler, guide)
     out["L2"] = out["L"].mean(1) ** 2
+    out["R"] = (out["L"] - out["emission"]).mean(1)
+    out["R2"] = out["R"] ** 2
     finite = torch.isfinite(out["L"]).all(1)
     if not finite.all():
         bad = int(pixel[~finite][0])

@@ -101,11 +101,13 @@ def next_iteration(
     return n, False
 
 
-def sample_variance(iteration: dict) -> torch.Tensor:
+def sample_variance(iteration: dict, reflected: bool = False) -> torch.Tensor:
     """(P,) unbiased sample variance over an iteration's passes of each pixel's mean-of-RGB
-    radiance (0 with fewer than 2 passes)."""
+    radiance, or with ``reflected`` of its reflected radiance (the radiance less the
+    emission seen directly: films R and R2); 0 with fewer than 2 passes."""
     m = iteration["passes"]
+    second = iteration["R2" if reflected else "L2"]
     if m < 2:
-        return torch.zeros_like(iteration["L2"])
-    mean = iteration["L"].mean(1) / m
-    return (iteration["L2"] / m - mean * mean).clamp(min=0) * (m / (m - 1))
+        return torch.zeros_like(second)
+    mean = (iteration["R"] if reflected else iteration["L"].mean(1)) / m
+    return (second / m - mean * mean).clamp(min=0) * (m / (m - 1))

@@ -180,7 +180,7 @@ def test_views_carry_variance_and_emission_aovs_and_old_caches_are_completed(vie
     # a view cached before the AOVs: completed by rendering its noisy images again, clean kept
     path = spec.folder() / "view_00001.npz"
     with np.load(path) as z:
-        old = {k: z[k] for k in z.files if not k.startswith("variance") and k != "emission"}
+        old = {k: z[k] for k in z.files if "variance" not in k and k != "emission"}
     old["clean"] = old["clean"] * 0 + 7.0  # marks the kept target
     np.savez_compressed(path, **old)
     again = load_views(spec, progress=False)[1]
@@ -189,6 +189,17 @@ def test_views_carry_variance_and_emission_aovs_and_old_caches_are_completed(vie
     np.testing.assert_array_equal(again["emission"], fresh[1]["emission"])
     with np.load(path) as z:
         assert "variance_a_2" in z.files  # written back
+    # a view cached before the reflected-variance AOV alone is completed too
+    with np.load(path) as z:
+        old = {k: z[k] for k in z.files if not k.startswith("reflected_variance")}
+    np.savez_compressed(path, **old)
+    again = load_views(spec, progress=False)[1]
+    assert (again["clean"] == 7.0).all()
+    np.testing.assert_array_equal(again["reflected_variance_a_8"], fresh[1]["reflected_variance_a_8"])
+    # the reflected variance is the variance where no light is seen directly
+    for v in fresh:
+        dark = v["emission"].max(-1) == 0
+        np.testing.assert_allclose(v["reflected_variance_a_8"][dark], v["variance_a_8"][dark], rtol=1e-5)
 
 
 def test_reference_halves_are_two_independent_renders_and_keep_older_folders():
@@ -323,6 +334,17 @@ def test_train_denoiser_cli_resumes_and_keeps_an_earlier_run(tmp_path, monkeypat
         main([*base, "--variance", str(tmp_path / "r.variance.exr"), "--out", str(tmp_path / "d.exr")]) == 0
     )
     assert "reads color, albedo, normal, variance" in capsys.readouterr().out
+    # trained on the reflected variance: with --emission it asks for OUT.reflected-variance.exr
+    reflected = [*args[:-1], str(tmp_path / "reflected"), "--emission", "--reflected-variance"]
+    assert main(reflected) == 0
+    assert OnnxDenoiser(tmp_path / "reflected" / "model.onnx").variance_aov == "reflected"
+    base[2] = str(tmp_path / "reflected" / "model.onnx")
+    lit = [*base, "--emission", str(tmp_path / "r.emission.exr"), "--out", str(tmp_path / "e.exr")]
+    capsys.readouterr()
+    assert main(lit) == 2 and "give --variance OUT.reflected-variance.exr" in capsys.readouterr().err
+    with pytest.warns(UserWarning, match="give it OUT.reflected-variance.exr"):
+        assert main([*lit, "--variance", str(tmp_path / "r.variance.exr")]) == 0
+    assert main([*lit, "--variance", str(tmp_path / "r.reflected-variance.exr")]) == 0
 
 
 def test_spp_weighting_and_emission_kept_out_of_training_batches(views):
@@ -367,3 +389,32 @@ def test_weighted_relative_l2_weights_each_image():
     assert float(relative_l2(pred, target, weights=weights)) == pytest.approx(
         (0.5 * each[0] + 1.5 * each[1]) / 2
     )
+
+
+def test_the_reflected_variance_is_what_a_model_trained_on_it_reads(views, tmp_path):
+    """reflected_variance=True: training crops carry the reflected-variance AOV (of the image less
+    the emission seen directly, the input the model filters), checkpoints say so in the
+    exported model's metadata, and ``OnnxDenoiser.variance_aov`` reads it back."""
+    with pytest.raises(ValueError, match="--reflected-variance.*needs variance=True.*emission=True"):
+        DenoiserConfig(reflected_variance=True, variance=True)
+    _, train = views
+    base = dict(steps=1, crop=16, widths=(8, 16), variance=True, emission=True, augment=False, batch=1)
+    config = DenoiserConfig(**base, reflected_variance=True)
+    feat, _, _ = training_batch(train, config, np.random.default_rng(5))
+    rng = np.random.default_rng(5)
+    view = train[int(rng.integers(len(train)))]
+    spp = int(rng.choice([2, 8]))
+    mine = "b" if rng.random() < 0.5 else "a"
+    color = np.maximum(view[f"noisy_{mine}_{spp}"] - view["emission"], 0.0)
+    expected = variance_feature(
+        torch.from_numpy(color).permute(2, 0, 1)[None],
+        torch.from_numpy(view[f"reflected_variance_{mine}_{spp}"]).permute(2, 0, 1)[None],
+    )
+    np.testing.assert_allclose(feat[0, 9], expected[0, 0], rtol=1e-4, atol=1e-6)
+    no_reflected = [{k: a for k, a in v.items() if not k.startswith("reflected")} for v in train]
+    with pytest.raises(ValueError, match="needs views with reflected-variance AOVs"):
+        train_denoiser(no_reflected, config, progress=False)
+    model = Denoiser(widths=(8, 12), seed=0, variance=True)
+    tagged = OnnxDenoiser(export_denoiser(model, tmp_path / "r.onnx", {"variance_aov": "reflected"}))
+    assert tagged.variance_aov == "reflected"
+    assert OnnxDenoiser(export_denoiser(model, tmp_path / "i.onnx")).variance_aov == "image"

@@ -277,6 +277,8 @@ def test_exr_png_and_cli(tmp_path, capsys):
         and (variance >= 0).all()
         and (variance[..., 0] == variance[..., 2]).all()
     )
+    reflected = read_exr(tmp_path / "out" / "cornell.reflected-variance.exr")
+    assert reflected.shape == (12, 16, 3) and (reflected >= 0).all()
     meta = json.loads((tmp_path / "out" / "cornell.json").read_text())
     for key in (
         "seconds",
@@ -511,10 +513,13 @@ def test_time_budget_traces_passes_until_it_is_spent(tmp_path):
 
 
 def _iteration(samples: torch.Tensor) -> dict:
-    """Film sums of an iteration from per-pass radiance samples (passes, pixels), grey."""
+    """Film sums of an iteration from per-pass radiance samples (passes, pixels), grey, no
+    light seen directly (the reflected films equal the radiance's)."""
     return {
         "L": samples.sum(0)[:, None].expand(-1, 3).clone(),
         "L2": (samples**2).sum(0),
+        "R": samples.sum(0),
+        "R2": (samples**2).sum(0),
         "passes": samples.shape[0],
     }
 
@@ -541,6 +546,32 @@ def test_variance_aov_is_the_variance_of_each_pixels_estimate(core):
     one = render(scene, RenderSettings(width=12, height=12, spp=1, seed=0, core=core))
     second_moment = one.image.mean(-1) ** 2
     assert torch.allclose(one.variance[..., 0], second_moment, rtol=1e-6, atol=1e-12)
+
+
+@pytest.mark.parametrize("core", ["numba", "torch"])
+def test_reflected_variance_is_that_of_the_image_less_the_emission_seen_directly(core):
+    """The reflected-variance AOV is the variance of the estimate of image - emission (what
+    the denoiser filters): over 24 independent renders it matches the empirical variance of
+    that difference (median ratio within 20 % of 1); where no path saw a light it equals the
+    variance AOV, and on the pixels a light's edge crosses (the variance of the light's
+    antialiasing) it is far below it."""
+    scene = builtin_scene("cornell-box")
+    settings = dict(width=16, height=16, spp=16, sampler="independent", core=core)
+    runs = [render(scene, RenderSettings(**settings, seed=s)) for s in range(24)]
+    reflected = torch.stack([(r.image - r.emission).mean(-1) for r in runs])  # (24, H, W)
+    predicted = torch.stack([r.reflected_variance[..., 0] for r in runs]).mean(0)
+    empirical = reflected.var(0, unbiased=True)
+    lit = empirical > 0
+    ratio = float((predicted[lit] / empirical[lit]).median())
+    assert 0.8 < ratio < 1.2, ratio
+    r = runs[0]
+    dark = r.emission.amax(-1) == 0  # no path of this render saw a light directly
+    assert dark.sum() > 100
+    assert torch.allclose(r.reflected_variance[dark], r.variance[dark], rtol=1e-9, atol=1e-15)
+    seen = r.emission.mean(-1)
+    edge = (seen > 0) & (seen < 0.9 * seen.max())  # a light covers part of the pixel
+    assert edge.any()
+    assert (r.reflected_variance[..., 0][edge] < 0.1 * r.variance[..., 0][edge]).all()
 
 
 def test_iterations_are_combined_by_inverse_variance_from_the_other_pixels():

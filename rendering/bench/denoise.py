@@ -160,11 +160,12 @@ def denoise_benchmark(
         variants["clean"] = {"target": "clean"}
     if dense_twin:
         variants["noisy-dense"] = {"density": 1.0}
-    models, training = {}, {}
+    models, training, aov_of = {}, {}, {}
     for name, change in variants.items():
         cfg = DenoiserConfig(**{**train_config.__dict__, **change})
         model, hist = _train_or_reuse(train_views, cfg, runs_dir / name, progress)
         models[name] = model
+        aov_of[name] = "reflected" if cfg.reflected_variance else "image"
         training[name] = {
             "seconds": hist["seconds"],
             "final_loss": float(np.mean(hist["losses"][-100:])),
@@ -172,10 +173,13 @@ def denoise_benchmark(
             **model.stats(),
         }
     models["noisy-sampled"] = sample_weights(models["noisy"])
+    aov_of["noisy-sampled"] = aov_of["noisy"]
     training["noisy-sampled"] = {**models["noisy-sampled"].stats(), **level_stats(models["noisy-sampled"])}
     sessions = {}
     for name, model in models.items():
-        path = export_denoiser(model, runs_dir / f"{name}.onnx", {"target": name})
+        path = export_denoiser(
+            model, runs_dir / f"{name}.onnx", {"target": name, "variance_aov": aov_of[name]}
+        )
         sessions[name] = OnnxDenoiser(path)
         training[name]["onnx_bytes"] = path.stat().st_size
         training[name]["inputs"] = list(model.inputs)
@@ -211,7 +215,8 @@ def denoise_benchmark(
                 }
             )
         for spp in spps:
-            aovs = (view["albedo"], view["normal"], view[f"variance_a_{spp}"], view["emission"])
+            variances = {"image": view[f"variance_a_{spp}"], "reflected": view[f"reflected_variance_a_{spp}"]}
+            aovs = (view["albedo"], view["normal"], variances, view["emission"])
             outputs = _score(methods, view[f"noisy_a_{spp}"], *aovs)
             for method, (img, seconds) in outputs.items():
                 rows.append(
@@ -277,20 +282,21 @@ def denoise_benchmark(
 
 
 def _methods(sessions: dict, strengths: dict) -> dict:
-    """name -> f(color, albedo, normal, variance, emission): every denoiser of the benchmark,
-    on equal inputs (the variance AOV is read by the models trained with it, by no other;
-    the emission AOV by the "emission AOV kept out" rows of the new, the shipped and the
-    clean-target model,
+    """name -> f(color, albedo, normal, variances, emission): every denoiser of the benchmark,
+    on equal inputs (``variances``: {"image": the variance AOV, "reflected": the reflected
+    variance AOV}, read by the models trained with one, by no other; the emission AOV by
+    the "emission AOV kept out" rows of the new, the shipped and the clean-target model,
     as ``mcnn-render denoise --emission`` uses it: lights seen directly kept out of the
-    filter)."""
+    filter, each model given the variance AOV it was trained on, ``OnnxDenoiser.variance_aov``)."""
     methods = {
-        LABELS[name]: lambda c, a, n, v, e, s=s: s(c, a, n, variance=v) for name, s in sessions.items()
+        LABELS[name]: lambda c, a, n, v, e, s=s: s(c, a, n, variance=v["image"])
+        for name, s in sessions.items()
     }
     for name in ("noisy", "shipped", "clean"):
         if name not in sessions:
             continue
         methods[LABELS[f"{name}-emission"]] = lambda c, a, n, v, e, s=sessions[name]: s(
-            c, a, n, variance=v, emission=e
+            c, a, n, variance=v[s.variance_aov], emission=e
         )
     for method, strength in strengths.items():
         methods[f"skimage {method}"] = lambda c, a, n, v, e, m=method, s=strength: skimage_denoise(m, c, s)
@@ -401,8 +407,11 @@ def _cornell_box(
     )
     reference = reference_image("cornell-box", size, reference_spp, progress, max_depth)
     color, albedo, normal = (x.float().numpy() for x in (result.image, result.albedo, result.normal))
-    variance, emission = result.variance[..., :1].float().numpy(), result.emission.float().numpy()
-    outputs = _score(methods, color, albedo, normal, variance, emission)
+    variances = {
+        "image": result.variance[..., :1].float().numpy(),
+        "reflected": result.reflected_variance[..., :1].float().numpy(),
+    }
+    outputs = _score(methods, color, albedo, normal, variances, result.emission.float().numpy())
     scores = {name: _metrics(img, reference) for name, (img, _) in outputs.items()}
     n2n = scores[n2n_row]["psnr"]
     out = {

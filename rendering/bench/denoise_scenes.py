@@ -67,10 +67,13 @@ def denoise_scenes_benchmark(
             color, albedo, normal, emission = (
                 x.float().numpy() for x in (r.image, r.albedo, r.normal, r.emission)
             )
-            variance = r.variance[..., :1].float().numpy()
+            variances = {
+                "image": r.variance[..., :1].float().numpy(),
+                "reflected": r.reflected_variance[..., :1].float().numpy(),
+            }
             outputs = {"noisy input": color}
             for name, fn in methods.items():
-                outputs[name] = fn(color, albedo, normal, variance, emission)
+                outputs[name] = fn(color, albedo, normal, variances, emission)
             if peers:
                 outputs[NL_MEANS] = max(
                     (skimage_denoise("nl-means", color, s) for s in SKIMAGE_GRIDS["nl-means"]),
@@ -117,8 +120,9 @@ def denoise_scenes_benchmark(
 
 
 def _model_method(session: OnnxDenoiser):
-    """A model given every AOV it can use (the variance only where it reads it)."""
-    return lambda c, a, n, v, e: session(c, a, n, variance=v, emission=e)
+    """A model given every AOV it can use (the variance only where it reads it: the one it was
+    trained on, ``OnnxDenoiser.variance_aov``)."""
+    return lambda c, a, n, v, e: session(c, a, n, variance=v[session.variance_aov], emission=e)
 
 
 def _plot(rows, names, scenes, spps, path: Path) -> None:

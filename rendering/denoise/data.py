@@ -7,7 +7,9 @@ generator renders, with independent seeds,
 * for each input spp s (default 1, 4, 16, 64): two noisy images ``noisy_a_s``,
   ``noisy_b_s`` (a Noise2Noise pair: same view, independent noise) and each one's
   variance AOV ``variance_a_s``, ``variance_b_s`` (H, W, 1): the variance of each
-  pixel's estimate, ``RenderResult.variance``;
+  pixel's estimate, ``RenderResult.variance``, and ``reflected_variance_a_s``,
+  ``reflected_variance_b_s``, that of its reflected radiance (the image less the emission
+  seen directly), ``RenderResult.reflected_variance``;
 * the albedo, normal and emission AOVs of the first hit (from the highest-spp render);
 * a high-spp ``clean`` image, used only by the clean-target baseline and for
   evaluation (Noise2Noise never sees it); with ``reference_halves`` it is the mean of
@@ -16,7 +18,7 @@ generator renders, with independent seeds,
 
 Views are cached as one ``.npz`` per view under ``$XDG_CACHE_HOME/mcnn/denoise/<set>``
 (written atomically; a cached view is reused when its settings match; one cached
-before the variance and emission AOVs is completed by rendering its noisy images again,
+before the variance, emission or reflected-variance AOVs is completed by rendering its noisy images again,
 the same seeds giving the same images, its clean target kept), and the seconds spent on
 noisy and on clean renders are recorded per view, so the cost of noisy targets against
 clean ones is measured, not assumed.
@@ -128,6 +130,7 @@ def _noisy_renders(spec: DataSpec, index: int) -> tuple[dict, float, dict]:
             r = _render(scene, spec, spp, base + 2 * j + k)
             out[f"noisy_{tag}_{spp}"] = r.image.float().numpy()
             out[f"variance_{tag}_{spp}"] = r.variance[..., :1].float().numpy()
+            out[f"reflected_variance_{tag}_{spp}"] = r.reflected_variance[..., :1].float().numpy()
             seconds += r.stats["seconds"]
             by_spp.setdefault(str(spp), []).append(r.stats["seconds"])
             if tag == "a" and spp == max(spec.input_spp):
@@ -174,8 +177,10 @@ def load_views(spec: DataSpec, progress: bool = True) -> list[dict]:
     for i in tqdm(range(spec.views), desc=f"views ({spec.name})", disable=not progress):
         path = folder / f"view_{i:05d}.npz"
         view = _read_view(path) if path.is_file() else None
-        if view is not None and "variance_a_" + str(spec.input_spp[0]) not in view:
-            view = _complete(view, spec, i)  # cached before the variance and emission AOVs
+        first = spec.input_spp[0]
+        aovs = (f"variance_a_{first}", f"reflected_variance_a_{first}", "emission")
+        if view is not None and not all(k in view for k in aovs):
+            view = _complete(view, spec, i)  # cached before the variance, emission or reflected-variance AOVs
             _write_view(path, view)
         if view is None:
             _write_view(path, generate_view(spec, i))
@@ -192,8 +197,9 @@ def _write_view(path: Path, arrays: dict) -> None:
 
 
 def _complete(view: dict, spec: DataSpec, index: int) -> dict:
-    """A view cached without the variance and emission AOVs, completed: its noisy renders
-    are made again (the same seeds: the same images, checked) and the clean target kept."""
+    """A view cached without the variance, emission or reflected-variance AOVs, completed:
+    its noisy renders are made again (the same seeds: the same images, checked) and the
+    clean target kept."""
     arrays, _, _ = _noisy_renders(spec, index)
     key = f"noisy_a_{spec.input_spp[0]}"
     if not np.array_equal(arrays[key], view[key]):

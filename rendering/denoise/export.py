@@ -288,6 +288,9 @@ class OnnxDenoiser:
         config = json.loads(self.metadata.get("config", "{}"))
         # the images this model reads (models exported before the variance input: three)
         self.inputs = INPUTS + ((VARIANCE,) if config.get("variance") else ())
+        # which variance AOV it was trained on with the emission kept out: "reflected" (the image
+        # less the emission seen directly, OUT.reflected-variance.exr) or "image" (OUT.variance.exr)
+        self.variance_aov = self.metadata.get("variance_aov", "image")
 
     def __call__(
         self, color, albedo, normal, tile: int | None = DEFAULT_TILE, emission=None, variance=None
@@ -300,7 +303,9 @@ class OnnxDenoiser:
         the whole image at once. ``emission``: the render's directly seen emission (the
         ``emission`` AOV), filtered out and added back (``split_emission``: lights do not
         bloom); give it whenever the image shows a light. ``variance``: the render's variance
-        AOV, needed by a model that reads it (``self.inputs``), unused by one that does not."""
+        AOV, needed by a model that reads it (``self.inputs``), unused by one that does not:
+        the variance of what is filtered, so with ``emission`` the reflected variance
+        (``RenderResult.reflected_variance``) for a model whose ``variance_aov`` is "reflected"."""
         arrays = [sanitize(a, name) for name, a in zip(INPUTS, check_images(color, albedo, normal))]
         var = check_variance(variance, self.inputs, arrays[0].shape)
         arrays[0], emitted = split_emission(arrays[0], emission)

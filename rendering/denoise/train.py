@@ -68,6 +68,9 @@ class DenoiserConfig:
     spp_weighting: str = "uniform"  # "uniform" or "sqrt": a crop's loss weight by its input spp
     emission: bool = False  # train on color - emission (the emission AOV kept out, as at inference)
     pooled_inputs: float = 0.0  # share of crops whose input is one half pooled (sum of the spp levels)
+    # with variance and emission: the variance of the image less the emission seen directly (what
+    # the model filters; ``RenderResult.reflected_variance``), not of the whole image
+    reflected_variance: bool = False
     seed: int = 0
     checkpoint_every: int = 250
 
@@ -87,6 +90,11 @@ class DenoiserConfig:
             raise ValueError(
                 "noise_guide=True (--noise-guide) needs variance=True (--variance), guided kernels and "
                 f"kernel > 0 (kernel={self.kernel}, guided={self.guided})"
+            )
+        if self.reflected_variance and not (self.variance and self.emission):
+            raise ValueError(
+                "reflected_variance=True (--reflected-variance) needs variance=True (--variance) and "
+                f"emission=True (--emission) (variance={self.variance}, emission={self.emission})"
             )
         if not 0.0 <= self.pooled_inputs <= 1.0:
             raise ValueError(f"pooled_inputs={self.pooled_inputs}: expected a share of crops in [0, 1]")
@@ -113,12 +121,13 @@ def pooled_render(view: dict, half: str) -> np.ndarray:
     return sum(s * view[f"noisy_{half}_{s}"] for s in spps) / sum(spps)
 
 
-def pooled_variance(view: dict, half: str) -> np.ndarray:
+def pooled_variance(view: dict, half: str, kind: str = "variance") -> np.ndarray:
     """The variance of ``pooled_render``'s estimate: sum_s (s / S)^2 var_s, S = sum_s s
-    (the renders are independent, each var_s the variance AOV of its own estimate)."""
+    (the renders are independent, each var_s the variance AOV of its own estimate;
+    ``kind`` "reflected_variance": of the reflected radiance)."""
     spps = spp_levels(view)
     total = sum(spps)
-    return sum((s / total) ** 2 * view[f"variance_{half}_{s}"] for s in spps)
+    return sum((s / total) ** 2 * view[f"{kind}_{half}_{s}"] for s in spps)
 
 
 def spp_levels(view: dict) -> list[int]:
@@ -185,7 +194,10 @@ def training_batch(views, config: DenoiserConfig, rng: np.random.Generator):
             "normal": window["normal"],
         }
         if config.variance:
-            arrays["variance"] = pooled_variance(window, mine) if pooled else window[f"variance_{mine}_{spp}"]
+            kind = "reflected_variance" if config.reflected_variance else "variance"
+            arrays["variance"] = (
+                pooled_variance(window, mine, kind) if pooled else window[f"{kind}_{mine}_{spp}"]
+            )
         if config.emission:  # both with the light seen directly kept out, as split_emission does
             arrays["input"] = np.maximum(arrays["input"] - window["emission"], 0.0)
             arrays["target"] = np.maximum(arrays["target"] - window["emission"], 0.0)
@@ -216,6 +228,13 @@ def train_denoiser(
         k.replace("noisy", "variance", 1) in v for v in views for k in v if k.startswith("noisy_")
     ):
         raise ValueError("variance=True needs views with variance AOVs (rendering.denoise.data.load_views)")
+    if config.reflected_variance and not all(
+        k.replace("noisy", "reflected_variance", 1) in v for v in views for k in v if k.startswith("noisy_")
+    ):
+        raise ValueError(
+            "reflected_variance=True needs views with reflected-variance AOVs "
+            "(rendering.denoise.data.load_views renders them)"
+        )
     if config.emission and not all("emission" in v for v in views):
         raise ValueError(
             "emission=True needs views with the emission AOV (rendering.denoise.data.load_views)"

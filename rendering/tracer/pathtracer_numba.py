@@ -72,7 +72,8 @@ def _make_path_loop(guide_kind: int):
         view: (camera (13,), width, height); scene: ``CompiledScene``'s (shapes, bvh,
         materials, lights); settings: (max_depth, rr_depth, strategy, sampler, seed, eps,
         tables); guide: (learning, the Q-guide's tables, the SD-tree's tables);
-        out: (L, L2, albedo, normal, zero, segments, emission); records: (key, cell, patch, target, sd).
+        out: (L, L2, albedo, normal, zero, segments, emission, R, R2); records: (key, cell, patch,
+        target, sd).
 
         A guide samples directions from beta p_guide + (1 - beta) cos / pi (``QGuide.tables``,
         ``SDTreeGuide.tables``), that pdf divides the estimate, and both MIS weights take
@@ -84,7 +85,9 @@ def _make_path_loop(guide_kind: int):
         direction's square point u, v, L(x, w), cos, the mixture's pdf and the tree's pdf
         of w, the vertex x and its normal class: ``sdtree_numba``'s record layout; L holds the
         emitter hit through w in full with ``direct`` or the ``bsdf`` strategy). ``L2`` sums
-        the square of each path's mean-of-RGB radiance (the variance of an iteration)."""
+        the square of each path's mean-of-RGB radiance (the variance of an iteration); ``R`` and
+        ``R2`` the mean-of-RGB of its reflected radiance (its radiance less the emission seen
+        directly, what the denoiser filters) and its square."""
         camera, width, height = view
         (quads, n_quads, spheres), bvh, materials, lights = scene
         quad_normal, prim_material, reflectance, emission, alpha_of = materials
@@ -95,7 +98,7 @@ def _make_path_loop(guide_kind: int):
             q_tables
         )
         s_child, s_axis, s_dtree, s_box, d_child, d_energy, d_start, d_beta, sd_product, sd_direct = sd_tables
-        out_L, out_L2, out_albedo, out_normal, out_zero, out_segments, out_emission = out
+        out_L, out_L2, out_albedo, out_normal, out_zero, out_segments, out_emission, out_R, out_R2 = out
         rec_key, rec_cell, rec_patch, rec_target, rec_sd = records
         n_emitters = emitters.shape[0]
         n_cells = g_irradiance.shape[0]
@@ -131,6 +134,7 @@ def _make_path_loop(guide_kind: int):
                 b0, b1, b2 = 1.0, 1.0, 1.0  # throughput beta
                 g_weight = 1.0  # product of the guide's cos / (pi p_mix): beta / g_weight is unguided
                 L0, L1, L2 = 0.0, 0.0, 0.0  # radiance gathered so far
+                seen = 0.0  # the mean-of-RGB emission seen directly (weight 1 at the camera's hit)
                 pdf_bsdf = 1.0  # solid-angle pdf of the direction that reached this vertex
                 sampled = 0  # vertices whose next direction was drawn (and traced, unless it ended)
                 escaped = False
@@ -187,6 +191,7 @@ def _make_path_loop(guide_kind: int):
                             out_emission[i, 0] += emission[mat, 0]
                             out_emission[i, 1] += emission[mat, 1]
                             out_emission[i, 2] += emission[mat, 2]
+                            seen = (emission[mat, 0] + emission[mat, 1] + emission[mat, 2]) / 3
                         out_albedo[i, 0] += r0
                         out_albedo[i, 1] += r1
                         out_albedo[i, 2] += r2
@@ -365,6 +370,9 @@ def _make_path_loop(guide_kind: int):
                 out_L[i, 1] += L1
                 out_L[i, 2] += L2
                 out_L2[i] += ((L0 + L1 + L2) / 3) ** 2
+                reflected = (L0 + L1 + L2) / 3 - seen
+                out_R[i] += reflected
+                out_R2[i] += reflected * reflected
                 if max(L0, L1, L2) <= 0:
                     out_zero[i] += 1
 
@@ -504,7 +512,8 @@ def trace_pixels(
 ) -> dict:
     """Sums over ``samples`` of every path at each of ``pixels`` of a ``CompiledScene``: L,
     albedo, normal, emission (the emission seen directly) (P, 3) float64, L2 (the squared
-    mean-of-RGB radiance), zero-contribution paths and segments (P,) int64. ``guide``: a
+    mean-of-RGB radiance), R and R2 (the mean-of-RGB reflected radiance, L less the emission
+    seen directly, and its square) (P,) float64, zero-contribution paths and segments (P,) int64. ``guide``: a
     guide's ``tables()`` (``QGuide``, ``SDTreeGuide``); while it learns, ``records`` holds
     the kernel's records for the guide's ``record``: (keys, their slots or -1, patches,
     targets) of a Q-guide, (trees, (N, RECORD_COLUMNS) ``sdtree_numba``'s record layout) of
@@ -521,6 +530,8 @@ def trace_pixels(
         "albedo": np.zeros((n, 3)),
         "normal": np.zeros((n, 3)),
         "emission": np.zeros((n, 3)),
+        "R": np.zeros(n),
+        "R2": np.zeros(n),
         "zero": np.zeros(n, dtype=np.int64),
         "segments": np.zeros(n, dtype=np.int64),
     }
@@ -549,7 +560,7 @@ def trace_pixels(
         guide["sd"] if kind == GUIDE_SD_TREE else NO_SD_TABLES,
     )
     scene = (compiled.shapes, compiled.bvh, compiled.materials, compiled.lights)
-    outs = tuple(out[k] for k in ("L", "L2", "albedo", "normal", "zero", "segments", "emission"))
+    outs = tuple(out[k] for k in ("L", "L2", "albedo", "normal", "zero", "segments", "emission", "R", "R2"))
     t0 = time.perf_counter()
     with numba.parallel_chunksize(PIXELS_PER_CHUNK):
         numba_cache.call(
