@@ -42,13 +42,8 @@ guide = QGuide.for_scene(scene)
 training = train_guide(scene, settings, guide, spp=32)  # separate passes, then frozen
 guided = render(scene, settings, guide=guide)
 
-denoised = OnnxDenoiser()(  # the variance AOV for a model that reads it, the emission kept out
-    noisy.image.numpy(),
-    noisy.albedo.numpy(),
-    noisy.normal.numpy(),
-    emission=noisy.emission.numpy(),
-    variance=noisy.variance.numpy(),
-)
+# the AOVs as the model wants them: albedo, normal, the emission kept out, its variance AOV
+denoised = OnnxDenoiser().denoise_render(noisy)
 
 out = Path(args.out)
 write_exr(out / "reference.exr", reference)

@@ -418,3 +418,21 @@ def test_the_reflected_variance_is_what_a_model_trained_on_it_reads(views, tmp_p
     tagged = OnnxDenoiser(export_denoiser(model, tmp_path / "r.onnx", {"variance_aov": "reflected"}))
     assert tagged.variance_aov == "reflected"
     assert OnnxDenoiser(export_denoiser(model, tmp_path / "i.onnx")).variance_aov == "image"
+
+
+def test_denoise_render_gives_the_model_the_variance_it_was_trained_on(tmp_path):
+    """``denoise_render`` passes a RenderResult's AOVs: the emission kept out, and the reflected
+    variance to a model tagged ``variance_aov="reflected"``, the image's variance otherwise."""
+    from rendering import RenderSettings, builtin_scene, render
+
+    result = render(builtin_scene("cornell-box"), RenderSettings(width=16, height=16, spp=4))
+    assert not torch.equal(result.variance, result.reflected_variance)  # the light is in view
+    model = _perturbed(Denoiser(widths=(8, 12), density=0.5, seed=0, variance=True))
+    arrays = [x.float().numpy() for x in (result.image, result.albedo, result.normal, result.emission)]
+    outputs = []
+    for aov, variance in (("reflected", result.reflected_variance), ("image", result.variance)):
+        session = OnnxDenoiser(export_denoiser(model, tmp_path / f"{aov}.onnx", {"variance_aov": aov}))
+        expected = session(*arrays[:3], emission=arrays[3], variance=variance.float().numpy())
+        outputs.append(session.denoise_render(result))
+        np.testing.assert_array_equal(outputs[-1], expected)
+    assert np.abs(outputs[0] - outputs[1]).max() > 1e-6  # the two variances lead to different images

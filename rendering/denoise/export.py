@@ -327,6 +327,19 @@ class OnnxDenoiser:
                 out[y0:y1, x0:x1] = part[y0 - ya : y1 - ya, x0 - xa : x1 - xa]
         return out + emitted
 
+    def denoise_render(self, result, tile: int | None = DEFAULT_TILE) -> np.ndarray:
+        """The denoised (H, W, 3) image of a ``RenderResult``, given the AOVs as this model
+        wants them: albedo, normal, the emission kept out, and the variance AOV it was
+        trained on (``variance_aov``: the reflected variance or the image's)."""
+        reflected = self.variance_aov == "reflected" and result.reflected_variance is not None
+        variance = result.reflected_variance if reflected else result.variance
+        return self(
+            *(x.float().numpy() for x in (result.image, result.albedo, result.normal)),
+            tile=tile,
+            emission=None if result.emission is None else result.emission.float().numpy(),
+            variance=None if variance is None else variance.float().numpy(),
+        )
+
     def _run(self, arrays) -> np.ndarray:
         """One session call on sanitized (h, w, 3) arrays, padded to the stride and cropped."""
         h, w = arrays[0].shape[:2]
