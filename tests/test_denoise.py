@@ -401,6 +401,9 @@ def test_shipped_model_and_denoise_cli(tmp_path, capsys):
     light[2:6, 3:9] = 20.0
     write_exr(tmp_path / "lit.exr", color + light)
     write_exr(tmp_path / "emission.exr", light)
+    # the same variance as the variance of what is filtered (the shipped model reads the reflected one)
+    write_exr(tmp_path / "lit.reflected-variance.exr", variance)
+    var = ["--variance", str(tmp_path / "lit.reflected-variance.exr")]
     args = ["denoise", "--in", str(tmp_path / "lit.exr"), "--albedo", str(tmp_path / "albedo.exr")]
     args += ["--normal", str(tmp_path / "normal.exr"), "--emission", str(tmp_path / "emission.exr"), *var]
     assert main([*args, "--out", str(tmp_path / "c4.exr")]) == 0
