@@ -418,6 +418,8 @@ def test_the_reflected_variance_is_what_a_model_trained_on_it_reads(views, tmp_p
     tagged = OnnxDenoiser(export_denoiser(model, tmp_path / "r.onnx", {"variance_aov": "reflected"}))
     assert tagged.variance_aov == "reflected"
     assert OnnxDenoiser(export_denoiser(model, tmp_path / "i.onnx")).variance_aov == "image"
+    with pytest.raises(ValueError, match="variance_aov='linear', expected 'image' or 'reflected'"):
+        OnnxDenoiser(export_denoiser(model, tmp_path / "x.onnx", {"variance_aov": "linear"}))
 
 
 def test_denoise_render_gives_the_model_the_variance_it_was_trained_on(tmp_path):

@@ -291,6 +291,11 @@ class OnnxDenoiser:
         # which variance AOV it was trained on with the emission kept out: "reflected" (the image
         # less the emission seen directly, OUT.reflected-variance.exr) or "image" (OUT.variance.exr)
         self.variance_aov = self.metadata.get("variance_aov", "image")
+        if self.variance_aov not in ("image", "reflected"):
+            raise ValueError(
+                f"{self.path}: metadata variance_aov={self.variance_aov!r}, expected 'image' or 'reflected' "
+                f"(a damaged or foreign model; {self.hint})"
+            )
 
     def __call__(
         self, color, albedo, normal, tile: int | None = DEFAULT_TILE, emission=None, variance=None
