@@ -462,6 +462,11 @@ def test_train_denoiser_and_bench_denoise_cli(tmp_path, monkeypatch):
     assert result["heldout_spec"]["reference_halves"] and result["heldout_spec"]["scene_order"] == "cycle"
     (family,) = result["summary"]["per_family"]  # one view: the first family, the Cornell box
     assert family == "cornell-box" and set(result["summary"]["per_family"][family]["psnr"]) == {"2", "4"}
+    worst = result["summary"]["worst_family_minus_nl_means_db"]
+    assert worst["4"] == {
+        "family": "cornell-box",
+        "db": result["summary"]["per_family"][family]["n2n_minus_nl_means_db"]["4"],
+    }
     references = result["summary"]["references"]
     assert np.isfinite(references["mean_reference_psnr_estimate"]) and set(references["margin_db"]) == {
         "2",
@@ -549,3 +554,16 @@ def test_tiled_memory_is_the_childs_own_peak_not_its_parents(tmp_path):
     if sys.platform == "linux":
         assert result["peak_from"] == "VmHWM"
         assert 10 < result["peak_rss_mb"] < 1000  # python, torch and ORT: a few hundred MB
+
+
+def test_worst_family_is_the_lowest_margin_over_nl_means_at_each_spp():
+    from rendering.bench.denoise import _worst_family
+
+    per_family = {
+        "door": {"n2n_minus_nl_means_db": {"16": 3.0, "256": -0.8}},
+        "boxes": {"n2n_minus_nl_means_db": {"16": 0.9, "256": 4.1}},
+    }
+    assert _worst_family(per_family) == {
+        "16": {"family": "boxes", "db": 0.9},
+        "256": {"family": "door", "db": -0.8},
+    }

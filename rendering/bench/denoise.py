@@ -246,6 +246,7 @@ def denoise_benchmark(
     n2n = LABELS["noisy-emission"] if train_config.emission else LABELS["noisy"]
     summary = _summary(table, names, spps, strengths, n2n)
     summary["per_family"] = _per_family(rows, names, spps, n2n)
+    summary["worst_family_minus_nl_means_db"] = _worst_family(summary["per_family"])
     if references:
         summary["references"] = _reference_noise(references, table, names, spps)
     summary["ort_seconds"] = {
@@ -334,6 +335,17 @@ def _per_family(rows: list[dict], names, spps, n2n: str) -> dict:
         if OIDN_LABEL in names:
             out[scene]["n2n_minus_oidn_db"] = {s: p[n2n] - p[OIDN_LABEL] for s, p in psnrs.items()}
     return out
+
+
+def _worst_family(per_family: dict) -> dict:
+    """{spp: {"family", "db"}}: the scene family where the Noise2Noise row is furthest below
+    (or least above) NL-means at each input spp, the issue's "not worse on any family" check."""
+    spps = next(iter(per_family.values()))["n2n_minus_nl_means_db"]
+    worst = {}
+    for s in spps:
+        family = min(per_family, key=lambda f: per_family[f]["n2n_minus_nl_means_db"][s])
+        worst[s] = {"family": family, "db": per_family[family]["n2n_minus_nl_means_db"][s]}
+    return worst
 
 
 def _reference_noise(references: list[dict], table: dict, names, spps) -> dict:
