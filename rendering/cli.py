@@ -411,6 +411,13 @@ def _loss_arguments(p) -> None:
         help="share of crops whose input is one half's renders pooled (85 spp for 1,4,16,64; its target "
         "the other half pooled): higher-spp inputs at no rendering cost (default 0)",
     )
+    p.add_argument(
+        "--input-levels",
+        type=int_tuple,
+        default=(),
+        help="spp of the single-render inputs drawn, a subset of --input-spp (default: all); pooled "
+        "inputs and targets still pool every --input-spp level",
+    )
 
 
 def _data_arguments(p) -> None:
@@ -818,6 +825,7 @@ def cmd_train_denoiser(args) -> int:
         spp_weighting=args.spp_weighting,
         emission=args.emission,
         pooled_inputs=args.pooled_inputs,
+        input_levels=tuple(args.input_levels),
         reflected_variance=args.reflected_variance,
     )
     out = check_output_dir(args.out, "checkpoint.pt", resume=args.resume, overwrite=args.overwrite)
@@ -900,6 +908,7 @@ def cmd_bench_denoise(args) -> int:
             spp_weighting=args.spp_weighting,
             emission=args.emission,
             pooled_inputs=args.pooled_inputs,
+            input_levels=tuple(args.input_levels),
             reflected_variance=args.reflected_variance,
         ),
         out_dir=args.out,

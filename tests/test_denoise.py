@@ -216,6 +216,24 @@ def test_pooled_targets_weight_renders_by_spp_and_come_from_the_other_half(tiny_
     assert halves == {"a", "b"}
 
 
+def test_input_levels_restrict_the_drawn_inputs_but_targets_pool_every_level(tiny_views):
+    train, _ = tiny_views
+    view = train[0]
+    config = DenoiserConfig(batch=16, crop=16, augment=False, input_levels=(8,), spp_weighting="sqrt")
+    feat, target, weights = training_batch([view], config, np.random.default_rng(0))
+    for f, t in zip(feat, target):
+        t = t.permute(1, 2, 0).numpy()
+        (half,) = [h for h in "ab" if np.array_equal(t, pooled_render(view, h))]  # pooled over 2 and 8
+        x = torch.expm1(f[:3]).permute(1, 2, 0).numpy()
+        other = "b" if half == "a" else "a"
+        np.testing.assert_allclose(x, view[f"noisy_{other}_8"], rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(weights, torch.ones(16))  # sqrt(8) / mean over the drawn levels
+    with pytest.raises(ValueError, match=r"no renders at \[4\] spp"):
+        training_batch([view], DenoiserConfig(input_levels=(4, 8)), np.random.default_rng(0))
+    with pytest.raises(ValueError, match="input_levels="):
+        DenoiserConfig(input_levels=(0, 8))
+
+
 def test_relative_l2_is_minimised_by_the_mean():
     rng = np.random.default_rng(0)
     y = torch.from_numpy(rng.exponential(2.0, 20000))  # noisy targets of mean 2

@@ -24,7 +24,10 @@ AOV (``split_emission``), so lights seen directly are neither filtered nor learn
 ``pooled_inputs`` p: a share p of the crops takes as its input one half's renders pooled
 (85 spp for 1, 4, 16 and 64; its variance sum_s (s / S)^2 var_s) and as its target the
 other half pooled: a Noise2Noise pair above the highest rendered spp at no rendering
-cost, so the model sees inputs nearer the 256 spp it is scored at.
+cost, so the model sees inputs nearer the 256 spp it is scored at. ``input_levels``: the
+spp of the single-render inputs drawn (default every level; the weights' mean is over these):
+views rendered with an extra high level (say 128) then give pooled inputs and targets of
+sum_s s spp (213) without that level also being drawn as an input of its own.
 
 Checkpoints (model config, state, training config, step, losses, seconds, and the
 optimizer's, schedule's and batch generator's states) are written atomically every
@@ -71,6 +74,9 @@ class DenoiserConfig:
     # with variance and emission: the variance of the image less the emission seen directly (what
     # the model filters; ``RenderResult.reflected_variance``), not of the whole image
     reflected_variance: bool = False
+    # the spp of the single-render inputs drawn (empty: every level of the views); pooled
+    # inputs and targets still pool every level, so a level left out here only makes them cleaner
+    input_levels: tuple = ()
     seed: int = 0
     checkpoint_every: int = 250
 
@@ -95,6 +101,10 @@ class DenoiserConfig:
             raise ValueError(
                 "reflected_variance=True (--reflected-variance) needs variance=True (--variance) and "
                 f"emission=True (--emission) (variance={self.variance}, emission={self.emission})"
+            )
+        if any(int(s) < 1 for s in self.input_levels):
+            raise ValueError(
+                f"input_levels={tuple(self.input_levels)}: expected positive spp like (1, 4, 16, 64)"
             )
         if not 0.0 <= self.pooled_inputs <= 1.0:
             raise ValueError(f"pooled_inputs={self.pooled_inputs}: expected a share of crops in [0, 1]")
@@ -165,11 +175,18 @@ def training_batch(views, config: DenoiserConfig, rng: np.random.Generator):
     or all of the other half's renders pooled (``"pooled"``: still noisy and independent
     of the input, at no extra rendering cost)."""
     levels = spp_levels(views[0])
-    norm = np.mean(np.sqrt(levels))
+    drawn = sorted(int(s) for s in config.input_levels) or levels
+    missing = sorted(set(drawn) - set(levels))
+    if missing:
+        raise ValueError(
+            f"input_levels={tuple(drawn)}: the views have no renders at {missing} spp (they have "
+            f"{levels}); render them with DataSpec(input_spp=...) / --input-spp, or leave them out"
+        )
+    norm = np.mean(np.sqrt(drawn))
     samples, weights = [], []
     for _ in range(config.batch):
         view = views[int(rng.integers(len(views)))]
-        spp = int(rng.choice(levels))
+        spp = int(rng.choice(drawn))
         # drawn only when asked, so runs without pooled inputs keep their random stream
         pooled = bool(config.pooled_inputs) and rng.random() < config.pooled_inputs
         spp = sum(levels) if pooled else spp
