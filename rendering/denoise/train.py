@@ -175,7 +175,7 @@ def training_batch(views, config: DenoiserConfig, rng: np.random.Generator):
     or all of the other half's renders pooled (``"pooled"``: still noisy and independent
     of the input, at no extra rendering cost)."""
     levels = spp_levels(views[0])
-    drawn = sorted(int(s) for s in config.input_levels) or levels
+    drawn = sorted({int(s) for s in config.input_levels}) or levels
     missing = sorted(set(drawn) - set(levels))
     if missing:
         raise ValueError(
