@@ -406,8 +406,23 @@ def main(argv=None) -> int:
     parser.add_argument("--density", type=float, default=0.2, help="share of the projections' weights kept")
     parser.add_argument("--rows", default=None, help="comma-separated rows (default: all that can run)")
     parser.add_argument("--threads", type=int, default=0, help="torch threads per row (default: torch's)")
-    parser.add_argument("--out", type=Path, default=Path("benchmarks"), help="folder for gpt.{json,csv,png}")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="folder for gpt.{json,csv,png} (default runs/gpt, with --small runs/gpt-small; the committed "
+        "full run is benchmarks/: --out benchmarks --overwrite replaces it)",
+    )
+    parser.add_argument("--overwrite", action="store_true", help="replace the gpt.json already in --out")
     args = parser.parse_args(argv)
+    if args.out is None:
+        args.out = Path("runs") / ("gpt-small" if args.small else "gpt")
+    from mcnn.files import OutputDirError, check_output_dir
+
+    try:
+        check_output_dir(args.out, "gpt.json", overwrite=args.overwrite)
+    except OutputDirError as err:
+        parser.error(str(err))
     if not 0 < args.density < 1:
         parser.error(f"--density {args.density}: expected a share in (0, 1)")
     s = Settings(density=args.density, threads=args.threads)

@@ -30,7 +30,10 @@ from rendering.scene.builtin import builtin_scene
 parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
 parser.add_argument("--small", action="store_true", help="256x256 instead of 512x512")
 parser.add_argument("--out", default="out/example", help="folder for the EXR and PNG files")
+parser.add_argument("--overwrite", action="store_true", help="replace the images of an earlier run in --out")
 args = parser.parse_args()
+if (Path(args.out) / "reference.exr").exists() and not args.overwrite:  # before minutes of work
+    parser.error(f"--out {args.out} holds an earlier run's images; pass --overwrite or choose another --out")
 
 size = 256 if args.small else 512
 scene = builtin_scene("cornell-box")

@@ -13,6 +13,7 @@ from . import __version__
 from .cli_args import (
     add_default_argument,
     add_distributed_arguments,
+    add_results_out,
     int_tuple,
     nonnegative_int,
     positive_int,
@@ -223,7 +224,7 @@ def build_parser() -> argparse.ArgumentParser:
         "each Sobol' row at its per-layer nnz (pip install -e '.[peers]'; a missing one is skipped); "
         "default none",
     )
-    b.add_argument("--out", default="benchmarks", help="directory for the JSON, CSV and PNG")
+    add_results_out(b, "accuracy_vs_paths.json", "bench-paths")
     b.add_argument(
         "--resume",
         action="store_true",
@@ -255,7 +256,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--epochs", type=int, default=10, help="dense training epochs per architecture")
     s.add_argument("--finetune-epochs", type=int, default=1)
     s.add_argument("--seed", type=seed_arg, default=0)
-    s.add_argument("--out", default="benchmarks")
+    add_results_out(s, "sampling.json", "bench-sampling")
     s.add_argument("--no-progress", action="store_true")
 
     i = bench.add_parser("inference", help="torch vs ONNX Runtime latency and accuracy")
@@ -271,7 +272,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     i.add_argument("--batches", type=_int_list, default=[1, 64, 256])
     i.add_argument("--seed", type=seed_arg, default=0)
-    i.add_argument("--out", default="benchmarks")
+    add_results_out(i, "inference.json", "bench-inference")
     i.add_argument("--no-progress", action="store_true")
 
     pr = bench.add_parser("processes", help="training throughput against process count")
@@ -281,7 +282,7 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument(
         "--train-args", default=None, help="arguments of mcnn train (default: Fashion-MNIST, 2 epochs)"
     )
-    pr.add_argument("--out", default="benchmarks")
+    add_results_out(pr, "processes.json", "bench-processes")
 
     sc = bench.add_parser("scaling", help="dense vs path nets over hidden widths")
     sc.set_defaults(func=cmd_bench_scaling)
@@ -309,14 +310,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=4096,
         help="train for accuracy only up to this width (0: skip accuracy)",
     )
-    sc.add_argument("--out", default="benchmarks")
+    add_results_out(sc, "scaling.json", "bench-scaling")
     sc.add_argument("--no-progress", action="store_true")
 
     k = bench.add_parser("kernels", help="PathLinear CSR vs dense-masked kernel crossover")
     k.set_defaults(func=cmd_bench_kernels)
     k.add_argument("--densities", type=_float_list, default=[0.01, 0.03, 0.1, 0.2, 0.3, 0.5])
     k.add_argument("--batch", type=int, default=128)
-    k.add_argument("--out", default="benchmarks")
+    add_results_out(k, "kernels.json", "bench-kernels")
     k.add_argument("--no-progress", action="store_true")
     return parser
 

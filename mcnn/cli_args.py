@@ -12,7 +12,11 @@ import dataclasses
 import inspect
 import os
 import shlex
+import signal
 import sys
+import threading
+from contextlib import contextmanager
+from pathlib import Path
 
 
 def default_of(source, name: str):
@@ -92,11 +96,60 @@ def nonnegative_int(text: str) -> int:
 
 
 def positive_int(text: str) -> int:
-    """An integer >= 1."""
-    value = nonnegative_int(text)
+    """An integer >= 1 (every refusal names the same bound)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer >= 1") from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"{text}: expected an integer >= 1")
     return value
+
+
+RESULTS_DIR = "runs"  # where a benchmark writes unless its --out names another folder
+
+
+def add_results_out(p: argparse.ArgumentParser, product: str, default: str) -> None:
+    """--out and --overwrite of a command that writes ``product`` (its JSON) and companions.
+
+    One rule for every such command (``run_main`` applies it before the command runs): an
+    --out that holds ``product`` from an earlier run is refused unless --resume (where the
+    command has it) or --overwrite. The default folder is under ``runs/``, never the
+    committed ``benchmarks/``: replacing a committed result takes ``--out benchmarks
+    --overwrite``.
+    """
+    p.add_argument(
+        "--out",
+        default=f"{RESULTS_DIR}/{default}",
+        help=f"folder for {product} and its CSV and PNG (default {RESULTS_DIR}/{default}; the committed "
+        "results are in benchmarks/: --out benchmarks --overwrite replaces them)",
+    )
+    p.add_argument("--overwrite", action="store_true", help=f"replace the {product} already in --out")
+    p.set_defaults(out_product=product)
+
+
+def check_results_out(args) -> None:
+    """Refuse, before any work, an --out that holds the command's results (``add_results_out``)."""
+    product = getattr(args, "out_product", None)
+    if product is not None:
+        from mcnn.files import check_output_dir
+
+        check_output_dir(args.out, product, resume=getattr(args, "resume", False), overwrite=args.overwrite)
+        _check_writable(Path(args.out), product)
+
+
+def _check_writable(folder: Path, product: str) -> None:
+    """The results can be written where the command will write them (hours of training
+    must not end in a permission error): the folder (or the one it will be made in) takes
+    a new file, and an earlier ``product`` there is a file that can be replaced."""
+    existing = folder
+    while not existing.exists() and existing.parent != existing:
+        existing = existing.parent
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise ValueError(f"--out {folder}: {existing} is not writable; choose another --out")
+    result = folder / product
+    if result.exists() and (result.is_dir() or not os.access(result, os.W_OK)):
+        raise ValueError(f"--out {folder}: {result} cannot be replaced (not a writable file); fix it first")
 
 
 def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
@@ -175,6 +228,36 @@ def _refuse_unknown(parser: argparse.ArgumentParser, argv: list[str], unknown: l
     sub.error(f"unrecognized arguments: {' '.join(hints)}")
 
 
+@contextmanager
+def stop_on_signals():
+    """A ``threading.Event`` that the first SIGINT (Ctrl-C) or SIGTERM sets instead of
+    raising, so a progressive command ends its work in order and keeps what it has; a
+    second signal raises KeyboardInterrupt at once. The handlers before it are restored
+    when the block ends. Outside the main thread (where signals cannot be handled) the
+    event is never set."""
+    stop = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+
+    def handler(signum, frame):
+        if stop.is_set():
+            raise KeyboardInterrupt
+        stop.set()
+        print(
+            f"\n{signal.Signals(signum).name}: stopping after the passes in flight (again to stop at once)",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield stop
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
 INTERRUPTED = 130  # exit status after Ctrl-C, as a shell reports a SIGINT
 
 
@@ -190,6 +273,7 @@ def run_main(prog: str, parser: argparse.ArgumentParser, argv, main) -> int:
         _refuse_unknown(parser, argv, unknown)
     args.command_line = command_line(prog, argv)
     try:
+        check_results_out(args)
         if getattr(args, "distributed", False) and (status := run_ranks(args, argv, main)) is not None:
             return status
         return args.func(args)

@@ -96,6 +96,30 @@ def _replace(model: nn.Module, name: str, new: nn.Module) -> None:
             setattr(model.get_submodule(parent) if parent else model, child, new)
 
 
+def _leave_fused_attention_kernels(model: nn.Module) -> nn.Module:
+    """Turn off torch's fused transformer fast path where a path or quantized layer took an
+    ``nn.Linear``'s place in a ``TransformerEncoderLayer``.
+
+    In eval under no_grad, ``TransformerEncoderLayer.forward`` (and ``TransformerEncoder``'s
+    nested-tensor path) hands ``linear1.weight`` / ``linear2.weight`` as dense matrices to
+    ``torch._transformer_encoder_layer_fwd``: a path layer's weight is a vector of edges, a
+    ``QuantizedLinear`` has none. torch skips that path when ``activation_relu_or_gelu`` is 0
+    (read nowhere else) and when ``use_nested_tensor`` is False, so the layer runs its
+    ordinary modules: the same function, the one train mode computes."""
+    replaced = {
+        id(m)
+        for m in model.modules()
+        if isinstance(m, nn.TransformerEncoderLayer)
+        and not (type(m.linear1) is nn.Linear and type(m.linear2) is nn.Linear)
+    }
+    for m in model.modules():
+        if id(m) in replaced:
+            m.activation_relu_or_gelu = 0
+        elif isinstance(m, nn.TransformerEncoder) and any(id(layer) in replaced for layer in m.layers):
+            m.use_nested_tensor = False
+    return model
+
+
 def _refuse_tied_weights(model: nn.Module, chains: list[Chain]) -> None:
     """A layer whose weight is also another module's parameter (an output head tied to an
     embedding) cannot become a path layer without untying it: refused, naming both."""
@@ -148,7 +172,7 @@ def sparsify(
         )  # fmt: skip
         for (name, linear), new in zip(chain, new_layers):
             _replace(sparse, name, new.to(device=linear.weight.device, dtype=linear.weight.dtype))
-    return sparse
+    return _leave_fused_attention_kernels(sparse)
 
 
 def _weight(layer: nn.Module) -> torch.Tensor:
@@ -259,4 +283,5 @@ def compress(
             reference = next(p for p in layer.parameters() if p.is_floating_point())
             new = QuantizedLinear.from_sampled(s, bias, input_scale=scale)
             _replace(compressed, name, new.to(dtype=reference.dtype, device=reference.device))
+    _leave_fused_attention_kernels(compressed)
     return (compressed, counts) if return_paths else compressed

@@ -92,6 +92,8 @@ class ArrayDataset:
     labels: torch.Tensor  # (N,) int64
     num_classes: int
     name: str
+    # the files it was read from, {path: SHA-256} (both splits' files; empty when not from files)
+    files: dict = field(default_factory=dict, compare=False)
 
     def __len__(self) -> int:
         return int(self.labels.shape[0])
@@ -145,6 +147,11 @@ DATASETS = tuple(REGISTRY) + ("digits",)
 
 def search_dirs(data_dir=None) -> list[Path]:
     """Directories searched for dataset files, in order."""
+    if data_dir and not Path(data_dir).is_dir():
+        raise DatasetError(
+            f"--data-dir {data_dir}: no such directory; give the folder that holds the IDX files, "
+            "or leave --data-dir out to search " + ", ".join(str(d) for d in search_dirs())
+        )
     dirs = [Path(data_dir)] if data_dir else []
     if os.environ.get("MCNN_DATA"):
         dirs.append(Path(os.environ["MCNN_DATA"]))
@@ -213,7 +220,7 @@ def download(spec: IDXDatasetSpec, directory: Path | None = None, timeout: float
     return paths
 
 
-def _load_split(spec: IDXDatasetSpec, files: dict, split: str) -> ArrayDataset:
+def _load_split(spec: IDXDatasetSpec, files: dict, split: str, digests: dict) -> ArrayDataset:
     image_file, label_file = (files[f] for f in spec.files[split])
     images, labels = read_idx(image_file), read_idx(label_file)
     if images.ndim < 2 or labels.ndim != 1:
@@ -253,7 +260,7 @@ def _load_split(spec: IDXDatasetSpec, files: dict, split: str) -> ArrayDataset:
             )
         x = torch.from_numpy(flat.astype(np.float32))
     y = torch.from_numpy(labels.astype(np.int64))
-    return ArrayDataset(x, y, spec.num_classes, spec.name)
+    return ArrayDataset(x, y, spec.num_classes, spec.name, digests)
 
 
 def load_idx_dataset(spec: IDXDatasetSpec, data_dir=None, download_missing: bool = True):
@@ -268,11 +275,13 @@ def load_idx_dataset(spec: IDXDatasetSpec, data_dir=None, download_missing: bool
                 + (" (Debian: apt-get install dataset-fashion-mnist)" if spec.name == "fashion-mnist" else "")
             )
         files = download(spec, Path(data_dir) if data_dir else None)
-    return _load_split(spec, files, "train"), _load_split(spec, files, "test")
+    digests = {str(Path(path).resolve()): sha256_of(path) for path in files.values()}  # what was read
+    return _load_split(spec, files, "train", digests), _load_split(spec, files, "test", digests)
 
 
 def load_digits_dataset(test_fraction: float = 0.2, seed: int = 0):
     """scikit-learn's 8x8 digits (1797 images, values 0..16) split train/test by a fixed seed."""
+    import sklearn
     from sklearn.datasets import load_digits
 
     bunch = load_digits()
@@ -281,7 +290,11 @@ def load_digits_dataset(test_fraction: float = 0.2, seed: int = 0):
     perm = torch.randperm(len(y), generator=torch.Generator().manual_seed(seed))
     n_test = int(round(test_fraction * len(y)))
     test, train = perm[:n_test], perm[n_test:]
-    return (ArrayDataset(x[train], y[train], 10, "digits"), ArrayDataset(x[test], y[test], 10, "digits"))
+    files = {"sklearn.datasets.load_digits": "scikit-learn " + sklearn.__version__}
+    return (
+        ArrayDataset(x[train], y[train], 10, "digits", files),
+        ArrayDataset(x[test], y[test], 10, "digits", files),
+    )
 
 
 def load_dataset(name: str, data_dir=None, download_missing: bool = True):

@@ -64,6 +64,7 @@ import json
 import logging
 import math
 import tempfile
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -115,7 +116,9 @@ class ExportError(ValueError):
 def _fc_layers(model: nn.Module) -> list[nn.Module]:
     if not isinstance(model, (MLP, LeNet5)):
         raise ExportError(
-            f"cannot export a {type(model).__name__}: expected an mcnn MLP (PathMLP, QuantizedMLP) or LeNet5"
+            f"cannot export a {type(model).__name__}: expected an mcnn MLP (PathMLP, QuantizedMLP) or "
+            "LeNet5; a model of your own (what mcnn.sparsify or mcnn.compress return) exports with "
+            "torch.onnx.export (float levels)"
         )
     try:
         return fc_layers(model)
@@ -517,6 +520,13 @@ def _build_onnx(
     signed = fmt == "block-int8" and (
         block_int8_activations == "s8" or (block_int8_activations == "auto" and not int8_saturates())
     )
+    if signed and int8_saturates():  # wanted for a VNNI machine, perhaps; wrong logits on this one
+        warnings.warn(
+            "block_int8_activations='s8' on a CPU without VNNI: ONNX Runtime's u8 x s8 kernels saturate "
+            "here, so this model gives wrong logits on this machine (about a third of the argmax agree); "
+            "run it only on a CPU with VNNI, or export with 'u8' (or 'auto') for this one",
+            stacklevel=3,
+        )
     _check_finite(model)
     if int8_activations not in INT8_ACTIVATIONS:
         raise ExportError(

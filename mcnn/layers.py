@@ -210,6 +210,12 @@ class SparseLinear(nn.Module):
                     f"{name}: shape {tuple(saved.shape)}, expected {expected}: one value per saved edge "
                     "(the state dict is damaged or of another layer)"
                 )
+            if name == "multiplicity" and saved.numel() and int(saved.min()) < 1:
+                edge = int(torch.argmin(saved.flatten()))
+                raise ValueError(
+                    f"multiplicity: {int(saved.min())} at edge {edge}, expected >= 1 (the paths through each "
+                    "edge; fan statistics and the init count them): the state dict is damaged"
+                )
 
     def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing, unexpected, errors):
         """Adopt the saved edges: a layer of the same shapes loads any pattern (another seed,

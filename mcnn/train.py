@@ -158,6 +158,12 @@ def _check_resumable(path: Path, checkpoint: dict, config: TrainConfig) -> None:
         for k in RESUME_FIXED
         if k in saved and saved[k] != getattr(config, k)
     }
+    done, planned = int(checkpoint.get("epoch", 0)), saved.get("epochs", config.epochs)
+    if config.epochs < max(done, planned):
+        raise ValueError(
+            f"{path}: --resume --epochs {config.epochs}, but the checkpoint has {done} of {planned} epochs; "
+            f"--epochs may grow, not shrink (resume with --epochs {max(done, planned)} or more)"
+        )
     if changed:
         what = ", ".join(f"{k} {old!r} -> {new!r}" for k, (old, new) in changed.items())
         raise ValueError(
@@ -388,7 +394,7 @@ def _train(
                 "allreduce_bytes_per_step": comm["bytes"] / max(comm["steps"], 1),
             }
         )
-        metrics = _metrics(history, summary, config, model_config, dataset)
+        metrics = _metrics(history, summary, config, model_config, dataset, getattr(train_set, "files", None))
         check_finite_weights(model, epoch + 1)
         if out_dir is not None and world.is_main:
             save_checkpoint(
@@ -405,11 +411,12 @@ def _train(
             atomic_write_json(metrics, out_dir / "metrics.json")
     if not metrics:
         result = evaluate(model, test_set, config.eval_batch_size, world)
-        metrics = _metrics(history, summary, config, model_config, dataset, result)
+        files = getattr(train_set, "files", None)
+        metrics = _metrics(history, summary, config, model_config, dataset, files, result)
     return metrics
 
 
-def _metrics(history, summary, config, model_config, dataset, final=None) -> dict:
+def _metrics(history, summary, config, model_config, dataset, data_files=None, final=None) -> dict:
     model_config = model_config or {}
     last = history[-1] if history else {}
     return {
@@ -425,6 +432,7 @@ def _metrics(history, summary, config, model_config, dataset, final=None) -> dic
         "seed": model_config.get("seed"),
         "sizes": list(model_config.get("sizes", [])),
         "dataset": dataset,
+        "data_files": dict(data_files or {}),  # {path: SHA-256} of what was read
         "train_config": dataclasses.asdict(config),
         "world_size": last.get("world_size", 1),
         "rank_examples_per_second": last.get("rank_examples_per_second"),

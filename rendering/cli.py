@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import re
 import sys
 import tempfile
 import time
@@ -12,17 +13,21 @@ import warnings
 from pathlib import Path
 
 from mcnn.cli_args import (
+    INTERRUPTED,
     add_default_argument,
     add_distributed_arguments,
+    add_results_out,
     float_tuple,
     int_tuple,
     run_main,
     seed_arg,
+    stop_on_signals,
 )
 from mcnn.files import (
     atomic_open,
     atomic_write_json,
     check_output_dir,
+    check_output_files,
     locked_output_dir,
     locked_output_file,
 )
@@ -153,6 +158,11 @@ def build_parser() -> argparse.ArgumentParser:
         "for a model trained with --reflected-variance, else OUT.variance.exr",
     )
     d.add_argument("--out", required=True, help="denoised .exr; a .png preview goes beside it")
+    d.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an existing --out (never one of the inputs: that is refused always)",
+    )
     d.add_argument("--threads", type=int, default=None, help="ONNX Runtime intra-op threads")
     d.add_argument(
         "--tile",
@@ -208,6 +218,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     t.add_argument("--overwrite", action="store_true", help="replace the run already in --out")
     t.add_argument("--no-progress", action="store_true")
+    sc = sub.add_parser(
+        "dump-scene",
+        help="write a built-in scene as a JSON scene file (the format of docs/scene-format.md), to edit "
+        "and render with --scene FILE",
+    )
+    sc.set_defaults(func=cmd_dump_scene)
+    sc.add_argument("name", choices=tuple(BUILTIN), help="the built-in scene")
+    sc.add_argument("--out", default=None, help="the .json file (default: standard output)")
+    sc.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     b = sub.add_parser("bench", help="run a benchmark").add_subparsers(dest="bench", required=True)
     c = b.add_parser("convergence", help="RMSE against spp and time vs a cached reference")
     c.set_defaults(func=cmd_bench_convergence)
@@ -237,7 +256,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--budgets", type=float_tuple, default=(1.0, 4.0, 16.0), help="equal-time budgets in seconds"
     )
     c.add_argument("--profile-scenes", default="cornell-box,boxes", help="scenes of the per-stage profile")
-    c.add_argument("--out", default="benchmarks")
+    add_results_out(c, "render_convergence.json", "bench-convergence")
     c.add_argument("--no-progress", action="store_true")
     g = b.add_parser("guiding", help="each guide vs unguided tracing: equal-time relMSE (or equal spp)")
     g.set_defaults(func=cmd_bench_guiding)
@@ -284,7 +303,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="spp of each reference half (default 12288; with --spp: 65536, one image)",
     )
-    g.add_argument("--out", default="benchmarks")
+    add_results_out(g, "guiding.json", "bench-guiding")
     g.add_argument("--no-progress", action="store_true")
     _guide_arguments(g)
     o = b.add_parser(
@@ -306,7 +325,7 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--budget", type=float, default=15.0, help="seconds of every run, training counted")
     o.add_argument("--seeds", type=int_tuple, default=(1, 2, 3), help="render seeds; medians are over them")
     o.add_argument("--reference-spp", type=int, default=12288, help="spp of each reference half")
-    o.add_argument("--out", default="benchmarks")
+    add_results_out(o, "guide_options.json", "bench-guide-options")
     pr = b.add_parser("processes", help="rendering throughput against process count (1 and N ranks)")
     pr.set_defaults(func=cmd_bench_processes)
     pr.add_argument("--nproc", type=int, default=2, help="processes of the multi-process runs (default 2)")
@@ -316,7 +335,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="arguments of mcnn-render render (default: Cornell box 128x128, 32 spp)",
     )
-    pr.add_argument("--out", default="benchmarks")
+    add_results_out(pr, "render_processes.json", "bench-render-processes")
     ds = b.add_parser(
         "denoise-scenes",
         help="trained denoisers on the built-in scenes' own cameras (minutes; references cached)",
@@ -339,7 +358,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--reference-spp", type=int, default=4096, help="spp of each reference half (bench guiding's)"
     )
     ds.add_argument("--no-peers", action="store_true", help="models only: no OIDN, no NL-means")
-    ds.add_argument("--out", default="benchmarks/denoise-scenes")
+    add_results_out(ds, "denoise_scenes.json", "bench-denoise-scenes")
     ds.add_argument("--no-progress", action="store_true")
     n = b.add_parser("denoise", help="denoisers on held-out views: PSNR/SSIM/relMSE and time")
     n.set_defaults(func=cmd_bench_denoise)
@@ -378,7 +397,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="image sides the models and OIDN are timed at",
     )
     add_default_argument(n, "--steps", DenoiserConfig, help="optimizer steps of each model")
-    n.add_argument("--out", default="benchmarks")
+    add_results_out(n, "denoise.json", "bench-denoise")
     n.add_argument("--runs", default="runs/denoise", help="where the benchmark's models are written")
     n.add_argument("--no-progress", action="store_true")
     return parser
@@ -502,6 +521,15 @@ def _check_writable_parent(out: Path) -> None:
         ) from None
 
 
+AOV_SUFFIXES = (".albedo.exr", ".normal.exr", ".emission.exr", ".variance.exr", ".reflected-variance.exr")
+
+
+def _render_outputs(out: Path, aovs: bool) -> list[Path]:
+    """The files ``render --out OUT`` writes: OUT.exr, .png, .json and with --aovs each AOV."""
+    suffixes = (".exr", ".png", ".json") + (AOV_SUFFIXES if aovs else ())
+    return [out.with_suffix(suffix) for suffix in suffixes]
+
+
 def cmd_render(args) -> int:
     from mcnn.distributed import process_group
 
@@ -512,8 +540,9 @@ def cmd_render(args) -> int:
     if out.suffix.lower() != ".exr":
         raise ValueError(f"--out {out}: expected a .exr file name")
     _check_writable_parent(out)  # before the render, not after it
-    if out.exists() and not args.overwrite:  # every rank refuses alike, before any collective
-        raise ValueError(f"--out {out}: exists; pass --overwrite to replace it, or choose another --out")
+    # every file the render writes, checked before any work (every rank refuses alike)
+    outputs = _render_outputs(out, args.aovs)
+    check_output_files(outputs, overwrite=args.overwrite, inputs={"--scene": args.scene})
     with process_group(args.timeout, args.threads) as world:
         if not world.is_main:
             return _render(args, world, scene)
@@ -580,38 +609,73 @@ def _render(args, world, scene) -> int:
                 f"--time-budget {args.time_budget}: the guide's training alone took "
                 f"{training['seconds']:.2f} s; give a larger budget or fewer --guide-training-spp"
             )
-    result = render(
-        scene,
-        settings,
-        progress=not args.no_progress,
-        guide=guide,
-        world=world,
-        time_budget=budget,
-        fallback=not args.no_guide_fallback,
-        balance=args.guide_balance,
-    )
+    with stop_on_signals() as stop:  # Ctrl-C / SIGTERM: the passes done are written, marked partial
+        result = render(
+            scene,
+            settings,
+            progress=not args.no_progress,
+            guide=guide,
+            world=world,
+            time_budget=budget,
+            fallback=not args.no_guide_fallback,
+            balance=args.guide_balance,
+            stop=stop,
+        )
     if not world.is_main:  # rank 0 writes the image
-        return 0
+        return INTERRUPTED if result.stats["partial"] else 0
     result.stats["total_seconds"] = result.stats["seconds"] + (training["seconds"] if training else 0.0)
     if training is not None:
         result.stats["guiding"]["training"] = training
     write_exr(out, result.image)
     write_png(out.with_suffix(".png"), result.image)
     if args.aovs:
-        write_exr(out.with_suffix(".albedo.exr"), result.albedo)
-        write_exr(out.with_suffix(".normal.exr"), result.normal)
-        write_exr(out.with_suffix(".emission.exr"), result.emission)
-        write_exr(out.with_suffix(".variance.exr"), result.variance)
-        write_exr(out.with_suffix(".reflected-variance.exr"), result.reflected_variance)
+        aovs = (result.albedo, result.normal, result.emission, result.variance, result.reflected_variance)
+        for suffix, image in zip(AOV_SUFFIXES, aovs):
+            write_exr(out.with_suffix(suffix), image)
     stats = {**result.stats, "scene": args.scene}
+    outputs = _render_outputs(out, args.aovs)
     with atomic_open(out.with_suffix(".json"), "w") as f:
         json.dump(stats, f, indent=2, sort_keys=True)
+    if stats["partial"]:
+        asked = f"--time-budget {args.time_budget} s" if stats["spp_asked"] is None else ""
+        asked = asked or f"{stats['spp_asked']} spp asked"
+        print(
+            f"mcnn-render render: interrupted after {stats['spp']} spp ({asked}, {stats['seconds']:.1f} s); "
+            f"kept: {', '.join(str(p) for p in outputs)} hold the {stats['spp']} finished passes, marked "
+            '"partial": true in the JSON. A render does not resume: rerun with --overwrite for the rest.',
+            file=sys.stderr,
+        )
+        return INTERRUPTED
     print(
         f"{args.scene}: {stats['samples_per_second'] / 1e6:.3f} M samples/s, "
         f"{stats['rays_per_second'] / 1e6:.3f} M rays/s, zero-contribution "
         f"{100 * stats['zero_contribution_fraction']:.1f} %, mean path length "
         f"{stats['mean_path_length']:.2f} -> {out}"
     )
+    return 0
+
+
+def cmd_dump_scene(args) -> int:
+    from .scene.builtin import BUILTIN, builtin_scene
+
+    builtin_scene(args.name)  # every built-in scene loads (validated) before it is written
+    # indented, with each list of numbers (a colour, a matrix row) on one line
+    text = re.sub(
+        r"\[\s+([-+0-9.eE,\s]+?)\s+\]",
+        lambda m: "[" + " ".join(m.group(1).split()) + "]",
+        json.dumps(BUILTIN[args.name](), indent=2),
+    )
+    text += "\n"
+    if args.out is None:
+        sys.stdout.write(text)
+        return 0
+    out = Path(args.out)
+    if out.suffix.lower() != ".json":
+        raise ValueError(f"--out {out}: expected a .json file name")
+    check_output_files([out], overwrite=args.overwrite)
+    with atomic_open(out, "w") as f:
+        f.write(text)
+    print(f"wrote {args.name} -> {out} (render it with mcnn-render render --scene {out})")
     return 0
 
 
@@ -755,6 +819,9 @@ def cmd_denoise(args) -> int:
     if out.suffix.lower() != ".exr":
         raise ValueError(f"--out {out}: expected a .exr file name")
     _check_writable_parent(out)
+    inputs = {"--in": args.input, "--albedo": args.albedo, "--normal": args.normal, "--model": args.model}
+    inputs.update({"--emission": args.emission, "--variance": args.variance})
+    check_output_files([out, out.with_suffix(".png")], overwrite=args.overwrite, inputs=inputs)
     denoiser = OnnxDenoiser(args.model, threads=args.threads)
     # RGBA keeps its alpha through; NaN/Inf pixels are the denoiser's to repair
     color, alpha = read_exr(args.input, with_alpha=True, finite=False)
@@ -768,10 +835,19 @@ def cmd_denoise(args) -> int:
     wanted = (
         "reflected-variance" if denoiser.variance_aov == "reflected" and emission is not None else "variance"
     )
+    reflected = denoiser.variance_aov == "reflected"  # trained with the emission kept out (--emission)
     if variance is None and "variance" in denoiser.inputs:
+        given = "" if emission is not None or not reflected else "--emission OUT.emission.exr "
         raise ValueError(
-            f"--model {denoiser.path}: reads the render's variance AOV (trained with --variance); give "
-            f"--variance OUT.{wanted}.exr (mcnn-render render --aovs writes it)"
+            f"--model {denoiser.path}: reads the render's variance AOV (trained with --variance"
+            f"{' --emission --reflected-variance' if reflected else ''}); give {given}--variance "
+            f"OUT.{'reflected-variance' if reflected else 'variance'}.exr (render --aovs writes them)"
+        )
+    if reflected and emission is None:
+        warnings.warn(
+            f"--model {denoiser.path}: trained with the emission seen directly kept out of the filter; give "
+            "--emission OUT.emission.exr and --variance OUT.reflected-variance.exr, or the lights bloom",
+            stacklevel=1,
         )
     if (
         variance is not None
@@ -799,7 +875,7 @@ def cmd_train_denoiser(args) -> int:
 
     from .denoise.data import generation_cost, load_views
     from .denoise.export import export_denoiser
-    from .denoise.train import DenoiserConfig, train_denoiser
+    from .denoise.train import DenoiserConfig, check_input_levels, train_denoiser
 
     spec = _data_spec(args)
     if args.crop > spec.size:
@@ -828,6 +904,7 @@ def cmd_train_denoiser(args) -> int:
         input_levels=tuple(args.input_levels),
         reflected_variance=args.reflected_variance,
     )
+    check_input_levels(config, spec.input_spp)
     out = check_output_dir(args.out, "checkpoint.pt", resume=args.resume, overwrite=args.overwrite)
     with locked_output_dir(out):  # a second run on the same --out stops at once, before any work
         views = load_views(spec, progress=not args.no_progress)
@@ -882,7 +959,7 @@ def cmd_bench_denoise_scenes(args) -> int:
 
 def cmd_bench_denoise(args) -> int:
     from .bench.denoise import HELDOUT, denoise_benchmark
-    from .denoise.train import DenoiserConfig
+    from .denoise.train import DenoiserConfig, check_input_levels
 
     if min(args.heldout_spp) < 1 or args.heldout_views < 1 or args.heldout_clean_spp < 2:
         raise ValueError(
@@ -897,20 +974,23 @@ def cmd_bench_denoise(args) -> int:
         clean_spp=args.heldout_clean_spp,
         seed=args.seed,
     )
+    spec = _data_spec(args)
+    config = DenoiserConfig(
+        steps=args.steps,
+        seed=args.seed,
+        variance=args.variance,
+        noise_guide=args.noise_guide,
+        spp_weighting=args.spp_weighting,
+        emission=args.emission,
+        pooled_inputs=args.pooled_inputs,
+        input_levels=tuple(args.input_levels),
+        reflected_variance=args.reflected_variance,
+    )
+    check_input_levels(config, spec.input_spp)
     result = denoise_benchmark(
-        _data_spec(args),
+        spec,
         heldout,
-        DenoiserConfig(
-            steps=args.steps,
-            seed=args.seed,
-            variance=args.variance,
-            noise_guide=args.noise_guide,
-            spp_weighting=args.spp_weighting,
-            emission=args.emission,
-            pooled_inputs=args.pooled_inputs,
-            input_levels=tuple(args.input_levels),
-            reflected_variance=args.reflected_variance,
-        ),
+        config,
         out_dir=args.out,
         runs_dir=args.runs,
         progress=not args.no_progress,

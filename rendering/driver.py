@@ -104,6 +104,7 @@ def render(
     train_only: bool = False,
     fallback: bool = True,
     balance: bool = False,
+    stop=None,
 ) -> RenderResult:
     """Progressive render: ``spp`` passes over all pixels, each traced in wavefront chunks;
     with ``time_budget`` (seconds), passes until the budget is spent instead (rounds of
@@ -138,9 +139,15 @@ def render(
     ``kernel_seconds``, this rank's bounce ``segments``, weight, whether it sampled the
     guide, its noise per pass),
     ``guided_final`` (whether the final iteration sampled the guide; None without one).
+
+    ``stop`` (a ``threading.Event``, set e.g. by a SIGINT handler): the render ends after
+    the round of passes in flight and returns what it has, ``stats["partial"]`` True
+    (``spp`` the passes done, ``spp_asked`` the passes asked); a stop before the first pass
+    is a KeyboardInterrupt (nothing to keep).
     """
     world = world or current_world()
     run = _Run(pack(scene), resolve_core(settings, guide), settings, guide, world, fallback, balance)
+    run.stop = stop
     if run.core == "numba":
         import numba
 
@@ -180,6 +187,8 @@ def render(
             world.all_reduce(film)
         zero, segments = (int(v) for v in world.all_reduce(torch.tensor([zero, segments], dtype=torch.int64)))
     seconds = time.perf_counter() - run.t0
+    if done == 0 and run.stopped:
+        raise KeyboardInterrupt("stopped before the first pass: nothing to keep")
     if done == 0:
         raise ValueError(f"time_budget={time_budget}: no pass fits; give at least the time of one pass")
     image, weights, variance = _combine(iterations)
@@ -219,6 +228,8 @@ def render(
         ],
         "guided_final": None if guide is None else iterations[-1]["guided"],
         "guiding": None if guide is None else guide.stats(),
+        "partial": run.stopped,
+        "spp_asked": None if time_budget is not None else settings.spp,
     }
     return RenderResult(
         image.reshape(shape),
@@ -248,6 +259,16 @@ class _Run:
     counts: list = dataclasses.field(default_factory=lambda: [0, 0])
     t0: float = 0.0
     bar: object = None
+    stop: object = None  # a threading.Event: end after the round in flight (``render``'s ``stop``)
+    stopped: bool = False  # the render ended early on ``stop``: its image holds the passes done
+
+    def should_stop(self) -> bool:
+        """Whether ``stop`` is set on any rank (every rank then ends after the same round)."""
+        if self.stop is None:
+            return False
+        flag = torch.tensor([int(self.stop.is_set())], dtype=torch.int64)
+        self.stopped = self.stopped or int(self.world.all_reduce(flag)) > 0
+        return self.stopped
 
 
 def _iterations(run: _Run, time_budget: float | None, train_only: bool) -> list[dict]:
@@ -273,7 +294,7 @@ def _iterations(run: _Run, time_budget: float | None, train_only: bool) -> list[
         guide.learning = False
         iterations.append(_iteration(run, iterations, done, schedule.PROBE_PASSES, None, use_guide=False))
         done += iterations[-1]["passes"]
-    while True:
+    while not run.stopped:
         passes, final = schedule.next_iteration(
             done, settings.spp, time_budget, run.t0, iterations, trains, run.world, run.balance
         )
@@ -291,11 +312,12 @@ def _iterations(run: _Run, time_budget: float | None, train_only: bool) -> list[
         film = _iteration(run, iterations, done, passes, time_budget if final else None, use_guide=pays)
         iterations.append(film)
         done += film["passes"]
-        if final:
+        if final or run.stopped:
             return iterations
         guide.build(film["passes"])
         if train_only and done >= settings.spp:
             return iterations
+    return iterations  # stopped (``render``'s ``stop``) after the probe
 
 
 def _iteration(run: _Run, iterations: list, first: int, passes, time_budget, use_guide: bool) -> dict:
@@ -361,6 +383,8 @@ def _trace_passes(run: _Run, first: int, passes, time_budget: float | None, use_
     merging = learning and world.active
     done, kernel, segments = 0, [0.0], 0
     for ids, round_passes in _rounds(first, passes, per_chunk, world, time_budget, run.t0):
+        if run.should_stop():
+            break
         base = guide.snapshot() if merging else None
         for start in range(0, pixels if ids.numel() else 0, settings.wavefront):
             stop = min(start + settings.wavefront, pixels)

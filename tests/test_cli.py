@@ -279,7 +279,7 @@ def test_out_under_a_file_is_a_clear_error(tmp_path, capsys):
     (tmp_path / "file").write_text("x")
     args = ["train", "--dataset", "digits", "--sizes", "64,32,10", "--epochs", "1", "--no-progress"]
     assert main([*args, "--out", str(tmp_path / "file" / "run")]) == 2
-    assert "cannot create the directory" in capsys.readouterr().err
+    assert "file is a file, not a directory" in capsys.readouterr().err
 
 
 def test_train_denoiser_on_a_busy_out_stops_before_any_work(tmp_path, capsys):

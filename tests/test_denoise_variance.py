@@ -344,7 +344,8 @@ def test_train_denoiser_cli_resumes_and_keeps_an_earlier_run(tmp_path, monkeypat
     assert main(lit) == 2 and "give --variance OUT.reflected-variance.exr" in capsys.readouterr().err
     with pytest.warns(UserWarning, match="give it OUT.reflected-variance.exr"):
         assert main([*lit, "--variance", str(tmp_path / "r.variance.exr")]) == 0
-    assert main([*lit, "--variance", str(tmp_path / "r.reflected-variance.exr")]) == 0
+    assert main([*lit, "--variance", str(tmp_path / "r.reflected-variance.exr")]) == 2  # e.exr exists
+    assert main([*lit, "--variance", str(tmp_path / "r.reflected-variance.exr"), "--overwrite"]) == 0
 
 
 def test_spp_weighting_and_emission_kept_out_of_training_batches(views):

@@ -606,11 +606,11 @@ def test_coincident_shapes_are_refused_naming_both():
 
     doubled = copy.deepcopy(CORNELL_BOX)
     doubled["shapes"] = doubled["shapes"] * 2  # every shape twice: the light would count twice
-    with pytest.raises(SceneError, match="quads 0 and 18 .* coincide"):
+    with pytest.raises(SceneError, match="quads 5 and 23 .* counts its light twice"):
         scene_from_dict(doubled)
     light = copy.deepcopy(CORNELL_BOX)
     light["shapes"].append(next(s for s in CORNELL_BOX["shapes"] if s.get("material") == "light"))
-    with pytest.raises(SceneError, match="'light', 'light'\\) coincide"):
+    with pytest.raises(SceneError, match="'light', 'light'\\) overlap on the same plane"):
         scene_from_dict(light)
 
 
@@ -625,7 +625,8 @@ def test_render_keeps_an_existing_out_and_locks_it(tmp_path, capsys):
     base = ["render", "--width", "8", "--height", "8", "--spp", "2", "--no-progress", "--out", str(out)]
     assert main(base) == 0
     before = out.read_bytes()
-    assert main([*base, "--seed", "3"]) == 2 and "exists; pass --overwrite" in capsys.readouterr().err
+    assert main([*base, "--seed", "3"]) == 2
+    assert "already exist (from an earlier run); pass --overwrite" in capsys.readouterr().err
     assert out.read_bytes() == before
     with open(tmp_path / ".a.exr.lock", "w") as lock:  # another run holds the name
         fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)

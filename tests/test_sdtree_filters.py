@@ -264,9 +264,10 @@ def test_guide_options_benchmark_compares_configs_over_seeds(tmp_path, monkeypat
     assert (tmp_path / "guide_options.png").is_file() and (tmp_path / "guide_options.csv").is_file()
     assert "relMSE ratio" in capsys.readouterr().out
     # bad configurations are named before any render
-    assert main([*args.split(), "--configs", "[1]", "--out", str(tmp_path)]) == 2
+    again = ["--out", str(tmp_path), "--overwrite"]
+    assert main([*args.split(), "--configs", "[1]", *again]) == 2
     assert "--configs '[1]': expected a non-empty JSON object" in capsys.readouterr().err
-    assert main([*args.split(), "--configs", '{"a": {"rows": 4}}', "--out", str(tmp_path)]) == 2
+    assert main([*args.split(), "--configs", '{"a": {"rows": 4}}', *again]) == 2
     assert "sd-tree has no option rows" in capsys.readouterr().err
-    assert main([*args.split(), "--configs", '{"a": {"fallback": 1}}', "--out", str(tmp_path)]) == 2
+    assert main([*args.split(), "--configs", '{"a": {"fallback": 1}}', *again]) == 2
     assert "fallback=1: expected true or false" in capsys.readouterr().err

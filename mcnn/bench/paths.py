@@ -146,6 +146,7 @@ def _finished_runs(out_dir: Path, dataset: str, sizes, config: TrainConfig) -> l
         for r in runs
     ):
         raise ValueError(f"--resume: {path} does not hold a list of benchmark runs (damaged?): {fix}")
+    _check_run_values(path, runs, fix)
     mine = {"dataset": dataset, "sizes": list(sizes), "train_config": config.__dict__}
     for key, value in mine.items():
         if json.loads(json.dumps(earlier.get(key))) != json.loads(json.dumps(value)):
@@ -154,6 +155,40 @@ def _finished_runs(out_dir: Path, dataset: str, sizes, config: TrainConfig) -> l
                 "give the same settings or another --out"
             )
     return list(runs)
+
+
+def _check_run_values(path: Path, runs: list[dict], fix: str) -> None:
+    """Each earlier run holds values a finished run can have (an accuracy in [0, 1], a
+    density in (0, 1], finite non-negative times and counts, a known walk) and names a
+    (walk, paths per input, seed) no other run names: else an error naming the run."""
+    import math
+
+    from ..paths import WALKS
+    from .peers import PEERS
+
+    walks = {*WALKS, "dense", *PEERS}
+    seen: dict = {}
+    for index, r in enumerate(runs):
+        where = f"--resume: {path}, run {index} ({r['walk']}, k={r.get('paths_per_input')}, seed {r['seed']})"
+        walk = r["walk"].split("-block")[0]  # sobol-block16: a block walk's row
+        if walk not in walks:
+            raise ValueError(
+                f"{where}: unknown walk {r['walk']!r} (expected one of {', '.join(sorted(walks))}): {fix}"
+            )
+        bad = [k for k in RUN_NUMBERS if not math.isfinite(r[k]) or r[k] < 0]
+        if not 0 <= r["test_accuracy"] <= 1:
+            bad.append("test_accuracy")
+        if not 0 < r["density"] <= 1:
+            bad.append("density")
+        if bad:
+            values = ", ".join(f"{k}={r[k]!r}" for k in dict.fromkeys(bad))
+            raise ValueError(f"{where}: {values} is no value a finished run has (damaged?): {fix}")
+        key = (r["walk"], r.get("paths_per_input"), r["seed"])
+        if key in seen:
+            raise ValueError(
+                f"{where}: the same configuration as run {seen[key]} (it would count as two seeds): {fix}"
+            )
+        seen[key] = index
 
 
 # the numbers every finished run records (what the summary averages)

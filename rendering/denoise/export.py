@@ -39,6 +39,7 @@ from .model import (
     default_model_path,
     sanitize,
     split_emission,
+    split_fireflies,
 )
 
 
@@ -314,6 +315,8 @@ class OnnxDenoiser:
         arrays = [sanitize(a, name) for name, a in zip(INPUTS, check_images(color, albedo, normal))]
         var = check_variance(variance, self.inputs, arrays[0].shape)
         arrays[0], emitted = split_emission(arrays[0], emission)
+        arrays[0], fireflies = split_fireflies(arrays[0], arrays[1], var)  # outliers stay local
+        emitted = emitted + fireflies
         if var is not None:
             arrays.append(var)
         h, w = arrays[0].shape[:2]

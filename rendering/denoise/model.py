@@ -503,6 +503,46 @@ def split_emission(color: np.ndarray, emission) -> tuple[np.ndarray, np.ndarray]
     return np.maximum(color - e, 0.0), e
 
 
+FIREFLY_FACTOR = 1000.0  # a pixel this many times brighter than its neighbourhood stands out
+FIREFLY_WINDOW = 5  # the neighbourhood: the pixels of a 5 x 5 window (its median)
+FIREFLY_CONFIDENCE = 4.0  # ... and is no noise when its value exceeds this many standard errors
+
+
+def split_fireflies(color: np.ndarray, albedo: np.ndarray, variance) -> tuple[np.ndarray, np.ndarray]:
+    """(color with its outliers cut down, what was cut), both (H, W, 3) float32.
+
+    The filter reads the demodulated radiance d = c / (albedo + eps). A pixel whose d
+    exceeds tau = ``FIREFLY_FACTOR`` x max(the median of its ``FIREFLY_WINDOW`` x
+    ``FIREFLY_WINDOW`` window, the image's mean of those medians) in some channel would
+    spread its energy over every pixel whose kernel reaches it, and its size into the
+    features that predict the kernels (one pixel set to 1e6 changed 631 of 4096 pixels
+    of a 64 x 64 render, by up to 8.2 more than 4 pixels away). Where such a pixel is
+    also sure of its own value, its mean of RGB above ``FIREFLY_CONFIDENCE`` standard
+    errors (the square root of ``variance``, the variance AOV of what is filtered), it is
+    no sampling noise but a feature or an outlier the render did not make (a pixel
+    written over, a glint its samples all saw): d is clamped to tau before filtering and
+    the excess (d - tau) (albedo + eps) is added back at its own pixel afterwards, as
+    ``split_emission`` keeps the lights apart, so it stays where it is and the image's
+    sum is kept. A rare path's spike (a standard error as large as the pixel's value)
+    is noise and is filtered as before: clamping those cost 1.4 dB on the occluded
+    scene at 16 spp. ``variance=None`` (a model without the AOV): nothing is split."""
+    if variance is None:
+        return color, np.zeros_like(color)
+    from scipy.ndimage import median_filter
+
+    scale = albedo + DEMODULATE_EPS
+    d = color / scale
+    peak = d.max(axis=2)
+    neighbourhood = median_filter(peak, size=FIREFLY_WINDOW, mode="nearest")
+    # the floor: the image's mean of those medians (a firefly moves neither, unlike a plain mean)
+    tau = FIREFLY_FACTOR * np.maximum(neighbourhood, float(neighbourhood.mean()) if peak.size else 0.0)
+    sure = color.mean(axis=2) > FIREFLY_CONFIDENCE * np.sqrt(np.maximum(variance[..., 0], 0.0))
+    excess = np.maximum(d - tau[..., None], 0.0) * scale * sure[..., None]
+    if not excess.any():
+        return color, np.zeros_like(color)
+    return (color - excess).astype(np.float32), excess.astype(np.float32)
+
+
 def check_variance(variance, inputs, shape) -> np.ndarray | None:
     """The variance AOV as an (H, W, 1) float32 array for a model that reads ``inputs``
     (None for one that does not: it is not used), or a ValueError naming the fix. (H, W),

@@ -110,6 +110,18 @@ class DenoiserConfig:
             raise ValueError(f"pooled_inputs={self.pooled_inputs}: expected a share of crops in [0, 1]")
 
 
+def check_input_levels(config: DenoiserConfig, input_spp) -> None:
+    """Refuse, before any view is rendered, ``input_levels`` that the views will not have
+    (``DataSpec.input_spp``, ``--input-spp``): ``training_batch`` would find out only after."""
+    missing = sorted({int(s) for s in config.input_levels} - {int(s) for s in input_spp})
+    if missing:
+        raise ValueError(
+            f"--input-levels {','.join(map(str, config.input_levels))}: {missing} spp are not among "
+            f"--input-spp {','.join(map(str, input_spp))}; name levels the views render, or add them to "
+            "--input-spp"
+        )
+
+
 def relative_l2(
     pred: torch.Tensor, target: torch.Tensor, eps: float = 0.01, weights: torch.Tensor | None = None
 ) -> torch.Tensor:

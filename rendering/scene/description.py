@@ -28,17 +28,32 @@ class SceneError(ValueError):
     """A scene description is invalid."""
 
 
+def _is_number(x) -> bool:
+    """A JSON number: int or float, never a bool (JSON true is no 1), a string or null."""
+    import numbers
+
+    return isinstance(x, numbers.Real) and not isinstance(x, bool)
+
+
 def _vec3(value, what: str) -> tuple[float, float, float]:
-    try:
-        v = tuple(float(x) for x in value)
-    except (TypeError, ValueError):
-        raise SceneError(f"{what}: expected 3 numbers, got {value!r}") from None
+    if isinstance(value, (str, bytes, dict)) or not hasattr(value, "__iter__"):
+        raise SceneError(f"{what}: expected a list of 3 numbers, got {value!r}")
+    items = list(value)
+    if not all(_is_number(x) for x in items):
+        raise SceneError(f"{what}: expected 3 numbers, got {value!r}")
+    v = tuple(float(x) for x in items)
     if len(v) != 3 or not all(math.isfinite(x) for x in v):
         raise SceneError(f"{what}: expected 3 finite numbers, got {value!r}")
     return v
 
 
 def _matrix(value, what: str) -> torch.Tensor:
+    rows = value.tolist() if isinstance(value, torch.Tensor) else value
+    if not (
+        isinstance(rows, (list, tuple))
+        and all(isinstance(r, (list, tuple)) and all(_is_number(x) for x in r) for r in rows)
+    ):
+        raise SceneError(f"{what}: expected a 3x4 or 4x4 matrix of numbers (a list of rows), got {value!r}")
     try:
         m = torch.tensor(value, dtype=torch.float64)
     except (TypeError, ValueError):
@@ -176,6 +191,7 @@ class Sphere:
 
     def __post_init__(self):
         object.__setattr__(self, "center", _vec3(self.center, "sphere center"))
+        object.__setattr__(self, "radius", _number(self.radius, "sphere radius"))
         if not (math.isfinite(self.radius) and self.radius > 0):
             raise SceneError(f"sphere radius {self.radius!r}: expected a finite radius > 0")
 
@@ -192,6 +208,7 @@ class Camera:
     def __post_init__(self):
         for name in ("origin", "target", "up"):
             object.__setattr__(self, name, _vec3(getattr(self, name), f"camera {name}"))
+        object.__setattr__(self, "vfov_degrees", _number(self.vfov_degrees, "camera vfov_degrees"))
         if not 0 < self.vfov_degrees < 180:
             raise SceneError(f"camera vfov_degrees={self.vfov_degrees}: expected (0, 180)")
         forward = torch.tensor(self.target, dtype=torch.float64) - torch.tensor(
@@ -217,6 +234,73 @@ class Camera:
         return origin, forward, right, up, math.tan(math.radians(self.vfov_degrees) / 2)
 
 
+# two quads lie on one plane when their planes are this close, relative to the smaller one's
+# longest edge (the tracer offsets rays by 1e-4 of the scene's size: closer than that, the
+# surfaces are one surface for it)
+COPLANAR_TOLERANCE = 1e-4
+
+
+def _polygon_clip_area(subject, clip) -> float:
+    """Area of the intersection of two convex polygons (k, 2) given counter-clockwise
+    (Sutherland-Hodgman clipping, then the shoelace formula)."""
+    import numpy as np
+
+    out = list(subject)
+    for a, b in zip(clip, np.roll(clip, -1, axis=0)):
+        edge = b - a
+        inside = [float(edge[0] * (p[1] - a[1]) - edge[1] * (p[0] - a[0])) >= 0 for p in out]
+        clipped = []
+        for k, p in enumerate(out):
+            q, q_in = out[k - 1], inside[k - 1]
+            if inside[k] != q_in:  # the edge q -> p crosses the clip line
+                d = p - q
+                denom = edge[0] * d[1] - edge[1] * d[0]
+                t = (edge[0] * (a[1] - q[1]) - edge[1] * (a[0] - q[0])) / denom if denom else 0.0
+                clipped.append(q + t * d)
+            if inside[k]:
+                clipped.append(p)
+        out = clipped
+        if not out:
+            return 0.0
+    pts = np.array(out)
+    x, y = pts[:, 0], pts[:, 1]
+    return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
+
+
+def _coplanar_overlaps(quads) -> list[tuple[int, int]]:
+    """Pairs (i, j) of quads facing the same way on one plane (``COPLANAR_TOLERANCE``) whose
+    overlap has a positive area (more than 1e-9 of the smaller quad's)."""
+    import numpy as np
+
+    if len(quads) < 2:
+        return []
+    p0, u, v, n = (
+        np.array([getattr(q, k) for q in quads], dtype=np.float64) for k in ("p0", "u", "v", "normal")
+    )
+    size = np.maximum(np.linalg.norm(u, axis=1), np.linalg.norm(v, axis=1))
+    area = np.linalg.norm(np.cross(u, v), axis=1)
+    corners = np.stack([p0, p0 + u, p0 + u + v, p0 + v], axis=1)  # (Q, 4, 3), in order around
+    lo, hi = corners.min(axis=1), corners.max(axis=1)
+    i, j = np.nonzero(np.triu(n @ n.T > 1 - 1e-9, k=1))  # parallel, facing the same way
+    tol = COPLANAR_TOLERANCE * np.minimum(size[i], size[j])
+    near = np.abs(np.einsum("kd,kd->k", p0[j] - p0[i], n[i])) <= tol
+    near &= np.all(lo[i] <= hi[j] + tol[:, None], axis=1) & np.all(lo[j] <= hi[i] + tol[:, None], axis=1)
+    pairs = []
+    for a, b in zip(i[near], j[near]):
+        e1 = u[a] / np.linalg.norm(u[a])
+        e2 = np.cross(n[a], e1)
+        flat = [(corners[k] - p0[a]) @ np.stack([e1, e2], axis=1) for k in (a, b)]
+        flat = [f if _ccw(f) else f[::-1] for f in flat]
+        if _polygon_clip_area(flat[0], flat[1]) > 1e-9 * min(area[a], area[b]):
+            pairs.append((int(a), int(b)))
+    return pairs
+
+
+def _ccw(polygon) -> bool:
+    x, y = polygon[:, 0], polygon[:, 1]
+    return float((x * (y[[1, 2, 3, 0]] - y[[3, 0, 1, 2]])).sum()) > 0
+
+
 @dataclass
 class Scene:
     materials: dict
@@ -240,35 +324,34 @@ class Scene:
         self._refuse_coincident_shapes()
 
     def _refuse_coincident_shapes(self) -> None:
-        """Two shapes on the same surface (the same four corners, or the same sphere) would
-        count that surface, and an emitter's light, twice: refused, naming both."""
-        if self.quads:
-            import numpy as np
-
-            p0, u, v = (
-                np.array([getattr(q, k) for q in self.quads], dtype=np.float64) for k in ("p0", "u", "v")
+        """Two quads on the same surface, facing the same way and overlapping by a positive
+        area, would count that surface, and an emitter's light, twice (a light copied with a
+        tiny offset doubles it; one covering half of another adds half): refused, naming
+        both; overlapping quads of one non-emitting material are one surface either way and
+        pass. "The same surface" is judged relative to the two shapes' own size (their
+        planes within ``COPLANAR_TOLERANCE`` of the smaller one's longest edge), never to
+        the scene's farthest coordinate, so a far-away shape changes nothing. Quads back to
+        back (a box on the floor) and quads that only share an edge are not refused.
+        Identical spheres are refused likewise."""
+        for i, j in _coplanar_overlaps(self.quads):
+            qi, qj = self.quads[i], self.quads[j]
+            emits = self.materials[qi.material].emits or self.materials[qj.material].emits
+            if qi.material == qj.material and not emits:
+                continue  # one surface of one material either way (boxes joined at a corner)
+            why = "counts its light twice" if emits else "has two materials, and a ray picks either"
+            raise SceneError(
+                f"quads {i} and {j} (materials {qi.material!r}, {qj.material!r}) overlap on the same plane, "
+                f"facing the same way: the overlap {why}; remove one, or move one off the other's plane"
             )
-            corners = np.stack([p0, p0 + u, p0 + v, p0 + u + v], axis=1)  # (Q, 4, 3)
-            tol = 1e-9 * max(float(np.abs(corners).max()), 1e-300)  # relative: scenes of any scale
-            keys = np.round(corners / tol).astype(np.int64)
-            order = np.lexsort(keys.transpose(2, 0, 1)[::-1])  # (4, Q): each quad's corners in order
-            keys = np.take_along_axis(keys, order[..., None], axis=1).reshape(len(self.quads), 12)
-            _, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
-            dup = np.nonzero(first[inverse.reshape(-1)] != np.arange(len(self.quads)))[0]
-            if dup.size:
-                i, j = int(first[inverse.reshape(-1)[dup[0]]]), int(dup[0])
-                raise SceneError(
-                    f"quads {i} and {j} (materials {self.quads[i].material!r}, {self.quads[j].material!r}) "
-                    "coincide: a duplicated shape counts its surface and its light twice; remove one"
-                )
         seen: dict = {}
         for i, s in enumerate(self.spheres):
-            key = ("sphere", tuple(round(c, 12) for c in s.center), round(s.radius, 12))
-            if key in seen:
-                raise SceneError(
-                    f"spheres {seen[key]} and {i} coincide (centre {s.center}, radius {s.radius})"
-                )
-            seen[key] = i
+            key = (tuple(c / s.radius for c in s.center), s.radius)
+            for k, (center, radius) in seen.items():
+                if abs(radius - s.radius) <= 1e-9 * s.radius and max(
+                    abs(a - b) for a, b in zip(center, key[0])
+                ) * min(radius, s.radius) <= 1e-9 * s.radius * max(1.0, *map(abs, key[0])):
+                    raise SceneError(f"spheres {k} and {i} coincide (centre {s.center}, radius {s.radius})")
+            seen[i] = key
 
     def bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(lo, hi) float64 corners of the axis-aligned box around all shapes."""
@@ -323,9 +406,15 @@ def _keys(d, what: str, allowed: set, required: set = frozenset()) -> dict:
 
 
 def _number(value, what: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
+    if not _is_number(value):
         raise SceneError(f"{what}: expected a number, got {value!r}")
     return float(value)
+
+
+def _name(value, what: str) -> str:
+    if not isinstance(value, str):
+        raise SceneError(f"{what}: expected a name (a string), got {value!r}")
+    return value
 
 
 def scene_from_dict(d: dict) -> Scene:
@@ -347,10 +436,10 @@ def scene_from_dict(d: dict) -> Scene:
     for i, s in enumerate(d["shapes"]):
         kind = s.get("type") if isinstance(s, dict) else None
         what = f"shape {i} ({kind!r})"
-        if kind not in SHAPE_KEYS:
+        if not isinstance(kind, str) or kind not in SHAPE_KEYS:
             raise SceneError(f"{what}: expected type rectangle, cube or sphere")
         _keys(s, what, SHAPE_KEYS[kind] | {"type"}, SHAPE_KEYS[kind])
-        if s["material"] not in materials:
+        if _name(s["material"], f"{what} material") not in materials:
             raise SceneError(
                 f"{what}: the scene does not define material {s['material']!r} "
                 f"(known: {', '.join(materials)})"
@@ -362,7 +451,7 @@ def scene_from_dict(d: dict) -> Scene:
         else:
             spheres.append(Sphere(s["center"], _number(s["radius"], f"{what} radius"), s["material"]))
     camera = Camera(**_keys(d.get("camera", {}), "camera", CAMERA_KEYS))
-    return Scene(materials, quads, spheres, camera, str(d.get("name", "scene")))
+    return Scene(materials, quads, spheres, camera, _name(d.get("name", "scene"), "scene name"))
 
 
 def load_scene(path) -> Scene:
