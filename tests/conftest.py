@@ -109,12 +109,9 @@ class _Tiers:
     @pytest.hookimpl(hookwrapper=True)
     def pytest_runtest_protocol(self, item, nextitem):
         self.current = self.tests.setdefault(item.nodeid, {"slow": item.get_closest_marker(SLOW) is not None})
-        called = self._guided_kinds_called()
         t = time.perf_counter()
         yield
         self.current["seconds"] = time.perf_counter() - t
-        if self._guided_kinds_called() - called:  # a first call: a compile on a fresh machine
-            self.current["guided_calls"] = len(self._guided_kinds_called() - called)
         self.current = None
 
     @staticmethod
@@ -123,8 +120,16 @@ class _Tiers:
         return {kind for kind in tracer._compile_seconds if kind != 0} if tracer is not None else set()
 
     @pytest.hookimpl(hookwrapper=True)
-    def pytest_runtest_call(self, item):
+    def pytest_runtest_setup(self, item):
+        called = self._guided_kinds_called()
         yield
+        self._count("guided_calls", len(self._guided_kinds_called() - called))
+
+    @pytest.hookimpl(hookwrapper=True)
+    def pytest_runtest_call(self, item):
+        called = self._guided_kinds_called()
+        yield
+        self._count("guided_calls", len(self._guided_kinds_called() - called))  # a compile on a fresh machine
         record = self.tests.get(item.nodeid, {})
         if self.fast and not record.get("slow"):
             what = [

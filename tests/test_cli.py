@@ -65,6 +65,7 @@ def test_train_cli_reports_bad_input(tmp_path, capsys):
     assert code == 2 and "cannot cover layer 1 of width 200" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_bench_paths_cli_writes_json_csv_png(tmp_path):
     code = main(
         [
@@ -102,6 +103,7 @@ def test_bench_paths_cli_writes_json_csv_png(tmp_path):
     assert result["complete"] is True
 
 
+@pytest.mark.slow
 def test_bench_paths_writes_each_configuration_and_resumes(tmp_path, monkeypatch, capsys):
     """An interrupted bench keeps what it finished (``complete`` false) and --resume runs
     only the rest, ending with the results of an uninterrupted run."""

@@ -69,6 +69,7 @@ def export_and_run(model, x, path, dynamo):
     return session.run(None, {"x": x.numpy()})[0]
 
 
+@pytest.mark.slow
 def test_sparsify_train_compress_export_user_cnn(digits, tmp_path):
     x, y = digits
     torch.manual_seed(0)
@@ -202,6 +203,7 @@ def test_compress_reads_the_stored_weights_only_and_matches_the_dense_twin(block
     torch.testing.assert_close(got(x), want(x), rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_compress_of_a_huge_sparse_layer_runs_in_its_nnz_memory(tmp_path):
     """A 100000 x 100000 PathLinear (200 k weights; its dense weight is 40 GB) compresses
     under a 4 GiB address-space limit (the dense path failed to allocate 40 GB)."""
@@ -288,6 +290,7 @@ def test_state_dict_that_cannot_fit_says_why():
         mcnn.PathMLP([20, 16, 5], paths_per_input=3, block=2).load_state_dict(blocks.state_dict())
 
 
+@pytest.mark.slow
 def test_torch_compile_matches_eager():
     model = mcnn.PathMLP([64, 32, 10], paths_per_input=2, seed=0, kernel="csr")
     compiled = torch.compile(model)

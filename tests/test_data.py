@@ -172,6 +172,7 @@ def test_digits():
     assert float(train.images.max()) <= 1.0
 
 
+@pytest.mark.slow
 def test_real_fashion_mnist_if_installed():
     """The Debian package's files (or a user's copy) load with the published shapes."""
     import pytest

@@ -72,6 +72,7 @@ def test_every_head_and_input_option_matches_in_ort(options, tmp_path):
     np.testing.assert_allclose(out, denoise_torch(model, color, albedo, normal), rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_sampled_model_has_integer_levels_and_matches_in_ort(small_model, tmp_path):
     from mcnn.quantize import QuantizedLinear
 
@@ -284,6 +285,7 @@ def test_views_are_cached_deterministic_and_costed(tiny_views):
     assert not np.array_equal(held[0]["clean"], train[0]["clean"])
 
 
+@pytest.mark.slow
 def test_a_tiny_model_trained_noise2noise_lowers_the_error(tiny_views, tmp_path):
     train, held = tiny_views
     config = DenoiserConfig(
@@ -360,6 +362,7 @@ def test_a_light_seen_directly_is_kept_out_of_the_filter(small_model, tmp_path):
         onnx_denoiser(color, albedo, normal, emission=light[:, :39])
 
 
+@pytest.mark.slow
 def test_shipped_model_and_denoise_cli(tmp_path, capsys):
     from rendering.cli import main
 
@@ -428,6 +431,7 @@ def test_shipped_model_and_denoise_cli(tmp_path, capsys):
     np.testing.assert_allclose(read_exr(tmp_path / "c4.exr"), out + light, rtol=1e-3, atol=1e-3)
 
 
+@pytest.mark.slow
 def test_train_denoiser_and_bench_denoise_cli(tmp_path, monkeypatch):
     from rendering.cli import main
 
@@ -507,6 +511,7 @@ def test_train_denoiser_and_bench_denoise_cli(tmp_path, monkeypatch):
     assert result["train_config"]["emission"] and result["train_config"]["spp_weighting"] == "sqrt"
 
 
+@pytest.mark.slow
 def test_tiled_denoising_equals_the_whole_image():
     """Tiles read a HALO-pixel margin (>= the receptive field) from stride-aligned origins,
     so tiling changes nothing: the shipped model on a 300 x 420 image in 64-pixel tiles
@@ -560,6 +565,7 @@ def test_a_crop_larger_than_the_training_views_is_refused(tmp_path, capsys):
     assert not (tmp_path / "r").exists()
 
 
+@pytest.mark.slow
 def test_tiled_memory_is_the_childs_own_peak_not_its_parents(tmp_path):
     """ru_maxrss survives fork and exec on Linux: the child of a process holding 1.5 GB would
     report 1.5 GB. The address space's high-water mark (VmHWM) is the run's own."""

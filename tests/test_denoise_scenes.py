@@ -12,6 +12,7 @@ from rendering.denoise.model import Denoiser
 from rendering.image import psnr
 
 
+@pytest.mark.slow
 def test_models_and_peers_are_scored_against_the_cached_reference_halves(tmp_path, monkeypatch, capsys):
     from rendering.cli import main
 

@@ -309,6 +309,7 @@ def test_a_stopped_run_resumes_step_for_step(views, tmp_path, monkeypatch):
         train_denoiser(train, config, tmp_path / "none", progress=False, resume=True)
 
 
+@pytest.mark.slow
 def test_train_denoiser_cli_resumes_and_keeps_an_earlier_run(tmp_path, monkeypatch, capsys):
     from rendering.cli import main
 

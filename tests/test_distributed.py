@@ -56,6 +56,7 @@ def assert_same_weights(a: dict, b: dict, atol: float = 1e-6) -> None:
         torch.testing.assert_close(a[key], b[key], atol=atol, rtol=0, msg=key)
 
 
+@pytest.mark.slow
 def test_two_ranks_train_like_one_process(tmp_path):
     mcnn("train", *TRAIN, "--epochs", "1", "--out", str(tmp_path / "one"))
     mcnn("train", *TRAIN, "--epochs", "1", "--nproc", "2", "--out", str(tmp_path / "two"))
@@ -74,6 +75,7 @@ def test_two_ranks_train_like_one_process(tmp_path):
     assert_same_weights(state(tmp_path / "two"), state(tmp_path / "straight"))
 
 
+@pytest.mark.slow
 def test_two_ranks_render_the_one_process_image(tmp_path):
     run("rendering.cli", *RENDER, "--spp", "7", "--out", str(tmp_path / "one.exr"))
     run("rendering.cli", *RENDER, "--spp", "7", "--nproc", "2", "--out", str(tmp_path / "two.exr"))
@@ -85,6 +87,7 @@ def test_two_ranks_render_the_one_process_image(tmp_path):
     assert not (tmp_path / "two.exr.probe").exists()
 
 
+@pytest.mark.slow
 def test_guided_render_merges_the_guide_across_ranks(tmp_path):
     guided = ["--guiding", "q-learning", "--guide-training-spp", "4", "--spp", "4", "--wavefront", "384"]
     run("rendering.cli", *RENDER, *guided, "--nproc", "2", "--out", str(tmp_path / "g.exr"))
@@ -92,6 +95,7 @@ def test_guided_render_merges_the_guide_across_ranks(tmp_path):
     assert stats["cells"] > 0 and stats["visits"] > 0 and stats["training"]["spp"] == 4
 
 
+@pytest.mark.slow
 def test_q_guide_is_the_same_on_both_ranks_after_merging(tmp_path):
     # the ranks trace different passes, so they learn from different records; after every
     # round's merge both hold the same cells, Q and visits, and the visits count both
@@ -104,6 +108,7 @@ def test_q_guide_is_the_same_on_both_ranks_after_merging(tmp_path):
     assert float(a["visits"].sum()) > 12 * 8 * 2  # at least one segment per path of both ranks' passes
 
 
+@pytest.mark.slow
 def test_sd_tree_render_across_ranks_builds_the_one_process_guide(tmp_path):
     # every rank splats its records; the sums are merged after each round, so both ranks
     # build the one process's trees and render its image (to the float64 sums' order)
@@ -169,16 +174,19 @@ def _one_rank_hangs(out_dir):
         world.all_reduce(torch.ones(1))
 
 
+@pytest.mark.slow
 def test_spawned_ranks_reduce(tmp_path):
     spawn(2, _sum_ranks, tmp_path)
     assert [(tmp_path / f"rank{r}").read_text() for r in range(2)] == ["3.0", "3.0"]
 
 
+@pytest.mark.slow
 def test_ranks_with_different_models_are_refused(tmp_path):
     with pytest.raises(DistributedError, match="the model differs between rank 0 and rank"):
         spawn(2, _different_models, tmp_path)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("failure", [_one_rank_dies, _one_rank_hangs])
 def test_a_dead_or_hung_rank_stops_the_run(tmp_path, failure):
     t0 = time.perf_counter()
@@ -187,6 +195,7 @@ def test_a_dead_or_hung_rank_stops_the_run(tmp_path, failure):
     assert time.perf_counter() - t0 < 60  # an error, not a hang
 
 
+@pytest.mark.slow
 def test_training_rank_that_fails_leaves_the_checkpoint_readable(tmp_path):
     out = tmp_path / "run"
     mcnn("train", *TRAIN, "--epochs", "1", "--nproc", "2", "--out", str(out))

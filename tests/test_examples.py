@@ -29,6 +29,7 @@ def test_every_example_is_tested_and_documented():
         assert "Takes about" in doc and "--small" in doc, name
 
 
+@pytest.mark.slow
 def test_paths_vs_dense():
     out = run_example("paths_vs_dense.py")
     rows = [line.split() for line in out.splitlines()[1:]]
@@ -37,6 +38,7 @@ def test_paths_vs_dense():
     assert all(50 < a < 100 for a in accuracy)  # trained well above chance (10 %)
 
 
+@pytest.mark.slow
 def test_compress_by_sampling():
     out = run_example("compress_by_sampling.py")
     assert out.count("of the weights") == 2 and out.count("scale-only fine-tune") == 2
@@ -48,6 +50,7 @@ def test_compress_by_sampling():
     assert sampled[1] > dense - 5  # 30 % of the weights keep most of the accuracy
 
 
+@pytest.mark.slow
 def test_export_onnx(tmp_path):
     out = run_example("export_onnx.py", "--out", str(tmp_path))
     assert out.count("argmax agreement 100.0 %") + out.count("argmax agreement 99.") >= 14
@@ -56,6 +59,7 @@ def test_export_onnx(tmp_path):
     )  # 4 formats each, + block and block-int8 for the block net
 
 
+@pytest.mark.slow
 def test_pathlinear_in_your_cnn():
     out = run_example("pathlinear_in_your_cnn.py")
     assert "nn.Linear classifier" in out and "PathLinear classifier" in out
@@ -63,6 +67,7 @@ def test_pathlinear_in_your_cnn():
     assert len(accuracy) == 2 and min(accuracy) > 30  # trained: chance is 10 %
 
 
+@pytest.mark.slow
 def test_sparsify_your_model(tmp_path):
     out = run_example("sparsify_your_model.py", "--out", str(tmp_path))
     assert "sparsified:" in out and "compressed:" in out
@@ -77,6 +82,7 @@ def test_sparsify_your_model(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["compressed.onnx", "sparsified.onnx"]
 
 
+@pytest.mark.slow
 def test_render_guide_denoise(tmp_path):
     out = run_example("render_guide_denoise.py", "--out", str(tmp_path))
     assert (tmp_path / "reference.exr").is_file()
@@ -96,6 +102,7 @@ def test_render_guide_denoise(tmp_path):
     assert rmse["denoised"] < 0.8 * rmse["noisy"]
 
 
+@pytest.mark.slow
 def test_gpt(tmp_path):
     import json
     import math

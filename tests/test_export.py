@@ -285,6 +285,7 @@ def test_export_cli(digits, tmp_path, capsys):
     assert f"digits has {len(digits[0])} training images" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_scaling_benchmark_smoke(tmp_path):
     from mcnn.bench.scaling import scaling_benchmark
 
@@ -308,6 +309,7 @@ def test_scaling_benchmark_smoke(tmp_path):
     assert "| 128 | block |" in (tmp_path / "scaling.md").read_text()
 
 
+@pytest.mark.slow
 def test_inference_benchmark_smoke(tmp_path):
     from mcnn.bench.inference import inference_benchmark
     from mcnn.data import ArrayDataset

@@ -59,6 +59,7 @@ def test_readme_set_up_works_on_a_pep_668_python():
     assert setup.index("torch==2.13.0") < setup.index("pip install -e")
 
 
+@pytest.mark.slow
 def test_nothing_a_guided_render_calls_compiles_after_its_clock_starts(tmp_path):
     """Item 1: everything a guided render calls is compiled (or loaded from numba's cache)
     by the steps `render` takes before its clock starts (the path loop's warm-up, the

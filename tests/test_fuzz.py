@@ -267,6 +267,7 @@ def cached_view(tmp_path_factory):
     patch.undo()
 
 
+@pytest.mark.slow
 @settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(corrupt=corruption())
 def test_a_damaged_cached_view_is_rendered_again(cached_view, corrupt):
@@ -358,6 +359,7 @@ def test_random_render_arguments_end_in_a_render_or_a_clear_error(tmp_path, caps
         assert out.is_file()
 
 
+@pytest.mark.slow
 @settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(tile=ARGUMENT_VALUES, threads=st.sampled_from(["1", "0", "-2", "x", "64"]))
 def test_random_denoise_arguments_end_in_an_image_or_a_clear_error(tmp_path, capsys, tile, threads):

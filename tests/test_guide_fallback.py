@@ -4,6 +4,7 @@
 import json
 
 import numpy as np
+import pytest
 import torch
 
 from mcnn.distributed import current_world
@@ -77,6 +78,7 @@ def _check_duel(its, calls):
     assert [it["passes"] for it in its[:-3]] == [2 << max(k - 1, 0) for k in range(len(its) - 3)]
 
 
+@pytest.mark.slow
 def test_a_guide_that_does_not_pay_hands_the_rest_of_the_budget_to_unguided_tracing(monkeypatch):
     r, guide, calls = _budget_render(monkeypatch, pays=False)
     its = r.stats["iterations"]
@@ -91,6 +93,7 @@ def test_a_guide_that_does_not_pay_hands_the_rest_of_the_budget_to_unguided_trac
     assert abs(float(r.image.mean() / reference.mean()) - 1) < 0.05
 
 
+@pytest.mark.slow
 def test_a_guide_that_pays_samples_to_the_end(monkeypatch):
     r, guide, calls = _budget_render(monkeypatch, pays=True)
     its = r.stats["iterations"]
@@ -98,6 +101,7 @@ def test_a_guide_that_pays_samples_to_the_end(monkeypatch):
     assert its[-1]["guided"] and r.stats["guided_final"] is True
 
 
+@pytest.mark.slow
 def test_the_fallback_needs_a_time_budget_and_can_be_turned_off(monkeypatch, tmp_path):
     monkeypatch.setattr(schedule, "pays", lambda *args: False)
     scene = builtin_scene("door")
@@ -113,6 +117,7 @@ def test_the_fallback_needs_a_time_budget_and_can_be_turned_off(monkeypatch, tmp
     assert all(it["guided"] for it in off["iterations"]) and off["guided_final"] is True
 
 
+@pytest.mark.slow
 def test_a_budget_too_short_to_train_still_renders_an_image():
     scene = builtin_scene("door")
     r = render(
@@ -152,6 +157,7 @@ def test_training_stops_at_its_balance_with_rendering():
     assert not schedule.balanced([probe, first, slower], 1000.0, world)
 
 
+@pytest.mark.slow
 def test_balance_ends_training_before_half_the_budget(monkeypatch, tmp_path):
     """render(balance=True) within a time budget stops training at the first iteration
     ``schedule.balanced`` says has stopped paying (here: the second, as if it had), then duels and

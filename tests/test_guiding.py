@@ -86,6 +86,7 @@ def test_patches_have_equal_solid_angle_and_cos_integrals_sum_to_pi():
     assert (guide.patch_of(guide.sample_local(cell, u)) == k).float().mean() > 0.999
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("product", [False, True])
 def test_guide_pdf_integrates_to_one_and_matches_samples(product):
     """P_k ~ q_k, or with product=True ~ q_k C_k (times the patch's cosine integral), where
@@ -131,6 +132,7 @@ def test_guide_empty_and_unknown_cells_are_uniform_and_never_zero():
     assert float(guide.Q.abs().sum()) == 0
 
 
+@pytest.mark.slow
 def test_guide_zero_and_extreme_q_values():
     guide = _trained_guide()
     for value in (0.0, 1e-300, 1e300):
@@ -144,6 +146,7 @@ def test_guide_zero_and_extreme_q_values():
         guide.update(torch.tensor([0]), torch.tensor([0]), torch.tensor([float("nan")], dtype=torch.float64))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("constant_alpha", [None, 0.3])
 def test_update_is_the_running_mean_of_each_patchs_targets(constant_alpha):
     # records hitting some patches many times, others once, and unknown cells (-1):
@@ -194,6 +197,7 @@ def test_bad_guide_parameters(kw, match):
         QGuide(**kw)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("core, bound, low", [("torch", 0.15, 0.9), ("numba", 0.2, 0.85)])
 def test_guide_q_converges_in_the_furnace(core, bound, low):
     """Every face emits Le = 1 with albedo 0.5: incident radiance 2, of which NEE finds
@@ -218,6 +222,7 @@ def test_guide_q_converges_in_the_furnace(core, bound, low):
     assert means[0] < means[1] and low < means[1] < 1.05, means
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("strategy", ["mis", "bsdf"])
 def test_guided_and_unguided_agree_and_are_deterministic(strategy):
     scene = builtin_scene("cornell-box")
@@ -231,6 +236,7 @@ def test_guided_and_unguided_agree_and_are_deterministic(strategy):
     assert torch.equal(guided, again)
 
 
+@pytest.mark.slow
 def test_frozen_guide_renders_the_same_image():
     scene = builtin_scene("cornell-box")
     guide = _trained_guide(spp=64)
@@ -242,6 +248,7 @@ def test_frozen_guide_renders_the_same_image():
     assert rel_mse(frozen, render(scene, settings).image) < 2e-3
 
 
+@pytest.mark.slow
 def test_guiding_benchmark_and_cli(tmp_path, monkeypatch, capsys):
     import json
 
@@ -330,6 +337,7 @@ def test_a_hemisphere_of_too_many_patches_is_refused():
         QGuide(cell_size=1.0, rows=100000)
 
 
+@pytest.mark.slow
 def test_the_kernels_cell_lookup_is_the_guides():
     """The compiled core's O(1) slot grid gives every key the slot QGuide.cells gives it
     (-1 for keys the guide does not hold, inside and outside the grid's box), and the
@@ -352,6 +360,7 @@ def test_the_kernels_cell_lookup_is_the_guides():
     assert (want[:4000] == -1).any() and (want[:4000] >= 0).any()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("core", ["torch", "numba"])
 def test_mis_weights_of_a_guided_render_sum_to_one(core):
     """Both MIS weights take the mixture's cosine part (1 - beta) cos / pi for the BSDF
@@ -373,6 +382,7 @@ def test_mis_weights_of_a_guided_render_sum_to_one(core):
     assert rel_mse(guided, reference) < 1.5e-3
 
 
+@pytest.mark.slow
 def test_equal_time_benchmark_runs_each_seeds_methods_back_to_back_and_takes_medians(tmp_path, monkeypatch):
     """``bench guiding`` at equal time over two seeds: each (budget, seed) runs unguided and
     every guide back to back (a drift of the machine's speed meets them alike), and the

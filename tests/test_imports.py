@@ -83,6 +83,7 @@ def test_mcnn_never_imports_rendering():
                     assert all(not a.name.startswith("rendering") for a in node.names), m
 
 
+@pytest.mark.slow
 def test_every_module_imports_alone():
     code = (
         "import importlib, sys\n"

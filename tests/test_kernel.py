@@ -105,6 +105,7 @@ def test_compiled_core_renders_the_torch_image(strategy, sampler):
         assert fast.stats[key] == pytest.approx(slow.stats[key], abs=2e-3)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("strategy", ["mis", "nee", "bsdf"])
 def test_a_frozen_guide_gives_the_same_image_on_both_cores(strategy):
     """The kernel's guide lookups (cells, patch maps, sampling, pdf in both MIS weights)
@@ -126,6 +127,7 @@ def test_a_frozen_guide_gives_the_same_image_on_both_cores(strategy):
     )
 
 
+@pytest.mark.slow
 def test_a_guide_learns_on_the_compiled_core():
     from rendering.guiding.qlearning import QGuide
 
@@ -156,6 +158,7 @@ def _packed_quads(p0, u, v) -> dict:
     }
 
 
+@pytest.mark.slow
 def test_bvh_of_coincident_and_of_many_quads_builds_without_recursion():
     """1000 coincident quads are one leaf (splitting them off one by one recursed once per
     quad); 1e5 random quads build in seconds, no deeper than the walk's stack allows."""

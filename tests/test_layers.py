@@ -144,6 +144,7 @@ def test_inference_cache_follows_parameter_updates():
         assert layer(x).abs().max() == 0
 
 
+@pytest.mark.slow
 def test_inference_rule_and_kernel_benchmark(tmp_path):
     from mcnn.bench.kernels import kernel_crossover
     from mcnn.layers import inference_kernel

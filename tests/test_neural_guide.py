@@ -20,6 +20,7 @@ def trained(scene_name="door", spp=16, size=16, **options):
     return scene, guide, result
 
 
+@pytest.mark.slow
 def test_the_net_learns_the_tables_and_is_sparse_from_scratch():
     """Every build trains the net on the cells' table distributions: the weighted KL from
     the tables falls below that of the uniform distribution it starts near, its layers are
@@ -44,6 +45,7 @@ def test_the_net_learns_the_tables_and_is_sparse_from_scratch():
     assert kl(net) < 0.5 * kl(uniform)
 
 
+@pytest.mark.slow
 def test_patches_are_shrunk_towards_the_nets_prediction():
     """q_k = (v_k Q_k + v0 prior_k) / (v_k + v0) with prior_k = N_k pi Qbar / C_k (the net's
     share of the cell's energy) where the net has seen the cell; P ~ q_k C_k."""
@@ -61,6 +63,7 @@ def test_patches_are_shrunk_towards_the_nets_prediction():
     torch.testing.assert_close((prior * guide.cos_integral).sum(1, keepdim=True), math.pi * mean)
 
 
+@pytest.mark.slow
 def test_the_same_seed_gives_the_same_guide_and_image():
     _, a, ra = trained()
     _, b, rb = trained()
@@ -69,6 +72,7 @@ def test_the_same_seed_gives_the_same_guide_and_image():
     assert not torch.equal(a._net_probs, c._net_probs)
 
 
+@pytest.mark.slow
 def test_a_frozen_neural_guide_renders_the_same_image_on_both_cores():
     """It samples through the Q-guide's tables: the compiled core and the torch core
     trace the same paths with it."""
@@ -81,6 +85,7 @@ def test_a_frozen_neural_guide_renders_the_same_image_on_both_cores():
     torch.testing.assert_close(fast.image, slow.image, atol=1e-5, rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_neural_guiding_is_unbiased_in_the_furnace():
     """Radiance Le / (1 - rho) = 2 everywhere in the furnace, whatever the guide samples."""
     scene = builtin_scene("furnace")
@@ -89,6 +94,7 @@ def test_neural_guiding_is_unbiased_in_the_furnace():
     assert float(result.image.mean()) == pytest.approx(2.0, rel=0.01)
 
 
+@pytest.mark.slow
 def test_neural_guide_on_a_glossy_scene_matches_unguided():
     """The guide is off at glossy vertices and mixed with cosine sampling elsewhere: on
     door-glossy its image has the unguided image's mean (noise at 1024 spp: about 1 %)."""
@@ -115,6 +121,7 @@ def test_bad_options_are_refused_naming_the_value(field, value, match):
         make_guide("neural", builtin_scene("cornell-box"), {field: value})
 
 
+@pytest.mark.slow
 def test_cli_renders_with_the_neural_guide_and_records_its_options(tmp_path):
     import dataclasses
     import json

@@ -46,6 +46,7 @@ def test_a_missing_peer_is_skipped_with_one_line_and_an_unknown_one_is_an_error(
         peers.available_peers(["rigl-torch-typo"])
 
 
+@pytest.mark.slow
 def test_bench_paths_without_the_peer_says_so_and_runs_the_rest(tmp_path, monkeypatch, capsys):
     monkeypatch.setitem(peers.PACKAGES, "rigl", "mcnn_no_such_peer_module")
     argv = ["bench", "paths", "--dataset", "digits", "--sizes", "64,16,10", "--paths-per-input", "2"]
@@ -115,6 +116,7 @@ def _pattern(model, l):
     return dense
 
 
+@pytest.mark.slow
 def test_training_rss_is_measured_in_a_fresh_process():
     from mcnn.bench.scaling import training_rss
 
@@ -123,6 +125,7 @@ def test_training_rss_is_measured_in_a_fresh_process():
     assert small["train_rss_bytes"] == small["train_peak_rss_bytes"] - small["rss_before_model_bytes"]
 
 
+@pytest.mark.slow
 def test_bench_scaling_times_the_peer_beside_the_path_net(tmp_path):
     from mcnn.bench.scaling import scaling_benchmark
 

@@ -187,6 +187,7 @@ def test_lenet5_classifier_is_sampled_conv_kept():
     assert all(isinstance(l, QuantizedLinear) for l in sampled.layers)
 
 
+@pytest.mark.slow
 def test_sampling_benchmark_writes_outputs(tmp_path):
     from mcnn.bench.sampling import sampling_benchmark
 

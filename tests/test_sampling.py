@@ -19,6 +19,7 @@ def W_small():
     )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sampler", SAMPLERS)
 def test_estimate_is_unbiased(sampler):
     W = W_small()

@@ -47,6 +47,7 @@ def test_cylindrical_map_is_an_area_preserving_bijection():
     assert stats.kstest(w[:, 2], stats.uniform(-1, 2).cdf).pvalue > 1e-3
 
 
+@pytest.mark.slow
 def test_trained_tree_is_refined_where_the_light_comes_from():
     guide = _trained(spp=32)
     s = guide.stats()
@@ -67,6 +68,7 @@ def test_trained_tree_is_refined_where_the_light_comes_from():
     assert sorted(guide.s_dtree[leaves]) == list(range(leaves.sum()))
 
 
+@pytest.mark.slow
 def test_pdf_integrates_to_one_and_matches_its_samples():
     guide = _trained(spp=32)
     point = np.array([[0.0, -0.99, 0.0]])  # on the floor below the light: a peaked distribution
@@ -91,6 +93,7 @@ def test_pdf_integrates_to_one_and_matches_its_samples():
     assert stats.chi2.sf(chi2, keep.sum() - 1) > 1e-3
 
 
+@pytest.mark.slow
 def test_empty_guide_is_uniform_and_renders_the_unguided_image_bit_for_bit():
     guide = SDTreeGuide.for_scene(CORNELL)
     w = _directions(*_square_grid(16))
@@ -100,6 +103,7 @@ def test_empty_guide_is_uniform_and_renders_the_unguided_image_bit_for_bit():
     assert torch.equal(render(CORNELL, settings, guide=guide).image, render(CORNELL, settings).image)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "scene_name, strategy, tol", [("cornell-box", "mis", 2e-3), ("uplight", "bsdf", 1e-2)]
 )
@@ -115,6 +119,7 @@ def test_sd_guided_and_unguided_agree_and_are_deterministic(scene_name, strategy
     assert torch.equal(guided.image, again)
 
 
+@pytest.mark.slow
 def test_frozen_tree_renders_the_same_image_and_is_not_changed():
     guide = _trained(spp=64)
     guide.learning = False
@@ -207,6 +212,7 @@ def test_sd_tree_refuses_the_torch_core_and_make_guide_refuses_unknown_methods()
         make_guide("pgl", CORNELL)
 
 
+@pytest.mark.slow
 def test_time_budget_keeps_half_for_the_final_iteration():
     scene = builtin_scene("door")
     r = render(
@@ -225,6 +231,7 @@ def test_time_budget_keeps_half_for_the_final_iteration():
     assert r.stats["spp"] == sum(it["passes"] for it in its) and all(it["guided"] for it in its)
 
 
+@pytest.mark.slow
 def test_each_guide_runs_at_its_own_defaults_through_the_cli(tmp_path, capsys):
     """--guiding sd-tree records the SD-tree's own options (beta 0.3), not the Q-guide's
     (0.5); a flag of the other guide is refused; a given flag reaches its guide."""
@@ -264,6 +271,7 @@ def test_each_guide_runs_at_its_own_defaults_through_the_cli(tmp_path, capsys):
     assert "--guide-rows: not an option of --guiding sd-tree" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_records_are_unbiased_under_russian_roulette():
     """A record of a segment that survived the roulette with probability q carries L / q, so
     the trees learn the same energy with roulette as without (it was 0.76x without the 1/q;

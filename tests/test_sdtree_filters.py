@@ -184,6 +184,7 @@ def test_decayed_trees_remember_the_light_an_earlier_iteration_found(decay, firs
     assert root[2] / root.sum() == pytest.approx(1 - first_share, rel=1e-9)
 
 
+@pytest.mark.slow
 def test_every_option_keeps_the_image_unbiased_and_deterministic():
     settings = RenderSettings(width=2, height=2, spp=8192, seed=3)
     plain = render(CORNELL, settings).image
@@ -217,6 +218,7 @@ def test_bad_filter_and_share_options_are_refused_naming_them(kw, match):
         SDTreeGuide.for_scene(CORNELL, **kw)
 
 
+@pytest.mark.slow
 def test_cli_flags_reach_the_filters_and_a_bad_value_is_named(tmp_path, capsys):
     import json
 
@@ -236,6 +238,7 @@ def test_cli_flags_reach_the_filters_and_a_bad_value_is_named(tmp_path, capsys):
     assert "share_loss='kld': expected one of none, kl, variance" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_guide_options_benchmark_compares_configs_over_seeds(tmp_path, monkeypatch, capsys):
     import json
 

@@ -4,6 +4,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 from mcnn.threads import BUSY_LOAD_PER_CPU, wait_policy
 
 
@@ -19,6 +21,7 @@ def test_a_users_setting_or_an_already_loaded_torch_is_left_alone():
     assert wait_policy(6.0, 2, {}, torch_loaded=True) is None  # libgomp has read it already
 
 
+@pytest.mark.slow
 def test_import_mcnn_sets_the_policy_before_torch_and_respects_the_users():
     code = "import os, sys, mcnn; print(os.environ.get('OMP_WAIT_POLICY')); print('torch' in sys.modules)"
     env = {**os.environ, "OMP_WAIT_POLICY": "ACTIVE"}
