@@ -23,9 +23,11 @@ import numpy as np
 
 from rendering.denoise import OnnxDenoiser
 from rendering.driver import RenderSettings, render, train_guide
+from rendering.guiding.options import GUIDE_NONE, GUIDE_Q_LEARNING
 from rendering.guiding.qlearning import QGuide
 from rendering.image import psnr, rmse, write_exr, write_png
 from rendering.scene.builtin import builtin_scene
+from rendering.tracer.pathtracer_numba import compile_notice
 
 parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
 parser.add_argument("--small", action="store_true", help="256x256 instead of 512x512")
@@ -37,6 +39,9 @@ if (Path(args.out) / "reference.exr").exists() and not args.overwrite:  # before
 
 size = 256 if args.small else 512
 scene = builtin_scene("cornell-box")
+for kind, what in ((GUIDE_NONE, "the path loop"), (GUIDE_Q_LEARNING, "the Q-guided path loop")):
+    if notice := compile_notice(kind, what):  # a fresh installation compiles before its first render
+        print(notice, flush=True)
 settings = RenderSettings(width=size, height=size, spp=16, seed=0)
 noisy = render(scene, settings)
 reference = render(scene, RenderSettings(width=size, height=size, spp=256, seed=1)).image

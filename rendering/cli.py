@@ -556,16 +556,12 @@ def _say_if_compiling(settings, world, guide=None) -> None:
 
     if world.is_main and resolve_core(settings, guide) == "numba":
         from .guiding.options import GUIDE_NONE
-        from .tracer.pathtracer_numba import will_compile
+        from .tracer.pathtracer_numba import compile_notice
 
-        if will_compile(GUIDE_NONE if guide is None else guide.kind):
-            what = "the tracer's path loop" + ("" if guide is None else f" for {guide.method}")
-            print(
-                f"mcnn-render: compiling {what} (numba, once per installation: about 20-30 s on 2 cores; "
-                "later runs load it from the cache)",
-                file=sys.stderr,
-                flush=True,
-            )
+        what = "the tracer's path loop" + ("" if guide is None else f" for {guide.method}")
+        notice = compile_notice(GUIDE_NONE if guide is None else guide.kind, what)
+        if notice:
+            print(f"mcnn-render: {notice}", file=sys.stderr, flush=True)
 
 
 def _render(args, world, scene) -> int:

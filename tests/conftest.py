@@ -151,7 +151,7 @@ class _Tiers:
         ran = {k: v for k, v in self.tests.items() if "seconds" in v}
         slowest = sorted(ran.items(), key=lambda kv: -kv[1]["seconds"])[:20]
         result = {
-            "tier": "fast (-m 'not slow')" if self.fast else (session.config.option.markexpr or "full"),
+            "command": "python3 -m pytest " + " ".join(session.config.invocation_params.args),
             "total_seconds": round(time.perf_counter() - self.t0, 1),
             "tests": len(ran),
             "test_seconds": round(sum(v["seconds"] for v in ran.values()), 1),
@@ -175,7 +175,15 @@ class _Tiers:
         }
         from mcnn.files import atomic_write_json
 
-        atomic_write_json(result, Path(path))
+        path = Path(path)  # one entry per tier: the fast tier's run keeps the full suite's, and back
+        try:
+            tiers = json.loads(path.read_text()) if path.is_file() else {}
+        except ValueError:
+            tiers = {}
+        whole = list(session.config.args) == list(session.config.getini("testpaths"))  # no files named
+        tier = "fast" if self.fast else "full" if whole and not session.config.option.markexpr else "partial"
+        tiers[tier] = result
+        atomic_write_json(tiers, path)
 
 
 def _cpu_model() -> str:

@@ -667,3 +667,29 @@ def test_expected_batch_bounds_are_named_alike(value, capsys):
     with pytest.raises(SystemExit):
         mcnn_main(["export", "--checkpoint", "x.pt", "--out", "x.onnx", "--expected-batch", value])
     assert "expected an integer >= 1" in capsys.readouterr().err
+
+
+# -- 18. one measured first-compile figure per CPU kind, said before every compile ----------------
+def test_the_compile_notice_quotes_the_measured_figure_and_only_when_it_compiles(monkeypatch):
+    from rendering.guiding.options import GUIDE_SD_TREE
+    from rendering.tracer import pathtracer_numba
+
+    monkeypatch.setattr(pathtracer_numba, "will_compile", lambda kind=0: True)
+    notice = pathtracer_numba.compile_notice(GUIDE_SD_TREE, "the loop")
+    figures = [
+        f"about {s:.0f} s"
+        for _, table in pathtracer_numba.FIRST_COMPILE_SECONDS.values()
+        for s in table.values()
+    ]
+    assert notice.startswith("compiling the loop") and any(f in notice for f in figures)
+    monkeypatch.setattr(pathtracer_numba, "will_compile", lambda kind=0: False)
+    assert pathtracer_numba.compile_notice(GUIDE_SD_TREE) is None
+
+
+def test_the_readme_quotes_the_measured_compile_figures():
+    from rendering.tracer.pathtracer_numba import FIRST_COMPILE_SECONDS
+
+    readme = (ROOT / "README.md").read_text()
+    for _, table in FIRST_COMPILE_SECONDS.values():
+        for seconds in table.values():
+            assert f"{seconds:.0f} s" in readme, seconds

@@ -513,7 +513,7 @@ def split_fireflies(color: np.ndarray, albedo: np.ndarray, variance) -> tuple[np
 
     The filter reads the demodulated radiance d = c / (albedo + eps). A pixel whose d
     exceeds tau = ``FIREFLY_FACTOR`` x max(the median of its ``FIREFLY_WINDOW`` x
-    ``FIREFLY_WINDOW`` window, the image's mean of those medians) in some channel would
+    ``FIREFLY_WINDOW`` window, the image's mean with its brightest 1 % clipped) in some channel would
     spread its energy over every pixel whose kernel reaches it, and its size into the
     features that predict the kernels (one pixel set to 1e6 changed 631 of 4096 pixels
     of a 64 x 64 render, by up to 8.2 more than 4 pixels away). Where such a pixel is
@@ -526,21 +526,29 @@ def split_fireflies(color: np.ndarray, albedo: np.ndarray, variance) -> tuple[np
     sum is kept. A rare path's spike (a standard error as large as the pixel's value)
     is noise and is filtered as before: clamping those cost 1.4 dB on the occluded
     scene at 16 spp. ``variance=None`` (a model without the AOV): nothing is split."""
-    if variance is None:
-        return color, np.zeros_like(color)
-    from scipy.ndimage import median_filter
-
+    none = (color, np.zeros_like(color))
+    if variance is None or not color.size:
+        return none
     scale = albedo + DEMODULATE_EPS
     d = color / scale
-    peak = d.max(axis=2)
-    neighbourhood = median_filter(peak, size=FIREFLY_WINDOW, mode="nearest")
-    # the floor: the image's mean of those medians (a firefly moves neither, unlike a plain mean)
-    tau = FIREFLY_FACTOR * np.maximum(neighbourhood, float(neighbourhood.mean()) if peak.size else 0.0)
-    sure = color.mean(axis=2) > FIREFLY_CONFIDENCE * np.sqrt(np.maximum(variance[..., 0], 0.0))
-    excess = np.maximum(d - tau[..., None], 0.0) * scale * sure[..., None]
+    peak = np.maximum(np.maximum(d[..., 0], d[..., 1]), d[..., 2])  # (H, W); faster than max(axis=2)
+    # the floor: the image's mean with its brightest 1 % cut to their threshold (a firefly moves it not)
+    floor = float(np.minimum(peak, np.percentile(peak, 99)).mean())
+    mean = (color[..., 0] + color[..., 1] + color[..., 2]) / 3
+    sure = mean > FIREFLY_CONFIDENCE * np.sqrt(np.maximum(variance[..., 0], 0.0))
+    ys, xs = np.nonzero(sure & (peak > FIREFLY_FACTOR * floor))  # tau >= the factor x the floor
+    if not ys.size:
+        return none
+    r = FIREFLY_WINDOW // 2
+    padded = np.pad(peak, r, mode="edge")
+    offsets = np.arange(FIREFLY_WINDOW)
+    windows = padded[ys[:, None, None] + offsets[:, None], xs[:, None, None] + offsets]  # (k, 5, 5)
+    tau = FIREFLY_FACTOR * np.maximum(np.median(windows.reshape(ys.size, -1), axis=1), floor)
+    excess = np.zeros_like(color)
+    excess[ys, xs] = np.maximum(d[ys, xs] - tau[:, None], 0.0) * scale[ys, xs]
     if not excess.any():
-        return color, np.zeros_like(color)
-    return (color - excess).astype(np.float32), excess.astype(np.float32)
+        return none
+    return (color - excess).astype(np.float32), excess
 
 
 def check_variance(variance, inputs, shape) -> np.ndarray | None:

@@ -617,6 +617,32 @@ def will_compile(guide_kind: int = GUIDE_NONE) -> bool:
         return False
 
 
+# seconds of a fresh installation's first render of each kind (the path loop, and for a guide
+# its own kernels), measured on the project's 2-core machines: `NUMBA_CACHE_DIR=$(mktemp -d)`,
+# one 8 x 8 render of the Cornell box per kind in a new process (``compile_notice`` quotes them)
+FIRST_COMPILE_SECONDS = {
+    "avx512": (
+        "AMD EPYC, AVX-512, 2026-12-25",
+        {GUIDE_NONE: 42.5, GUIDE_Q_LEARNING: 33.9, GUIDE_SD_TREE: 52.5},
+    ),
+    "avx2": ("AMD EPYC, AVX2 only, 2026-12-19 (the unguided loop alone)", {GUIDE_NONE: 46.0}),
+}
+
+
+def compile_notice(guide_kind: int = GUIDE_NONE, what: str = "the tracer's path loop") -> str | None:
+    """The line to show before a render compiles ``guide_kind``'s path loop (None when numba's
+    cache already holds it): what compiles and the measured time on a CPU of this kind."""
+    if not will_compile(guide_kind):
+        return None
+    from mcnn.cpu import cpu_isa
+
+    kind = "avx512" if "avx512f" in cpu_isa().get("isa", []) else "avx2"
+    machine, seconds = FIRST_COMPILE_SECONDS[kind]
+    known = seconds.get(guide_kind)
+    when = f"about {known:.0f} s ({machine})" if known else f"tens of seconds (not measured on {machine})"
+    return f"compiling {what} (numba, once per installation; {when}; later runs load it in under a second)"
+
+
 def compile_seconds(guide_kind: int | None = None) -> float | None:
     """Seconds of this process's first call of a path loop (compile or cache load included):
     of ``guide_kind``'s, or the sum over every kind called so far."""
