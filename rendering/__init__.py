@@ -3,7 +3,7 @@
 The face: ``render`` and ``RenderSettings`` (``driver``), ``load_scene`` and
 ``builtin_scene`` (``scene``), ``make_guide`` (``guiding``). The rest lives in
 ``scene/`` (description, built-in scenes, packed form, BVH), ``tracer/`` (the torch and
-compiled cores), ``guiding/`` (Q-learning, SD-tree), ``denoise/`` (the Noise2Noise
+compiled cores), ``guiding/`` (Q-learning, SD-tree, neural), ``denoise/`` (the Noise2Noise
 denoiser), ``image`` (EXR/PNG, metrics), ``bench/`` and ``cli`` (``mcnn-render``);
 ARCHITECTURE.md is the map.
 """

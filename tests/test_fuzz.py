@@ -382,3 +382,84 @@ def test_random_denoise_arguments_end_in_an_image_or_a_clear_error(tmp_path, cap
     assert code in (0, 2) and "Traceback" not in err, err
     if code == 0:
         assert np.isfinite(read_exr(out)).all()
+
+
+# -- the scene JSON's types: a value of the wrong type anywhere is a SceneError naming it ------------
+def _leaves(node, path=()):
+    """(path, value) of every number, string and list of numbers in a scene's JSON."""
+    if isinstance(node, dict):
+        for k, v in node.items():
+            yield from _leaves(v, (*path, k))
+    elif isinstance(node, list) and node and not all(isinstance(x, (int, float)) for x in node):
+        for i, v in enumerate(node):
+            yield from _leaves(v, (*path, i))
+    else:
+        yield path, node
+
+
+SCENE_LEAVES = [
+    (path, value) for path, value in _leaves(json.loads(json.dumps(CORNELL_BOX))) if path[-1] != "name"
+]
+
+
+def _wrong_types(value):
+    """Values of JSON types other than ``value``'s kind (a number, a name, a list of numbers)."""
+    if isinstance(value, str):
+        return st.one_of(st.none(), st.booleans(), st.integers(), st.floats(), st.lists(st.text(max_size=2)),
+                         st.dictionaries(st.text(max_size=2), st.integers(), max_size=2))  # fmt: skip
+    if isinstance(value, list):
+        return st.one_of(st.none(), st.booleans(), st.integers(), st.text(max_size=4),
+                         st.lists(st.one_of(st.text(max_size=2), st.booleans(), st.none()), min_size=1),
+                         st.dictionaries(st.text(max_size=2), st.integers(), max_size=2))  # fmt: skip
+    return st.one_of(st.none(), st.booleans(), st.text(max_size=4), st.lists(st.integers(), max_size=3),
+                     st.dictionaries(st.text(max_size=2), st.integers(), max_size=2))  # fmt: skip
+
+
+@FUZZ
+@given(data=st.data())
+def test_scene_values_of_a_wrong_type_are_always_scene_errors(data):
+    """Unlike ``test_corrupt_scene_json`` (a SceneError or a valid scene), a value of the wrong
+    JSON type never loads: "reflectance": "010" rendered green, "vfov_degrees": true a 1-degree
+    view, a list as a material name a TypeError."""
+    path, value = data.draw(st.sampled_from(SCENE_LEAVES))
+    d = json.loads(json.dumps(CORNELL_BOX))
+    node = d
+    for key in path[:-1]:
+        node = node[key]
+    node[path[-1]] = data.draw(_wrong_types(value))
+    with pytest.raises(SceneError):
+        scene_from_dict(d)
+
+
+# -- the resumable partial results' values --------------------------------------------------------------
+NUMBER = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-5, 10**6))
+
+
+@FUZZ
+@given(
+    values=st.fixed_dictionaries(
+        {k: NUMBER for k in ("test_accuracy", "nnz", "density", "seconds_per_epoch", "latency_ms_batch1")}
+    ),
+    walk=st.sampled_from(["sobol", "uniform", "dense", "sobol-block8", "sparselab-rigl", "nope", "Sobol"]),
+    twice=st.booleans(),
+)
+def test_partial_results_are_taken_only_with_values_a_run_can_have(tmp_path, values, walk, twice):
+    from mcnn.bench.paths import _finished_runs, _summarise
+    from mcnn.train import TrainConfig
+
+    config = TrainConfig(epochs=1)
+    run = {"walk": walk, "paths_per_input": 2, "seed": 0, "latency_ms_batch256": 0.1, **values}
+    runs = [run, dict(run)] if twice else [run]
+    (tmp_path / "accuracy_vs_paths.json").write_text(
+        json.dumps({"dataset": "toy", "sizes": [4, 2], "train_config": config.__dict__, "runs": runs})
+    )
+    try:
+        taken = _finished_runs(tmp_path, "toy", (4, 2), config)
+    except ValueError as err:
+        assert "--resume:" in str(err)
+        return
+    assert not twice and walk in ("sobol", "uniform", "dense", "sobol-block8", "sparselab-rigl")
+    r = taken[0]
+    assert 0 <= r["test_accuracy"] <= 1 and 0 < r["density"] <= 1
+    assert all(math.isfinite(r[k]) and r[k] >= 0 for k in values)
+    _summarise(taken)

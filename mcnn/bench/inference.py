@@ -208,7 +208,7 @@ def inference_benchmark(
     epochs: int = 10,
     batches=(1, 64, 256),
     seed: int = 0,
-    out_dir="benchmarks",
+    out_dir="runs/bench-inference",
     repeats: int | None = None,
     progress: bool = True,
     command: str = "",

@@ -29,7 +29,7 @@ def kernel_crossover(
     inference_batches=(1, 64, 256),
     block: int = 16,
     repeats: int = 15,
-    out_dir="benchmarks",
+    out_dir="runs/bench-kernels",
     progress: bool = True,
     command: str = "",
 ) -> dict:

@@ -41,7 +41,7 @@ def accuracy_vs_paths(
     blocks=(),
     seeds: int = 3,
     config: TrainConfig | None = None,
-    out_dir="benchmarks",
+    out_dir="runs/bench-paths",
     progress: bool = True,
     command: str = "",
     resume: bool = False,

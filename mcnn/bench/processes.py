@@ -109,7 +109,7 @@ def processes_benchmark(
     nproc: int = 2,
     train_args: list[str] | None = None,
     repeats: int = 2,
-    out_dir="benchmarks",
+    out_dir="runs/bench-processes",
     command: str = "",
 ) -> dict:
     """Training throughput of each configuration (the fastest of ``repeats``), its

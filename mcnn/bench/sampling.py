@@ -110,7 +110,7 @@ def sampling_benchmark(
     finetune_lr: float = 3e-3,
     seed: int = 0,
     seeds=(0, 1, 2),
-    out_dir="benchmarks",
+    out_dir="runs/bench-sampling",
     progress: bool = True,
     command: str = "",
 ) -> dict:

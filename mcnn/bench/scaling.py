@@ -249,7 +249,7 @@ def scaling_benchmark(
     repeats: int = 10,
     accuracy_epochs: int = 1,
     accuracy_max_width: int = 4096,
-    out_dir="benchmarks",
+    out_dir="runs/bench-scaling",
     progress: bool = True,
     command: str = "",
     peers=(),

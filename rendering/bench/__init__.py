@@ -1,7 +1,10 @@
 """Rendering benchmarks (``mcnn-render bench ...``): convergence (RMSE against spp and time,
-per sampler and strategy, and the tracer against Mitsuba 3), guiding (each guide against
-BSDF+NEE (MIS) path tracing), denoise (the denoisers on held-out views) and processes
-(rendering across ranks).
+per sampler and strategy, and the tracer against Mitsuba 3: ``convergence``, ``tracer``,
+``samplers``, ``mitsuba_peer``), guiding (each guide against BSDF+NEE (MIS) path tracing, at
+equal spp ``guiding`` or equal time ``guiding_time``; one guide's options ``guide_options``),
+denoise (the denoisers on held-out views ``denoise``, on the built-in cameras
+``denoise_scenes``) and processes (rendering across ranks). Each writes under ``runs/``
+unless its ``--out`` names another folder.
 
 For each scene, a high-spp reference (MIS, independent sampler, its own seed) is
 rendered once and cached outside git (``$XDG_CACHE_HOME/mcnn/render``); then every

@@ -20,7 +20,7 @@ def convergence_benchmark(
     size: int = 64,
     spps=(1, 4, 16, 64, 256),
     reference_spp: int = 4096,
-    out_dir="benchmarks",
+    out_dir="runs/bench-convergence",
     progress: bool = True,
     command: str = "",
     peer: bool = True,

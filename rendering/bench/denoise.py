@@ -130,7 +130,7 @@ def denoise_benchmark(
     train_spec: DataSpec | None = None,
     heldout_spec: DataSpec | None = None,
     train_config: DenoiserConfig | None = None,
-    out_dir="benchmarks",
+    out_dir="runs/bench-denoise",
     runs_dir="runs/denoise",
     progress: bool = True,
     command: str = "",

@@ -40,7 +40,7 @@ def denoise_scenes_benchmark(
     spps=(4, 16, 64, 256),
     reference_spp: int = 4096,
     peers: bool = True,
-    out_dir="benchmarks/denoise-scenes",
+    out_dir="runs/bench-denoise-scenes",
     progress: bool = True,
     command: str = "",
 ) -> dict:

@@ -51,7 +51,7 @@ def guide_options_benchmark(
     budget: float = 15.0,
     seeds=(1, 2, 3),
     reference_spp: int = 12288,
-    out_dir="benchmarks",
+    out_dir="runs/bench-guide-options",
     command: str = "",
 ) -> dict:
     """Rows per (scene, configuration or "unguided", seed): spp, seconds, corrected MSE /

@@ -42,7 +42,7 @@ def guiding_benchmark(
     size: int = 64,
     spps=(16, 64, 256, 1024, 4096),
     reference_spp: int = 65536,
-    out_dir="benchmarks",
+    out_dir="runs/bench-guiding",
     progress: bool = True,
     command: str = "",
     guide_options: dict | None = None,  # method -> its options (dataclass or dict of fields)

@@ -92,7 +92,7 @@ def guiding_time_benchmark(
     reference_spp: int = 12288,
     methods=GUIDES,
     bsdf_scenes=("door-ajar",),
-    out_dir="benchmarks",
+    out_dir="runs/bench-guiding",
     progress: bool = True,
     command: str = "",
     guide_options: dict | None = None,

@@ -39,7 +39,7 @@ def render_processes_benchmark(
     nproc: int = 2,
     render_args: list[str] | None = None,
     repeats: int = 2,
-    out_dir="benchmarks",
+    out_dir="runs/bench-render-processes",
     command: str = "",
 ) -> dict:
     """Rendering throughput of each configuration (the fastest of ``repeats``) and its

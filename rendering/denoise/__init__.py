@@ -3,8 +3,9 @@
 * ``model``: the network (``Denoiser``), its input features and torch inference;
 * ``data``: training views rendered by the tracer (noisy pairs, AOVs, clean targets);
 * ``train``: ``DenoiserConfig`` and relative-L2 training, Noise2Noise or clean targets;
-* ``export``: the ONNX graph and ``OnnxDenoiser``, an ONNX Runtime session;
-* ``bench``: the held-out comparison with scikit-image filters and OIDN.
+* ``export``: the ONNX graph and ``OnnxDenoiser``, an ONNX Runtime session.
+
+The held-out comparison with NL-means and OIDN is ``rendering.bench.denoise``.
 """
 
 from .export import OnnxDenoiser, export_denoiser

@@ -131,11 +131,6 @@ def relative_l2(
     return err.mean() if weights is None else (err.flatten(1).mean(1) * weights).mean()
 
 
-def _stack(views, keys, idx) -> torch.Tensor:
-    """(B, 3, H, W) of views[idx[b]][keys[b]]."""
-    return torch.stack([torch.from_numpy(views[i][k]).permute(2, 0, 1) for i, k in zip(idx, keys)])
-
-
 def pooled_render(view: dict, half: str) -> np.ndarray:
     """The spp-weighted mean of one half's noisy renders, sum_s s x_s / sum_s s: an
     unbiased render of sum_s s samples per pixel, independent of the other half."""

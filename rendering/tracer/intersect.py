@@ -31,15 +31,6 @@ class Hit:
         return self.shape >= 0
 
 
-def prepare(scene) -> dict:
-    """What tracing a scene needs, built once: ``Scene.pack`` (float64), the quad frames
-    of the intersection test (``add_quad_frames``) and the total emitting area."""
-    packed = add_quad_frames(scene.pack(torch.float64))
-    em = packed["emitters"]
-    packed["emitter_area"] = float(packed["quad_area"][em].sum()) if em.numel() else 0.0
-    return packed
-
-
 def quad_duals(packed: dict) -> tuple[torch.Tensor, torch.Tensor]:
     """(Q, 3) float64 dual vectors u* = (v x n) / (u . (v x n)), v* = (n x u) / (v . (n x u)):
     (p - p0) . u* and (p - p0) . v* are a point's coordinates (a, b) on its quad."""

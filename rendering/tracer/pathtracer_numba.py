@@ -97,7 +97,7 @@ def _make_path_loop(guide_kind: int):
         g_keys, g_slots, g_grid, g_grid_box, g_cdf, g_irradiance, g_rows, g_cols, g_cell_size, g_beta = (
             q_tables
         )
-        s_child, s_axis, s_dtree, s_box, d_child, d_energy, d_start, d_beta, sd_product, sd_direct = sd_tables
+        s_child, s_axis, s_dtree, s_box, d_child, d_energy, d_start, d_beta, _, sd_direct = sd_tables
         out_L, out_L2, out_albedo, out_normal, out_zero, out_segments, out_emission, out_R, out_R2 = out
         rec_key, rec_cell, rec_patch, rec_target, rec_sd = records
         n_emitters = emitters.shape[0]

@@ -123,13 +123,8 @@ def pixel_dimension_set(sampler, key, sample, dim_set, count, tables):
 
 
 @njit(cache=True, error_model="numpy")
-def vertex_hash(seed, pixel, sample, salt, depth):
-    """The 32-bit hash of (seed, pixel, sample, salt, depth): a path vertex's number of its own
-    stream ``salt`` (``mcnn.qmc.uniform_from_hash`` of the same keys, times 2^32)."""
-    return path_hash(hash_combine(pixel_key(seed, pixel), sample), salt, depth)
-
-
-@njit(cache=True, error_model="numpy")
 def path_hash(key, salt, depth):
-    """``vertex_hash`` from the path's key, hash_combine(pixel_key(seed, pixel), sample)."""
+    """The 32-bit hash of a path vertex's number of its own stream ``salt`` at ``depth``, from
+    the path's key hash_combine(pixel_key(seed, pixel), sample) (``mcnn.qmc.uniform_from_hash``
+    of (seed, pixel, sample, salt, depth), times 2^32)."""
     return hash_combine(hash_combine(key, salt), depth)
