@@ -693,3 +693,26 @@ def test_the_readme_quotes_the_measured_compile_figures():
     for _, table in FIRST_COMPILE_SECONDS.values():
         for seconds in table.values():
             assert f"{seconds:.0f} s" in readme, seconds
+
+
+BENCHES = [
+    ("mcnn", name, product)
+    for name, product in [("paths", "accuracy_vs_paths.json"), ("sampling", "sampling.json"),
+                          ("inference", "inference.json"), ("processes", "processes.json"),
+                          ("scaling", "scaling.json"), ("kernels", "kernels.json")]
+] + [
+    ("mcnn-render", name, product)
+    for name, product in [("convergence", "render_convergence.json"), ("guiding", "guiding.json"),
+                          ("guide-options", "guide_options.json"), ("processes", "render_processes.json"),
+                          ("denoise-scenes", "denoise_scenes.json"), ("denoise", "denoise.json")]
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("cli, bench, product", BENCHES)
+def test_every_benchmark_refuses_an_out_that_holds_its_results(tmp_path, capsys, cli, bench, product):
+    (tmp_path / product).write_text('{"mine": 1}')
+    extra = ["--models", "shipped=rendering/models/denoiser.onnx"] if bench == "denoise-scenes" else []
+    main = mcnn_main if cli == "mcnn" else render_main
+    assert main(["bench", bench, *extra, "--out", str(tmp_path)]) == 2  # before any work
+    assert f"already holds {product}" in capsys.readouterr().err
+    assert json.loads((tmp_path / product).read_text()) == {"mine": 1}
