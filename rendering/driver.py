@@ -307,6 +307,8 @@ def _iterations(run: _Run, time_budget: float | None, train_only: bool) -> list[
             guided, unguided = _duel(run, iterations, done, rounds)
             iterations += [guided, unguided]
             done += guided["passes"] + unguided["passes"]
+            if run.stopped:  # no duel to judge
+                return iterations
             training = iterations[1:-2] or iterations  # (a budget too short to train: none)
             pays = schedule.pays(guided, [iterations[0], unguided], training, run.world)
         film = _iteration(run, iterations, done, passes, time_budget if final else None, use_guide=pays)

@@ -137,6 +137,28 @@ def test_a_stopped_render_returns_the_passes_it_finished(monkeypatch):
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("rounds", [0, 1, 2, 3, 5, 8, 13, 40])
+def test_a_guided_budget_render_stops_cleanly_at_any_round(monkeypatch, rounds):
+    """Stopped in the probe, in training, in the duel of frozen and unguided passes, or in the
+    final iteration: the finished passes, or a KeyboardInterrupt before the first one."""
+    import rendering.driver
+    from rendering.driver import RenderSettings, render
+    from rendering.guiding import make_guide
+
+    monkeypatch.setattr(rendering.driver, "COMPILED_PATHS_PER_CALL", 64)
+    scene = builtin_scene("cornell-box")
+    settings = RenderSettings(width=8, height=8, spp=1, seed=2)
+    try:
+        result = render(
+            scene, settings, guide=make_guide("q-learning", scene), time_budget=30.0, stop=_StopAfter(rounds)
+        )
+    except KeyboardInterrupt:
+        assert rounds == 0
+        return
+    assert result.stats["partial"] and result.stats["spp"] >= 1 and torch.isfinite(result.image).all()
+
+
+@pytest.mark.slow
 def test_ctrl_c_during_a_render_writes_the_finished_passes_marked_partial(tmp_path):
     out = tmp_path / "long.exr"
     args = ["render", "--spp", "1000000", "--width", "16", "--height", "16", "--no-progress", "--aovs"]
