@@ -598,7 +598,7 @@ def test_ctrl_c_during_start_up_prints_one_line(entry):
         [sys.executable, "-c", f"import sys, mcnn_entry; sys.exit(mcnn_entry.{entry}())", "--help"],
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=ROOT,
     )  # fmt: skip
-    time.sleep(0.3)  # inside the imports (torch takes seconds)
+    time.sleep(0.5)  # after mcnn_entry installed its handler, inside the imports (torch takes seconds)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130 and "Traceback" not in err, err
