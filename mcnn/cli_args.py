@@ -267,6 +267,8 @@ def run_main(prog: str, parser: argparse.ArgumentParser, argv, main) -> int:
     failed run (ValueError, OSError, RuntimeError) is one line on stderr naming the
     subcommand (and rank) and exit status 2; Ctrl-C is one line and status 130 (128 +
     SIGINT); programming errors propagate."""
+    if threading.current_thread() is threading.main_thread():  # Ctrl-C is reported below from here on
+        signal.signal(signal.SIGINT, signal.default_int_handler)  # (mcnn_entry's start-up handler ends)
     argv = sys.argv[1:] if argv is None else list(argv)
     args, unknown = parser.parse_known_args(argv)
     if unknown:
